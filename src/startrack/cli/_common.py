@@ -1,0 +1,67 @@
+"""Helpers shared by the CLI modules: JSON output, camera loading, value checks."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from startrack.errors import ConfigError
+
+__all__ = ["finite_float", "load_camera", "print_json", "to_jsonable"]
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert numpy scalars/arrays (and NaN -> null) for ``json.dumps``."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return to_jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def print_json(obj: Any) -> None:
+    """Machine-readable output on stdout (strict JSON: NaN becomes null)."""
+    json.dump(to_jsonable(obj), sys.stdout, indent=2, allow_nan=False)
+    sys.stdout.write("\n")
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite float."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite: {text!r}")
+    return value
+
+
+def load_camera(path: str | None, *, default: str = "seed"):
+    """The camera from a TOML file, or a named default (``seed`` or ``seed-initial``)."""
+    from startrack.camera import Camera
+
+    if path is None:
+        if default == "seed":
+            return Camera.seed_default()
+        if default == "seed-initial":
+            return Camera.seed_initial_guess()
+        raise ConfigError(f"unknown default camera {default!r}")
+    if path in ("seed", "seed-default"):
+        return Camera.seed_default()
+    if path in ("seed-initial", "seed-initial-guess"):
+        return Camera.seed_initial_guess()
+    return Camera.from_toml(path)

@@ -1,0 +1,86 @@
+"""Entry point of the ``startrack`` command.
+
+Each stage module in this package exposes ``register(subparsers)``, which adds
+its subcommand(s) and sets ``func`` (``args -> int`` exit code).  Heavy imports
+happen inside the handlers so that ``startrack --help`` stays fast.
+
+Errors a user can cause (bad flags, files, values) end the process with exit
+code 2 and one line on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from startrack._version import __version__
+from startrack.errors import StartrackError
+
+__all__ = ["ArgumentParser", "build_parser", "main"]
+
+# Stage modules, in the order they appear in --help.  A module that is not
+# present (a stage not yet built) is skipped.
+_COMMAND_MODULES = (
+    "camera",
+    "catalog",
+    "render",
+    "centroid",
+    "identify",
+    "calibrate",
+    "hardware",
+    "pipeline",
+    "demo",
+)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse`` with a one-line error and exit code 2 (no usage dump)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def build_parser() -> ArgumentParser:
+    parser = ArgumentParser(
+        prog="startrack",
+        description="Image-level star tracker simulator and calibration pipeline.",
+    )
+    parser.add_argument("--version", action="version", version=f"startrack {__version__}")
+    sub = parser.add_subparsers(
+        dest="command", metavar="COMMAND", parser_class=ArgumentParser, required=True
+    )
+    for name in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"startrack.cli.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"startrack.cli.{name}":
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns (and exits with) the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        code = args.func(args)
+    except KeyboardInterrupt:
+        print("startrack: interrupted", file=sys.stderr)
+        code = 130
+    except (StartrackError, OSError) as exc:
+        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"startrack: error: {message}", file=sys.stderr)
+        code = 2
+    return int(code or 0)
+
+
+def _entry() -> None:  # pragma: no cover
+    sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _entry()
