@@ -1,0 +1,387 @@
+"""Field observation: the Earth as the turntable (seed paper section 3.1, second method).
+
+A sensor fixed on the ground points at the zenith; the Earth's rotation sweeps
+stars across the field.  Each frame's timestamp (with a clock error) tells
+where the stars were: their apparent places at the *start epoch* are rotated
+about the celestial pole by the sidereal angle elapsed since then ("reduced to
+the start epoch"), optionally with atmospheric refraction added, and the eq.
+(2) polynomial is fitted from the centroids to these reference directions.
+
+The truth is astropy's ``AltAz`` transform (aberration, precession/nutation,
+and refraction from pressure, temperature, humidity and wavelength) at the
+true time.  The modelled refraction is ERFA's ``refco`` law ``R = A tan z + B
+tan^3 z`` for the same weather (the one astropy applies), used on the reduced
+positions.
+
+The calibrated model is judged against the truth camera on a dense grid,
+after removing the best rigid rotation (Wahba, :func:`startrack.attitude.wahba_svd`),
+since a rotation of the whole frame is an alignment, not an intrinsic error.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from startrack.attitude import wahba_svd
+from startrack.calibrate.ground.coefficient import TangentPolynomialCamera, residual_profile
+from startrack.calibrate.ground.equipment import ARCSEC_PER_RAD, Measure
+from startrack.camera import Camera, PolynomialCamera
+from startrack.catalog import Catalog
+from startrack.errors import CalibrationError, ConfigError
+
+__all__ = [
+    "EARTH_ROTATION_RAD_PER_S",
+    "FieldResult",
+    "FieldSite",
+    "field_calibration",
+    "observe_field",
+]
+
+# Earth's rotation rate relative to the stars (sidereal), rad/s (IERS).
+EARTH_ROTATION_RAD_PER_S = 7.292115e-5
+
+
+@dataclass(frozen=True, kw_only=True)
+class FieldSite:
+    """Observing site and weather.
+
+    Parameters
+    ----------
+    latitude_deg, longitude_deg : float
+        Geodetic site position (default Beijing, 39.9 N 116.4 E).
+    height_m : float
+        Height above the ellipsoid, m.
+    pressure_hpa, temperature_c, relative_humidity, wavelength_um : float
+        Weather for the refraction (``pressure_hpa = 0``: no atmosphere).
+    """
+
+    latitude_deg: float = 39.9
+    longitude_deg: float = 116.4
+    height_m: float = 50.0
+    pressure_hpa: float = 1013.25
+    temperature_c: float = 10.0
+    relative_humidity: float = 0.5
+    wavelength_um: float = 0.6
+
+    def location(self):
+        import astropy.units as u
+        from astropy.coordinates import EarthLocation
+
+        return EarthLocation(
+            lat=self.latitude_deg * u.deg,
+            lon=self.longitude_deg * u.deg,
+            height=self.height_m * u.m,
+        )
+
+    def refraction_coefficients(self) -> tuple[float, float]:
+        """ERFA ``refco``: ``A, B`` of ``R = A tan z + B tan^3 z`` (rad)."""
+        import erfa
+
+        if self.pressure_hpa <= 0:
+            return 0.0, 0.0
+        a, b = erfa.refco(
+            self.pressure_hpa, self.temperature_c, self.relative_humidity, self.wavelength_um
+        )
+        return float(a), float(b)
+
+
+@dataclass(frozen=True)
+class FieldObservation:
+    """Centroids of stars drifting through a fixed zenith-pointing sensor.
+
+    Attributes
+    ----------
+    frame : ndarray of int
+    hip : ndarray of int
+    x_px, y_px : ndarray
+        Measured centroids.
+    t_true_s, t_recorded_s : ndarray
+        True and recorded time of each frame since the start epoch, s (per star).
+    enu_start : ndarray, shape (N, 3)
+        Apparent (vacuum) East-North-Up direction at the start epoch.
+    start_time : str
+        ISO start epoch (UTC).
+    """
+
+    frame: NDArray[np.int64]
+    hip: NDArray[np.int64]
+    x_px: NDArray[np.float64]
+    y_px: NDArray[np.float64]
+    t_true_s: NDArray[np.float64]
+    t_recorded_s: NDArray[np.float64]
+    enu_start: NDArray[np.float64]
+    start_time: str
+    site: FieldSite
+    mounting: Rotation = field(default_factory=Rotation.identity)
+
+
+def _altaz_enu(coords, times, site: FieldSite, *, refraction: bool) -> NDArray:
+    import astropy.units as u
+    from astropy.coordinates import AltAz
+    from astropy.utils import iers
+
+    kw = {}
+    if refraction and site.pressure_hpa > 0:
+        kw = {
+            "pressure": site.pressure_hpa * u.hPa,
+            "temperature": site.temperature_c * u.deg_C,
+            "relative_humidity": site.relative_humidity,
+            "obswl": site.wavelength_um * u.um,
+        }
+    # Offline: no IERS download; predictive/degraded UT1 is fine for a simulation.
+    with (
+        iers.conf.set_temp("auto_download", False),
+        iers.conf.set_temp("iers_degraded_accuracy", "ignore"),
+        warnings.catch_warnings(),
+    ):
+        warnings.simplefilter("ignore")
+        aa = coords.transform_to(AltAz(obstime=times, location=site.location(), **kw))
+    alt, az = aa.alt.rad, aa.az.rad
+    return np.stack([np.cos(alt) * np.sin(az), np.cos(alt) * np.cos(az), np.sin(alt)], -1)
+
+
+def observe_field(
+    measure: Measure,
+    catalog: Catalog,
+    *,
+    site: FieldSite | None = None,
+    start_time: str = "2026-03-20T14:00:00",
+    duration_s: float = 1800.0,
+    cadence_s: float = 60.0,
+    clock_offset_s: float = 0.0,
+    clock_jitter_s: float = 0.0,
+    mag_limit: float = 6.0,
+    mounting_error_arcsec: float = 60.0,
+    rng: np.random.Generator | int | None = None,
+) -> FieldObservation:
+    """Simulate a zenith-pointing sensor fixed on the ground.
+
+    Parameters
+    ----------
+    measure : Measure
+        The sensor; one frame per timestamp (the stars move).
+    catalog : Catalog
+    site : FieldSite
+        Site and weather (default Beijing, standard atmosphere).
+    start_time : str
+        Start epoch, ISO UTC.
+    duration_s, cadence_s : float
+        Length of the run and time between frames, s.
+    clock_offset_s, clock_jitter_s : float
+        Timestamp error: a constant offset plus Gaussian jitter per frame, s.
+    mag_limit : float
+        Faintest star, mag.
+    mounting_error_arcsec : float
+        1-sigma misalignment of the sensor from the local vertical per axis,
+        arcsec (plus a random roll about it).
+    rng : Generator, int or None
+    """
+    import astropy.units as u
+    from astropy.coordinates import SkyCoord
+    from astropy.time import Time
+
+    if duration_s <= 0 or cadence_s <= 0:
+        raise ConfigError("duration_s and cadence_s must be > 0")
+    site = site or FieldSite()
+    rng = np.random.default_rng(rng)
+    cam = measure.camera
+    t_rel = np.arange(0.0, duration_s + 1e-9, cadence_s)
+    t0 = Time(start_time, scale="utc")
+    times = t0 + t_rel * u.s
+    tip = rng.normal(0.0, mounting_error_arcsec / ARCSEC_PER_RAD, 2)
+    mount = Rotation.from_rotvec([tip[0], tip[1], 0.0]) * Rotation.from_euler(
+        "z", rng.uniform(0, 2 * math.pi)
+    )
+    # Candidate stars: within the field radius of the zenith's path on the sky.
+    from astropy.coordinates import AltAz
+
+    zen = SkyCoord(
+        alt=90 * u.deg, az=0 * u.deg, frame=AltAz(obstime=times[[0, -1]], location=site.location())
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        zen_icrs = zen.icrs
+    stars = catalog.brighter_than(mag_limit)
+    radius = math.radians(0.5 * cam.fov_diagonal_deg + 1.0)
+    ra0, ra1 = zen_icrs.ra.rad
+    dec0 = float(np.mean(zen_icrs.dec.rad))
+    dra = (ra1 - ra0 + math.pi) % (2 * math.pi) - math.pi
+    near = np.abs(stars.dec_rad - dec0) < radius
+    mid = ra0 + 0.5 * dra
+    dra_star = (stars.ra_rad - mid + math.pi) % (2 * math.pi) - math.pi
+    near &= np.abs(dra_star) * math.cos(dec0) < radius + 0.5 * abs(dra) * math.cos(dec0)
+    stars = stars[np.flatnonzero(near)]
+    if len(stars) == 0:
+        raise CalibrationError("field observation: no catalog star crosses the field")
+    coords = SkyCoord(ra=stars.ra_rad * u.rad, dec=stars.dec_rad * u.rad)
+    enu_true = _altaz_enu(coords[None, :], times[:, None], site, refraction=True)
+    enu_start = _altaz_enu(coords, t0, site, refraction=False)
+    t_rec = t_rel + clock_offset_s + rng.normal(0.0, clock_jitter_s, t_rel.size)
+    out: dict[str, list] = {k: [] for k in ("frame", "hip", "x", "y", "tt", "tr", "e0")}
+    for k in range(t_rel.size):
+        s_cam = mount.apply(enu_true[k])
+        _, _, inside = cam.vector_to_pixel(s_cam)
+        idx = np.flatnonzero(inside)
+        if idx.size == 0:
+            continue
+        x, y = measure(
+            s_cam[idx], n_frames=1, rng=rng, together=True, magnitudes_mag=stars.mag[idx]
+        )
+        ok = np.isfinite(x) & np.isfinite(y)
+        idx = idx[ok]
+        out["frame"].append(np.full(idx.size, k))
+        out["hip"].append(stars.hip[idx])
+        out["x"].append(x[ok])
+        out["y"].append(y[ok])
+        out["tt"].append(np.full(idx.size, t_rel[k]))
+        out["tr"].append(np.full(idx.size, t_rec[k]))
+        out["e0"].append(enu_start[idx])
+    if not out["frame"]:
+        raise CalibrationError("field observation: no star was measured")
+    cat = {k: np.concatenate(v) for k, v in out.items()}
+    return FieldObservation(
+        frame=cat["frame"].astype(np.int64),
+        hip=cat["hip"].astype(np.int64),
+        x_px=cat["x"],
+        y_px=cat["y"],
+        t_true_s=cat["tt"],
+        t_recorded_s=cat["tr"],
+        enu_start=cat["e0"],
+        start_time=str(start_time),
+        site=site,
+        mounting=mount,
+    )
+
+
+def reduce_to_start_epoch(
+    enu_start: NDArray, t_s: NDArray, *, latitude_deg: float
+) -> NDArray[np.float64]:
+    """Apparent ENU directions at ``t_s`` after the start: rotate about the celestial pole.
+
+    Stars turn westward about the pole (ENU ``(0, cos lat, sin lat)``) at the
+    sidereal rate, i.e. by ``-omega t`` about the pole axis.
+    """
+    lat = math.radians(latitude_deg)
+    pole = np.array([0.0, math.cos(lat), math.sin(lat)])
+    rot = Rotation.from_rotvec(-EARTH_ROTATION_RAD_PER_S * np.asarray(t_s)[:, None] * pole)
+    return rot.apply(enu_start)
+
+
+def apply_refraction(enu: NDArray, site: FieldSite) -> NDArray[np.float64]:
+    """Raise each ENU direction by the refraction ``A tan z + B tan^3 z`` (ERFA ``refco``)."""
+    a, b = site.refraction_coefficients()
+    if a == 0.0 and b == 0.0:
+        return np.array(enu, dtype=float)
+    up = np.clip(enu[:, 2], -1.0, 1.0)
+    z = np.arccos(up)
+    tz = np.tan(z)
+    z_obs = z - (a * tz + b * tz**3)
+    horiz = enu[:, :2] / np.maximum(np.linalg.norm(enu[:, :2], axis=1, keepdims=True), 1e-300)
+    return np.concatenate([horiz * np.sin(z_obs)[:, None], np.cos(z_obs)[:, None]], -1)
+
+
+@dataclass(frozen=True)
+class FieldResult:
+    """A field calibration and its accuracy against the truth.
+
+    Attributes
+    ----------
+    model : PolynomialCamera or TangentPolynomialCamera
+    model_refraction : bool
+        Whether the reduction added refraction.
+    fit_rms_px : float
+        RMS fit residual, px.
+    error_rms_px : float
+        RMS model error against the truth camera on a dense grid after
+        removing the best rotation, px.
+    error_profile : list of dict
+        The same per radius bin.
+    n_points : int
+    """
+
+    model: object
+    model_refraction: bool
+    fit_rms_px: float
+    error_rms_px: float
+    error_profile: list[dict]
+    n_points: int
+
+    def to_dict(self) -> dict:
+        return {
+            "model_refraction": self.model_refraction,
+            "order": self.model.order,
+            "fit_rms_px": self.fit_rms_px,
+            "error_rms_px": self.error_rms_px,
+            "error_profile": self.error_profile,
+            "n_points": self.n_points,
+        }
+
+
+def _angle_px(camera: Camera, a: NDArray, b: NDArray) -> NDArray:
+    cross = np.linalg.norm(np.cross(a, b), axis=-1)
+    return np.arctan2(cross, np.sum(a * b, -1)) * camera.f_mm / camera.pitch_mm
+
+
+def field_calibration(
+    obs: FieldObservation,
+    *,
+    truth: Camera,
+    order: int = 3,
+    model_refraction: bool = True,
+    surface: str = "direction",
+) -> FieldResult:
+    """Fit eq. (2) to a field observation and measure its error against the truth.
+
+    Parameters
+    ----------
+    obs : FieldObservation
+    truth : Camera
+        The simulated sensor (for the accuracy only).
+    order : int
+        Polynomial order.
+    model_refraction : bool
+        Add the site's refraction to the reduced positions (False: ignore it).
+    surface : str
+        ``"direction"`` (eq. 2) or ``"tangent"``.
+    """
+    ref = reduce_to_start_epoch(
+        obs.enu_start, obs.t_recorded_s, latitude_deg=obs.site.latitude_deg
+    )
+    if model_refraction:
+        ref = apply_refraction(ref, obs.site)
+    cls = PolynomialCamera if surface == "direction" else TangentPolynomialCamera
+    model = cls.fit(
+        obs.x_px,
+        obs.y_px,
+        ref,
+        order=order,
+        width_px=truth.width_px,
+        height_px=truth.height_px,
+        pitch_mm=truth.pitch_mm,
+    )
+    fit_res = _angle_px(truth, model.pixel_to_vector(obs.x_px, obs.y_px), ref)
+    # Accuracy: model vs truth directions on a dense grid, up to a rotation.
+    g = np.linspace(2, truth.width_px - 3, 41)
+    gx, gy = np.meshgrid(g, np.linspace(2, truth.height_px - 3, 41))
+    gx, gy = gx.ravel(), gy.ravel()
+    s_model = model.pixel_to_vector(gx, gy)
+    s_true = truth.pixel_to_vector(gx, gy)
+    ok = np.all(np.isfinite(s_model), axis=1)
+    rot = wahba_svd(s_true[ok], s_model[ok])
+    err = _angle_px(truth, rot.apply(s_model[ok]), s_true[ok])
+    cx, cy = truth.centre_px
+    rf = np.hypot(gx[ok] - cx, gy[ok] - cy) / (0.5 * math.hypot(truth.width_px, truth.height_px))
+    return FieldResult(
+        model=model,
+        model_refraction=model_refraction,
+        fit_rms_px=float(np.sqrt(np.mean(fit_res**2))),
+        error_rms_px=float(np.sqrt(np.mean(err**2))),
+        error_profile=residual_profile(err, rf),
+        n_points=int(obs.x_px.size),
+    )

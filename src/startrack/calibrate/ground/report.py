@@ -1,0 +1,307 @@
+"""Outputs of a ground calibration: camera TOML, JSON-ready steps and PNG plots.
+
+Plots (matplotlib, Agg): the fitted circle of the principal-point method, the
+coefficient method's residual against radius (per order), the distortion
+quiver map (fitted vs truth), the tilt signal, and campaign-planning curves.
+Every file is written atomically (temporary file + ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from startrack.camera import Camera, PolynomialCamera, polynomial_terms
+
+__all__ = [
+    "camera_keys",
+    "plot_circle",
+    "plot_distortion_quiver",
+    "plot_pair_residuals",
+    "plot_residual_profile",
+    "plot_series",
+    "plot_tilt",
+    "polynomial_to_toml_string",
+    "write_text_atomic",
+]
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def polynomial_to_toml_string(model: PolynomialCamera, *, surface: str = "direction") -> str:
+    """A TOML description of an eq. (2) model (``model = "polynomial"``)."""
+    terms = polynomial_terms(model.order)
+    lines = [
+        "# startrack eq. (2) coefficient model: s_x = sum kx[k] u^i v^j, u = x_mm / scale_mm",
+        f"# terms (i, j) in order: {terms}",
+        'model = "polynomial"',
+        f'surface = "{surface}"',
+        f"width_px = {model.width_px}",
+        f"height_px = {model.height_px}",
+        f"pitch_mm = {model.pitch_mm!r}",
+        f"order = {model.order}",
+        f"scale_mm = {model.scale_mm!r}",
+        "kx = [" + ", ".join(repr(float(v)) for v in model.kx) + "]",
+        "ky = [" + ", ".join(repr(float(v)) for v in model.ky) + "]",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def camera_keys(model: Camera | PolynomialCamera, *, surface: str = "direction") -> dict:
+    """The TOML keys of a calibrated camera (physical or polynomial) as a dict."""
+    if isinstance(model, Camera):
+        return {"model": "pinhole-radial", **model.to_dict()}
+    return {
+        "model": "polynomial",
+        "surface": surface,
+        "width_px": model.width_px,
+        "height_px": model.height_px,
+        "pitch_mm": model.pitch_mm,
+        "order": model.order,
+        "scale_mm": model.scale_mm,
+        "kx": list(model.kx),
+        "ky": list(model.ky),
+    }
+
+
+def _figure():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    os.replace(tmp, path)
+    return path
+
+
+def plot_circle(result, path: str | Path, *, truth_px: tuple[float, float] | None = None) -> Path:
+    """Radial residuals of the fitted circle(s) against azimuth, and the centre vs truth."""
+    plt = _figure()
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 4.5))
+    for obs, circ in zip(result.observations, result.circles, strict=False):
+        phi = np.arctan2(obs.y_px - circ.yc_px, obs.x_px - circ.xc_px)
+        ax.plot(
+            np.degrees(phi),
+            circ.residuals_px,
+            "o",
+            ms=4,
+            label=f"R = {circ.radius_px:.1f} px, rms {circ.rms_px:.3f} px",
+        )
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xlabel("image azimuth about the fitted centre (deg)")
+    ax.set_ylabel("radial residual (px)")
+    ax.set_title("circle fit residuals")
+    ax.legend(fontsize=8)
+    for circ in result.circles:
+        ax2.errorbar(
+            circ.xc_px,
+            circ.yc_px,
+            xerr=circ.centre_sigma_px[0],
+            yerr=circ.centre_sigma_px[1],
+            fmt="s",
+            label=f"centre R={circ.radius_px:.0f}",
+        )
+    ax2.errorbar(
+        result.x_px,
+        result.y_px,
+        xerr=result.sigma_px[0],
+        yerr=result.sigma_px[1],
+        fmt="o",
+        color="C3",
+        label="estimate",
+    )
+    if truth_px is not None:
+        ax2.plot(*truth_px, "k+", ms=14, label="truth")
+    ax2.set_xlabel("x (px)")
+    ax2.set_ylabel("y (px)")
+    ax2.set_title("principal point")
+    ax2.legend(fontsize=8)
+    ax2.set_aspect("equal", adjustable="datalim")
+    ax2.ticklabel_format(useOffset=False)
+    for label in ax2.get_xticklabels():
+        label.set_rotation(30)
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def plot_residual_profile(results: Sequence, path: str | Path, *, title: str = "") -> Path:
+    """RMS residual against radius (fraction of the half-diagonal), one line per fit."""
+    plt = _figure()
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    for r in results:
+        mids = [0.5 * (b["r_lo"] + b["r_hi"]) for b in r.profile]
+        ax.semilogy(
+            mids, [b["rms_px"] for b in r.profile], "o-", label=f"order {r.order} ({r.surface})"
+        )
+    ax.set_xlabel("distance from centre / half-diagonal")
+    ax.set_ylabel("residual RMS (px)")
+    ax.set_title(title or "coefficient method residuals")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def plot_distortion_quiver(
+    fitted: Camera, path: str | Path, *, truth: Camera | None = None, n_grid: int = 15
+) -> Path:
+    """Quiver map of the eq. (4) correction (fitted, and truth in grey), arrows x50."""
+    from startrack.calibrate.ground.distortion import distortion_map
+
+    plt = _figure()
+    fig, ax = plt.subplots(figsize=(6, 6))
+    scale = 50.0
+    if truth is not None:
+        x, y, dx, dy = distortion_map(truth, n_grid=n_grid)
+        ax.quiver(
+            x,
+            y,
+            dx * scale,
+            dy * scale,
+            angles="xy",
+            scale_units="xy",
+            scale=1,
+            color="0.6",
+            width=0.007,
+            label="truth",
+        )
+    x, y, dx, dy = distortion_map(fitted, n_grid=n_grid)
+    ax.quiver(
+        x,
+        y,
+        dx * scale,
+        dy * scale,
+        angles="xy",
+        scale_units="xy",
+        scale=1,
+        color="C3",
+        width=0.003,
+        label="fitted",
+    )
+    ax.set_xlim(-20, fitted.width_px + 20)
+    ax.set_ylim(fitted.height_px + 20, -20)
+    ax.set_aspect("equal")
+    corner = float(np.max(np.hypot(dx, dy)))
+    ax.set_title(f"distortion correction x{scale:g} (max {corner:.2f} px)")
+    ax.legend(loc="upper right", fontsize=8)
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def plot_pair_residuals(
+    obs, cameras: dict, path: str | Path, *, central_radius_px: float = 120.0, n_bins: int = 8
+) -> Path:
+    """Night-sky pair residual (px) against the outer star's radius, one line per camera.
+
+    Pairs as in the distortion step (one star within ``central_radius_px`` of
+    the principal point); the residual is the measured minus catalog angle
+    converted to px with ``f / pitch``; points are binned medians of |residual|
+    and the signed mean.
+    """
+    from startrack.calibrate.ground.focal_length import (
+        pair_angle_residuals,
+        radius_from_principal_point,
+    )
+    from startrack.calibrate.ground.sky import star_pairs
+
+    plt = _figure()
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    for label, cam in cameras.items():
+        radius = radius_from_principal_point(cam, obs)
+        i, j = star_pairs(obs, radius_px=radius, central_radius_px=central_radius_px)
+        res_px = pair_angle_residuals(cam, obs, i, j) * cam.f_mm / cam.pitch_mm
+        r = radius[j]
+        edges = np.linspace(central_radius_px, float(r.max()), n_bins + 1)
+        mids, mean, rms = [], [], []
+        for lo, hi in itertools.pairwise(edges):
+            sel = (r >= lo) & (r < hi)
+            if sel.sum() >= 3:
+                mids.append(0.5 * (lo + hi))
+                mean.append(float(np.mean(res_px[sel])))
+                rms.append(float(np.sqrt(np.mean(res_px[sel] ** 2))))
+        (line,) = ax.plot(mids, rms, "o-", label=f"{label}: RMS")
+        ax.plot(mids, mean, "s--", color=line.get_color(), label=f"{label}: mean")
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xlabel("outer star distance from principal point (px)")
+    ax.set_ylabel("pair angle residual (px)")
+    ax.set_title("night-sky pair residual vs radius")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def plot_tilt(results: Sequence, path: str | Path) -> Path:
+    """The tilt signal of each method against image azimuth, with its first-harmonic fit."""
+    plt = _figure()
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4), squeeze=False)
+    for ax, r in zip(axes[0], results, strict=True):
+        scale, unit = (1e3, "um") if r.method == "circle" else (206264.806, "arcsec")
+        ax.plot(np.degrees(r.phase_rad), r.signal * scale, "o", ms=4)
+        phi = np.linspace(-math.pi, math.pi, 200)
+        model = r.harmonic[0] * np.cos(phi) + r.harmonic[1] * np.sin(phi)
+        ax.plot(np.degrees(phi), model * scale, "-")
+        ax.set_xlabel("image azimuth (deg)")
+        ax.set_ylabel(f"deviation ({unit})")
+        ax.set_title(
+            f"tilt {r.method}: {math.degrees(r.tilt_rad):.3f} deg at "
+            f"{math.degrees(r.tilt_azimuth_rad):.1f} deg"
+        )
+    out = _save(fig, path)
+    plt.close(fig)
+    return out
+
+
+def plot_series(
+    x: Sequence[float],
+    series: dict[str, Sequence[float]],
+    path: str | Path,
+    *,
+    xlabel: str,
+    ylabel: str,
+    title: str = "",
+    logx: bool = True,
+    logy: bool = True,
+) -> Path:
+    """Simple line plot of several named series (campaign planning curves)."""
+    plt = _figure()
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    for name, ys in series.items():
+        ax.plot(x, ys, "o-", label=name)
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    out = _save(fig, path)
+    plt.close(fig)
+    return out

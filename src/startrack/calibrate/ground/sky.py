@@ -1,0 +1,217 @@
+"""Night-sky frames taken with a star-tracking mount (seed paper sections 3.2.2-3.2.4).
+
+The mount tracks the sky, so each pointing's stars stay put on the detector
+while ``n_frames`` frames are taken; their centroids are averaged.  Stars are
+identified by truth (what the identification stage would return), so the
+output is the project's "matches" table: ``frame, hip, x_px, y_px, sigma_px,
+ux_icrs, uy_icrs, uz_icrs`` (``frame`` is the pointing index).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from startrack.attitude import from_radec_roll
+from startrack.calibrate.ground.equipment import Measure
+from startrack.catalog import Catalog
+from startrack.errors import CalibrationError, ConfigError
+
+__all__ = ["SkyObservations", "observe_night_sky", "star_pairs"]
+
+
+@dataclass(frozen=True)
+class SkyObservations:
+    """Averaged centroids of catalog stars over several pointings.
+
+    Attributes
+    ----------
+    frame : ndarray of int
+        Pointing index of each star.
+    hip : ndarray of int
+        Catalog id.
+    x_px, y_px : ndarray
+        Centroids averaged over the pointing's frames, px.
+    sigma_px : ndarray
+        Expected per-axis error of the averaged centroid, px (NaN if unknown).
+    vectors_icrs : ndarray, shape (N, 3)
+        Catalog unit vectors.
+    mag : ndarray
+        Catalog magnitude.
+    n_frames : int
+        Frames averaged per pointing.
+    """
+
+    frame: NDArray[np.int64]
+    hip: NDArray[np.int64]
+    x_px: NDArray[np.float64]
+    y_px: NDArray[np.float64]
+    sigma_px: NDArray[np.float64]
+    vectors_icrs: NDArray[np.float64]
+    mag: NDArray[np.float64]
+    n_frames: int
+
+    def __len__(self) -> int:
+        return int(self.frame.size)
+
+    def to_table(self):
+        """The observations as the project's matches table (astropy Table)."""
+        from astropy.table import Table
+
+        return Table(
+            {
+                "frame": self.frame,
+                "hip": self.hip,
+                "x_px": self.x_px,
+                "y_px": self.y_px,
+                "sigma_px": self.sigma_px,
+                "ux_icrs": self.vectors_icrs[:, 0],
+                "uy_icrs": self.vectors_icrs[:, 1],
+                "uz_icrs": self.vectors_icrs[:, 2],
+            }
+        )
+
+
+def observe_night_sky(
+    measure: Measure,
+    catalog: Catalog,
+    *,
+    n_pointings: int = 40,
+    n_frames: int = 10,
+    mag_limit: float = 6.5,
+    site_latitude_deg: float = 39.9,
+    spread_deg: float = 10.0,
+    min_separation_px: float = 8.0,
+    progress: bool = False,
+    rng: np.random.Generator | int | None = None,
+) -> SkyObservations:
+    """Simulate night-sky frames near the zenith of a site with a star-tracking mount.
+
+    Parameters
+    ----------
+    measure : Measure
+        The sensor (truth camera inside).
+    catalog : Catalog
+        Star catalog (ICRS); stars brighter than ``mag_limit`` are used.
+    n_pointings : int
+        Number of boresight pointings ("frames" in the output).
+    n_frames : int
+        Frames averaged per pointing.
+    mag_limit : float
+        Faintest star used, mag.
+    site_latitude_deg : float
+        Pointings are drawn with declination within ``spread_deg`` of this
+        (zenith region), uniform right ascension and roll.
+    min_separation_px : float
+        Stars closer than this to another are dropped (blends).
+    progress : bool
+        Show a progress bar (tqdm, only on a terminal).
+    rng : Generator, int or None
+    """
+    if n_pointings < 1:
+        raise ConfigError(f"n_pointings must be >= 1, got {n_pointings}")
+    rng = np.random.default_rng(rng)
+    cam = measure.camera
+    stars = catalog.brighter_than(mag_limit)
+    radius = math.radians(0.5 * cam.fov_diagonal_deg + 0.5)
+    sigma = getattr(measure, "sigma_px", math.nan) / math.sqrt(n_frames)
+    out: dict[str, list] = {k: [] for k in ("frame", "hip", "x", "y", "v", "mag")}
+    pointings = range(n_pointings)
+    if progress:
+        import sys
+
+        from tqdm import tqdm
+
+        pointings = tqdm(pointings, desc="night sky", disable=not sys.stderr.isatty())
+    for k in pointings:
+        dec = float(np.clip(site_latitude_deg + rng.uniform(-spread_deg, spread_deg), -89, 89))
+        ra = rng.uniform(0.0, 360.0)
+        roll = rng.uniform(0.0, 360.0)
+        att = from_radec_roll(ra, dec, roll)
+        idx = stars.cone_indices(att.inv().apply([0.0, 0.0, 1.0]), radius)
+        if idx.size == 0:
+            continue
+        s_cam = att.apply(stars.vectors[idx])
+        xt, yt, inside = cam.vector_to_pixel(s_cam)
+        idx, s_cam, xt, yt = idx[inside], s_cam[inside], xt[inside], yt[inside]
+        if idx.size >= 2:
+            d = np.hypot(xt[:, None] - xt[None, :], yt[:, None] - yt[None, :])
+            np.fill_diagonal(d, np.inf)
+            keep = d.min(axis=1) >= min_separation_px
+            idx, s_cam = idx[keep], s_cam[keep]
+        if idx.size == 0:
+            continue
+        x, y = measure(
+            s_cam,
+            n_frames=n_frames,
+            rng=rng,
+            together=True,
+            magnitudes_mag=stars.mag[idx],
+        )
+        ok = np.isfinite(x) & np.isfinite(y)
+        out["frame"].append(np.full(int(ok.sum()), k))
+        out["hip"].append(stars.hip[idx][ok])
+        out["x"].append(x[ok])
+        out["y"].append(y[ok])
+        out["v"].append(stars.vectors[idx][ok])
+        out["mag"].append(stars.mag[idx][ok])
+    if not out["frame"]:
+        raise CalibrationError("night sky: no star was measured in any pointing")
+    n = sum(a.size for a in out["frame"])
+    return SkyObservations(
+        frame=np.concatenate(out["frame"]).astype(np.int64),
+        hip=np.concatenate(out["hip"]).astype(np.int64),
+        x_px=np.concatenate(out["x"]),
+        y_px=np.concatenate(out["y"]),
+        sigma_px=np.full(n, sigma),
+        vectors_icrs=np.concatenate(out["v"]),
+        mag=np.concatenate(out["mag"]),
+        n_frames=n_frames,
+    )
+
+
+def star_pairs(
+    obs: SkyObservations,
+    *,
+    radius_px: NDArray[np.float64],
+    max_radius_px: float | None = None,
+    central_radius_px: float | None = None,
+    max_pairs_per_frame: int = 200,
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Index pairs ``(i, j)`` of stars in the same frame.
+
+    Parameters
+    ----------
+    obs : SkyObservations
+    radius_px : ndarray
+        Each star's distance from the (estimated) principal point, px.
+    max_radius_px : float, optional
+        Keep pairs with both stars within this radius (focal length, 3.2.2).
+    central_radius_px : float, optional
+        Keep pairs whose first star is within this radius and the second
+        outside it (distortion, 3.2.4: one star near the centre).
+    max_pairs_per_frame : int
+        Cap per frame (closest-to-centre first stars win).
+    """
+    ii, jj = [], []
+    for k in np.unique(obs.frame):
+        members = np.flatnonzero(obs.frame == k)
+        members = members[np.argsort(radius_px[members])]
+        pairs: list[tuple[int, int]] = []
+        if central_radius_px is not None:
+            central = members[radius_px[members] <= central_radius_px]
+            outer = members[radius_px[members] > central_radius_px]
+            pairs = [(int(a), int(b)) for a in central for b in outer]
+        else:
+            use = members
+            if max_radius_px is not None:
+                use = members[radius_px[members] <= max_radius_px]
+            pairs = [(int(a), int(b)) for a, b in combinations(use, 2)]
+        for a, b in pairs[:max_pairs_per_frame]:
+            ii.append(a)
+            jj.append(b)
+    return np.asarray(ii, dtype=np.int64), np.asarray(jj, dtype=np.int64)
