@@ -1,0 +1,123 @@
+"""``startrack render``: render one frame (plus JSON sidecar and optional preview)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from startrack.cli._common import finite_float, load_camera, print_json
+
+__all__ = ["register"]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "render",
+        help="render a simulated star-tracker frame with exact truth",
+        description=(
+            "Render a frame of the sky at a boresight attitude through a camera model: "
+            "Hipparcos stars, PSF, smear, detector noise.  Writes the image, a JSON "
+            "sidecar with the truth (same stem, .json) and optionally a PNG preview."
+        ),
+    )
+    p.add_argument("--ra-deg", type=finite_float, required=True, help="boresight RA, deg")
+    p.add_argument("--dec-deg", type=finite_float, required=True, help="boresight Dec, deg")
+    p.add_argument(
+        "--roll-deg", type=finite_float, required=True, help="roll about boresight, deg"
+    )
+    p.add_argument(
+        "--camera", metavar="FILE.toml", help="camera TOML (default: the seed paper's sensor)"
+    )
+    p.add_argument("--exposure-s", type=finite_float, default=0.1, help="exposure, s (0.1)")
+    p.add_argument(
+        "--rate-deg-per-s",
+        type=finite_float,
+        nargs=3,
+        metavar=("WX", "WY", "WZ"),
+        help="camera angular rate in the camera frame, deg/s (motion smear)",
+    )
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default: random)")
+    p.add_argument("--sensor-seed", type=int, default=0, help="fixed-pattern (PRNU/DSNU) seed (0)")
+    p.add_argument("--noiseless", action="store_true", help="no noise and no fixed pattern")
+    p.add_argument(
+        "--mag-limit", type=finite_float, default=8.0, help="faintest magnitude drawn (8.0)"
+    )
+    p.add_argument("--epoch-jyear", type=finite_float, default=None, help="epoch (J2026.0)")
+    p.add_argument(
+        "--psf-sigma-px", type=finite_float, default=1.0, help="Gaussian PSF sigma, px (1.0)"
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="FRAME",
+        help="output image: .fits, .png, .tiff, .exr or .npz",
+    )
+    p.add_argument("--preview", metavar="PREVIEW.png", help="also write a labelled preview PNG")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from startrack.frames import resolve_frame_format, sidecar_path, write_frame
+    from startrack.render import Detector, GaussianPSF, RenderConfig, Renderer, write_preview
+
+    # Fail fast on bad output paths, before rendering.
+    fmt = resolve_frame_format(args.out)
+    out = Path(args.out)
+    if not (out.parent if str(out.parent) else Path(".")).is_dir():
+        from startrack.errors import FrameIOError
+
+        raise FrameIOError(f"cannot write {out}: directory {out.parent} does not exist")
+    camera = load_camera(args.camera)
+    config = RenderConfig(
+        exposure_s=args.exposure_s,
+        mag_limit_mag=args.mag_limit,
+        psf=GaussianPSF(sigma_px=args.psf_sigma_px),
+        detector=Detector(sensor_seed=args.sensor_seed),
+    )
+    t0 = time.perf_counter()
+    renderer = Renderer(camera, config)
+    frame = renderer.render(
+        (args.ra_deg, args.dec_deg, args.roll_deg),
+        epoch_jyear=args.epoch_jyear,
+        rate_deg_per_s=args.rate_deg_per_s,
+        noiseless=args.noiseless,
+        rng=args.seed,
+    )
+    render_ms = (time.perf_counter() - t0) * 1e3
+    write_frame(frame, out, format=fmt)
+    if args.preview:
+        write_preview(frame, args.preview)
+    stars = frame.stars
+    summary = {
+        "out": str(out),
+        "sidecar": str(sidecar_path(out)),
+        "preview": args.preview,
+        "format": fmt,
+        "shape": list(frame.image.shape),
+        "dtype": frame.image.dtype.name,
+        "units": frame.units,
+        "n_stars": len(stars),
+        "n_in_frame": int(stars["in_frame"].sum()),
+        "n_saturated": int(stars["saturated"].sum()),
+        "ra_deg": args.ra_deg,
+        "dec_deg": args.dec_deg,
+        "roll_deg": args.roll_deg,
+        "exposure_s": frame.exposure_s,
+        "epoch_jyear": frame.epoch_jyear,
+        "noise_mode": frame.meta.get("noise_mode"),
+        "render_ms": render_ms,
+    }
+    if args.json:
+        print_json(summary)
+    else:
+        print(
+            f"wrote {out} ({fmt}, {summary['dtype']} {frame.units}) and {summary['sidecar']}: "
+            f"{summary['n_in_frame']} stars in frame ({summary['n_stars']} touching it, "
+            f"{summary['n_saturated']} saturated), rendered in {render_ms:.0f} ms"
+        )
+        if args.preview:
+            print(f"preview: {args.preview}")
+    return 0

@@ -1,0 +1,179 @@
+"""Frame files: every format round-trips pixels and truth; FITS WCS; bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from astropy.coordinates import SkyCoord
+from astropy.io import fits
+from astropy.wcs import WCS
+
+from startrack.errors import FrameFormatError, FrameIOError
+from startrack.frames import (
+    STAR_COLUMNS,
+    Frame,
+    read_frame,
+    sidecar_path,
+    write_frame,
+)
+from startrack.render import Detector, render_frame
+
+FORMATS = ["fits", "png", "tiff", "exr", "npz"]
+
+
+@pytest.fixture(scope="module")
+def frame(seed_camera, catalog):
+    return render_frame(seed_camera, (83.8, -5.4, 30.0), catalog=catalog, rng=7)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_round_trip_pixels_and_truth(frame, tmp_path, fmt):
+    path = write_frame(frame, tmp_path / f"frame.{fmt}")
+    back = read_frame(path)
+    assert back.image.dtype == frame.image.dtype
+    np.testing.assert_array_equal(back.image, frame.image)
+    assert back == frame  # sidecar-level equality: camera, attitude, stars, meta
+    np.testing.assert_allclose(back.attitude.as_quat(), frame.attitude.as_quat(), rtol=0, atol=0)
+    # The file alone (no sidecar) still carries the truth.
+    sidecar_path(path).unlink()
+    alone = read_frame(path)
+    np.testing.assert_array_equal(alone.image, frame.image)
+    assert alone.camera == frame.camera
+    np.testing.assert_array_equal(alone.stars["hip"], frame.stars["hip"])
+    np.testing.assert_allclose(alone.stars["x_px"], frame.stars["x_px"], rtol=1e-12)
+
+
+@pytest.mark.parametrize("fmt", ["fits", "tiff", "exr", "npz"])
+def test_float_electron_frames_round_trip(seed_camera, tmp_path, fmt, empty_catalog):
+    f = render_frame(
+        seed_camera,
+        (10.0, 20.0, 0.0),
+        catalog=empty_catalog,
+        detector=Detector(adc_bits=None),
+        rng=1,
+    )
+    assert f.units == "electron" and f.image.dtype == np.float32
+    back = read_frame(write_frame(f, tmp_path / f"e.{fmt}"))
+    np.testing.assert_array_equal(back.image, f.image)
+    assert back.units == "electron"
+
+
+def test_sidecar_layout_contract(frame, tmp_path):
+    write_frame(frame, tmp_path / "f.png")
+    data = json.loads((tmp_path / "f.json").read_text())
+    for key in (
+        "camera",
+        "attitude",
+        "exposure_s",
+        "epoch_jyear",
+        "gain_e_per_adu",
+        "bias_adu",
+        "stars",
+    ):
+        assert key in data
+    assert set(data["attitude"]) >= {"ra_deg", "dec_deg", "roll_deg", "q_cam_from_icrs_xyzw"}
+    assert data["camera"] == frame.camera.to_dict()
+    assert set(data["stars"][0]) >= set(STAR_COLUMNS)
+    assert data["attitude"]["ra_deg"] == pytest.approx(83.8)
+    assert data["attitude"]["dec_deg"] == pytest.approx(-5.4)
+    assert data["attitude"]["roll_deg"] == pytest.approx(30.0)
+    assert len(data["stars"]) == len(frame.stars)
+
+
+def test_plain_images_without_sidecar(tmp_path):
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    gray = rng.integers(0, 256, (20, 30), dtype=np.uint8)
+    Image.fromarray(gray).save(tmp_path / "g.png")
+    Image.fromarray(np.stack([gray] * 3, -1)).save(tmp_path / "c.jpg", quality=100)
+    f = read_frame(tmp_path / "g.png")
+    np.testing.assert_array_equal(f.image, gray)
+    assert f.camera is None and f.stars is None and f.units == "adu"
+    j = read_frame(tmp_path / "c.jpg")
+    assert j.image.shape == (20, 30) and j.image.dtype == np.uint8
+    assert np.abs(j.image.astype(int) - gray).max() <= 8  # JPEG is lossy
+
+
+@pytest.mark.realsky
+def test_real_camera_tiff(realsky_dir):
+    tiffs = sorted(realsky_dir.glob("*.tif*"))
+    if not tiffs:
+        pytest.skip("no TIFF in realsky")
+    f = read_frame(tiffs[0])
+    assert f.image.ndim == 2 and f.image.dtype == np.uint16
+
+
+@pytest.mark.parametrize("distortion", [False, True, "tilt"])
+def test_fits_wcs_maps_truth_to_catalog(seed_camera, catalog, tmp_path, distortion):
+    cam = seed_camera
+    if distortion:
+        cam = cam.replace(k1_per_mm2=-2e-4, k2_per_mm4=3e-7, p1=2e-5, p2=-1e-5)
+    if distortion == "tilt":
+        cam = cam.replace(tilt_rad=0.01, tilt_azimuth_rad=0.5, rotation_rad=0.003)
+    f = render_frame(cam, (250.0, 48.0, -70.0), catalog=catalog, noiseless=True)
+    path = write_frame(f, tmp_path / "w.fits")
+    with fits.open(path) as hdul:
+        header = hdul[0].header
+        stars = hdul["STARS"].data
+        # FITS is 1-based: CRPIX is the principal point + 1.
+        assert header["CRPIX1"] == pytest.approx(cam.principal_point_px[0] + 1)
+        assert header["CRPIX2"] == pytest.approx(cam.principal_point_px[1] + 1)
+        assert header["EXPTIME"] == pytest.approx(0.1)
+        assert "DATE-OBS" in header
+        assert ("SIP" in header["CTYPE1"]) == bool(distortion)
+        wcs = WCS(header)
+    inside = stars["in_frame"]
+    assert inside.sum() > 100
+    ra, dec = wcs.all_pix2world(stars["x_px"][inside], stars["y_px"][inside], 0)
+    truth = SkyCoord(stars["ra_deg"][inside], stars["dec_deg"][inside], unit="deg")
+    sep = SkyCoord(ra, dec, unit="deg").separation(truth).arcsec
+    assert sep.max() < 1.0
+    # And the truth positions are the catalog's at the epoch (independent check).
+    cat = catalog[catalog.index_of(stars["hip"][inside])]
+    ref = SkyCoord(np.degrees(cat.ra_rad), np.degrees(cat.dec_rad), unit="deg")
+    assert SkyCoord(ra, dec, unit="deg").separation(ref).arcsec.max() < 1.0
+
+
+def test_unknown_format_and_unwritable_path_leave_nothing(frame, tmp_path):
+    with pytest.raises(FrameFormatError, match="allowed"):
+        write_frame(frame, tmp_path / "f.bmp")
+    with pytest.raises(FrameFormatError, match="allowed"):
+        write_frame(frame, tmp_path / "f.png", format="gif")
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("x")
+    with pytest.raises(FrameIOError, match="does not exist"):
+        write_frame(frame, blocker / "f.fits")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt"]
+
+
+def test_failed_write_leaves_nothing_and_keeps_old_file(frame, tmp_path):
+    good = write_frame(frame, tmp_path / "f.png")
+    before = good.read_bytes()
+    bad = frame.replace(image=frame.image.astype(np.float32), units="electron")
+    with pytest.raises(FrameFormatError, match="PNG"):
+        write_frame(bad, good)
+    assert good.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.json", "f.png"]
+
+
+def test_frame_validation():
+    with pytest.raises(FrameFormatError, match="2-D"):
+        Frame(image=np.zeros((2, 2, 2)))
+    with pytest.raises(FrameFormatError, match="units"):
+        Frame(image=np.zeros((2, 2)), units="photons")
+    with pytest.raises(FrameFormatError, match="exposure_s"):
+        Frame(image=np.zeros((2, 2)), exposure_s=-1.0)
+
+
+def test_read_errors(tmp_path):
+    with pytest.raises(FrameIOError, match="not found"):
+        read_frame(tmp_path / "missing.fits")
+    (tmp_path / "x.txt").write_text("x")
+    with pytest.raises(FrameFormatError, match="allowed"):
+        read_frame(tmp_path / "x.txt")
+    (tmp_path / "bad.fits").write_bytes(b"not a fits file at all" * 10)
+    with pytest.raises((FrameFormatError, FrameIOError)):
+        read_frame(tmp_path / "bad.fits")
