@@ -22,6 +22,7 @@ __all__ = [
     "HardwareError",
     "IdentificationError",
     "ProtocolError",
+    "SchedulerError",
     "StartrackError",
 ]
 
@@ -80,3 +81,7 @@ class CameraDisconnected(HardwareError, ConnectionError):
 
 class ProtocolError(HardwareError):
     """The camera answered with a malformed or unexpected packet."""
+
+
+class SchedulerError(StartrackError, ConnectionError):
+    """A Dask scheduler cannot be reached (wrong address, not running, firewalled)."""
