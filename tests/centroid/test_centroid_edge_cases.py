@@ -1,0 +1,161 @@
+"""Degenerate input: a defined result (empty table with a reason, or a clear error)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from astropy.table import Table
+
+from startrack.centroid import (
+    FLAG_MASKED_PIXELS,
+    find_stars,
+    match_to_truth,
+    read_image,
+    read_stars,
+    write_stars,
+)
+from startrack.cli.main import main
+from startrack.errors import ConfigError, FrameFormatError, FrameIOError
+
+
+@pytest.fixture
+def one_star(star_image):
+    return star_image((64, 64), [30.3], [33.6], [5000.0], 1.0, rng=1)
+
+
+def test_nan_pixels(one_star):
+    img = one_star.astype(np.float32)
+    img[10:20, 10:20] = np.nan
+    img[33, 31] = np.nan  # on the star
+    t = find_stars(img)
+    assert len(t) == 1
+    assert t["flags"][0] & FLAG_MASKED_PIXELS
+    assert abs(t["x_px"][0] - 30.3) < 0.2 and abs(t["y_px"][0] - 33.6) < 0.2
+    assert len(find_stars(np.full((32, 32), np.nan))) == 0
+
+
+@pytest.mark.parametrize(
+    ("image", "reason"),
+    [
+        (np.zeros((128, 128), dtype=np.uint16), "no pixel above threshold"),
+        (np.full((128, 128), 4095, dtype=np.uint16), "no pixel above threshold"),
+        (np.zeros((1, 1)), "too small"),
+        (np.zeros((2, 50), dtype=np.float32), "too small"),
+        (np.full((16, 16), np.nan), "no finite pixel"),
+    ],
+)
+def test_empty_with_reason(image, reason):
+    t = find_stars(image)
+    assert len(t) == 0
+    assert reason in t.meta["reason"]
+    assert "x_px" in t.colnames
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int32, np.float32, np.float64])
+def test_dtypes(one_star, dtype):
+    img = np.clip(one_star / 4.0, 0, 250).astype(dtype)
+    t = find_stars(img)
+    assert len(t) == 1
+    assert abs(t["x_px"][0] - 30.3) < 0.2
+
+
+def test_rgb_converted_to_luminance(one_star):
+    rgb = np.repeat((np.clip(one_star / 4, 0, 255).astype(np.uint8))[..., None], 3, axis=2)
+    t = find_stars(rgb)
+    assert len(t) == 1
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error"),
+    [
+        ({"method": "median"}, ConfigError),
+        ({"threshold_sigma": 0.0}, ConfigError),
+        ({"threshold_sigma": float("nan")}, ConfigError),
+        ({"psf_sigma_px": -1.0}, ConfigError),
+        ({"gain_e_per_adu": 0.0}, ConfigError),
+    ],
+)
+def test_bad_options(one_star, kwargs, error):
+    with pytest.raises(error):
+        find_stars(one_star, **kwargs)
+
+
+def test_bad_images():
+    with pytest.raises(FrameFormatError, match="2-D"):
+        find_stars(np.zeros((4, 4, 4, 4)))
+    with pytest.raises(FrameFormatError, match="dtype"):
+        find_stars(np.zeros((8, 8), dtype=bool))
+
+
+def test_match_to_truth_one_to_one():
+    cen = Table({"x_px": [10.0, 10.2, 50.0, np.nan], "y_px": [10.0, 10.1, 50.0, 1.0]})
+    truth = Table({"x_px": [10.1, 80.0], "y_px": [10.0, 80.0], "in_frame": [True, True]})
+    m = match_to_truth(cen, truth, 1.0)
+    assert len(m.pairs) == 1 and m.pairs["centroid_index"][0] == 0
+    assert m.completeness == 0.5
+    assert m.n_false == 3
+    assert list(m.missed_indices) == [1]
+
+
+@pytest.mark.parametrize("suffix", [".ecsv", ".csv", ".fits"])
+def test_write_read_roundtrip(one_star, tmp_path, suffix):
+    t = find_stars(one_star)
+    path = write_stars(t, tmp_path / f"stars{suffix}")
+    back = read_stars(path)
+    assert np.allclose(back["x_px"], t["x_px"])
+    assert list(tmp_path.iterdir()) == [path]  # nothing half-written left behind
+    with pytest.raises(FrameFormatError):
+        write_stars(t, tmp_path / "stars.txt")
+    with pytest.raises(FrameIOError):
+        write_stars(t, tmp_path / "missing" / "stars.ecsv")
+
+
+def test_cli_json_contract(one_star, tmp_path, capsys):
+    from PIL import Image
+
+    png = tmp_path / "frame.png"
+    Image.fromarray(np.clip(one_star, 0, 65535).astype(np.uint16)).save(png)
+    out = tmp_path / "stars.ecsv"
+    code = main(["centroid", str(png), "--method", "gauss", "--json", "--out", str(out)])
+    assert code == 0
+    data = json.loads(capsys.readouterr().out)
+    assert {"stars", "n_stars", "time_ms"} <= set(data)
+    assert data["n_stars"] == 1 == len(data["stars"])
+    assert {"x_px", "y_px", "flux", "snr", "sigma_px", "flags"} <= set(data["stars"][0])
+    assert abs(data["stars"][0]["x_px"] - 30.3) < 0.2
+    assert len(read_stars(out)) == 1
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    missing = tmp_path / "nope.png"
+    r = subprocess.run(
+        [sys.executable, "-m", "startrack.cli.main", "centroid", str(missing)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("startrack: error:") and "\n" not in r.stderr.strip()
+    with pytest.raises(SystemExit) as exc:
+        main(["centroid", str(missing), "--method", "x"])
+    assert exc.value.code == 2
+
+
+@pytest.mark.realsky
+def test_real_frames_do_not_crash(realsky_dir: Path):
+    files = sorted(p for p in realsky_dir.iterdir() if p.suffix.lower() in (".tiff", ".jpg"))
+    assert files
+    for path in files:
+        img = read_image(path)
+        pixels = getattr(img, "image", img)
+        assert pixels.ndim == 2
+        for method in ("iwcog", "gauss"):
+            t = find_stars(img, method=method, max_stars=40 if method == "gauss" else None)
+            assert len(t) >= 5, path.name  # every real frame shows stars
+            good = t[t["flags"] == 0]
+            assert np.all(np.isfinite(good["x_px"])) and np.all(good["sigma_px"] > 0)
