@@ -1,0 +1,263 @@
+"""The per-frame matches container: measured centroids paired with catalog stars.
+
+A :class:`Matches` holds, for every identified star of every frame, the
+measured (distorted) pixel position, its 1-sigma centroid noise and the
+catalog ICRS unit vector.  On disk it is an ECSV table with the columns of the
+cross-stage contract: ``frame, hip, x_px, y_px, sigma_px, ux_icrs, uy_icrs,
+uz_icrs``.  Extra columns are ignored when reading.
+
+The calibrators never look at attitudes: the inter-star cosines of the
+catalog vectors are the observations (seed paper eqs. 5-6).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from startrack.errors import CalibrationError
+
+__all__ = ["MATCH_COLUMNS", "Matches"]
+
+#: Columns of the "matches" contract, in file order.
+MATCH_COLUMNS = ("frame", "hip", "x_px", "y_px", "sigma_px", "ux_icrs", "uy_icrs", "uz_icrs")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Matches:
+    """Identified stars of many frames, as flat arrays sorted by frame.
+
+    Parameters
+    ----------
+    frame : ndarray of int, shape (N,)
+        Frame number of each match (any integers; order of frames is their
+        numeric order, which is the order recursive estimators process them).
+    hip : ndarray of int, shape (N,)
+        Catalog (HIP) number, -1 when unknown.
+    x_px, y_px : ndarray, shape (N,)
+        Measured centroid (column, row), px.
+    sigma_px : ndarray, shape (N,)
+        1-sigma centroid noise per axis, px.
+    u_icrs : ndarray, shape (N, 3)
+        Catalog unit vectors (ICRS) of the matched stars.
+    """
+
+    frame: NDArray[np.int64]
+    hip: NDArray[np.int64]
+    x_px: NDArray[np.float64]
+    y_px: NDArray[np.float64]
+    sigma_px: NDArray[np.float64]
+    u_icrs: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        frame = np.asarray(self.frame).astype(np.int64, copy=False).ravel()
+        n = frame.size
+        hip = np.asarray(self.hip).astype(np.int64, copy=False).ravel()
+        x = np.asarray(self.x_px, dtype=np.float64).ravel()
+        y = np.asarray(self.y_px, dtype=np.float64).ravel()
+        s = np.broadcast_to(np.asarray(self.sigma_px, dtype=np.float64), (n,)).copy()
+        u = np.asarray(self.u_icrs, dtype=np.float64).reshape(-1, 3)
+        for name, arr in (("hip", hip), ("x_px", x), ("y_px", y), ("u_icrs", u)):
+            if len(arr) != n:
+                raise CalibrationError(f"matches column {name} has {len(arr)} rows, frame has {n}")
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+            raise CalibrationError("matches x_px, y_px must be finite (drop failed centroids)")
+        if not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise CalibrationError("matches sigma_px must be finite and > 0")
+        norm = np.linalg.norm(u, axis=1)
+        if not np.all(np.isfinite(norm)) or np.any(np.abs(norm - 1.0) > 1e-6):
+            raise CalibrationError("matches ux_icrs, uy_icrs, uz_icrs must be unit vectors")
+        order = np.argsort(frame, kind="stable")
+        for name, arr in (("frame", frame), ("hip", hip), ("x_px", x), ("y_px", y)):
+            object.__setattr__(self, name, arr[order])
+        object.__setattr__(self, "sigma_px", s[order])
+        object.__setattr__(self, "u_icrs", u[order] / norm[order, None])
+
+    # ------------------------------------------------------------------ basics
+    def __len__(self) -> int:
+        return int(self.frame.size)
+
+    def __repr__(self) -> str:
+        return f"Matches({len(self)} stars in {self.n_frames} frames)"
+
+    @property
+    def frame_ids(self) -> NDArray[np.int64]:
+        """Distinct frame numbers, ascending."""
+        return np.unique(self.frame)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.frame_ids.size)
+
+    def stars_per_frame(self) -> NDArray[np.int64]:
+        """Number of matched stars in each frame of :attr:`frame_ids`."""
+        return np.unique(self.frame, return_counts=True)[1]
+
+    def __getitem__(self, index: ArrayLike) -> Matches:
+        idx = np.asarray(index)
+        return Matches(
+            frame=self.frame[idx],
+            hip=self.hip[idx],
+            x_px=self.x_px[idx],
+            y_px=self.y_px[idx],
+            sigma_px=self.sigma_px[idx],
+            u_icrs=self.u_icrs[idx],
+        )
+
+    def with_sigma_scale(self, scale: float) -> Matches:
+        """A copy with every ``sigma_px`` multiplied by ``scale`` (> 0)."""
+        if not scale > 0:
+            raise CalibrationError(f"sigma scale must be > 0, got {scale}")
+        return Matches(
+            frame=self.frame,
+            hip=self.hip,
+            x_px=self.x_px,
+            y_px=self.y_px,
+            sigma_px=self.sigma_px * scale,
+            u_icrs=self.u_icrs,
+        )
+
+    def first_frames(self, n: int) -> Matches:
+        """The matches of the first ``n`` frames (in frame order)."""
+        ids = self.frame_ids[: int(n)]
+        return self[np.isin(self.frame, ids)]
+
+    # ------------------------------------------------------------------ builders
+    @classmethod
+    def from_arrays(
+        cls,
+        *,
+        frame: ArrayLike,
+        x_px: ArrayLike,
+        y_px: ArrayLike,
+        u_icrs: ArrayLike,
+        sigma_px: ArrayLike = 0.1,
+        hip: ArrayLike | None = None,
+    ) -> Matches:
+        """Build from arrays; ``sigma_px`` may be a scalar, ``hip`` defaults to -1."""
+        frame = np.asarray(frame)
+        if hip is None:
+            hip = np.full(frame.shape, -1)
+        return cls(frame=frame, hip=hip, x_px=x_px, y_px=y_px, sigma_px=sigma_px, u_icrs=u_icrs)
+
+    @classmethod
+    def from_table(cls, table: Any, *, default_sigma_px: float = 0.1) -> Matches:
+        """Build from an astropy Table, a dict of columns or a pandas-like mapping.
+
+        Needs ``frame, x_px, y_px, ux_icrs, uy_icrs, uz_icrs``; ``hip`` and
+        ``sigma_px`` are optional (-1 and ``default_sigma_px``).
+        """
+        names = list(table.colnames) if hasattr(table, "colnames") else list(table.keys())
+        required = ("frame", "x_px", "y_px", "ux_icrs", "uy_icrs", "uz_icrs")
+        missing = [c for c in required if c not in names]
+        if missing:
+            raise CalibrationError(
+                f"matches table lacks column(s) {', '.join(missing)}; "
+                f"required: {', '.join(required)}"
+            )
+
+        def col(name: str) -> NDArray:
+            return np.asarray(table[name])
+
+        u = np.stack([col("ux_icrs"), col("uy_icrs"), col("uz_icrs")], axis=-1)
+        n = len(col("frame"))
+        return cls(
+            frame=col("frame"),
+            hip=col("hip") if "hip" in names else np.full(n, -1),
+            x_px=col("x_px"),
+            y_px=col("y_px"),
+            sigma_px=col("sigma_px") if "sigma_px" in names else default_sigma_px,
+            u_icrs=u,
+        )
+
+    @classmethod
+    def from_identifications(
+        cls, identifications: Iterable[Any], *, frames: Iterable[int] | None = None
+    ) -> Matches:
+        """Build from ``startrack.identify.Identification`` objects (one per frame).
+
+        Each one's ``to_matches(frame=k)`` (or, failing that, its ``pairs``
+        table) gives the stars; unsuccessful identifications (no pairs) are
+        skipped.  ``frames`` numbers them (default 0, 1, ...).
+        """
+        tables = []
+        ids = list(identifications)
+        numbers = list(range(len(ids))) if frames is None else list(frames)
+        for number, ident in zip(numbers, ids, strict=True):
+            if hasattr(ident, "to_matches"):
+                table = ident.to_matches(frame=number)
+            else:
+                table = getattr(ident, "pairs", None)
+                if table is not None and len(table):
+                    table = table.copy()
+                    table["frame"] = np.full(len(table), number)
+            if table is None or len(table) == 0:
+                continue
+            tables.append(cls.from_table(table))
+        if not tables:
+            raise CalibrationError("no identified frames: nothing to calibrate")
+        return cls.concatenate(tables)
+
+    @classmethod
+    def concatenate(cls, parts: Iterable[Matches]) -> Matches:
+        parts = list(parts)
+        if not parts:
+            raise CalibrationError("no matches to concatenate")
+        return cls(
+            frame=np.concatenate([p.frame for p in parts]),
+            hip=np.concatenate([p.hip for p in parts]),
+            x_px=np.concatenate([p.x_px for p in parts]),
+            y_px=np.concatenate([p.y_px for p in parts]),
+            sigma_px=np.concatenate([p.sigma_px for p in parts]),
+            u_icrs=np.concatenate([p.u_icrs for p in parts]),
+        )
+
+    # ------------------------------------------------------------------ files
+    def to_table(self):
+        """An astropy Table with the contract columns (units in the names)."""
+        from astropy.table import Table
+
+        return Table(
+            {
+                "frame": self.frame,
+                "hip": self.hip,
+                "x_px": self.x_px,
+                "y_px": self.y_px,
+                "sigma_px": self.sigma_px,
+                "ux_icrs": self.u_icrs[:, 0],
+                "uy_icrs": self.u_icrs[:, 1],
+                "uz_icrs": self.u_icrs[:, 2],
+            }
+        )
+
+    def write(self, path: str | Path) -> None:
+        """Write an ECSV file atomically (temporary file + ``os.replace``)."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp.ecsv")
+        try:
+            self.to_table().write(tmp, format="ascii.ecsv", overwrite=True)
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+
+    @classmethod
+    def read(cls, path: str | Path) -> Matches:
+        """Read an ECSV (or CSV) matches file."""
+        from astropy.table import Table
+
+        path = Path(path)
+        if not path.is_file():
+            raise CalibrationError(f"matches file not found: {path}")
+        fmt = "ascii.ecsv" if path.suffix.lower() == ".ecsv" else "ascii.csv"
+        try:
+            table = Table.read(path, format=fmt)
+        except Exception as exc:  # astropy raises many types for malformed text
+            raise CalibrationError(f"cannot read matches file {path}: {exc}") from None
+        return cls.from_table(table)

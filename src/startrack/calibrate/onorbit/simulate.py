@@ -1,0 +1,172 @@
+"""Point-level simulation of on-orbit calibration data (seed paper section 5).
+
+Random boresights over the whole sky; catalog stars (Hipparcos Hp <= 5.0 by
+default, the paper's "Mv = 5" sensitivity; about 14 stars in the 20 x 20 deg
+field) are projected through the true camera with
+:meth:`startrack.camera.Camera.vector_to_pixel` and perturbed by zero-mean
+Gaussian centroid noise (0.1 px per axis).  Optionally some matches get a
+wrong catalog vector (misidentification), and the focal length may drift
+linearly during the run (thermal change).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from startrack.attitude import random_attitudes
+from startrack.camera import Camera
+from startrack.catalog import Catalog
+from startrack.errors import CalibrationError
+
+from .matches import Matches
+
+__all__ = ["PAPER_MAG_LIMIT", "SimulatedRun", "simulate_matches"]
+
+#: The paper's "Mv = 5" sensitivity, applied to Hipparcos Hp.
+PAPER_MAG_LIMIT = 5.0
+_CHUNK_FRAMES = 500
+
+_CATALOG_CACHE: dict[tuple[float, float | None], Catalog] = {}
+
+
+def _bright_catalog(mag_limit: float, epoch_jyear: float | None) -> Catalog:
+    key = (float(mag_limit), epoch_jyear)
+    if key not in _CATALOG_CACHE:
+        _CATALOG_CACHE[key] = Catalog.load(mag_limit=mag_limit, epoch_jyear=epoch_jyear)
+    return _CATALOG_CACHE[key]
+
+
+@dataclass(frozen=True)
+class SimulatedRun:
+    """Simulated matches and their truth.
+
+    Attributes
+    ----------
+    matches : Matches
+        What a calibrator sees.
+    camera : Camera
+        The true camera (at frame 0 when ``f_true_mm`` drifts).
+    attitudes : Rotation
+        True ``R_cam_from_icrs`` of every frame.
+    f_true_mm : ndarray, shape (n_frames,)
+        True focal length of every frame, mm.
+    x_true_px, y_true_px : ndarray, shape (N,)
+        Noise-free centroids of the matches.
+    misidentified : ndarray of bool, shape (N,)
+        Matches whose catalog vector was replaced by a wrong one.
+    """
+
+    matches: Matches
+    camera: Camera
+    attitudes: Rotation
+    f_true_mm: NDArray[np.float64]
+    x_true_px: NDArray[np.float64]
+    y_true_px: NDArray[np.float64]
+    misidentified: NDArray[np.bool_]
+
+
+def simulate_matches(
+    n_frames: int,
+    *,
+    camera: Camera | None = None,
+    mag_limit: float = PAPER_MAG_LIMIT,
+    sigma_px: float = 0.1,
+    misid_fraction: float = 0.0,
+    misid_offset_deg: tuple[float, float] = (0.2, 2.0),
+    f_drift_mm: float = 0.0,
+    catalog: Catalog | None = None,
+    epoch_jyear: float | None = None,
+    rng: np.random.Generator | int | None = None,
+) -> SimulatedRun:
+    """Simulate identified stars of ``n_frames`` random-boresight frames.
+
+    Parameters
+    ----------
+    n_frames : int
+        Number of frames (each gets a uniformly random attitude).
+    camera : Camera, optional
+        True camera (default :meth:`Camera.seed_default`: f 43.3 mm, principal
+        point (75, 45) um).
+    mag_limit : float
+        Faintest Hipparcos Hp magnitude observed (default 5.0).
+    sigma_px : float
+        Centroid noise per axis, px (default 0.1).
+    misid_fraction : float
+        Fraction of matches given a wrong catalog vector: the true direction
+        rotated by a random angle in ``misid_offset_deg`` (a neighbouring star).
+    f_drift_mm : float
+        Total linear change of the true focal length from the first to the
+        last frame, mm.
+    catalog : Catalog, optional
+        Star catalog (default Hipparcos-2 at J2026.0 with ``mag_limit``).
+    rng : Generator, int or None
+        Random generator or seed.
+
+    Returns
+    -------
+    SimulatedRun
+    """
+    if n_frames < 1:
+        raise CalibrationError(f"n_frames must be >= 1, got {n_frames}")
+    if not sigma_px >= 0:
+        raise CalibrationError(f"sigma_px must be >= 0, got {sigma_px}")
+    if not 0.0 <= misid_fraction < 1.0:
+        raise CalibrationError(f"misid_fraction must be in [0, 1), got {misid_fraction}")
+    rng = np.random.default_rng(rng)
+    cam = Camera.seed_default() if camera is None else camera
+    cat = _bright_catalog(mag_limit, epoch_jyear) if catalog is None else catalog
+    if catalog is not None:
+        cat = cat.brighter_than(mag_limit)
+    vec = cat.vectors
+    attitudes = random_attitudes(n_frames, rng=rng)
+    mats = attitudes.as_matrix()
+    cos_lim = np.cos(np.radians(0.5 * cam.fov_diagonal_deg + 1.0))
+    f_true = cam.f_mm + f_drift_mm * np.linspace(0.0, 1.0, n_frames)
+    frames, stars, xs, ys = [], [], [], []
+    for c0 in range(0, n_frames, _CHUNK_FRAMES):
+        s = np.einsum("fij,sj->fsi", mats[c0 : c0 + _CHUNK_FRAMES], vec)
+        fi, si = np.nonzero(s[..., 2] > cos_lim)
+        sc = s[fi, si]
+        fi = fi + c0
+        if f_drift_mm == 0.0:
+            x, y, inside = cam.vector_to_pixel(sc)
+        else:
+            x, y, inside = np.empty(len(fi)), np.empty(len(fi)), np.zeros(len(fi), bool)
+            bounds = np.searchsorted(fi, np.arange(c0, min(c0 + _CHUNK_FRAMES, n_frames) + 1))
+            for k in range(len(bounds) - 1):
+                lo, hi = bounds[k], bounds[k + 1]
+                if hi > lo:
+                    ck = cam.replace(f_mm=float(f_true[c0 + k]))
+                    x[lo:hi], y[lo:hi], inside[lo:hi] = ck.vector_to_pixel(sc[lo:hi])
+        frames.append(fi[inside])
+        stars.append(si[inside])
+        xs.append(x[inside])
+        ys.append(y[inside])
+    frame = np.concatenate(frames)
+    star = np.concatenate(stars)
+    x_true = np.concatenate(xs)
+    y_true = np.concatenate(ys)
+    n = frame.size
+    x_meas = x_true + sigma_px * rng.standard_normal(n)
+    y_meas = y_true + sigma_px * rng.standard_normal(n)
+    u = vec[star].copy()
+    bad = rng.random(n) < misid_fraction
+    if np.any(bad):
+        k = int(bad.sum())
+        axis = np.cross(u[bad], rng.standard_normal((k, 3)))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        angle = np.radians(rng.uniform(*misid_offset_deg, size=k))
+        u[bad] = Rotation.from_rotvec(axis * angle[:, None]).apply(u[bad])
+    matches = Matches(
+        frame=frame,
+        hip=cat.hip[star],
+        x_px=x_meas,
+        y_px=y_meas,
+        sigma_px=np.full(n, max(sigma_px, 1e-6)),
+        u_icrs=u,
+    )
+    return SimulatedRun(matches, cam, attitudes, f_true, x_true, y_true, bad)

@@ -1,0 +1,210 @@
+"""``startrack calibrate``: on-orbit calibration from identified star pairs.
+
+Subcommands: ``onorbit MATCHES`` (calibrate a camera from a matches file) and
+``reproduce-paper`` (the seed paper's simulation, Monte Carlo, CRB); the
+ground-calibration module adds ``ground`` through :func:`register_ground`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from startrack.cli._common import finite_float, load_camera, print_json
+
+__all__ = ["register"]
+
+_ONORBIT_METHODS = ("ekf", "paper-ekf", "lse", "batch")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1: {text!r}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    value = finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0: {text!r}")
+    return value
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("calibrate", help="calibrate the camera (on orbit, ground)")
+    csub = p.add_subparsers(dest="calibrate_command", metavar="ACTION", required=True)
+
+    on = csub.add_parser(
+        "onorbit",
+        help="estimate principal point and focal length from identified stars",
+        description=(
+            "Estimate x0, y0, f (optionally k1, k2) from the inter-star angles of identified "
+            "stars in many frames (seed paper eqs. 5-10). MATCHES is an ECSV/CSV table with "
+            "columns frame, hip, x_px, y_px, sigma_px, ux_icrs, uy_icrs, uz_icrs."
+        ),
+    )
+    on.add_argument("matches", metavar="MATCHES", help="matches file (.ecsv or .csv)")
+    on.add_argument(
+        "--initial",
+        metavar="F.toml",
+        default="seed-initial",
+        help="initial camera TOML (default: the seed paper's initial guess, 'seed-initial')",
+    )
+    on.add_argument(
+        "--method",
+        choices=_ONORBIT_METHODS,
+        default="ekf",
+        help="ekf (improved, default), paper-ekf (eq. 8 as written), lse (per frame), batch",
+    )
+    on.add_argument("--out", metavar="calibrated.toml", help="write the calibrated camera")
+    on.add_argument("--plot", metavar="convergence.png", help="write a convergence plot (PNG)")
+    on.add_argument(
+        "--distortion",
+        action="store_true",
+        help="also estimate radial distortion k1, k2",
+    )
+    on.add_argument(
+        "--process-noise-f-mm",
+        type=_non_negative,
+        default=0.0,
+        metavar="Q",
+        help="ekf: random-walk sigma of f per frame, mm (follows slow drift; default 0)",
+    )
+    on.add_argument(
+        "--no-gate", action="store_true", help="ekf/batch: no chi-square gating of outliers"
+    )
+    on.add_argument(
+        "--auto-sigma",
+        action="store_true",
+        help="rescale the file's sigma_px to the scatter measured from the data "
+        "(robust chi-square per dof) before calibrating",
+    )
+    on.add_argument("--truth", metavar="F.toml", help="true camera: also report the errors")
+    on.add_argument("--no-progress", action="store_true", help="no progress bar")
+    on.add_argument("--json", action="store_true", help="machine-readable output")
+    on.set_defaults(func=_onorbit)
+
+    rep = csub.add_parser(
+        "reproduce-paper",
+        help="reproduce the seed paper's on-orbit simulation (Monte Carlo + CRB)",
+        description=(
+            "Seed paper section 5: 20x20 deg, 1024^2 px of 15 um, Hp <= 5 stars, truth "
+            "x0 75 um, y0 45 um, f 43.3 mm, initial 45 um, 15 um, 41 mm, 0.1 px noise. "
+            "Runs LSE, the paper's EKF, the improved EKF and batch least squares over "
+            "independent runs and compares with the paper and the Cramer-Rao bound."
+        ),
+    )
+    rep.add_argument("--frames", type=_positive_int, default=5000, help="frames per run (5000)")
+    rep.add_argument("--runs", type=_positive_int, default=50, help="independent runs (50)")
+    rep.add_argument(
+        "--level",
+        choices=("point", "image"),
+        default="point",
+        help="point: projected stars + noise; image: render -> centroid -> identify",
+    )
+    rep.add_argument("--seed", type=int, default=0, help="master random seed (0)")
+    rep.add_argument("--out", metavar="DIR", help="write reproduce.json, table.md, PNG plots")
+    rep.add_argument(
+        "--methods",
+        default="lse,paper-ekf,ekf,batch",
+        help="comma-separated estimators (default: lse,paper-ekf,ekf,batch)",
+    )
+    rep.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rep.add_argument("--json", action="store_true", help="machine-readable output")
+    rep.set_defaults(func=_reproduce)
+
+    try:
+        from startrack.cli.calibrate_ground import register_ground
+
+        register_ground(csub)
+    except ModuleNotFoundError:
+        pass
+
+
+def _onorbit(args: argparse.Namespace) -> int:
+    from startrack.calibrate.onorbit import Matches, run_method
+    from startrack.errors import ConfigError
+
+    initial = load_camera(args.initial, default="seed-initial")
+    matches = Matches.read(args.matches)
+    sigma_scale = 1.0
+    if args.auto_sigma:
+        from startrack.calibrate.onorbit import noise_scale
+
+        sigma_scale = noise_scale(matches, initial)
+        matches = matches.with_sigma_scale(sigma_scale)
+    names = ["x0_mm", "y0_mm", "f_mm"]
+    if args.distortion:
+        names += ["k1_per_mm2", "k2_per_mm4"]
+    kwargs: dict = {"names": names}
+    if args.method in ("ekf", "batch") and args.no_gate:
+        kwargs["gate_probability"] = None
+    if args.process_noise_f_mm > 0:
+        if args.method != "ekf":
+            raise ConfigError("--process-noise-f-mm needs --method ekf")
+        kwargs["process_noise"] = {"f_mm": args.process_noise_f_mm}
+    if args.method in ("ekf", "paper-ekf"):
+        kwargs["progress"] = not args.no_progress
+    result = run_method(args.method, matches, initial, **kwargs)
+    if args.out:
+        result.camera.to_toml(args.out)
+    if args.plot:
+        from startrack.calibrate.onorbit.plots import plot_convergence
+
+        truth = load_camera(args.truth) if args.truth else None
+        plot_convergence(result, truth, args.plot)
+    out = result.to_dict()
+    out["initial"] = initial.to_dict()
+    out["n_matches"] = len(matches)
+    out["sigma_scale"] = sigma_scale
+    if args.truth:
+        out["errors"] = result.errors(load_camera(args.truth))
+    if args.json:
+        print_json(out)
+        return 0
+    pitch = result.camera.pitch_mm
+    print(f"method {result.method}: {out['frames']} frames, {len(matches)} stars")
+    for name, value, sig in zip(result.names, result.estimate, result.sigma, strict=True):
+        if name in ("x0_mm", "y0_mm"):
+            print(f"  {name:<11} {value: .6f} +- {sig:.6f}  ({sig / pitch:.4f} px)")
+        else:
+            print(f"  {name:<11} {value: .8g} +- {sig:.3g}")
+    if args.truth:
+        errs = ", ".join(f"{k} {v:.3g}" for k, v in out["errors"].items() if math.isfinite(v))
+        print(f"  errors: {errs}")
+    if result.rejected_rows.size or result.rejected_frames.size:
+        print(
+            f"  rejected: {result.rejected_rows.size} stars, {result.rejected_frames.size} frames"
+        )
+    print(f"  {result.seconds:.2f} s")
+    if args.out:
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from startrack.calibrate.onorbit.reproduce import format_markdown, reproduce_paper
+
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    result = reproduce_paper(
+        frames=args.frames,
+        runs=args.runs,
+        level=args.level,
+        seed=args.seed,
+        out_dir=args.out,
+        methods=methods,
+        progress=not args.no_progress,
+    )
+    if args.json:
+        print_json(result)
+    else:
+        print(format_markdown(result), end="")
+        if args.out:
+            print(
+                f"wrote {args.out}/reproduce.json, table.md, fig4_estimates.png, fig5_errors.png"
+            )
+    return 0
