@@ -1,0 +1,172 @@
+"""``startrack identify`` (centroid list -> stars, attitude) and ``startrack solve`` (image)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+from startrack.cli._common import finite_float, print_json
+
+__all__ = ["register"]
+
+
+def _add_camera_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--camera", metavar="F.toml", help="camera model TOML (or 'seed', 'seed-initial')"
+    )
+    g.add_argument(
+        "--fov-deg",
+        type=finite_float,
+        help="horizontal field of view, deg: square pixels, principal point at the image centre",
+    )
+    p.add_argument(
+        "--mag-limit", type=finite_float, default=None, help="database magnitude limit (auto)"
+    )
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "identify", help="identify catalog stars in a centroid list and solve the attitude"
+    )
+    p.add_argument("stars", metavar="STARS.ecsv", help="centroid table (x_px, y_px[, flux, ...])")
+    _add_camera_flags(p)
+    p.add_argument("--width-px", type=int, default=None, help="image width (with --fov-deg)")
+    p.add_argument("--height-px", type=int, default=None, help="image height (with --fov-deg)")
+    p.add_argument("--prior-ra-deg", type=finite_float, help="prior boresight RA, deg (tracking)")
+    p.add_argument("--prior-dec-deg", type=finite_float, help="prior boresight Dec, deg")
+    p.add_argument("--prior-roll-deg", type=finite_float, default=0.0, help="prior roll, deg")
+    p.add_argument(
+        "--prior-sigma-deg", type=finite_float, default=1.0, help="prior uncertainty, deg (1)"
+    )
+    p.add_argument("--out", metavar="id.json", help="write the result as JSON here")
+    p.set_defaults(func=_identify)
+
+    s = sub.add_parser("solve", help="centroid and identify one image (plate solve)")
+    s.add_argument("frame", metavar="FRAME", help="image file (FITS, NPZ, PNG, TIFF, JPEG, EXR)")
+    _add_camera_flags(s)
+    s.add_argument("--threshold-sigma", type=finite_float, default=5.0, help="detection (5)")
+    s.add_argument("--out", metavar="id.json", help="write the result as JSON here")
+    s.set_defaults(func=_solve)
+
+
+def _camera_for(args: argparse.Namespace, width_px: int | None, height_px: int | None, fallback):
+    from startrack.camera import Camera
+    from startrack.cli._common import load_camera
+    from startrack.errors import ConfigError
+
+    if args.camera is not None:
+        return load_camera(args.camera)
+    if args.fov_deg is not None:
+        if not width_px or not height_px:
+            raise ConfigError(
+                "--fov-deg needs the image size: give --width-px and --height-px "
+                "(or width_px/height_px in the table metadata)"
+            )
+        # Unknown pixel pitch: 1 unit per pixel, f (in the same unit) from the FOV.
+        return Camera.from_fov(
+            fov_deg=args.fov_deg, width_px=width_px, height_px=height_px, pitch_mm=1.0
+        )
+    if fallback is not None:
+        return fallback
+    raise ConfigError("give the camera: --camera F.toml or --fov-deg D")
+
+
+def _config(args: argparse.Namespace):
+    """Settings: a camera known only by its FOV gets a fitted plate scale."""
+    from startrack.identify import IdentifyConfig
+
+    if args.fov_deg is not None:
+        # "About 11.4 deg": a few percent; the uncalibrated stage covers more.
+        return IdentifyConfig(focal_uncertainty=0.02, fit_focal=True)
+    return IdentifyConfig()
+
+
+def _prior(args: argparse.Namespace):
+    from startrack.attitude import from_radec_roll
+    from startrack.errors import ConfigError
+
+    if args.prior_ra_deg is None and args.prior_dec_deg is None:
+        return None
+    if args.prior_ra_deg is None or args.prior_dec_deg is None:
+        raise ConfigError("--prior-ra-deg and --prior-dec-deg must be given together")
+    if not -90.0 <= args.prior_dec_deg <= 90.0:
+        raise ConfigError(f"--prior-dec-deg must be within [-90, 90], got {args.prior_dec_deg:g}")
+    if not args.prior_sigma_deg > 0:
+        raise ConfigError(f"--prior-sigma-deg must be > 0, got {args.prior_sigma_deg:g}")
+    return from_radec_roll(args.prior_ra_deg, args.prior_dec_deg, args.prior_roll_deg)
+
+
+def _write_json(path: str, text: str) -> None:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, suffix=".json.tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text + "\n")
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _report(result, args: argparse.Namespace) -> int:
+    if args.out:
+        _write_json(args.out, result.to_json())
+    if args.json:
+        print_json(result.to_dict())
+    elif result.identified:
+        print(
+            f"identified {result.n_matches} of {result.n_centroids} stars: "
+            f"ra {result.ra_deg:.5f} dec {result.dec_deg:.5f} roll {result.roll_deg:.4f} deg, "
+            f"fov {result.fov_deg:.3f} deg (focal scale {result.focal_scale:.4f}), "
+            f"P_false {result.false_match_probability:.1e}, {result.time_ms:.1f} ms"
+        )
+    else:
+        print(f"{result.status}: {result.message}")
+    return 0 if result.identified else 1
+
+
+def _identify(args: argparse.Namespace) -> int:
+    from astropy.table import Table
+
+    from startrack.errors import IdentificationError
+    from startrack.identify import identify
+
+    path = Path(args.stars)
+    if not path.is_file():
+        raise IdentificationError(f"centroid table not found: {path}")
+    try:
+        table = Table.read(path, format="ascii.ecsv" if path.suffix == ".ecsv" else None)
+    except Exception as exc:  # astropy raises many types for bad text
+        raise IdentificationError(f"cannot read centroid table {path}: {exc}") from None
+    meta = table.meta or {}
+    width = args.width_px or meta.get("width_px")
+    height = args.height_px or meta.get("height_px")
+    camera = _camera_for(args, width, height, None)
+    prior = _prior(args)
+    result = identify(
+        table,
+        camera,
+        prior=prior,
+        prior_sigma_deg=args.prior_sigma_deg if prior is not None else None,
+        mag_limit=args.mag_limit,
+        config=_config(args),
+    )
+    return _report(result, args)
+
+
+def _solve(args: argparse.Namespace) -> int:
+    from startrack.centroid import find_stars
+    from startrack.frames import read_frame
+    from startrack.identify import identify
+
+    frame = read_frame(args.frame)
+    height, width = frame.image.shape[:2]
+    camera = _camera_for(args, width, height, frame.camera)
+    stars = find_stars(frame, threshold_sigma=args.threshold_sigma)
+    result = identify(stars, camera, mag_limit=args.mag_limit, config=_config(args))
+    return _report(result, args)

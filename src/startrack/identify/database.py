@@ -1,0 +1,418 @@
+"""Star-pair database with a Mortari k-vector for constant-time angle range search.
+
+The database holds every pair of catalog stars (brighter than a magnitude
+limit) whose angular separation lies within ``[min_separation, max_separation]``,
+sorted by separation.  A k-vector (Mortari 1997; Mortari & Neta 2000) turns a
+range query ``theta in [lo, hi]`` into two multiplications and two table
+look-ups: with the straight line ``z(k) = m k + q`` through the first and last
+sorted angles (slightly widened), ``K[k]`` counts the angles ``<= z(k)``, so
+every angle in ``[lo, hi]`` has a sorted index in
+``[K[floor((lo - q)/m)], K[ceil((hi - q)/m)])``; the few extra entries at the
+two ends are trimmed by a comparison.
+
+Databases are cached as ``.npz`` in :func:`startrack.catalog.cache_dir` under a
+key made of a hash of the catalog arrays (so a different catalog version or
+epoch gives a different file), the epoch, the magnitude limit and the
+separation range.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from startrack.catalog import Catalog, cache_dir
+from startrack.errors import IdentificationError
+
+__all__ = [
+    "PairDatabase",
+    "default_mag_limit",
+    "default_max_separation_deg",
+]
+
+_FORMAT_VERSION = 2
+# Expected catalog stars per field for the default magnitude limit: enough
+# that a triangle plus a dozen verification stars are in view almost always.
+_STARS_PER_FIELD = 35.0
+# The separation range covers the field diagonal enlarged by the widest focal
+# scale tolerance, so an uncalibrated camera's sides are still in range.
+_SEPARATION_MARGIN = 1.12
+
+
+def default_max_separation_deg(camera) -> float:
+    """Largest pair separation needed for ``camera`` (deg), rounded up to 0.5 deg.
+
+    The field diagonal times 1.12, so that a focal length wrong by up to ~10 %
+    still finds every in-field pair.  Rounding lets similar cameras share a
+    cached database.
+    """
+    return math.ceil(camera.fov_diagonal_deg * _SEPARATION_MARGIN * 2.0) / 2.0
+
+
+def default_mag_limit(camera, catalog: Catalog | None = None) -> float:
+    """Magnitude limit (rounded to 0.1 mag) giving about 35 catalog stars per field.
+
+    Parameters
+    ----------
+    camera : Camera
+        Its field of view (solid angle of the detector) sets the star count.
+    catalog : Catalog, optional
+        The catalog to count in; default Hipparcos-2.
+
+    Returns
+    -------
+    float
+        Magnitude limit, mag, clipped to [4.0, 9.0].
+    """
+    cat = catalog if catalog is not None else Catalog.load()
+    fx = math.radians(camera.fov_deg)
+    fy = math.radians(camera.fov_y_deg)
+    # Solid angle of a rectangular pyramid with full angles fx, fy.
+    omega_sr = 4.0 * math.asin(math.sin(fx / 2) * math.sin(fy / 2))
+    n_needed = _STARS_PER_FIELD * 4.0 * math.pi / omega_sr
+    mags = np.sort(cat.mag[np.isfinite(cat.mag)])
+    k = min(math.ceil(n_needed), len(mags) - 1)
+    return float(np.clip(math.ceil(mags[k] * 10.0) / 10.0, 4.0, 9.0))
+
+
+def _catalog_digest(catalog: Catalog) -> str:
+    h = hashlib.blake2b(digest_size=8)
+    for arr in (catalog.hip, catalog.ra_rad, catalog.dec_rad, catalog.mag):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PairDatabase:
+    """Catalog stars and their pairs sorted by angular separation, with a k-vector.
+
+    Attributes
+    ----------
+    hip : ndarray of int64, shape (S,)
+        HIP numbers of the database stars (brightest first).
+    vectors : ndarray, shape (S, 3)
+        ICRS unit vectors at :attr:`epoch_jyear`.
+    mag : ndarray, shape (S,)
+        Catalog magnitudes, mag.
+    pair_star : ndarray of uint16 (int32 beyond 65535 stars), shape (P, 2)
+        Star indices of each pair (``pair_star[:, 0] < pair_star[:, 1]``).
+    pair_angle_rad : ndarray of float32, shape (P,)
+        Pair separations, rad, ascending.
+    kvector : ndarray of int32, shape (P + 1,)
+        Mortari k-vector: ``kvector[k]`` = number of angles ``<= slope * k + intercept``.
+    kvector_slope_rad, kvector_intercept_rad : float
+        The k-vector line, rad.
+    mag_limit : float
+        Faintest magnitude included, mag.
+    min_separation_rad, max_separation_rad : float
+        Separation range of the pairs, rad.
+    epoch_jyear : float
+        Epoch of the star positions (Julian year).
+    catalog_key : str
+        Hash of the catalog arrays the database was built from.
+    build_time_s : float
+        Wall time of the build (0 when loaded), s.
+    """
+
+    hip: NDArray[np.int64]
+    vectors: NDArray[np.float64]
+    mag: NDArray[np.float64]
+    pair_star: NDArray[np.integer]
+    pair_angle_rad: NDArray[np.float32]
+    kvector: NDArray[np.int32]
+    kvector_slope_rad: float
+    kvector_intercept_rad: float
+    mag_limit: float
+    min_separation_rad: float
+    max_separation_rad: float
+    epoch_jyear: float
+    catalog_key: str
+    build_time_s: float = 0.0
+    _tree: list = field(default_factory=list, repr=False, compare=False)
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def build(
+        cls,
+        catalog: Catalog | None = None,
+        *,
+        mag_limit: float,
+        max_separation_deg: float,
+        min_separation_deg: float = 0.0,
+        epoch_jyear: float | None = None,
+    ) -> PairDatabase:
+        """Build the pair database from a catalog.
+
+        Parameters
+        ----------
+        catalog : Catalog, optional
+            Source catalog (its own epoch is used); default Hipparcos-2 at
+            ``epoch_jyear``.
+        mag_limit : float
+            Keep stars with ``mag <= mag_limit``, mag.
+        max_separation_deg, min_separation_deg : float
+            Keep pairs whose separation is in this range, deg.
+        epoch_jyear : float, optional
+            Epoch used when ``catalog`` is None (default J2026.0).
+        """
+        t0 = time.perf_counter()
+        if not 0.0 <= min_separation_deg < max_separation_deg <= 90.0:
+            raise IdentificationError(
+                "separation range must satisfy 0 <= min < max <= 90 deg, got "
+                f"[{min_separation_deg:g}, {max_separation_deg:g}]"
+            )
+        if not math.isfinite(mag_limit):
+            raise IdentificationError(f"mag_limit must be finite, got {mag_limit!r}")
+        cat = catalog if catalog is not None else Catalog.load(epoch_jyear=epoch_jyear)
+        key = _catalog_digest(cat)
+        sub = cat[np.flatnonzero(cat.mag <= mag_limit)]
+        order = np.argsort(sub.mag, kind="stable")
+        sub = sub[order]
+        if len(sub) < 3:
+            raise IdentificationError(
+                f"only {len(sub)} catalog stars are brighter than {mag_limit:g} mag; need >= 3"
+            )
+        from scipy.spatial import cKDTree
+
+        vec = sub.vectors
+        max_rad = math.radians(max_separation_deg)
+        min_rad = math.radians(min_separation_deg)
+        chord = 2.0 * math.sin(max_rad / 2.0)
+        pairs = cKDTree(vec).query_pairs(chord, output_type="ndarray").astype(np.int32)
+        pairs.sort(axis=1)
+        dots = np.einsum("ij,ij->i", vec[pairs[:, 0]], vec[pairs[:, 1]])
+        # arctan2 of |cross| and dot is accurate at small angles, unlike arccos.
+        cross = np.linalg.norm(np.cross(vec[pairs[:, 0]], vec[pairs[:, 1]]), axis=1)
+        angle = np.arctan2(cross, dots)
+        keep = (angle >= min_rad) & (angle <= max_rad)
+        pairs, angle = pairs[keep], angle[keep]
+        order = np.argsort(angle, kind="stable")
+        pairs, angle = pairs[order], angle[order]
+        kvec, slope, intercept = _build_kvector(angle)
+        # Compact storage: 16-bit star indices when they fit, 32-bit angles
+        # (3e-8 relative, ~1 mas at 10 deg) and k-vector.
+        index_dtype = np.uint16 if len(sub) < 65536 else np.int32
+        pairs = np.ascontiguousarray(pairs, dtype=index_dtype)
+        angle = angle.astype(np.float32)
+        kvec = kvec.astype(np.int32)
+        return cls(
+            hip=sub.hip.copy(),
+            vectors=vec.copy(),
+            mag=sub.mag.copy(),
+            pair_star=pairs,
+            pair_angle_rad=angle,
+            kvector=kvec,
+            kvector_slope_rad=slope,
+            kvector_intercept_rad=intercept,
+            mag_limit=float(mag_limit),
+            min_separation_rad=min_rad,
+            max_separation_rad=max_rad,
+            epoch_jyear=float(cat.epoch_jyear),
+            catalog_key=key,
+            build_time_s=time.perf_counter() - t0,
+        )
+
+    @classmethod
+    def for_camera(
+        cls,
+        camera,
+        *,
+        mag_limit: float | None = None,
+        catalog: Catalog | None = None,
+        epoch_jyear: float | None = None,
+        max_separation_deg: float | None = None,
+        use_cache: bool = True,
+    ) -> PairDatabase:
+        """The database suited to ``camera`` (loaded from the cache or built and cached).
+
+        Parameters
+        ----------
+        camera : Camera
+            Sets the default separation range (:func:`default_max_separation_deg`)
+            and magnitude limit (:func:`default_mag_limit`).
+        mag_limit : float, optional
+            Faintest magnitude, mag.
+        catalog : Catalog, optional
+            Source catalog; default Hipparcos-2 at ``epoch_jyear`` (J2026.0).
+        max_separation_deg : float, optional
+            Largest pair separation, deg.
+        use_cache : bool
+            Read and write the on-disk cache.
+        """
+        cat = catalog if catalog is not None else Catalog.load(epoch_jyear=epoch_jyear)
+        if mag_limit is None:
+            mag_limit = default_mag_limit(camera, cat)
+        if max_separation_deg is None:
+            max_separation_deg = default_max_separation_deg(camera)
+        key = _catalog_digest(cat)
+        name = (
+            f"pairs-{key}-J{cat.epoch_jyear:.3f}-m{mag_limit:.2f}"
+            f"-s0.000-{max_separation_deg:.3f}-v{_FORMAT_VERSION}.npz"
+        )
+        path = cache_dir() / "identify" / name
+        if use_cache and path.is_file():
+            try:
+                return cls.load(path)
+            except (OSError, ValueError, KeyError):
+                pass  # corrupt cache: rebuild and overwrite
+        db = cls.build(cat, mag_limit=mag_limit, max_separation_deg=max_separation_deg)
+        if use_cache:
+            # A read-only cache must not stop identification.
+            with contextlib.suppress(OSError):
+                db.save(path)
+        return db
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | Path) -> None:
+        """Write the database as ``.npz`` atomically (tmp file + ``os.replace``)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez(
+                    fh,
+                    format_version=np.int64(_FORMAT_VERSION),
+                    hip=self.hip,
+                    vectors=self.vectors,
+                    mag=self.mag,
+                    pair_star=self.pair_star,
+                    pair_angle_rad=self.pair_angle_rad,
+                    kvector=self.kvector,
+                    scalars=np.array(
+                        [
+                            self.kvector_slope_rad,
+                            self.kvector_intercept_rad,
+                            self.mag_limit,
+                            self.min_separation_rad,
+                            self.max_separation_rad,
+                            self.epoch_jyear,
+                        ]
+                    ),
+                    catalog_key=np.array(self.catalog_key),
+                )
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    @classmethod
+    def load(cls, path: str | Path) -> PairDatabase:
+        """Read a database written by :meth:`save`."""
+        with np.load(Path(path)) as data:
+            if int(data["format_version"]) != _FORMAT_VERSION:
+                raise ValueError(f"{path}: database format {int(data['format_version'])}")
+            s = data["scalars"]
+            return cls(
+                hip=data["hip"],
+                vectors=data["vectors"],
+                mag=data["mag"],
+                pair_star=data["pair_star"],
+                pair_angle_rad=data["pair_angle_rad"],
+                kvector=data["kvector"],
+                kvector_slope_rad=float(s[0]),
+                kvector_intercept_rad=float(s[1]),
+                mag_limit=float(s[2]),
+                min_separation_rad=float(s[3]),
+                max_separation_rad=float(s[4]),
+                epoch_jyear=float(s[5]),
+                catalog_key=str(data["catalog_key"]),
+            )
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def n_stars(self) -> int:
+        return int(self.hip.shape[0])
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.pair_angle_rad.shape[0])
+
+    @property
+    def size_bytes(self) -> int:
+        """Memory held by the arrays, bytes."""
+        return int(
+            sum(
+                a.nbytes
+                for a in (
+                    self.hip,
+                    self.vectors,
+                    self.mag,
+                    self.pair_star,
+                    self.pair_angle_rad,
+                    self.kvector,
+                )
+            )
+        )
+
+    @property
+    def tree(self):
+        """``cKDTree`` on the star vectors (built on first use)."""
+        if not self._tree:
+            from scipy.spatial import cKDTree
+
+            self._tree.append(cKDTree(self.vectors))
+        return self._tree[0]
+
+    def range_indices(self, lo_rad: float, hi_rad: float) -> tuple[int, int]:
+        """Sorted-pair index range ``[start, stop)`` of separations within ``[lo, hi]`` rad.
+
+        Constant time: the k-vector gives a slightly wider range, whose ends
+        are trimmed by comparing at most a few angles.
+        """
+        n = self.pair_angle_rad.shape[0]
+        m, q = self.kvector_slope_rad, self.kvector_intercept_rad
+        jb = math.floor((lo_rad - q) / m)
+        jt = math.ceil((hi_rad - q) / m)
+        # Empty ranges beyond either end, placed where a binary search puts them.
+        if jt < 0:
+            return 0, 0
+        if jb > n:
+            return n, n
+        jb = min(max(jb, 0), n)
+        jt = min(max(jt, 0), n)
+        start = int(self.kvector[jb])
+        stop = int(self.kvector[jt])
+        a = self.pair_angle_rad
+        while start < stop and a[start] < lo_rad:
+            start += 1
+        while stop > start and a[stop - 1] > hi_rad:
+            stop -= 1
+        return start, stop
+
+    def pairs_in_range(self, lo_rad: float, hi_rad: float) -> NDArray[np.integer]:
+        """Star-index pairs (K, 2) whose separation is within ``[lo, hi]`` rad."""
+        start, stop = self.range_indices(lo_rad, hi_rad)
+        return self.pair_star[start:stop]
+
+    def summary(self) -> str:
+        """One line: stars, pairs, size, limits."""
+        return (
+            f"{self.n_stars} stars (Hp <= {self.mag_limit:g}), {self.n_pairs} pairs "
+            f"{math.degrees(self.min_separation_rad):g}-"
+            f"{math.degrees(self.max_separation_rad):g} deg, "
+            f"{self.size_bytes / 1e6:.1f} MB"
+        )
+
+
+def _build_kvector(angle: NDArray[np.float64]) -> tuple[NDArray[np.int64], float, float]:
+    """Mortari's k-vector of the sorted array ``angle``: (K, slope, intercept)."""
+    n = angle.shape[0]
+    eps = 2.2e-16 * max(abs(float(angle[-1])), 1.0) * 10 if n else 1e-15
+    lo = float(angle[0]) - eps if n else 0.0
+    hi = float(angle[-1]) + eps if n else 1.0
+    steps = max(n - 1, 1)
+    slope = (hi - lo) / steps
+    intercept = lo
+    z = slope * np.arange(n + 1) + intercept
+    kvec = np.searchsorted(angle, z, side="right").astype(np.int64)
+    return kvec, slope, intercept

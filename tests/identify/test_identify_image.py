@@ -1,0 +1,43 @@
+"""Image level: rendered frames -> centroid -> identify (issue 5: >= 99 % of 200 frames)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from startrack.attitude import attitude_error, random_attitudes
+from startrack.identify import identify
+
+render = pytest.importorskip("startrack.render")
+centroid = pytest.importorskip("startrack.centroid")
+
+
+def _run(seed_camera, n, seed):
+    rots = random_attitudes(n, rng=seed)
+    correct = 0
+    for i in range(n):
+        frame = render.render_frame(seed_camera, rots[i], rng=seed + i)
+        stars = centroid.find_stars(frame)
+        r = identify(stars, seed_camera)
+        if not r.identified:
+            continue
+        # Truth: the rendered star nearest each matched centroid (within 1.5 px).
+        t = frame.stars
+        tx, ty, thip = (np.asarray(t[c]) for c in ("x_px", "y_px", "hip"))
+        d = np.hypot(tx[None, :] - r.x_px[:, None], ty[None, :] - r.y_px[:, None])
+        near = thip[np.argmin(d, axis=1)]
+        ok_pairs = (np.min(d, axis=1) < 1.5) & (near == r.hip)
+        cross, _ = attitude_error(rots[i], r.attitude)
+        correct += bool(np.all(ok_pairs) and cross < 60.0)
+    return correct
+
+
+def test_rendered_frames(seed_camera, failures_allowed):
+    n = 8
+    assert n - _run(seed_camera, n, 900) <= failures_allowed(n, 0.99)
+
+
+@pytest.mark.slow
+def test_rendered_frames_200(seed_camera):
+    n = 200
+    assert _run(seed_camera, n, 9000) >= 0.99 * n

@@ -1,0 +1,318 @@
+"""Lost-in-space identification on simulated centroid lists (issue 5, point level).
+
+Each claim of the issue has a fast version here (a few hundred attitudes,
+thresholds from binomial statistics: a solver that truly meets the target
+fails in < 1 % of runs) and the full 2000-attitude version marked slow.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import binom
+
+from startrack.attitude import from_radec_roll
+from startrack.identify import Identification, IdentifyConfig, false_match_probability, identify
+from startrack.identify.simulate import FieldConfig, simulate_field
+from startrack.identify.triangle import pattern_shifting_triangles
+
+CLEAN = FieldConfig(mag_limit=5.5, sigma_px=0.1)
+FALSE_STARS = FieldConfig(
+    mag_limit=5.5, sigma_px=0.1, n_false=3, drop_fraction=0.1, mag_sigma_mag=0.3
+)
+HARSH = FieldConfig(mag_limit=5.5, sigma_px=1.0, n_false=8, drop_fraction=0.2, mag_sigma_mag=0.3)
+
+
+def _check(counts, n, target, max_wrong, failures_allowed):
+    bad = counts["failed"] + counts["wrong"]
+    assert bad <= failures_allowed(n, target), counts
+    assert counts["wrong"] <= max_wrong, counts
+
+
+def test_clean_fields(catalog, seed_camera, seed_db, monte_carlo, failures_allowed):
+    n = 200
+    counts = monte_carlo(catalog, seed_camera, seed_db, CLEAN, n, seed=100)
+    _check(counts, n, 0.995, 0, failures_allowed)
+
+
+def test_false_stars_drops_and_magnitude_errors(
+    catalog, seed_camera, seed_db, monte_carlo, failures_allowed
+):
+    n = 150
+    counts = monte_carlo(catalog, seed_camera, seed_db, FALSE_STARS, n, seed=200)
+    # <= 0.1 % wrong: with n = 150 at most 1 (P(X >= 2 | 0.001) = 1 %).
+    _check(counts, n, 0.99, 1, failures_allowed)
+
+
+def test_harsh_fields(catalog, seed_camera, seed_db, monte_carlo, failures_allowed):
+    n = 60
+    counts = monte_carlo(
+        catalog, seed_camera, seed_db, HARSH, n, seed=300, max_error_arcsec=math.inf
+    )
+    # Wrong here counts wrong HIPs; the 1-arcmin attitude criterion is a
+    # matter of noise at 1 px (see test_harsh_attitude_error_is_noise_limited).
+    _check(counts, n, 0.95, 1, failures_allowed)
+
+
+def test_harsh_attitude_error_is_noise_limited(catalog, seed_camera, seed_db):
+    """Cross-boresight errors follow the Cramer-Rao-like bound sigma/sqrt(N) per axis."""
+    from startrack.attitude import attitude_error, random_attitudes
+
+    rots = random_attitudes(15, rng=301)
+    z = []
+    for i in range(15):
+        field = simulate_field(catalog, seed_camera, rots[i], config=HARSH, rng=i)
+        r = identify(field.to_table(), seed_camera, database=seed_db)
+        if not r.identified:
+            continue
+        cross, _ = attitude_error(rots[i], r.attitude)
+        sigma_axis = seed_camera.plate_scale_arcsec_per_px * 1.0 / math.sqrt(r.n_matches)
+        z.append(cross / sigma_axis)
+    z = np.array(z)
+    # |cross| / sigma is Rayleigh(1): mean sqrt(pi/2) = 1.25, sd of a 15-mean 0.14.
+    assert len(z) >= 12
+    assert 0.8 <= float(np.mean(z)) <= 1.7
+
+
+def test_initial_guess_camera(
+    catalog, seed_camera, seed_initial_camera, seed_db, monte_carlo, failures_allowed
+):
+    n = 60
+    # The principal-point error shifts the boresight by |dpp| * plate scale.
+    dpp_px = (
+        math.hypot(
+            seed_camera.x0_mm - seed_initial_camera.x0_mm,
+            seed_camera.y0_mm - seed_initial_camera.y0_mm,
+        )
+        / seed_camera.pitch_mm
+    )
+    limit = 60.0 + dpp_px * seed_camera.plate_scale_arcsec_per_px
+    counts = monte_carlo(
+        catalog,
+        seed_camera,
+        seed_db,
+        CLEAN,
+        n,
+        seed=400,
+        id_camera=seed_initial_camera,
+        max_error_arcsec=limit,
+    )
+    _check(counts, n, 0.99, 0, failures_allowed)
+
+
+def test_uncalibrated_focal_scale_found(catalog, seed_camera, seed_db):
+    """Focal length +-8 % and principal point up to 20 px off: identified, scale found."""
+    from startrack.attitude import random_attitudes
+
+    rng = np.random.default_rng(500)
+    rots = random_attitudes(30, rng=501)
+    ok = 0
+    for i, rel in enumerate(np.linspace(-0.08, 0.08, 30)):
+        ang = rng.uniform(0, 2 * np.pi)
+        dpp_mm = 20.0 * seed_camera.pitch_mm
+        guess = seed_camera.replace(
+            f_mm=seed_camera.f_mm * (1 + rel),
+            x0_mm=seed_camera.x0_mm + dpp_mm * np.cos(ang),
+            y0_mm=seed_camera.y0_mm + dpp_mm * np.sin(ang),
+        )
+        field = simulate_field(catalog, seed_camera, rots[i], config=CLEAN, rng=i)
+        r = identify(field.to_table(), guess, database=seed_db)
+        if r.identified and np.all(field.hip[r.centroid_index] == r.hip):
+            ok += 1
+            f_found = guess.f_mm * r.focal_scale
+            # ~25 stars at 0.1 px: the scale is fixed to ~1e-4; the principal-point
+            # error biases it by ~(20 px / f_px) * tan(h) ~ 2e-3 at most.
+            assert f_found == pytest.approx(seed_camera.f_mm, rel=3e-3)
+    assert ok >= 29
+
+
+def test_too_few_stars_and_no_match(seed_camera, seed_db):
+    r = identify(np.array([[10.0, 10.0], [500.0, 500.0]]), seed_camera, database=seed_db)
+    assert r.status == "too_few_stars"
+    assert not r
+    rng = np.random.default_rng(6)
+    xy = rng.uniform(0, 1023, (15, 2))
+    # A small work bound keeps this hopeless search short.
+    r = identify(xy, seed_camera, database=seed_db, config=IdentifyConfig(max_hypotheses=3000))
+    assert r.status in ("no_match", "ambiguous")
+    assert r.attitude is None
+    assert r.time_ms > 0
+
+
+def test_result_tables_and_json(catalog, seed_camera, seed_db):
+    import json
+
+    rot = from_radec_roll(83.8, -5.4, 30.0)
+    field = simulate_field(catalog, seed_camera, rot, config=CLEAN, rng=1)
+    r = identify(field.to_table(), seed_camera, database=seed_db)
+    assert isinstance(r, Identification) and r.identified
+    pairs = r.pairs
+    for name in [
+        "centroid_index",
+        "hip",
+        "x_px",
+        "y_px",
+        "sigma_px",
+        "ux_icrs",
+        "uy_icrs",
+        "uz_icrs",
+        "cx_cam",
+        "cy_cam",
+        "cz_cam",
+        "residual_arcsec",
+    ]:
+        assert name in pairs.colnames
+    # Residuals are angles between rotated catalog and observed vectors (< 1 arcsec at 0.1 px).
+    assert np.all(pairs["residual_arcsec"] < 5 * 0.1 * seed_camera.plate_scale_arcsec_per_px)
+    m = r.to_matches(frame=7)
+    assert m.colnames == [
+        "frame",
+        "hip",
+        "x_px",
+        "y_px",
+        "sigma_px",
+        "ux_icrs",
+        "uy_icrs",
+        "uz_icrs",
+    ]
+    assert np.all(m["frame"] == 7)
+    d = json.loads(r.to_json())
+    for key in [
+        "status",
+        "ra_deg",
+        "dec_deg",
+        "roll_deg",
+        "q_cam_from_icrs_xyzw",
+        "fov_deg",
+        "n_matches",
+        "matches",
+        "time_ms",
+    ]:
+        assert key in d
+    assert set(d["matches"][0]) == {"centroid_index", "hip", "x_px", "y_px"}
+    assert d["ra_deg"] == pytest.approx(83.8, abs=0.01)
+    assert d["dec_deg"] == pytest.approx(-5.4, abs=0.01)
+    assert d["roll_deg"] == pytest.approx(30.0, abs=0.01)
+
+
+def test_input_forms_agree(catalog, seed_camera, seed_db):
+    rot = from_radec_roll(200.0, 40.0, -70.0)
+    field = simulate_field(catalog, seed_camera, rot, config=CLEAN, rng=2)
+    a = identify(field.to_table(), seed_camera, database=seed_db)
+    b = identify(field.xy, seed_camera, database=seed_db)
+    c = identify({"x_px": field.x_px, "y_px": field.y_px}, seed_camera, database=seed_db)
+    assert a.identified and b.identified and c.identified
+    np.testing.assert_array_equal(np.sort(a.hip), np.sort(b.hip))
+    np.testing.assert_array_equal(np.sort(a.hip), np.sort(c.hip))
+
+
+def test_bad_input_is_a_clear_error(seed_camera, seed_db):
+    from startrack.errors import IdentificationError
+
+    with pytest.raises(IdentificationError, match="x_px and y_px"):
+        identify({"x": [1, 2, 3]}, seed_camera, database=seed_db)
+    with pytest.raises(IdentificationError, match=r"\(N, 2\)"):
+        identify(np.zeros((4, 5)), seed_camera, database=seed_db)
+
+
+def test_false_match_probability_against_scipy():
+    p = 20 * math.pi * 3.0**2 / (1024 * 1024)
+    got = false_match_probability(
+        n_trials=30,
+        n_matched=4,
+        n_predicted=20,
+        radius_px=3.0,
+        area_px2=1024 * 1024,
+        n_hypotheses=50,
+    )
+    assert got == pytest.approx(50 * binom.sf(3, 30, p), rel=1e-10)
+    assert (
+        false_match_probability(
+            n_trials=30, n_matched=0, n_predicted=20, radius_px=3.0, area_px2=1e6
+        )
+        == 1.0
+    )
+
+
+def test_pattern_shifting_covers_every_triangle_once():
+    tris = list(pattern_shifting_triangles(9))
+    assert len(tris) == math.comb(9, 3)
+    assert len(set(tris)) == len(tris)
+    assert all(i < j < k for i, j, k in tris)
+    # The first n-2 triangles are consecutive triples: a bad star spoils at most 3 of them.
+    assert tris[:3] == [(0, 1, 2), (1, 2, 3), (2, 3, 4)]
+
+
+def test_config_validation():
+    from startrack.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="n_pattern_stars"):
+        IdentifyConfig(n_pattern_stars=2)
+    with pytest.raises(ConfigError, match="n_sigma"):
+        IdentifyConfig(n_sigma=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("name", "config", "target", "max_wrong_rate", "max_error_arcsec"),
+    [
+        ("clean", CLEAN, 0.995, 0.0, 60.0),
+        ("false_stars", FALSE_STARS, 0.99, 0.001, 60.0),
+        ("harsh", HARSH, 0.95, 0.001, math.inf),
+    ],
+)
+def test_full_2000(
+    name,
+    config,
+    target,
+    max_wrong_rate,
+    max_error_arcsec,
+    catalog,
+    seed_camera,
+    seed_db,
+    monte_carlo,
+):
+    n = 2000
+    counts = monte_carlo(
+        catalog, seed_camera, seed_db, config, n, seed=1000, max_error_arcsec=max_error_arcsec
+    )
+    assert counts["correct"] >= target * n, counts
+    assert counts["wrong"] <= max_wrong_rate * n, counts
+
+
+@pytest.mark.slow
+def test_full_initial_guess_camera(
+    catalog, seed_camera, seed_initial_camera, seed_db, monte_carlo
+):
+    n = 2000
+    dpp_px = math.hypot(0.03, 0.03) / seed_camera.pitch_mm
+    counts = monte_carlo(
+        catalog,
+        seed_camera,
+        seed_db,
+        CLEAN,
+        n,
+        seed=2000,
+        id_camera=seed_initial_camera,
+        max_error_arcsec=60.0 + dpp_px * seed_camera.plate_scale_arcsec_per_px,
+    )
+    assert counts["correct"] >= 0.99 * n, counts
+
+
+def test_fast_wahba_equals_attitude_wahba_svd():
+    """The inner-loop SVD solver gives startrack.attitude.wahba_svd's rotation."""
+    from scipy.spatial.transform import Rotation
+
+    from startrack.attitude import wahba_svd
+    from startrack.identify.matching import fast_wahba_matrix
+
+    rng = np.random.default_rng(9)
+    truth = Rotation.random(rng=rng)
+    r = rng.normal(size=(12, 3))
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    b = truth.apply(r) + rng.normal(0, 1e-4, (12, 3))
+    w = rng.uniform(0.5, 2.0, 12)
+    ref = wahba_svd(b, r, weights=w).as_matrix()
+    np.testing.assert_allclose(fast_wahba_matrix(b, r, w), ref, atol=1e-9)

@@ -1,0 +1,54 @@
+"""Tracking from a prior attitude (issue 5: >= 99.9 % with a 1 deg prior error)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from startrack.attitude import from_radec_roll
+from startrack.identify import identify
+from startrack.identify.simulate import FieldConfig, simulate_field
+
+CLEAN = FieldConfig(mag_limit=5.5, sigma_px=0.1)
+
+
+def test_tracking_one_degree_prior(catalog, seed_camera, seed_db, monte_carlo, failures_allowed):
+    n = 300
+    counts = monte_carlo(catalog, seed_camera, seed_db, CLEAN, n, seed=700, prior_error_deg=1.0)
+    assert counts["wrong"] == 0, counts
+    assert counts["failed"] <= failures_allowed(n, 0.999), counts
+
+
+def test_tracking_uses_the_prior_and_falls_back(catalog, seed_camera, seed_db):
+    truth = from_radec_roll(120.0, -30.0, 10.0)
+    field = simulate_field(catalog, seed_camera, truth, config=CLEAN, rng=3)
+    near = Rotation.from_rotvec(np.radians(0.7) * np.array([0.6, 0.8, 0.0])) * truth
+    r = identify(field.to_table(), seed_camera, database=seed_db, prior=near, prior_sigma_deg=1)
+    assert r.identified and r.mode == "tracking"
+    assert np.all(field.hip[r.centroid_index] == r.hip)
+    # A prior 40 deg off finds nothing near it: lost-in-space takes over.
+    far = Rotation.from_rotvec(np.radians(40.0) * np.array([1.0, 0.0, 0.0])) * truth
+    r = identify(field.to_table(), seed_camera, database=seed_db, prior=far, prior_sigma_deg=1)
+    assert r.identified and r.mode == "lost_in_space"
+    assert np.all(field.hip[r.centroid_index] == r.hip)
+
+
+def test_bad_prior_sigma(seed_camera, seed_db):
+    from startrack.errors import IdentificationError
+
+    with pytest.raises(IdentificationError, match="prior_sigma_deg"):
+        identify(
+            np.zeros((5, 2)) + np.arange(5)[:, None] * 100,
+            seed_camera,
+            database=seed_db,
+            prior=Rotation.identity(),
+            prior_sigma_deg=-1,
+        )
+
+
+@pytest.mark.slow
+def test_tracking_full_2000(catalog, seed_camera, seed_db, monte_carlo):
+    n = 2000
+    counts = monte_carlo(catalog, seed_camera, seed_db, CLEAN, n, seed=701, prior_error_deg=1.0)
+    assert counts["correct"] >= 0.999 * n, counts
