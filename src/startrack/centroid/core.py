@@ -56,6 +56,8 @@ _EXTRA = ("sigma_x_px", "sigma_y_px", "n_iter")
 
 #: PSF sigma used when a frame has no star bright enough to measure it (px).
 DEFAULT_PSF_SIGMA_PX = 1.0
+# Width (px) against which sharpness is judged when the PSF cannot be measured.
+_SHARP_FALLBACK_SIGMA_PX = 0.5
 _PSF_MIN_SNR = 30.0
 _PSF_MAX_STARS = 60
 _PSF_MIN_STARS = 3
@@ -378,8 +380,15 @@ def find_stars(
     n_sharp = 0
     mask_peak = np.zeros(len(det), dtype=bool)
     if reject_sharp and len(det):
+        # With an unmeasured PSF, judge sharpness against the narrowest plausible
+        # optics: real undersampled stars must not be mistaken for hot pixels.
+        sharp_sigma_px = (
+            min(psf_sigma_px, _SHARP_FALLBACK_SIGMA_PX)
+            if psf_source == "default"
+            else psf_sigma_px
+        )
         sharp, mask_peak = classify_sharp(
-            img, det, bkg, psf_sigma_px, saturation_adu=saturation_adu, gain_e_per_adu=gain
+            img, det, bkg, sharp_sigma_px, saturation_adu=saturation_adu, gain_e_per_adu=gain
         )
         if invalid is not None:
             # A masked (NaN) pixel next to the peak fakes sharpness: no verdict there.
