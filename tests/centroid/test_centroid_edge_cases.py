@@ -173,13 +173,13 @@ def test_real_frames_keep_their_brightest_stars(realsky_dir: Path):
     for path in sorted(realsky_dir.glob("*.tiff")):
         image = read_frame(path).image.astype(np.float64)
         sky = np.median(image)
-        level = sky + 0.5 * (image.max() - sky)
+        level = sky + 0.1 * (image.max() - sky)
         labels, n = ndimage.label(image > level)
         sizes = ndimage.sum_labels(np.ones_like(image), labels, np.arange(1, n + 1))
         centres = ndimage.center_of_mass(image, labels, np.arange(1, n + 1))
         stars = find_stars(image)
         for size, (cy, cx) in zip(sizes, centres, strict=True):
-            if size < 3:  # a single hot pixel may rightly be rejected
+            if size < 4:  # a hot pixel or two may rightly be rejected
                 continue
             d = np.hypot(np.asarray(stars["x_px"]) - cx, np.asarray(stars["y_px"]) - cy)
             assert d.min() < 2.0, f"{path.name}: bright star at ({cx:.0f}, {cy:.0f}) missed"
