@@ -1,0 +1,184 @@
+"""Pipeline benchmark: end-to-end frames/s (render + centroid + identify) and dataset frames/s.
+
+Runs each configuration with 1 worker (in this process) and with 2 worker
+processes (a local Dask cluster), on the seed sensor (1024 x 1024) with the
+default render settings and the true camera, fixed seeds.  Throughput is
+frames / wall time of the frame loop, after the workers are started and warm
+(catalog and identification database loaded); start-up is reported beside.
+Scaling = (frames/s with 2 workers) / (2 x frames/s with 1 worker).
+
+Targets (issue 9): >= 25 frames/s end to end with 2 workers, >= 80 % scaling.
+
+Usage::
+
+    .venv/bin/python benchmarks/pipeline.py [--quick] [--frames N]
+
+Writes ``benchmarks/results/pipeline.md``.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One thread per worker, in this process too: the 1-worker baseline must not
+# borrow the second core through a multithreaded BLAS (Dask's workers already
+# run with these set to 1).
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from startrack.camera import Camera  # noqa: E402
+from startrack.pipeline.dataset import DatasetConfig, generate_dataset  # noqa: E402
+from startrack.pipeline.run import RunConfig, run_pipeline  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results" / "pipeline.md"
+
+
+def bench_run(n_frames: int, workers: int, seed: int) -> dict:
+    cfg = RunConfig(n_frames=n_frames, seed=seed, sim_camera=Camera.seed_default())
+    t0 = time.perf_counter()
+    res = run_pipeline(cfg, workers=workers, progress=False)
+    total = time.perf_counter() - t0
+    s = res.summary()
+    return {
+        "fps": res.frames_per_s,
+        "wall_s": res.wall_s,
+        "startup_s": res.warmup_s,
+        "total_s": total,
+        "identified": s["identified"],
+        "frames": s["frames"],
+        "stage_ms": {k: v["median_ms"] for k, v in s["stage_ms"].items()},
+    }
+
+
+def bench_dataset(n_frames: int, workers: int, seed: int, fmt: str) -> dict:
+    out = Path(tempfile.mkdtemp(prefix="startrack-bench-ds-"))
+    stamps: list[float] = []
+    try:
+        cfg = DatasetConfig(n_frames=n_frames, seed=seed, format=fmt)
+        t0 = time.perf_counter()
+        res = generate_dataset(
+            cfg,
+            out,
+            workers=workers,
+            progress=False,
+            on_frame=lambda rec: stamps.append(time.perf_counter()),
+        )
+        total = time.perf_counter() - t0
+        size = sum(p.stat().st_size for p in out.iterdir() if p.is_file())
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    # Steady state: frames after the first over the time they took (no start-up).
+    steady = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 2 else float("nan")
+    return {"fps": steady, "fps_total": res.n_rendered / total, "total_s": total, "mb": size / 1e6}
+
+
+def bench_two_processes(n_frames: int) -> float:
+    """Reference: two independent single-process runs at once (no Dask), frames/s summed.
+
+    This is what the machine gives two processes right now; on a shared or
+    throttled machine it is far below twice the 1-process rate.
+    """
+    import json
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, __file__, "--solo", "--frames", str(n_frames)]
+    procs = [
+        subprocess.Popen([*cmd, "--seed", str(s)], stdout=subprocess.PIPE, text=True)
+        for s in (300, 301)
+    ]
+    return sum(json.loads(p.communicate()[0].strip().splitlines()[-1])["fps"] for p in procs)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="short run (24 frames)")
+    parser.add_argument("--frames", type=int, default=None, help="frames per configuration")
+    parser.add_argument("--solo", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--seed", type=int, default=300, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.solo:
+        import json
+
+        print(json.dumps(bench_run(args.frames or 40, 1, seed=args.seed)))
+        return
+    n = args.frames or (24 if args.quick else 120)
+    n_ds = max(8, n // 4)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(
+        f"pipeline benchmark: {n} frames per run, {n_ds} per dataset, "
+        f"{os.cpu_count()} cores, load average {load:.1f}"
+    )
+
+    runs = {w: bench_run(n, w, seed=100) for w in (1, 2)}
+    two_solo = bench_two_processes(max(16, n // 2))
+    datasets = {w: bench_dataset(n_ds, w, seed=200, fmt="fits") for w in (1, 2)}
+    formats = {f: bench_dataset(n_ds, 1, seed=200, fmt=f) for f in ("png", "tiff", "exr")}
+    scale_run = runs[2]["fps"] / (2 * runs[1]["fps"])
+    scale_ds = datasets[2]["fps"] / (2 * datasets[1]["fps"])
+
+    lines = [
+        "# Pipeline benchmark",
+        "",
+        f"`benchmarks/pipeline.py{' --quick' if args.quick else ''}`: seed sensor 1024 x 1024, "
+        f"default render settings, true camera; {n} frames per end-to-end run, {n_ds} per dataset "
+        f"(FITS). Machine: {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"load average {load:.1f} at the start (other jobs share the cores).",
+        "",
+        "## End to end (render + centroid + identify)",
+        "",
+        "| workers | frames/s | ratio to 1 worker | loop s | start-up s | identified | render ms | centroid ms | identify ms |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for w, r in runs.items():
+        st = r["stage_ms"]
+        lines.append(
+            f"| {w} | {r['fps']:.1f} | {r['fps'] / runs[1]['fps']:.2f} | {r['wall_s']:.2f} | "
+            f"{r['startup_s']:.2f} | {r['identified']}/{r['frames']} | {st['source']:.1f} | "
+            f"{st['centroid']:.1f} | {st['identify']:.1f} |"
+        )
+    lines += [
+        "",
+        f"Reference: two independent 1-process runs at the same time (no Dask) give "
+        f"{two_solo:.1f} frames/s together, i.e. {100 * two_solo / (2 * runs[1]['fps']):.0f} % "
+        "of twice the 1-process rate: the ceiling this machine allows right now.",
+        "",
+        f"Scaling 1 -> 2 workers: {100 * scale_run:.0f} % (target >= 80 %); "
+        f"2-worker throughput {runs[2]['fps']:.1f} frames/s (target >= 25). "
+        "Stage times are medians per frame measured inside the workers.",
+        "",
+        "## Dataset generation (render + write + JSON sidecar + hashes)",
+        "",
+        "| format | workers | frames/s (steady) | ratio to 1 worker | frames/s incl. start-up | MB written |",
+        "|---|---|---|---|---|---|",
+    ]
+    for w, d in datasets.items():
+        lines.append(
+            f"| fits | {w} | {d['fps']:.1f} | {d['fps'] / datasets[1]['fps']:.2f} | "
+            f"{d['fps_total']:.1f} | {d['mb']:.1f} |"
+        )
+    for f, d in formats.items():
+        lines.append(f"| {f} | 1 | {d['fps']:.1f} | - | {d['fps_total']:.1f} | {d['mb']:.1f} |")
+    lines += [
+        "",
+        f"FITS scaling 1 -> 2 workers (steady state, after start-up): {100 * scale_ds:.0f} %.",
+        "",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    tmp = RESULTS.with_suffix(".md.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(RESULTS)
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,68 @@
+"""``startrack demo``: render, identify with an uncalibrated camera, calibrate, report."""
+
+from __future__ import annotations
+
+import argparse
+
+from startrack.cli._common import print_json
+
+__all__ = ["register"]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="the seed paper's on-orbit calibration end to end (what 'make demo' runs)",
+        description=(
+            "Render frames of the seed sensor with the true camera, identify them with the "
+            "seed's initial (uncalibrated) camera, calibrate f, x0, y0 on orbit (EKF and "
+            "batch), and write a report with plots. Takes about 1-3 minutes on 2 cores."
+        ),
+    )
+    p.add_argument("--frames", type=_positive_int, default=300, help="frames (default 300)")
+    p.add_argument("--seed", type=int, default=2026, help="seed (default 2026)")
+    p.add_argument(
+        "--workers", type=_positive_int, default=None, help="worker processes (default 2)"
+    )
+    p.add_argument("--out", default="demo-output", metavar="DIR", help="default demo-output/")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="machine-readable summary")
+    p.set_defaults(func=_demo)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from startrack.pipeline.demo import DemoConfig, format_demo, run_demo
+
+    config = DemoConfig(
+        frames=args.frames, seed=args.seed, workers=args.workers or 0, out_dir=args.out
+    )
+    if not args.json:
+        print(
+            f"startrack demo: rendering {config.frames} frames on "
+            f"{config.resolved_workers()} worker(s)...",
+            flush=True,
+        )
+    result = run_demo(config, progress=False if args.no_progress else None)
+    if args.json:
+        print_json(
+            {
+                "summary": result.run.summary(),
+                "paper_comparison": result.table,
+                "steps_s": result.steps_s,
+                "seconds": result.seconds,
+                "files": [str(f) for f in result.report.files],
+            }
+        )
+        return 0
+    print(format_demo(result))
+    return 0

@@ -1,0 +1,317 @@
+"""``startrack run`` (end-to-end pipeline) and ``startrack dataset`` (labelled datasets)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from startrack.cli._common import print_json
+
+__all__ = ["register"]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _add_cluster_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=1,
+        metavar="K",
+        help="worker processes (K > 1 starts a local Dask cluster; default 1: this process)",
+    )
+    g.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="use a running Dask scheduler (its workers must see --out at the same path)",
+    )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    # ------------------------------------------------------------------ run
+    run = sub.add_parser(
+        "run",
+        help="end-to-end run: source -> centroid -> identify -> (calibrate) -> report",
+        description=(
+            "Process frames from a source through centroid and identify (and optionally "
+            "on-orbit calibration) and write report.md, report.json and PNG plots to --out."
+        ),
+    )
+    run.add_argument(
+        "--source",
+        default="sim",
+        metavar="SPEC",
+        help="sim[?key=value&...] | dir:PATH | serial:DEVICE[?baud=B] (default sim)",
+    )
+    run.add_argument("--frames", type=_positive_int, required=True, metavar="N")
+    run.add_argument(
+        "--camera",
+        metavar="F.toml",
+        help="camera used to identify (and the calibration's start); 'seed-initial' for the "
+        "seed's uncalibrated guess (default: the simulated camera, or each frame's own)",
+    )
+    run.add_argument(
+        "--true-camera",
+        metavar="F.toml",
+        help="camera the 'sim' source renders with (default: the seed sensor)",
+    )
+    run.add_argument("--calibrate", choices=("ekf", "batch"), help="on-orbit calibration")
+    run.add_argument("--seed", type=_seed, default=0, help="seed of simulated frames")
+    run.add_argument(
+        "--centroid-method", default="iwcog", choices=("cog", "wcog", "iwcog", "gauss")
+    )
+    run.add_argument("--out", required=True, metavar="DIR", help="report directory")
+    _add_cluster_flags(run)
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--json", action="store_true", help="print the report summary as JSON")
+    run.set_defaults(func=_run)
+
+    # ------------------------------------------------------------------ dataset
+    ds = sub.add_parser(
+        "dataset",
+        help="labelled image datasets (deterministic, resumable, Dask-distributed)",
+        description=(
+            "Render N frames with JSON truth sidecars and a dataset.json manifest "
+            "('startrack dataset --frames N --out DIR'), or check one "
+            "('startrack dataset verify DIR')."
+        ),
+    )
+    ds.add_argument("--frames", type=_positive_int, metavar="N")
+    ds.add_argument("--out", metavar="DIR")
+    ds.add_argument("--format", default="fits", choices=("fits", "png", "tiff", "exr"))
+    _add_cluster_flags(ds)
+    ds.add_argument(
+        "--attitudes",
+        default="random",
+        metavar="random|FILE",
+        help="uniform random attitudes, or a CSV/ECSV/JSON file of ra_deg, dec_deg, roll_deg",
+    )
+    ds.add_argument(
+        "--vary",
+        action="extend",
+        nargs="+",
+        default=[],
+        metavar="NAME=LO:HI",
+        help="draw a camera field (f_mm, x0_mm, k1_per_mm2...) or render setting "
+        "(exposure_s, psf_sigma_px, read_noise_e...) uniformly per frame",
+    )
+    ds.add_argument(
+        "--set",
+        action="extend",
+        nargs="+",
+        default=[],
+        metavar="NAME=VALUE",
+        help="fix a render setting for every frame (e.g. exposure_s=0.2)",
+    )
+    ds.add_argument("--camera", metavar="F.toml", help="camera (default: the seed sensor)")
+    ds.add_argument("--seed", type=_seed, default=0, help="master seed (default 0)")
+    ds.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ds.add_argument("--json", action="store_true", help="machine-readable output")
+    ds.set_defaults(func=_dataset)
+    dsub = ds.add_subparsers(dest="dataset_command", metavar="ACTION")
+    ver = dsub.add_parser("verify", help="check every file of a dataset against its manifest")
+    ver.add_argument("dir", metavar="DIR")
+    ver.add_argument("--json", action="store_true", help="machine-readable output")
+    ver.set_defaults(func=_verify)
+
+    # ------------------------------------------------------------------ matches
+    mt = sub.add_parser(
+        "matches",
+        help="identification JSON files -> the calibration matches table (ECSV)",
+        description=(
+            "Join per-frame identifications (startrack identify --out id.json) into the "
+            "matches table that 'startrack calibrate onorbit' reads: frame, hip, x_px, y_px, "
+            "sigma_px, ux_icrs, uy_icrs, uz_icrs. ICRS vectors come from the catalog by HIP "
+            "(at the identification epoch, J2026.0), sigma_px from the stars files."
+        ),
+    )
+    mt.add_argument("ids", nargs="+", metavar="ID.json", help="identification files, frame order")
+    mt.add_argument(
+        "--stars",
+        nargs="+",
+        metavar="STARS.ecsv",
+        help="the stars file of each identification (same order) for sigma_px",
+    )
+    mt.add_argument(
+        "--sigma-px", type=float, default=0.1, help="sigma_px without stars files (0.1)"
+    )
+    mt.add_argument("--epoch-jyear", type=float, default=None, help="catalog epoch (2026.0)")
+    mt.add_argument("--out", required=True, metavar="matches.ecsv")
+    mt.add_argument("--json", action="store_true", help="machine-readable output")
+    mt.set_defaults(func=_matches)
+
+
+# ---------------------------------------------------------------------- handlers
+def _run(args: argparse.Namespace) -> int:
+    from startrack.cli._common import load_camera
+    from startrack.pipeline.report import write_report
+    from startrack.pipeline.run import RunConfig, run_pipeline
+
+    camera = None if args.camera is None else load_camera(args.camera)
+    true_camera = load_camera(args.true_camera)
+    config = RunConfig(
+        source=args.source,
+        n_frames=args.frames,
+        camera=camera,
+        sim_camera=true_camera,
+        calibrate=args.calibrate,
+        seed=args.seed,
+        centroid={"method": args.centroid_method},
+    )
+    from startrack.pipeline._io import check_writable_dir
+
+    out = check_writable_dir(args.out)
+    result = run_pipeline(
+        config,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        progress=False if args.no_progress else None,
+    )
+    report = write_report(result, out)
+    summary = result.summary()
+    if args.json:
+        print_json({"summary": summary, "files": [str(p) for p in report.files]})
+        return 0
+    print(report.text_summary)
+    return 0
+
+
+def _parse_set(items: list[str]) -> dict:
+    from startrack.errors import ConfigError
+
+    out: dict = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ConfigError(f"--set expects NAME=VALUE, got {item!r}")
+        if value.lower() in ("true", "false"):
+            out[name] = value.lower() == "true"
+            continue
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise ConfigError(f"--set {name}: value must be a number, got {value!r}") from None
+    return out
+
+
+def _dataset(args: argparse.Namespace) -> int:
+    from startrack.cli._common import load_camera
+    from startrack.errors import ConfigError
+    from startrack.pipeline import _stages
+    from startrack.pipeline.dataset import (
+        DatasetConfig,
+        generate_dataset,
+        load_attitudes,
+        parse_vary,
+    )
+
+    if args.frames is None or args.out is None:
+        raise ConfigError(
+            "dataset needs --frames N and --out DIR (or 'startrack dataset verify DIR')"
+        )
+    render = _parse_set(args.set)
+    allowed = set(_stages.render_setting_names())
+    bad = sorted(set(render) - allowed)
+    if bad:
+        raise ConfigError(
+            f"--set: unknown render setting(s) {', '.join(bad)}; "
+            f"allowed: {', '.join(sorted(allowed))}"
+        )
+    table = None
+    if args.attitudes != "random":
+        table = load_attitudes(args.attitudes)
+    config = DatasetConfig(
+        n_frames=args.frames,
+        seed=args.seed,
+        format=args.format,
+        camera=load_camera(args.camera),
+        attitudes=args.attitudes,
+        attitude_table=table,
+        vary=parse_vary(args.vary),
+        render=render,
+    )
+    result = generate_dataset(
+        config,
+        args.out,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        progress=False if args.no_progress else None,
+    )
+    info = {
+        "out": str(result.out_dir),
+        "frames": result.n_frames,
+        "rendered": result.n_rendered,
+        "skipped": result.n_skipped,
+        "seconds": result.seconds,
+        "frames_per_s": result.frames_per_s,
+        "workers": result.workers,
+    }
+    if args.json:
+        print_json(info)
+    else:
+        print(
+            f"dataset {result.out_dir}: {result.n_frames} frames "
+            f"({result.n_rendered} rendered, {result.n_skipped} already complete) in "
+            f"{result.seconds:.2f} s, {result.frames_per_s:.1f} frames/s with "
+            f"{result.workers} worker(s); manifest {result.out_dir / 'dataset.json'}"
+        )
+    return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from startrack.pipeline.dataset import verify_dataset
+
+    result = verify_dataset(args.dir)
+    if args.json:
+        print_json(
+            {
+                "ok": result.ok,
+                "n_files": result.n_files,
+                "bad": [{"file": n, "reason": r} for n, r in result.bad],
+            }
+        )
+    elif result.ok:
+        print(f"OK: all {result.n_files} files of {args.dir} match its manifest")
+    if not result.ok:
+        name, reason = result.bad[0]
+        more = f" (and {len(result.bad) - 1} more)" if len(result.bad) > 1 else ""
+        print(f"startrack: error: {args.dir}: {name}: {reason}{more}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _matches(args: argparse.Namespace) -> int:
+    from startrack.pipeline.stages import matches_from_files
+
+    m = matches_from_files(
+        args.ids,
+        stars=args.stars,
+        default_sigma_px=args.sigma_px,
+        epoch_jyear=args.epoch_jyear,
+        out_path=args.out,
+    )
+    info = {"out": args.out, "n_matches": len(m), "n_frames": m.n_frames}
+    if args.json:
+        print_json(info)
+    else:
+        print(f"wrote {len(m)} matched stars of {m.n_frames} frames to {args.out}")
+    return 0

@@ -1,0 +1,117 @@
+"""Dask distributed clients for the pipeline: a local cluster or an existing one.
+
+``workers <= 1`` and no scheduler means "run in this process" (no Dask at
+all); ``workers > 1`` starts a :class:`distributed.LocalCluster` of that many
+single-threaded worker *processes* (the stages are CPU-bound numpy code);
+``scheduler="tcp://host:port"`` connects to a running cluster, whose workers
+must see the output directory at the same path (a shared filesystem).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Iterator
+from typing import Any
+
+from startrack.errors import ConfigError, SchedulerError
+
+__all__ = ["dask_client"]
+
+# How long to wait for an existing scheduler before calling it unreachable.
+_CONNECT_TIMEOUT_S = 5.0
+
+
+def _probe(address: str) -> None:
+    """Fail at once on a refused TCP connection (Client retries until its timeout)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(address)
+    if parts.scheme not in ("tcp", "tls") or not parts.hostname or not parts.port:
+        return  # other transports (inproc, ucx): leave it to the client
+    try:
+        with socket.create_connection((parts.hostname, parts.port), timeout=_CONNECT_TIMEOUT_S):
+            pass
+    except OSError as exc:
+        raise SchedulerError(
+            f"cannot reach the Dask scheduler at {address}: {exc.strerror or exc}; is it running?"
+        ) from None
+
+
+@contextlib.contextmanager
+def dask_client(*, workers: int = 1, scheduler: str | None = None) -> Iterator[Any]:
+    """Yield a ``distributed.Client`` (or ``None`` for in-process execution).
+
+    Parameters
+    ----------
+    workers : int
+        Number of local worker processes; 1 (or less) runs in this process.
+    scheduler : str, optional
+        Address of an existing scheduler (``tcp://HOST:PORT``); overrides
+        ``workers``.
+
+    Raises
+    ------
+    SchedulerError
+        When the scheduler cannot be reached within 5 s.
+    ConfigError
+        When ``workers`` is not a positive integer.
+    """
+    if scheduler is None and (not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"workers must be a positive integer, got {workers!r}")
+    if scheduler is None and workers == 1:
+        yield None
+        return
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as exc:  # pragma: no cover - dask is a declared extra
+        raise ConfigError(
+            "more than one worker needs dask.distributed: pip install 'startrack[dist]'"
+        ) from exc
+    # The worker and scheduler loggers are noisy about normal shutdowns.
+    for name in ("distributed", "distributed.worker", "distributed.scheduler"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    if scheduler is not None:
+        if "://" not in scheduler:
+            raise ConfigError(
+                f"scheduler address must look like tcp://HOST:PORT, got {scheduler!r}"
+            )
+        _probe(scheduler)
+        try:
+            client = Client(scheduler, timeout=_CONNECT_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise SchedulerError(
+                f"cannot reach the Dask scheduler at {scheduler} within "
+                f"{_CONNECT_TIMEOUT_S:g} s ({type(exc).__name__}); is it running?"
+            ) from None
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    import dask
+
+    # Dask's default worker environment sets MALLOC_TRIM_THRESHOLD_, which
+    # also switches off glibc's dynamic mmap threshold: every frame-sized
+    # numpy array is then mmap'ed and page-faulted afresh (measured: 25 %
+    # slower frames).  Keep only the one-thread-per-library settings.
+    environ = {
+        k: v
+        for k, v in dict(dask.config.get("distributed.nanny.pre-spawn-environ", {})).items()
+        if k != "MALLOC_TRIM_THRESHOLD_"
+    }
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=":0",  # a free port: never clash with another cluster
+            silence_logs=logging.ERROR,
+        )
+    client = Client(cluster)
+    try:
+        yield client
+    finally:
+        client.close()
+        cluster.close()

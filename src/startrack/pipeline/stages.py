@@ -1,0 +1,223 @@
+"""Every stage alone, with file hand-offs between them.
+
+The chain, one file per step (each step is also a CLI command)::
+
+    render_to_file     -> frame.fits (+ frame.json truth)     startrack render
+    centroid_file      -> stars.ecsv                          startrack centroid
+    identify_file      -> id.json                             startrack identify
+    matches_from_files -> matches.ecsv (many frames)          startrack matches
+    calibrate_file     -> camera.toml                         startrack calibrate onorbit
+
+The identification JSON carries, per matched star, ``centroid_index, hip,
+x_px, y_px``; :func:`matches_from_files` turns a set of them into the
+calibration's matches table, taking ``sigma_px`` from the stars file
+(``centroid_index`` row) and the ICRS unit vector of each HIP from the catalog
+at the identification database's epoch (J2026.0 unless told otherwise), the
+same vectors identification used.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from startrack.camera import Camera
+from startrack.errors import ConfigError, IdentificationError
+
+__all__ = [
+    "calibrate_file",
+    "centroid_file",
+    "identify_file",
+    "matches_from_files",
+    "render_to_file",
+]
+
+
+def render_to_file(
+    camera: Camera,
+    attitude: Rotation,
+    path: str | os.PathLike[str],
+    *,
+    rng: np.random.Generator | int | None = None,
+    sensor_seed: int = 0,
+    settings: Mapping[str, Any] | None = None,
+):
+    """Render one frame and write it (any frame format) with its JSON truth sidecar.
+
+    Returns
+    -------
+    Frame
+        The frame written.
+    """
+    from startrack.frames import write_frame
+    from startrack.pipeline import _stages
+
+    frame = _stages.render_frame(
+        camera,
+        attitude,
+        rng=np.random.default_rng(rng),
+        sensor_seed=sensor_seed,
+        settings=settings,
+    )
+    write_frame(frame, path)
+    return frame
+
+
+def centroid_file(
+    frame_path: str | os.PathLike[str], stars_path: str | os.PathLike[str], **options: Any
+):
+    """Read a frame file, find its stars and write them (ECSV, CSV or FITS table).
+
+    Returns
+    -------
+    astropy.table.Table
+    """
+    from startrack.centroid import write_stars
+    from startrack.frames import read_frame
+    from startrack.pipeline import _stages
+
+    stars = _stages.find_stars(read_frame(frame_path), **options)
+    write_stars(stars, stars_path)
+    return stars
+
+
+def identify_file(
+    stars_path: str | os.PathLike[str],
+    camera: Camera,
+    out_path: str | os.PathLike[str],
+    **options: Any,
+):
+    """Identify the stars of a stars file and write the identification JSON.
+
+    Returns
+    -------
+    Identification
+    """
+    from startrack.centroid import read_stars
+    from startrack.pipeline import _stages
+    from startrack.pipeline._io import atomic_write_text
+
+    ident = _stages.identify(read_stars(stars_path), camera, **options)
+    atomic_write_text(out_path, ident.to_json() + "\n")
+    return ident
+
+
+def _hip_vectors(hips: np.ndarray, epoch_jyear: float | None) -> np.ndarray:
+    from startrack.catalog import Catalog
+
+    cat = Catalog.load(epoch_jyear=epoch_jyear)
+    idx = cat.index_of(hips)
+    idx = np.asarray(idx)
+    if np.any(idx < 0):
+        bad = hips[idx < 0][0]
+        raise IdentificationError(f"HIP {bad} is not in the catalog")
+    return cat.vectors[idx]
+
+
+def matches_from_files(
+    identifications: Sequence[str | os.PathLike[str]],
+    *,
+    stars: Sequence[str | os.PathLike[str]] | None = None,
+    frames: Sequence[int] | None = None,
+    default_sigma_px: float = 0.1,
+    epoch_jyear: float | None = None,
+    out_path: str | os.PathLike[str] | None = None,
+):
+    """Build the calibration matches table from identification JSON files.
+
+    Parameters
+    ----------
+    identifications : sequence of path
+        ``id.json`` files (one per frame, in frame order); frames that were
+        not identified contribute nothing.
+    stars : sequence of path, optional
+        The stars file each identification was made from (same order), for
+        ``sigma_px``; without it every star gets ``default_sigma_px``.
+    frames : sequence of int, optional
+        Frame number of each file (default 0, 1, 2...).
+    default_sigma_px : float
+        Centroid sigma when no stars file gives one, px.
+    epoch_jyear : float, optional
+        Epoch of the catalog vectors (default J2026.0, identification's default).
+    out_path : path, optional
+        Also write the table here (ECSV, atomically).
+
+    Returns
+    -------
+    Matches
+    """
+    from startrack.calibrate.onorbit.matches import Matches
+    from startrack.centroid import read_stars
+
+    ids = [Path(p) for p in identifications]
+    if stars is not None and len(stars) != len(ids):
+        raise ConfigError(
+            f"got {len(ids)} identification files but {len(stars)} stars files; "
+            "give one stars file per identification (or none)"
+        )
+    numbers = list(range(len(ids))) if frames is None else [int(f) for f in frames]
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("frame", "hip", "x", "y", "s")}
+    for k, path in enumerate(ids):
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"identification file not found: {path}") from None
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{path}: malformed identification JSON ({exc})") from None
+        if data.get("status") != "identified" or not data.get("matches"):
+            continue
+        rows = data["matches"]
+        hip = np.array([int(r["hip"]) for r in rows], np.int64)
+        ci = np.array([int(r["centroid_index"]) for r in rows], np.int64)
+        sig = np.full(hip.size, float(default_sigma_px))
+        if stars is not None:
+            table = read_stars(stars[k])
+            if "sigma_px" in table.colnames:
+                sig = np.asarray(table["sigma_px"], float)[ci]
+        parts["frame"].append(np.full(hip.size, numbers[k]))
+        parts["hip"].append(hip)
+        parts["x"].append(np.array([float(r["x_px"]) for r in rows]))
+        parts["y"].append(np.array([float(r["y_px"]) for r in rows]))
+        parts["s"].append(sig)
+    if not parts["hip"]:
+        raise IdentificationError("no identified frame among the files: nothing to calibrate")
+    hip = np.concatenate(parts["hip"])
+    matches = Matches(
+        frame=np.concatenate(parts["frame"]),
+        hip=hip,
+        x_px=np.concatenate(parts["x"]),
+        y_px=np.concatenate(parts["y"]),
+        sigma_px=np.concatenate(parts["s"]),
+        u_icrs=_hip_vectors(hip, epoch_jyear),
+    )
+    if out_path is not None:
+        matches.write(out_path)
+    return matches
+
+
+def calibrate_file(
+    matches_path: str | os.PathLike[str],
+    initial: Camera,
+    out_path: str | os.PathLike[str],
+    *,
+    method: str = "ekf",
+    **options: Any,
+):
+    """Calibrate on orbit from a matches file and write the camera TOML.
+
+    Returns
+    -------
+    CalibrationResult
+    """
+    from startrack.calibrate.onorbit.matches import Matches
+    from startrack.pipeline import _stages
+
+    result = _stages.calibrate(Matches.read(matches_path), initial, method=method, **options)
+    result.camera.to_toml(out_path)
+    return result
