@@ -107,7 +107,7 @@ def test_solve_real_frames(realsky_dir, capsys):
         d = json.loads(capsys.readouterr().out)
         assert code == 0, (frame.name, d["message"])
         assert d["n_matches"] >= 6, frame.name
-        assert d["false_match_probability"] < 1e-9, frame.name
+        assert d["false_match_probability"] <= 1e-6, frame.name  # the acceptance bound
         assert d["fov_deg"] == pytest.approx(fov, rel=0.05), frame.name
         plate_arcsec = d["fov_deg"] * 3600 / (1024 if frame.suffix == ".tiff" else 512)
         assert d["residual_rms_arcsec"] < plate_arcsec, frame.name

@@ -12,13 +12,14 @@ render = pytest.importorskip("startrack.render")
 centroid = pytest.importorskip("startrack.centroid")
 
 
-def _run(seed_camera, n, seed):
+def _run(seed_camera, n, seed, id_camera=None, max_cross_arcsec=60.0):
+    id_camera = seed_camera if id_camera is None else id_camera
     rots = random_attitudes(n, rng=seed)
     correct = 0
     for i in range(n):
         frame = render.render_frame(seed_camera, rots[i], rng=seed + i)
         stars = centroid.find_stars(frame)
-        r = identify(stars, seed_camera)
+        r = identify(stars, id_camera)
         if not r.identified:
             continue
         # Truth: the rendered star nearest each matched centroid (within 1.5 px).
@@ -28,7 +29,7 @@ def _run(seed_camera, n, seed):
         near = thip[np.argmin(d, axis=1)]
         ok_pairs = (np.min(d, axis=1) < 1.5) & (near == r.hip)
         cross, _ = attitude_error(rots[i], r.attitude)
-        correct += bool(np.all(ok_pairs) and cross < 60.0)
+        correct += bool(np.all(ok_pairs) and cross < max_cross_arcsec)
     return correct
 
 
@@ -41,3 +42,14 @@ def test_rendered_frames(seed_camera, failures_allowed):
 def test_rendered_frames_200(seed_camera):
     n = 200
     assert _run(seed_camera, n, 9000) >= 0.99 * n
+
+
+def test_rendered_frames_with_uncalibrated_camera(
+    seed_camera, seed_initial_camera, failures_allowed
+):
+    # Every centroid of a real frame (hundreds, to Hp 8) with the seed's initial
+    # camera (f 41 mm: 5.3 % scale error; principal point 2.8 px off, which
+    # shifts the boresight by up to 2.8 px * 71.5 arcsec/px = 200 arcsec).
+    n = 12
+    ok = _run(seed_camera, n, 4200, id_camera=seed_initial_camera, max_cross_arcsec=260.0)
+    assert n - ok <= failures_allowed(n, 0.99)

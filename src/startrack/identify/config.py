@@ -18,6 +18,11 @@ class IdentifyConfig:
     ----------
     n_pattern_stars : int
         Brightest centroids that form triangles (lost-in-space).
+    max_search_centroids : int
+        Brightest centroids used to find and verify an attitude; the others
+        (faint stars, noise, hot pixels) are matched only once it is found.
+        Verifying against hundreds of faint detections makes chance
+        coincidences, and so the false-match bound, much larger (0: all).
     default_sigma_px : float
         Centroid uncertainty used when the input gives none, px.
     n_sigma : float
@@ -62,6 +67,7 @@ class IdentifyConfig:
     """
 
     n_pattern_stars: int = 12
+    max_search_centroids: int = 40
     default_sigma_px: float = 0.5
     n_sigma: float = 3.0
     model_error_px: float = 0.5
@@ -81,6 +87,11 @@ class IdentifyConfig:
     tracking_gate_sigma: float = 3.0
 
     def __post_init__(self) -> None:
+        if self.max_search_centroids != 0 and self.max_search_centroids < self.n_pattern_stars:
+            raise ConfigError(
+                f"max_search_centroids must be 0 (all) or >= n_pattern_stars "
+                f"({self.n_pattern_stars}), got {self.max_search_centroids}"
+            )
         if self.n_pattern_stars < 3:
             raise ConfigError(f"n_pattern_stars must be >= 3, got {self.n_pattern_stars}")
         for name in (

@@ -16,7 +16,7 @@ from startrack.identify.config import IdentifyConfig
 from startrack.identify.database import PairDatabase
 from startrack.identify.matching import CentroidField
 from startrack.identify.result import Identification
-from startrack.identify.solution import Problem, Stage
+from startrack.identify.solution import Problem, Stage, Verified, finalize
 from startrack.identify.tracking import track
 from startrack.identify.triangle import lost_in_space
 
@@ -107,6 +107,10 @@ def identify(
         database = default_database(camera, mag_limit=mag_limit)
         t0 += time.perf_counter() - t_db
     db = database
+    full_field = field
+    n_search = cfg.max_search_centroids
+    if n_search and field.n > n_search:
+        field = _brightest(field, n_search)
     prob = Problem(field=field, camera=camera, db=db, config=cfg, t0=t0)
     fit_tight = cfg.fit_focal if cfg.fit_focal is not None else cfg.focal_uncertainty > 0.002
     tight = Stage(
@@ -121,7 +125,7 @@ def identify(
             raise IdentificationError(f"prior_sigma_deg must be > 0, got {prior_sigma_deg!r}")
         result = track(prob, prior.as_matrix(), math.radians(sigma_deg), tight)
         if result is not None:
-            return result
+            return _match_full_field(result, full_field, prob, tight, wide=None)
     # A calibrated camera is usually solved within the first few triangles of
     # the tight stage; if not, the first triangles of the uncalibrated (wide)
     # stage run before the rest of the tight one, so a wrong plate scale costs
@@ -143,7 +147,7 @@ def identify(
     for stage, start, stop in plan:
         result = lost_in_space(prob, stage, start=start, stop=stop)
         if result is not None:
-            return result
+            return _match_full_field(result, full_field, prob, tight, wide=wide)
     if prob.weak is not None:
         return dataclasses.replace(prob.weak, time_ms=(time.perf_counter() - t0) * 1e3)
     status = "ambiguous" if prob.best_rejected_matches >= cfg.min_verified_stars else "no_match"
@@ -158,3 +162,45 @@ def identify(
         time_ms=(time.perf_counter() - t0) * 1e3,
         false_match_probability=prob.best_rejected_fmp,
     )
+
+
+def _brightest(field: CentroidField, n: int) -> CentroidField:
+    """The ``n`` brightest centroids (the field is sorted brightest first)."""
+    return CentroidField(
+        x_px=field.x_px[:n],
+        y_px=field.y_px[:n],
+        sigma_px=field.sigma_px[:n],
+        flux=None if field.flux is None else field.flux[:n],
+        order=field.order[:n],
+    )
+
+
+def _match_full_field(
+    result: Identification,
+    full_field: CentroidField,
+    prob: Problem,
+    tight: Stage,
+    *,
+    wide: Stage | None,
+) -> Identification:
+    """Re-match an attitude found on the brightest centroids against all of them."""
+    if result.status != "identified" or full_field.n == prob.field.n:
+        return result
+    scale = result.focal_scale if result.focal_scale else 1.0
+    stage = tight if wide is None or abs(scale - 1.0) < 1e-12 else wide
+    camera = prob.camera if stage is tight else prob.camera.replace(f_mm=prob.camera.f_mm * scale)
+    cfg = prob.config
+    full = Problem(field=full_field, camera=prob.camera, db=prob.db, config=cfg, t0=prob.t0)
+    radius_px = cfg.n_sigma * math.hypot(full.median_sigma_px, stage.model_error_px / cfg.n_sigma)
+    verified = Verified(
+        matrix=result.attitude.as_matrix(),
+        camera=camera,
+        n_matched=result.n_matches,
+        false_match_probability=result.false_match_probability,
+        radius_px=max(radius_px, 1.0),
+    )
+    final = finalize(full, verified, stage=stage, mode=result.mode)
+    # Keep the search's answer if matching the faint detections lost pairs.
+    if final.status != "identified" or final.n_matches < result.n_matches:
+        return result
+    return final
