@@ -50,11 +50,11 @@ class DemoConfig:
     out_dir : str
         Output directory (default ``demo-output``).
     bootstrap_identified : int
-        Lost-in-space with the initial camera runs on the first frames, in
-        order, until this many are identified (default 2); a batch
-        calibration of those first fixes then gives the camera used to
-        identify the remaining frames, as a tracker refines its model after
-        its first fixes (0: every frame is identified with the initial camera).
+        If > 0, lost-in-space with the initial camera runs on the first frames,
+        in order, until this many are identified; a batch calibration of those
+        first fixes then gives the camera used to identify the remaining
+        frames, as a tracker refines its model after its first fixes.
+        Default 0: every frame is identified with the initial camera.
     bootstrap_max_frames : int
         Give up bootstrapping after this many frames (default 20).
     """
@@ -63,7 +63,7 @@ class DemoConfig:
     seed: int = 2026
     workers: int = 0
     out_dir: str = "demo-output"
-    bootstrap_identified: int = 2
+    bootstrap_identified: int = 0
     bootstrap_max_frames: int = 20
 
     def resolved_workers(self) -> int:
@@ -210,7 +210,7 @@ def run_demo(config: DemoConfig | None = None, *, progress: bool | None = None) 
                     camera=working,
                     first_frame=len(boot),
                     n_frames=cfg.frames - len(boot),
-                    keep_frame=-1,
+                    keep_frame=-1 if boot else 0,  # the report shows one frame
                 ),
                 client=client,
                 progress=progress,
@@ -280,7 +280,7 @@ def run_demo(config: DemoConfig | None = None, *, progress: bool | None = None) 
             "demo": cfg.__dict__,
             "bootstrap": {"frames": len(boot), "working_f_mm": working.f_mm},
         },
-        extra_markdown=_bootstrap_markdown(boot, initial, working)
+        extra_markdown=(_bootstrap_markdown(boot, initial, working) if boot else "")
         + _table_markdown(table)
         + _steps_markdown(steps),
     )
@@ -369,9 +369,13 @@ def format_demo(result: DemoResult) -> str:
         f"identified with the initial camera (f {initial.f_mm} mm, x0 "
         f"{initial.x0_mm * 1e3:.0f} um, y0 {initial.y0_mm * 1e3:.0f} um) on {s['workers']} "
         f"worker(s).",
-        f"bootstrap: the first {result.n_bootstrap} frame(s), solved lost-in-space with the "
-        f"initial camera, gave a first calibration (f {result.working_camera.f_mm:.4f} mm) "
-        "used to identify the rest.",
+        (
+            f"bootstrap: the first {result.n_bootstrap} frame(s), solved lost-in-space with the "
+            f"initial camera, gave a first calibration (f {result.working_camera.f_mm:.4f} mm) "
+            "used to identify the rest."
+            if result.n_bootstrap
+            else "every frame identified lost-in-space with the initial camera."
+        ),
         "",
         f"  identified       {s['identified']}/{s['frames']} frames, {s['correct']} correct, "
         f"{s['wrong_stars']} wrong stars, median {s['matches_per_frame_median']:.0f} stars/frame",
@@ -384,11 +388,12 @@ def format_demo(result: DemoResult) -> str:
         "",
         "  camera           f [mm]      x0 [um]   y0 [um]   cross-boresight error (median)",
         f"  initial          {initial.f_mm:<10.4f}  {initial.x0_mm * 1e3:<8.2f}  "
-        f"{initial.y0_mm * 1e3:<8.2f}  {_median_cross(run.frames[: result.n_bootstrap])} "
-        f"({result.n_bootstrap} first frames)",
+        f"{initial.y0_mm * 1e3:<8.2f}  "
+        f"{_median_cross(run.frames[: result.n_bootstrap or len(run.frames)])} "
+        f"({result.n_bootstrap or len(run.frames)} frames)",
     ]
     work = result.working_camera
-    if result.n_bootstrap < len(run.frames):
+    if 0 < result.n_bootstrap < len(run.frames):
         lines.append(
             f"  first fixes      {work.f_mm:<10.4f}  {work.x0_mm * 1e3:<8.2f}  "
             f"{work.y0_mm * 1e3:<8.2f}  {_median_cross(run.frames[result.n_bootstrap :])} "
