@@ -10,28 +10,16 @@ from __future__ import annotations
 import argparse
 import math
 
-from startrack.cli._common import finite_float, load_camera, print_json
+from startrack.cli._common import (
+    load_camera,
+    non_negative_float,
+    positive_int,
+    print_json,
+)
 
 __all__ = ["register"]
 
 _ONORBIT_METHODS = ("ekf", "paper-ekf", "lse", "batch")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1: {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    value = finite_float(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0: {text!r}")
-    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -69,7 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     on.add_argument(
         "--process-noise-f-mm",
-        type=_non_negative,
+        type=non_negative_float,
         default=0.0,
         metavar="Q",
         help="ekf: random-walk sigma of f per frame, mm (follows slow drift; default 0)",
@@ -98,8 +86,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "independent runs and compares with the paper and the Cramer-Rao bound."
         ),
     )
-    rep.add_argument("--frames", type=_positive_int, default=5000, help="frames per run (5000)")
-    rep.add_argument("--runs", type=_positive_int, default=50, help="independent runs (50)")
+    rep.add_argument("--frames", type=positive_int, default=5000, help="frames per run (5000)")
+    rep.add_argument("--runs", type=positive_int, default=50, help="independent runs (50)")
     rep.add_argument(
         "--level",
         choices=("point", "image"),

@@ -11,28 +11,11 @@ import math
 from pathlib import Path
 from typing import Any
 
-from startrack.cli._common import finite_float, print_json
+from startrack.cli._common import finite_float, non_negative_float, positive_int, print_json
 
 __all__ = ["register_ground"]
 
 _METHODS = ("coefficient", "principal-point", "focal-length", "tilt", "distortion", "field", "all")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1: {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    value = finite_float(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0: {text!r}")
-    return value
 
 
 def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -57,19 +40,19 @@ def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argpars
     )
     p.add_argument(
         "--noise-px",
-        type=_non_negative,
+        type=non_negative_float,
         default=0.1,
         help="per-frame centroid noise of the point-level sensor, px (default 0.1)",
     )
     p.add_argument(
         "--frames",
-        type=_positive_int,
+        type=positive_int,
         default=10,
         help="frames averaged per position/pointing (default 10)",
     )
     p.add_argument(
         "--positions",
-        type=_positive_int,
+        type=positive_int,
         default=36,
         help="roll positions per 360 deg revolution (default 36)",
     )
@@ -83,13 +66,13 @@ def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argpars
     )
     p.add_argument(
         "--grid",
-        type=_positive_int,
+        type=positive_int,
         default=15,
         help="coefficient method: grid positions per axis (default 15)",
     )
     p.add_argument(
         "--order",
-        type=_positive_int,
+        type=positive_int,
         default=2,
         help="coefficient method: polynomial order (default 2, 12 coefficients)",
     )
@@ -107,7 +90,7 @@ def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argpars
     )
     p.add_argument(
         "--pointings",
-        type=_positive_int,
+        type=positive_int,
         default=100,
         help="night-sky pointings for focal length / distortion (default 100)",
     )
@@ -119,13 +102,13 @@ def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argpars
     )
     p.add_argument(
         "--angle-error-arcsec",
-        type=_non_negative,
+        type=non_negative_float,
         default=1.0,
         help="turntable positioning error per axis, arcsec 1-sigma (default 1)",
     )
     p.add_argument(
         "--clock-jitter-s",
-        type=_non_negative,
+        type=non_negative_float,
         default=0.01,
         help="field method: timestamp jitter, s 1-sigma (default 0.01)",
     )

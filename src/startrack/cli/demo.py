@@ -4,19 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import print_json
+from startrack.cli._common import positive_int, print_json
 
 __all__ = ["register"]
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,10 +19,10 @@ def register(sub: argparse._SubParsersAction) -> None:
             "batch), and write a report with plots. Takes about 1-3 minutes on 2 cores."
         ),
     )
-    p.add_argument("--frames", type=_positive_int, default=300, help="frames (default 300)")
+    p.add_argument("--frames", type=positive_int, default=300, help="frames (default 300)")
     p.add_argument("--seed", type=int, default=2026, help="seed (default 2026)")
     p.add_argument(
-        "--workers", type=_positive_int, default=None, help="worker processes (default 2)"
+        "--workers", type=positive_int, default=None, help="worker processes (default 2)"
     )
     p.add_argument("--out", default="demo-output", metavar="DIR", help="default demo-output/")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -10,32 +10,16 @@ from __future__ import annotations
 import argparse
 import sys
 
-from startrack.cli._common import finite_float, print_json
+from startrack.cli._common import (
+    non_negative_float,
+    positive_float,
+    print_json,
+    probability,
+)
 
 __all__ = ["register"]
 
 _DEFAULT_BAUD = 921600
-
-
-def _probability(text: str) -> float:
-    value = finite_float(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1], got {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    value = finite_float(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = finite_float(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return value
 
 
 def _count(text: str) -> int:
@@ -52,7 +36,7 @@ def _add_link_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", required=True, metavar="DEVICE", help="serial device or pyserial URL")
     p.add_argument("--baud", type=int, default=_DEFAULT_BAUD, help="baud rate (default 921600)")
     p.add_argument(
-        "--timeout-s", type=_positive, default=1.0, help="answer timeout, s (default 1)"
+        "--timeout-s", type=positive_float, default=1.0, help="answer timeout, s (default 1)"
     )
     p.add_argument("--retries", type=_count, default=8, help="resends per request (default 8)")
 
@@ -79,35 +63,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     emu.add_argument(
         "--drop-rate",
-        type=_probability,
+        type=probability,
         default=0.0,
         metavar="P",
         help="probability that each transmitted byte is lost",
     )
     emu.add_argument(
         "--rx-drop-rate",
-        type=_probability,
+        type=probability,
         default=0.0,
         metavar="P",
         help="probability that each received byte is lost",
     )
     emu.add_argument(
         "--corrupt-rate",
-        type=_probability,
+        type=probability,
         default=0.0,
         metavar="P",
         help="probability that an answer packet has a byte altered",
     )
     emu.add_argument(
         "--garbage-rate",
-        type=_probability,
+        type=probability,
         default=0.0,
         metavar="P",
         help="probability that an answer is preceded by random bytes",
     )
     emu.add_argument(
         "--delay-ms",
-        type=_non_negative,
+        type=non_negative_float,
         default=0.0,
         metavar="MS",
         help="delay before every answer, ms",
@@ -160,8 +144,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="region of interest, px",
     )
-    cap.add_argument("--exposure-s", type=_positive, default=None, help="exposure to set, s")
-    cap.add_argument("--gain", type=_positive, default=None, help="analog gain to set")
+    cap.add_argument("--exposure-s", type=positive_float, default=None, help="exposure to set, s")
+    cap.add_argument("--gain", type=positive_float, default=None, help="analog gain to set")
     cap.add_argument("--no-progress", action="store_true", help="no progress bar")
     cap.add_argument("--json", action="store_true", help="machine-readable summary")
     cap.set_defaults(func=_capture)

@@ -5,19 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from startrack.cli._common import print_json
+from startrack.cli._common import positive_int, print_json
 
 __all__ = ["register"]
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def _seed(text: str) -> int:
@@ -34,7 +24,7 @@ def _add_cluster_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument(
         "--workers",
-        type=_positive_int,
+        type=positive_int,
         default=1,
         metavar="K",
         help="worker processes (K > 1 starts a local Dask cluster; default 1: this process)",
@@ -62,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="SPEC",
         help="sim[?key=value&...] | dir:PATH | serial:DEVICE[?baud=B] (default sim)",
     )
-    run.add_argument("--frames", type=_positive_int, required=True, metavar="N")
+    run.add_argument("--frames", type=positive_int, required=True, metavar="N")
     run.add_argument(
         "--camera",
         metavar="F.toml",
@@ -95,7 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "('startrack dataset verify DIR')."
         ),
     )
-    ds.add_argument("--frames", type=_positive_int, metavar="N")
+    ds.add_argument("--frames", type=positive_int, metavar="N")
     ds.add_argument("--out", metavar="DIR")
     ds.add_argument("--format", default="fits", choices=("fits", "png", "tiff", "exr"))
     _add_cluster_flags(ds)
