@@ -39,7 +39,8 @@ format: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e ".[bench]" || echo "tetra3rs unavailable: benchmarks print ours only"
-	@for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+	@for b in benchmarks/[!_]*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+	$(BIN)/python benchmarks/_collect.py
 
 clean:
 	rm -rf $(VENV) demo-output .pytest_cache .ruff_cache build src/*.egg-info
