@@ -80,8 +80,13 @@ def fast_wahba_matrix(
     """
     bm = (b * w[:, None]).T @ r if w is not None else b.T @ r
     u, _, vt = np.linalg.svd(bm)
-    d = np.linalg.det(u) * np.linalg.det(vt)
-    return (u * np.array([1.0, 1.0, d])) @ vt
+    # det(U) det(V^T) = sign(det B); a scalar 3x3 determinant is cheaper than
+    # two numpy det calls in this hot path.
+    (a, b_, c), (d, e, f), (g, h, i) = bm.tolist()
+    det_b = a * (e * i - f * h) - b_ * (d * i - f * g) + c * (d * h - e * g)
+    if det_b < 0.0:
+        u = u * np.array([1.0, 1.0, -1.0])
+    return u @ vt
 
 
 @dataclass

@@ -78,7 +78,7 @@ class Problem:
     def __post_init__(self) -> None:
         self.rad_per_px = self.camera.pitch_mm / self.camera.f_mm
         sig = self.field.sigma_px
-        self.median_sigma_px = float(np.median(sig)) if sig.size else 0.0
+        self.median_sigma_px = _median(sig) if sig.size else 0.0
         self.area_px2 = float(self.camera.width_px * self.camera.height_px)
 
     def vectors(self, camera: Camera) -> NDArray[np.float64]:
@@ -113,6 +113,7 @@ def verify_hypothesis(
     *,
     used: NDArray[np.int64],
     radius_px: float,
+    near: NDArray[np.int64] | None = None,
 ) -> Verified | None:
     """Count catalog stars landing on centroids other than ``used``; accept or not.
 
@@ -126,11 +127,16 @@ def verify_hypothesis(
         Field indices of the centroids that formed the hypothesis.
     radius_px : float
         Match radius, px.
+    near : ndarray of int, optional
+        Database stars that cover the field at ``matrix`` (default: a cone query).
     """
-    near = cone_stars(prob.db, matrix, camera)
+    if near is None:
+        near = cone_stars(prob.db, matrix, camera)
     star, px, py = project_stars(prob.db, near, matrix, camera)
     pred, cen, _ = match_predictions(prob.field, px, py, radius_px)
-    others = ~np.isin(cen, used)
+    is_used = np.zeros(prob.field.n, dtype=bool)
+    is_used[used] = True
+    others = ~is_used[cen]
     m = int(np.count_nonzero(others))
     n_trials = prob.field.n - used.size
     fmp = false_match_probability(
@@ -212,7 +218,7 @@ def finalize(prob: Problem, verified: Verified, *, stage: Stage, mode: str) -> I
             # Residual scatter beyond the centroid noise is camera-model error;
             # the median of a 2-D Gaussian radius is 1.177 sigma.
             res_px = np.linalg.norm(b - r @ matrix.T, axis=1) / rho
-            sigma_tot = float(np.median(res_px)) / 1.1774
+            sigma_tot = _median(res_px) / 1.1774
             med_sigma = prob.median_sigma_px
             model_sigma_px = math.sqrt(max(0.0, sigma_tot**2 - med_sigma**2))
         radius = cfg.final_gate_sigma * np.sqrt(sigma**2 + model_sigma_px**2)
@@ -238,9 +244,18 @@ def finalize(prob: Problem, verified: Verified, *, stage: Stage, mode: str) -> I
     w = 1.0 / (sigma[cen] ** 2 + model_sigma_px**2)
     # The SVD solution of startrack.attitude.wahba_svd (Markley), without its
     # input validation and Rotation round trip: this is the hot path.
-    rotation = Rotation.from_matrix(fast_wahba_matrix(b, r, w))
-    pred_cam = rotation.apply(r)
-    res = np.arctan2(np.linalg.norm(np.cross(b, pred_cam), axis=1), np.sum(b * pred_cam, axis=1))
+    # The SVD result is orthonormal to rounding: no re-orthonormalisation.
+    m_final = fast_wahba_matrix(b, r, w)
+    rotation = Rotation.from_matrix(m_final, assume_valid=True)
+    pred_cam = r @ m_final.T
+    cross = np.column_stack(
+        [
+            b[:, 1] * pred_cam[:, 2] - b[:, 2] * pred_cam[:, 1],
+            b[:, 2] * pred_cam[:, 0] - b[:, 0] * pred_cam[:, 2],
+            b[:, 0] * pred_cam[:, 1] - b[:, 1] * pred_cam[:, 0],
+        ]
+    )
+    res = np.arctan2(np.sqrt(np.sum(cross * cross, axis=1)), np.sum(b * pred_cam, axis=1))
     ra, dec, roll = to_radec_roll(rotation)
     order = np.argsort(cen)
     cen, stars, b, r, res = cen[order], stars[order], b[order], r[order], res[order]
@@ -269,6 +284,14 @@ def finalize(prob: Problem, verified: Verified, *, stage: Stage, mode: str) -> I
     )
 
 
+def _median(a: NDArray) -> float:
+    """Median of a non-empty 1-D array (np.median's overhead dominates for short arrays)."""
+    s = np.sort(a)
+    n = s.shape[0]
+    h = n // 2
+    return float(s[h]) if n % 2 else 0.5 * float(s[h - 1] + s[h])
+
+
 def _fov_deg(camera: Camera) -> float:
     return math.degrees(2.0 * math.atan(0.5 * camera.width_px * camera.pitch_mm / camera.f_mm))
 
@@ -286,8 +309,8 @@ def _magnitude_consistent(flux: NDArray, mag: NDArray, tol_mag: float) -> NDArra
     good = np.isfinite(d)
     if np.count_nonzero(good) < 5:
         return np.ones(flux.shape, dtype=bool)
-    zp = float(np.median(d[good]))
-    spread = 1.4826 * float(np.median(np.abs(d[good] - zp)))
+    zp = _median(d[good])
+    spread = 1.4826 * _median(np.abs(d[good] - zp))
     tol = max(tol_mag, 3.0 * spread)
     return ~good | (np.abs(d - zp) <= tol)
 

@@ -90,7 +90,8 @@ def track(
     # verified by all the other centroids.
     prob.n_hypotheses += int(d.shape[0]) ** 2
     used = np.unique(cen[members])[:2]
-    verified = verify_hypothesis(prob, matrix, camera, used=used, radius_px=base)
+    # The prior's star list (with its margin) covers the field: no new cone query.
+    verified = verify_hypothesis(prob, matrix, camera, used=used, radius_px=base, near=star)
     if verified is None:
         return None
     return finalize(prob, verified, stage=stage, mode="tracking")
