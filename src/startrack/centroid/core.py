@@ -531,7 +531,7 @@ def _deblend(
 
     from scipy.spatial import cKDTree
 
-    from startrack.centroid.methods import pixel_gaussian_1d
+    from startrack.centroid.methods import iwcog_positions, pixel_gaussian_1d
 
     x = stamps.x_px + res.dx_px
     y = stamps.y_px + res.dy_px
@@ -584,16 +584,18 @@ def _deblend(
             flux = np.where(unsure, 0.0, flux)
         use = np.isfinite(x[b]) & np.isfinite(y[b]) & (flux[b] > 0)
         aa, bb = a[use], b[use]
-        data = stamps.data.copy()
+        # Only the targets' stamps are copied and modified (every pair's
+        # receiving stamp is a target by construction).
+        data = stamps.data[targets]
         if aa.size:
             psf = np.full(aa.size, psf_sigma_px)
             ex = pixel_gaussian_1d(u, x[bb] - stamps.x_px[aa], psf)
             ey = pixel_gaussian_1d(u, y[bb] - stamps.y_px[aa], psf)
             models = flux[bb][:, None, None] * ey[:, :, None] * ex[:, None, :]
-            np.subtract.at(data, aa, models * stamps.valid[aa])
+            np.subtract.at(data, np.searchsorted(targets, aa), models * stamps.valid[aa])
         sub = replace(
             stamps,
-            data=data[targets],
+            data=data,
             valid=stamps.valid[targets],
             saturated=stamps.saturated[targets],
             x_px=stamps.x_px[targets],
@@ -601,19 +603,30 @@ def _deblend(
             background_adu=stamps.background_adu[targets],
             noise_adu=stamps.noise_adu[targets],
         )
-        # Passes use IWCoG from the last positions (the Gaussian fit, expensive
-        # per star, runs once on the final neighbour-subtracted stamps).
+        # Intermediate passes only place the neighbours' models, so for IWCoG
+        # and the Gaussian fit they run the bare IWCoG fixed point (no phase
+        # correction, no uncertainties); the full method runs once, on the
+        # final neighbour-subtracted stamps, after the positions have settled.
         last = k == n_pass - 1
         prev = _subset_result(out, np.isin(np.arange(out.dx_px.size), targets))
-        if method == "gauss":
+        if method in ("iwcog", "gauss"):
+            # A fresh start at the detection pixel in every pass lets a star that
+            # drifted to its brighter neighbour come back once the neighbour is
+            # subtracted (warm starts lose such stars).
             if last or (k > 0 and change < 2e-3):
-                again = _run_method("gauss", sub, psf_sigma_px, gain, cog_threshold_sigma, prev)
+                start = prev if method == "gauss" else None
+                again = _run_method(method, sub, psf_sigma_px, gain, cog_threshold_sigma, start)
                 last = True
             else:
-                again = _run_method("iwcog", sub, psf_sigma_px, gain, cog_threshold_sigma)
+                dxp, dyp, fp = iwcog_positions(
+                    sub,
+                    psf_sigma_px=psf_sigma_px,
+                    gain_e_per_adu=gain,
+                    # Enough to place a neighbour's model; the final pass converges.
+                    max_iter=5,
+                )
+                again = replace(prev, dx_px=dxp, dy_px=dyp, flux_adu=fp)
         else:
-            # A fresh start at the detection pixel lets a star that drifted to
-            # its brighter neighbour come back once the neighbour is subtracted.
             again = _run_method(method, sub, psf_sigma_px, gain, cog_threshold_sigma)
         # Converged when 90 % of the targets moved < 0.002 px (unresolved pairs
         # may keep trading places; the pass limit stops them).
@@ -628,7 +641,7 @@ def _deblend(
             arr[targets] = np.where(keep_old, arr[targets], new)
             fields[name] = arr
         out = MethodResult(**fields)
-        if last or (method != "gauss" and k > 0 and change < 2e-3):
+        if last or (method not in ("iwcog", "gauss") and k > 0 and change < 2e-3):
             break
     return out
 

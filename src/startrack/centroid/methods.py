@@ -56,6 +56,7 @@ __all__ = [
     "Stamps",
     "adaptive_width",
     "extract_stamps",
+    "iwcog_positions",
     "measure_cog",
     "measure_gauss",
     "measure_iwcog",
@@ -436,14 +437,21 @@ def _iterate_iwcog(
     max_iter: int,
     tol_px: float,
     lim_px: float,
+    flux0: NDArray | None = None,
 ):
-    """Fixed point of ``sum w S (u - x) = 0`` by secant steps, vectorised over stars."""
+    """Fixed point of ``sum w S (u - x) = 0`` by secant steps, vectorised over stars.
+
+    ``flux0`` is the starting flux when known (default: the matched-filter estimate).
+    """
     n = data.shape[0]
     dx, dy = dx.copy(), dy.copy()
-    # Starting flux: the matched-filter estimate sum P S / sum P^2.
-    _, p, _ = _iwcog_weights(u, dx, dy, psf, noise2, np.zeros(n), gain, valid, False)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        flux = np.nan_to_num((p * data).sum(axis=(1, 2)) / (p * p * valid).sum(axis=(1, 2)))
+    if flux0 is None:
+        # Starting flux: the matched-filter estimate sum P S / sum P^2.
+        _, p, _ = _iwcog_weights(u, dx, dy, psf, noise2, np.zeros(n), gain, valid, False)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            flux = np.nan_to_num((p * data).sum(axis=(1, 2)) / (p * p * valid).sum(axis=(1, 2)))
+    else:
+        flux = np.array(flux0, dtype=float)
     n_iter = np.zeros(n, dtype=np.int64)
     active = np.ones(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
@@ -488,76 +496,94 @@ def _secant_loop(
     tol_px,
     lim_px,
 ):
-    """The iterations of :func:`_iterate_iwcog`, updating its arrays in place."""
-    n = data.shape[0]
+    """The iterations of :func:`_iterate_iwcog`, updating its arrays in place.
+
+    Works on a compacted copy of the still-active stars (flattened stamps, x
+    and y side by side), so an iteration costs a fixed handful of array
+    operations whatever the star count; the moments come from one matrix
+    product with the stamp columns ``(1, u, v)``.  The per-pixel arrays are
+    float32 (twice as fast; sums of <= 31^2 terms stay good to ~1e-6, far
+    below the 1e-4 px tolerance), positions and steps float64.
+    """
+    f32 = np.float32
+    n, s = data.shape[0], u.size
+    edges = np.append(u - 0.5, u[-1] + 0.5).astype(f32)
+    # Flattened (row-major) stamp: the column offset u varies fastest.
+    moments = np.column_stack([np.ones(s * s), np.tile(u, s), np.repeat(u, s)]).astype(f32)
+    ia = np.arange(n)
+    d_a = data.reshape(n, -1).astype(f32)
+    v_a = valid.reshape(n, -1).astype(f32)
+    q = np.column_stack([dx, dy])  # (m, 2) current position
+    f_a = flux.copy()
+    it_a = n_iter.copy()
+    fail_a = np.zeros(n, dtype=bool)
+    n2_a = noise2.astype(f32)
+    scale_a = (1.0 / (_SQRT2 * psf))[:, None, None].astype(f32)
+    inv_gain = 1.0 / gain
     prev = None
+    live = np.ones(n, dtype=bool)
     for _ in range(max_iter):
-        ia = np.flatnonzero(active)
-        if ia.size == 0:
-            break
-        w, p, _ = _iwcog_weights(
-            u, dx[ia], dy[ia], psf[ia], noise2[ia], flux[ia], gain, valid[ia], noise_weighted
-        )
-        ws = w * data[ia]
-        sws = ws.sum(axis=(1, 2))
+        if not live.all():
+            done = np.flatnonzero(~live)
+            g = ia[done]
+            dx[g], dy[g] = q[done, 0], q[done, 1]
+            flux[g], n_iter[g] = f_a[done], it_a[done]
+            failed[g] |= fail_a[done]
+            active[g] = False
+            keep = np.flatnonzero(live)
+            if keep.size == 0:
+                return
+            ia, d_a, v_a, q = ia[keep], d_a[keep], v_a[keep], q[keep]
+            f_a, it_a, fail_a = f_a[keep], it_a[keep], fail_a[keep]
+            n2_a, scale_a = n2_a[keep], scale_a[keep]
+            prev = (prev[0][keep], prev[1][keep])
+        c = erf((edges[None, None, :] - q[:, :, None].astype(f32)) * scale_a)
+        e = 0.5 * (c[:, :, 1:] - c[:, :, :-1])  # (m, 2, S): x and y profiles
+        p = (e[:, 1, :, None] * e[:, 0, None, :]).reshape(q.shape[0], -1)
+        if noise_weighted:
+            a = (np.maximum(f_a, 0.0) * inv_gain).astype(f32)
+            w = p / (n2_a[:, None] + a[:, None] * p) * v_a
+        else:
+            w = p * v_a
+        mom = ((w * d_a) @ moments).astype(np.float64)
+        sws = mom[:, 0]
         ok = sws > 0
-        rx = (ws.sum(axis=1) * u[None, :]).sum(axis=1) / sws - dx[ia]
-        ry = (ws.sum(axis=2) * u[None, :]).sum(axis=1) / sws - dy[ia]
-        flux[ia] = np.where(ok, sws / (w * p).sum(axis=(1, 2)), flux[ia])
-        ok &= np.isfinite(rx) & np.isfinite(ry)
-        rx = np.where(ok, rx, 0.0)
-        ry = np.where(ok, ry, 0.0)
+        r = mom[:, 1:] / sws[:, None] - q
+        f_a = np.where(ok, sws / np.einsum("ij,ij->i", w, p).astype(np.float64), f_a)
+        ok &= np.isfinite(r).all(axis=1)
+        r[~ok] = 0.0
         # Secant step on the residual r(x) = c(x) - x; the first step (and any
         # ill-conditioned one) uses gain 1.5, which contracts both for the
         # matched Gaussian weight (ideal gain 2) and a flat one (ideal gain 1).
-        gx = np.full(ia.size, 1.5)
-        gy = np.full(ia.size, 1.5)
-        if prev is not None:
-            px, py, prx, pry = (a[ia] for a in prev)
-            sx = (dx[ia] - px) / (prx - rx)
-            sy = (dy[ia] - py) / (pry - ry)
-            gx = np.where(np.isfinite(sx) & (sx > 0.5) & (sx < 4.0), sx, gx)
-            gy = np.where(np.isfinite(sy) & (sy > 0.5) & (sy < 4.0), sy, gy)
-        full = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)) if prev is None else prev
-        full[0][ia], full[1][ia], full[2][ia], full[3][ia] = dx[ia], dy[ia], rx, ry
-        prev = full
+        if prev is None:
+            step = 1.5 * r
+        else:
+            sec = (q - prev[0]) / (prev[1] - r)
+            step = np.where(np.isfinite(sec) & (sec > 0.5) & (sec < 4.0), sec, 1.5) * r
+        prev = (q, r)
         # Limit a step to one pixel: noise on a faint star must not throw it out.
-        step_x = np.clip(gx * rx, -1.0, 1.0)
-        step_y = np.clip(gy * ry, -1.0, 1.0)
-        dx[ia] += step_x
-        dy[ia] += step_y
-        n_iter[ia] += 1
-        out = (np.abs(dx[ia]) > lim_px) | (np.abs(dy[ia]) > lim_px)
-        failed[ia[~ok | out]] = True
-        done = (np.hypot(step_x, step_y) < tol_px) | ~ok | out
-        active[ia[done]] = False
+        step = np.minimum(np.maximum(step, -1.0), 1.0)
+        q = q + step
+        it_a = it_a + 1
+        out = (np.abs(q) > lim_px).any(axis=1)
+        fail_a = fail_a | ~ok | out
+        live = ((step * step).sum(axis=1) >= tol_px * tol_px) & ok & ~out
+    dx[ia], dy[ia] = q[:, 0], q[:, 1]
+    flux[ia], n_iter[ia] = f_a, it_a
+    failed[ia] |= fail_a
+    active[ia[~live]] = False
 
 
-def measure_iwcog(
+def _iwcog_fixed_point(
     stamps: Stamps,
-    *,
     psf_sigma_px: NDArray | float,
-    start: tuple[NDArray, NDArray] | None = None,
-    gain_e_per_adu: float = 1.0,
-    max_iter: int = 12,
-    tol_px: float = 1e-4,
-    noise_weighted: bool = True,
-    correct_phase: bool = True,
-) -> MethodResult:
-    """Iteratively weighted centre of gravity with a Gaussian weight of the PSF's width.
-
-    The weight is the pixel-integrated Gaussian PSF ``P_i`` at the current
-    position, divided (``noise_weighted``) by the pixel variance model
-    ``n^2 + F P_i / g``: the maximum-likelihood weighting, which is the
-    Gaussian when the background dominates and flat (plain CoG) when photon
-    noise does, so the estimator stays near the Cramer-Rao bound in both
-    regimes (a pure Gaussian weight loses a factor 4/3 in RMS to photon noise).
-    With ``correct_phase`` the sub-pixel-phase bias of a weighted centroid of
-    a pixel-integrated star (~0.01 px for sigma 0.7 px) is removed: the same
-    iteration runs on the noiseless model placed at the result and its offset
-    is subtracted.  The uncertainty is the implicit-differentiation
-    (sandwich) variance of the fixed point under the variance model.
-    """
+    start: tuple[NDArray, NDArray] | None,
+    gain_e_per_adu: float,
+    max_iter: int,
+    tol_px: float,
+    noise_weighted: bool,
+):
+    """The IWCoG iteration from ``start`` (default: CoG of the central 3 x 3)."""
     n = stamps.data.shape[0]
     psf = np.broadcast_to(np.asarray(psf_sigma_px, dtype=float), (n,)).copy()
     h = stamps.half_px
@@ -592,8 +618,67 @@ def measure_iwcog(
         tol_px=tol_px,
         lim_px=lim,
     )
+    return dx, dy, flux, n_iter, active, failed, psf
+
+
+def iwcog_positions(
+    stamps: Stamps,
+    *,
+    psf_sigma_px: NDArray | float,
+    start: tuple[NDArray, NDArray] | None = None,
+    gain_e_per_adu: float = 1.0,
+    max_iter: int = 12,
+    tol_px: float = 1e-4,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """IWCoG fixed point only: ``(dx_px, dy_px, flux_adu)``, NaN where it failed.
+
+    No sub-pixel-phase correction and no uncertainties: the cheap inner step
+    of iterative deblending, where only the neighbours' model positions matter.
+    """
+    dx, dy, flux, _, _, failed, _ = _iwcog_fixed_point(
+        stamps, psf_sigma_px, start, gain_e_per_adu, max_iter, tol_px, True
+    )
+    bad = failed | ~(flux > 0)
+    return np.where(bad, np.nan, dx), np.where(bad, np.nan, dy), flux
+
+
+def measure_iwcog(
+    stamps: Stamps,
+    *,
+    psf_sigma_px: NDArray | float,
+    start: tuple[NDArray, NDArray] | None = None,
+    gain_e_per_adu: float = 1.0,
+    max_iter: int = 12,
+    tol_px: float = 1e-4,
+    noise_weighted: bool = True,
+    correct_phase: bool = True,
+) -> MethodResult:
+    """Iteratively weighted centre of gravity with a Gaussian weight of the PSF's width.
+
+    The weight is the pixel-integrated Gaussian PSF ``P_i`` at the current
+    position, divided (``noise_weighted``) by the pixel variance model
+    ``n^2 + F P_i / g``: the maximum-likelihood weighting, which is the
+    Gaussian when the background dominates and flat (plain CoG) when photon
+    noise does, so the estimator stays near the Cramer-Rao bound in both
+    regimes (a pure Gaussian weight loses a factor 4/3 in RMS to photon noise).
+    With ``correct_phase`` the sub-pixel-phase bias of a weighted centroid of
+    a pixel-integrated star (~0.01 px for sigma 0.7 px) is removed: the same
+    iteration runs on the noiseless model placed at the result and its offset
+    is subtracted.  The uncertainty is the implicit-differentiation
+    (sandwich) variance of the fixed point under the variance model.
+    """
+    h = stamps.half_px
+    u = stamps.offsets
+    lim = h - 0.5
+    noise2 = stamps.noise_adu**2
+    valid = stamps.valid
+    g = float(gain_e_per_adu)
+    dx, dy, flux, n_iter, active, failed, psf = _iwcog_fixed_point(
+        stamps, psf_sigma_px, start, g, max_iter, tol_px, noise_weighted
+    )
     if correct_phase:
-        model = np.maximum(flux, 0.0)[:, None, None] * _psf_model(stamps, dx, dy, psf) * valid
+        f_model = np.maximum(np.nan_to_num(flux), 0.0)
+        model = f_model[:, None, None] * _psf_model(stamps, dx, dy, psf) * valid
         mx, my, *_ = _iterate_iwcog(
             model,
             valid,
@@ -607,6 +692,7 @@ def measure_iwcog(
             max_iter=2,
             tol_px=1e-7,
             lim_px=lim + 1.0,
+            flux0=f_model,  # the model's matched-filter flux, exactly
         )
         dx, dy = 2.0 * dx - mx, 2.0 * dy - my
     # Sandwich variance: F(x) = sum w S (u - x), dF/dx = sum S (w'(u - x) - w).
@@ -615,25 +701,32 @@ def measure_iwcog(
     p = ey[:, :, None] * ex[:, None, :]
     model = np.maximum(flux, 0.0)[:, None, None] * p
     var = noise2[:, None, None] + model / g
-    ux = u[None, None, :] - dx[:, None, None]
-    vy = u[None, :, None] - dy[:, None, None]
+    # Per-axis offsets (n, S); the sums below factor over rows and columns.
+    ux = u[None, :] - dx[:, None]
+    vy = u[None, :] - dy[:, None]
     if noise_weighted:
         w = p / var * valid
         shrink = noise2[:, None, None] / var**2 * valid  # d(P/var)/dP with F fixed
     else:
         w = p * valid
         shrink = valid.astype(float)
-    dw_dx = shrink * ey[:, :, None] * dex[:, None, :]
-    dw_dy = shrink * dey[:, :, None] * ex[:, None, :]
+    ms = model * shrink
+    c = w * w * var
+    wg = p * valid * stamps.data
     with np.errstate(invalid="ignore", divide="ignore"):
-        den_x = (model * (w - dw_dx * ux)).sum(axis=(1, 2))
-        den_y = (model * (w - dw_dy * vy)).sum(axis=(1, 2))
-        var_x = (w**2 * ux**2 * var).sum(axis=(1, 2)) / den_x**2
-        var_y = (w**2 * vy**2 * var).sum(axis=(1, 2)) / den_y**2
+        wm = (model * w).sum(axis=(1, 2))
+        # sum model shrink ey_i dex_j ux_j (and the y counterpart).
+        den_x = wm - (np.einsum("nij,ni->nj", ms, ey) * dex * ux).sum(axis=1)
+        den_y = wm - (np.einsum("nij,nj->ni", ms, ex) * dey * vy).sum(axis=1)
+        var_x = (c.sum(axis=1) * ux**2).sum(axis=1) / den_x**2
+        var_y = (c.sum(axis=2) * vy**2).sum(axis=1) / den_y**2
         sws = (w * stamps.data).sum(axis=(1, 2))
         # Width from the second moment under the plain Gaussian (PSF) weight.
-        wg = p * valid * stamps.data
-        m2 = 0.5 * (wg * (ux**2 + vy**2)).sum(axis=(1, 2)) / wg.sum(axis=(1, 2))
+        m2 = (
+            0.5
+            * ((wg.sum(axis=1) * ux**2).sum(axis=1) + (wg.sum(axis=2) * vy**2).sum(axis=1))
+            / wg.sum(axis=(1, 2))
+        )
     width = _width_from_moment(m2, psf)
     flags = stamps.base_flags()
     flags[active] |= FLAG_NOT_CONVERGED
@@ -712,9 +805,10 @@ def _gauss_one(data: NDArray, inv_sigma: NDArray, u: NDArray, p0: NDArray, max_n
 
     def parts(p):
         # MINPACK asks for the residual and the Jacobian at the same point.
-        if cache["p"] is None or not np.array_equal(cache["p"], p):
+        key = p.tobytes()  # cheaper than np.array_equal for 5 numbers
+        if cache["p"] != key:
             s = abs(p[3]) + 1e-9
-            cache["p"] = p.copy()
+            cache["p"] = key
             cache["v"] = (*_profile_1d(edges, p[0], s), *_profile_1d(edges, p[1], s))
         return cache["v"]
 
