@@ -817,11 +817,16 @@ def calibrate_run(frames: list[FrameResult], initial: Camera, *, method: str):
 
 
 def reidentify(
-    frames: list[FrameResult], camera: Camera, *, matches_out: list | None = None
+    frames: list[FrameResult],
+    camera: Camera,
+    *,
+    matches_out: list | None = None,
+    config: Any = None,
 ) -> list[tuple]:
     """Identify each frame's stored centroids again with ``camera``; errors vs truth.
 
-    ``matches_out``, when given, receives each identified frame's matches table.
+    ``matches_out``, when given, receives each identified frame's matches table;
+    ``config`` is an optional :class:`startrack.identify.IdentifyConfig`.
     """
     from startrack.attitude import attitude_error
     from startrack.pipeline import _stages
@@ -830,7 +835,7 @@ def reidentify(
     for f in frames:
         if f.stars is None:
             continue
-        ident = _stages.identify(f.stars, camera)
+        ident = _stages.identify(f.stars, camera, config=config)
         cross = roll = math.nan
         if ident.attitude is not None and f.attitude_true is not None:
             cross, roll = attitude_error(f.attitude_true, ident.attitude)
