@@ -29,7 +29,7 @@ from startrack.calibrate.ground.focal_length import (
     pair_angle_residuals,
     radius_from_principal_point,
 )
-from startrack.calibrate.ground.sky import SkyObservations, star_pairs
+from startrack.calibrate.ground.sky import SkyObservations, lsq_sigmas, star_pairs
 from startrack.camera import Camera
 from startrack.errors import CalibrationError
 
@@ -142,12 +142,7 @@ def fit_distortion(
 
     sol = least_squares(resid, p0, x_scale=x_scale, method="lm", xtol=1e-14, ftol=1e-14)
     res = sol.fun
-    dof = max(res.size - len(names), 1)
-    try:
-        cov = np.linalg.inv(sol.jac.T @ sol.jac) * float(res @ res) / dof
-        sig = {n: float(math.sqrt(cov[k, k])) for k, n in enumerate(names)}
-    except np.linalg.LinAlgError:
-        sig = dict.fromkeys(names, math.nan)
+    sig = lsq_sigmas(sol, names)
     best = camera.replace(**dict(zip(names, (float(v) for v in sol.x), strict=True)))
     return DistortionResult(
         camera=best,

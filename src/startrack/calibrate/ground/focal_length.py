@@ -16,7 +16,6 @@ where distortion and tilt matter least (the paper's advice).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,7 +23,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from startrack.calibrate.ground.equipment import ARCSEC_PER_RAD
-from startrack.calibrate.ground.sky import SkyObservations, star_pairs
+from startrack.calibrate.ground.sky import SkyObservations, lsq_sigmas, star_pairs
 from startrack.camera import Camera
 from startrack.errors import CalibrationError
 
@@ -133,12 +132,7 @@ def fit_focal_length(
         ftol=1e-12,
     )
     res = sol.fun
-    dof = max(res.size - len(names), 1)
-    try:
-        cov = np.linalg.inv(sol.jac.T @ sol.jac) * float(res @ res) / dof
-        sig = {n: float(math.sqrt(cov[k, k])) for k, n in enumerate(names)}
-    except np.linalg.LinAlgError:
-        sig = dict.fromkeys(names, math.nan)
+    sig = lsq_sigmas(sol, names)
     best = camera.replace(**dict(zip(names, (float(v) for v in sol.x), strict=True)))
     return FocalLengthResult(
         camera=best,

@@ -21,7 +21,7 @@ from startrack.calibrate.ground.equipment import Measure
 from startrack.catalog import Catalog
 from startrack.errors import CalibrationError, ConfigError
 
-__all__ = ["SkyObservations", "observe_night_sky", "star_pairs"]
+__all__ = ["SkyObservations", "lsq_sigmas", "observe_night_sky", "star_pairs"]
 
 
 @dataclass(frozen=True)
@@ -60,20 +60,16 @@ class SkyObservations:
 
     def to_table(self):
         """The observations as the project's matches table (astropy Table)."""
-        from astropy.table import Table
+        from startrack.calibrate.onorbit.matches import Matches
 
-        return Table(
-            {
-                "frame": self.frame,
-                "hip": self.hip,
-                "x_px": self.x_px,
-                "y_px": self.y_px,
-                "sigma_px": self.sigma_px,
-                "ux_icrs": self.vectors_icrs[:, 0],
-                "uy_icrs": self.vectors_icrs[:, 1],
-                "uz_icrs": self.vectors_icrs[:, 2],
-            }
-        )
+        return Matches(
+            frame=self.frame,
+            hip=self.hip,
+            x_px=self.x_px,
+            y_px=self.y_px,
+            sigma_px=self.sigma_px,
+            u_icrs=self.vectors_icrs,
+        ).to_table()
 
 
 def observe_night_sky(
@@ -172,6 +168,21 @@ def observe_night_sky(
         mag=np.concatenate(out["mag"]),
         n_frames=n_frames,
     )
+
+
+def lsq_sigmas(sol, names: tuple[str, ...] | list[str]) -> dict[str, float]:
+    """1-sigma of each fitted parameter of a ``scipy.optimize.least_squares`` result.
+
+    Covariance ``(J^T J)^-1 * chi2 / dof``: the residual scatter sets the scale,
+    since the pair residuals are in arcsec, not normalised.  NaN when singular.
+    """
+    res = sol.fun
+    dof = max(res.size - len(names), 1)
+    try:
+        cov = np.linalg.inv(sol.jac.T @ sol.jac) * float(res @ res) / dof
+    except np.linalg.LinAlgError:
+        return dict.fromkeys(names, math.nan)
+    return {n: float(math.sqrt(cov[k, k])) for k, n in enumerate(names)}
 
 
 def star_pairs(
