@@ -35,13 +35,6 @@ from startrack.camera import Camera
 __all__ = ["DemoConfig", "DemoResult", "format_demo", "run_demo"]
 
 
-# Final pair gate (sigmas) when collecting calibration matches, and how many
-# identify -> calibrate passes remove the pull toward the identifying camera
-# (measured: 0.26 px after none, 0.06 px after one at 2.5 sigma, 0.02 at 5).
-_CALIBRATION_GATE_SIGMA = 5.0
-_REIDENTIFY_PASSES = 2
-
-
 @dataclass(frozen=True, kw_only=True)
 class DemoConfig:
     """Embedded defaults of the demo (sized for <= 3 min on a 2-core machine).
@@ -186,7 +179,7 @@ def run_demo(config: DemoConfig | None = None, *, progress: bool | None = None) 
     from startrack.pipeline.run import (
         RunConfig,
         RunResult,
-        collect_matches,
+        debiased_matches,
         reidentify,
         run_pipeline,
     )
@@ -237,26 +230,10 @@ def run_demo(config: DemoConfig | None = None, *, progress: bool | None = None) 
         calibration_s=0.0,
         workers=1 if rest is None else rest.workers,
     )
-    # Identification gates pairs against the camera it is given, so matches
-    # made with a wrong camera keep the centroid noise that agrees with it and
-    # pull the calibration toward it (0.26 px with the initial camera).  So:
-    # calibrate once, then identify every frame again with the latest camera
-    # and a wide final gate (the calibrators gate outliers themselves), twice;
-    # the calibrations below start again from the initial camera.
+    # Matches made with the initial camera pull a calibration toward it:
+    # calibrate once and re-identify twice with a wide gate (docs/pipeline.md).
     t = time.perf_counter()
-    from astropy.table import vstack
-
-    from startrack.calibrate.onorbit.matches import Matches
-    from startrack.identify import IdentifyConfig
-
-    wide_gate = IdentifyConfig(final_gate_sigma=_CALIBRATION_GATE_SIGMA)
-    camera_k = _stages.calibrate(collect_matches(run.frames), initial, method="batch").camera
-    for k in range(_REIDENTIFY_PASSES):
-        tables: list[Any] = []
-        reidentify(run.frames, camera_k, matches_out=tables, config=wide_gate)
-        matches = Matches.from_table(vstack(tables, metadata_conflicts="silent"))
-        if k + 1 < _REIDENTIFY_PASSES:
-            camera_k = _stages.calibrate(matches, initial, method="batch").camera
+    matches = debiased_matches(run.frames, initial)
     steps["first calibration + 2 re-identifications"] = time.perf_counter() - t
     calibration: dict[str, Any] = {}
     recheck: dict[str, list[tuple]] = {}

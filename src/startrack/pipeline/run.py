@@ -32,12 +32,15 @@ from startrack.camera import Camera
 from startrack.errors import ConfigError, StartrackError
 
 __all__ = [
+    "CALIBRATION_GATE_SIGMA",
     "CALIBRATION_METHODS",
+    "REIDENTIFY_PASSES",
     "FrameResult",
     "RunConfig",
     "RunResult",
     "calibrate_run",
     "collect_matches",
+    "debiased_matches",
     "process_frame",
     "reidentify",
     "run_pipeline",
@@ -811,9 +814,50 @@ def calibrate_run(frames: list[FrameResult], initial: Camera, *, method: str):
     """
     from startrack.pipeline import _stages
 
-    matches = collect_matches(frames)
+    matches = debiased_matches(frames, initial)
     result = _stages.calibrate(matches, initial, method=method)
     return result, reidentify(frames, result.camera)
+
+
+#: Final pair gate (sigmas) when collecting calibration matches, and the
+#: identify -> calibrate passes that remove the pull toward the identifying
+#: camera (demo, measured: 0.26 px after none; 0.06 px after one pass at the
+#: default 2.5-sigma gate; 0.02 px after one at 5 sigma). See docs/pipeline.md.
+CALIBRATION_GATE_SIGMA = 5.0
+REIDENTIFY_PASSES = 2
+
+
+def debiased_matches(
+    frames: list[FrameResult],
+    initial: Camera,
+    *,
+    passes: int = REIDENTIFY_PASSES,
+    gate_sigma: float = CALIBRATION_GATE_SIGMA,
+):
+    """Calibration matches free of the identifying camera's pull.
+
+    Identification keeps a pair only if its residual against the camera it is
+    given is small, so matches made with a wrong camera keep the centroid noise
+    that agrees with it and bias a calibration toward it.  Calibrate (batch)
+    once, then identify every frame again with the latest camera and a wide
+    final gate (the calibrators reject outliers themselves), ``passes`` times.
+    """
+    from astropy.table import vstack
+
+    from startrack.calibrate.onorbit.matches import Matches
+    from startrack.identify import IdentifyConfig
+    from startrack.pipeline import _stages
+
+    matches = collect_matches(frames)
+    wide = IdentifyConfig(final_gate_sigma=gate_sigma)
+    for _ in range(passes):
+        camera = _stages.calibrate(matches, initial, method="batch").camera
+        tables: list[Any] = []
+        reidentify(frames, camera, matches_out=tables, config=wide)
+        if not tables:
+            break
+        matches = Matches.from_table(vstack(tables, metadata_conflicts="silent"))
+    return matches
 
 
 def reidentify(
