@@ -567,10 +567,11 @@ def _write_fits(frame: Frame, fh, sidecar: dict) -> None:
         hdu.name = "STARS"
         hdus.append(hdu)
     # The full sidecar (meta included) rides along so a lone FITS file round-trips.
-    side = fits.BinTableHDU.from_columns(
-        [fits.Column(name="JSON", format=f"{max(len(s := json.dumps(sidecar)), 1)}A", array=[s])]
-    )
-    side.name = "SIDECAR"
+    # As UTF-8 bytes in an image HDU: a one-cell string column of a few hundred
+    # kB costs astropy about 0.4 s to write (it strips every character).
+    payload = np.frombuffer(json.dumps(sidecar).encode("utf-8"), dtype=np.uint8)
+    side = fits.ImageHDU(data=payload, name="SIDECAR")
+    side.header["CONTENT"] = ("application/json", "startrack sidecar, UTF-8 bytes")
     hdus.append(side)
     fits.HDUList(hdus).writeto(fh)
 
@@ -744,7 +745,11 @@ def _read_fits(path: Path) -> tuple[NDArray, dict | None]:
             image = image.astype(image.dtype.newbyteorder("="))
         side = None
         if "SIDECAR" in hdul:
-            side = json.loads(hdul["SIDECAR"].data["JSON"][0])
+            data = hdul["SIDECAR"].data
+            if isinstance(data, np.ndarray) and data.dtype == np.uint8:
+                side = json.loads(data.tobytes().decode("utf-8"))
+            else:  # files written before the byte layout: a one-cell table
+                side = json.loads(data["JSON"][0])
         else:
             header = hdul[0].header
             side = _sidecar_from_fits_header(header)
