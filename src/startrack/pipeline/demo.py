@@ -200,7 +200,9 @@ def run_demo(config: DemoConfig | None = None, *, progress: bool | None = None) 
         steps["start workers"] = time.perf_counter() - t0
         t = time.perf_counter()
         boot, working = _bootstrap(run_cfg, cfg)
-        steps["bootstrap (initial camera)"] = time.perf_counter() - t
+        boot_s = time.perf_counter() - t
+        if boot:
+            steps["bootstrap (initial camera)"] = boot_s
         t = time.perf_counter()
         rest = None
         if len(boot) < cfg.frames:
@@ -217,7 +219,6 @@ def run_demo(config: DemoConfig | None = None, *, progress: bool | None = None) 
             )
         steps["render + centroid + identify"] = time.perf_counter() - t
     frames = boot + ([] if rest is None else rest.frames)
-    boot_s = steps["bootstrap (initial camera)"]
     run = RunResult(
         config=run_cfg,
         frames=frames,
