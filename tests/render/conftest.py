@@ -26,6 +26,37 @@ def catalog_at_pixels(camera, attitude, xy_px, mags, *, hip0: int = 1) -> Catalo
     )
 
 
+def _intensity_centroid(image) -> tuple[float, float]:
+    img = np.asarray(image, float)
+    rows, cols = np.indices(img.shape)
+    total = img.sum()
+    return (img * cols).sum() / total, (img * rows).sum() / total
+
+
+@pytest.fixture(scope="session")
+def intensity_centroid():
+    """``intensity_centroid(image)`` -> intensity-weighted (x_px, y_px) of a whole image."""
+    return _intensity_centroid
+
+
+@pytest.fixture(scope="session")
+def ideal_star():
+    """``ideal_star(camera, attitude, xy_px, *, sigma_px)``: noiseless frame of one Hp 3 star."""
+    from startrack.render import Detector, GaussianPSF, render_frame
+
+    def render(camera, attitude, xy_px, *, sigma_px: float):
+        return render_frame(
+            camera,
+            attitude,
+            catalog=catalog_at_pixels(camera, attitude, xy_px, [3.0]),
+            detector=Detector.ideal(),
+            psf=GaussianPSF(sigma_px=sigma_px),
+            epoch_jyear=EPOCH,
+        )
+
+    return render
+
+
 @pytest.fixture(scope="session")
 def place_stars():
     """``place_stars(camera, attitude, xy_px, mags)`` -> a catalog with stars at those pixels."""

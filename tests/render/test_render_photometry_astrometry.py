@@ -10,13 +10,6 @@ import pytest
 from startrack.render import Detector, GaussianPSF, MoffatPSF, Photometry, render_frame
 
 
-def _centroid(image):
-    img = np.asarray(image, float)
-    rows, cols = np.indices(img.shape)
-    total = img.sum()
-    return (img * cols).sum() / total, (img * rows).sum() / total
-
-
 def test_photometry_formula_matches_hand_calculation():
     # 1.9e10 ph/s/m^2 * pi (43.3 mm / 2 / 2)^2 * 0.1 s * 0.6 * 0.8 at mag 0.
     area_m2 = math.pi * (43.3e-3 / 2 / 2) ** 2
@@ -39,25 +32,21 @@ def test_noiseless_star_sums_to_model_electrons(seed_camera, attitude, psf, plac
 
 
 @pytest.mark.parametrize("sigma", [0.6, 0.8, 1.0, 2.0])
-def test_noiseless_centroid_equals_truth(seed_camera, attitude, sigma, place_stars):
+def test_noiseless_centroid_equals_truth(
+    seed_camera, attitude, sigma, ideal_star, intensity_centroid
+):
     rng = np.random.default_rng(int(sigma * 10))
     xy = rng.uniform(100, 900, (1, 2)) + rng.uniform(0, 1, (1, 2))
-    cat = place_stars(seed_camera, attitude, xy, [3.0])
-    f = render_frame(
-        seed_camera,
-        attitude,
-        catalog=cat,
-        detector=Detector.ideal(),
-        psf=GaussianPSF(sigma_px=sigma),
-        epoch_jyear=2026.0,
-    )
+    f = ideal_star(seed_camera, attitude, xy, sigma_px=sigma)
     (star,) = f.stars
     np.testing.assert_allclose([star["x_px"], star["y_px"]], xy[0], atol=1e-9)
-    cx, cy = _centroid(f.image)
+    cx, cy = intensity_centroid(f.image)
     assert abs(cx - star["x_px"]) < 1e-3 and abs(cy - star["y_px"]) < 1e-3
 
 
-def test_sigma_half_pixel_centroid_bias_is_the_sampling_alias(seed_camera, attitude, place_stars):
+def test_sigma_half_pixel_centroid_bias_is_the_sampling_alias(
+    seed_camera, attitude, ideal_star, intensity_centroid
+):
     """At sigma = 0.5 px, pixel sampling itself biases the centroid by up to 2.3e-3 px.
 
     The bias of a pixel-integrated Gaussian sampled at integers is, by Poisson
@@ -67,16 +56,8 @@ def test_sigma_half_pixel_centroid_bias_is_the_sampling_alias(seed_camera, attit
     sigma = 0.5
     for frac in (0.1, 0.25, 0.4):
         xy = np.array([[500.0 + frac, 300.0]])
-        cat = place_stars(seed_camera, attitude, xy, [3.0])
-        f = render_frame(
-            seed_camera,
-            attitude,
-            catalog=cat,
-            detector=Detector.ideal(),
-            psf=GaussianPSF(sigma_px=sigma),
-            epoch_jyear=2026.0,
-        )
-        cx, _ = _centroid(f.image)
+        f = ideal_star(seed_camera, attitude, xy, sigma_px=sigma)
+        cx, _ = intensity_centroid(f.image)
         k = np.arange(1, 6)
         d = f.stars["x_px"][0] - 500.0
         bias = np.sum(
@@ -89,7 +70,9 @@ def test_sigma_half_pixel_centroid_bias_is_the_sampling_alias(seed_camera, attit
 
 
 @pytest.mark.parametrize("rate", [(0.3, -0.2, 0.0), (0.0, 0.0, 2.0), (-1.0, 0.5, 0.3)])
-def test_smeared_centroid_is_mid_exposure_truth(seed_camera, attitude, rate, place_stars):
+def test_smeared_centroid_is_mid_exposure_truth(
+    seed_camera, attitude, rate, place_stars, intensity_centroid
+):
     xy = np.array([[300.4, 700.2]])
     cat = place_stars(seed_camera, attitude, xy, [3.0])
     f = render_frame(
@@ -106,7 +89,7 @@ def test_smeared_centroid_is_mid_exposure_truth(seed_camera, attitude, rate, pla
         star["x_end_px"] - star["x_start_px"], star["y_end_px"] - star["y_start_px"]
     )
     assert length > 0.5  # a real streak (0.2-0.1 deg turned in 0.1 s)
-    cx, cy = _centroid(f.image)
+    cx, cy = intensity_centroid(f.image)
     assert abs(cx - star["x_px"]) < 5e-3 and abs(cy - star["y_px"]) < 5e-3
     assert f.image.sum(dtype=np.float64) == pytest.approx(star["electrons"], rel=1e-3)
 

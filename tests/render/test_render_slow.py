@@ -5,38 +5,26 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from startrack.render import Detector, GaussianPSF, RenderConfig, Renderer, render_frame
+from startrack.render import Detector, RenderConfig, Renderer, render_frame
 
 pytestmark = pytest.mark.slow
 
 
-def _centroid(image):
-    img = np.asarray(image, float)
-    rows, cols = np.indices(img.shape)
-    return (img * cols).sum() / img.sum(), (img * rows).sum() / img.sum()
-
-
-def test_centroid_truth_over_many_positions_and_widths(seed_camera, attitude, place_stars):
+def test_centroid_truth_over_many_positions_and_widths(
+    seed_camera, attitude, ideal_star, intensity_centroid
+):
     rng = np.random.default_rng(123)
     worst = 0.0
     for sigma in (0.6, 0.75, 1.0, 1.5, 2.5):
         for _ in range(40):
             xy = rng.uniform(20, 1000, (1, 2))
-            cat = place_stars(seed_camera, attitude, xy, [3.0])
-            f = render_frame(
-                seed_camera,
-                attitude,
-                catalog=cat,
-                detector=Detector.ideal(),
-                psf=GaussianPSF(sigma_px=sigma),
-                epoch_jyear=2026.0,
-            )
-            cx, cy = _centroid(f.image)
+            f = ideal_star(seed_camera, attitude, xy, sigma_px=sigma)
+            cx, cy = intensity_centroid(f.image)
             worst = max(worst, abs(cx - f.stars["x_px"][0]), abs(cy - f.stars["y_px"][0]))
     assert worst < 1e-3
 
 
-def test_smear_centroid_over_many_rates(seed_camera, attitude, place_stars):
+def test_smear_centroid_over_many_rates(seed_camera, attitude, place_stars, intensity_centroid):
     rng = np.random.default_rng(7)
     for _ in range(60):
         xy = rng.uniform(60, 960, (1, 2))
@@ -50,7 +38,7 @@ def test_smear_centroid_over_many_rates(seed_camera, attitude, place_stars):
             rate_deg_per_s=rate,
             epoch_jyear=2026.0,
         )
-        cx, cy = _centroid(f.image)
+        cx, cy = intensity_centroid(f.image)
         assert abs(cx - f.stars["x_px"][0]) < 5e-3 and abs(cy - f.stars["y_px"][0]) < 5e-3
 
 

@@ -174,8 +174,10 @@ def plot_distortion_quiver(
     plt = _figure()
     fig, ax = plt.subplots(figsize=(6, 6))
     scale = 50.0
-    if truth is not None:
-        x, y, dx, dy = distortion_map(truth, n_grid=n_grid)
+    layers = [(truth, "0.6", 0.007, "truth")] if truth is not None else []
+    layers.append((fitted, "C3", 0.003, "fitted"))
+    for cam, color, width, label in layers:
+        x, y, dx, dy = distortion_map(cam, n_grid=n_grid)
         ax.quiver(
             x,
             y,
@@ -184,23 +186,10 @@ def plot_distortion_quiver(
             angles="xy",
             scale_units="xy",
             scale=1,
-            color="0.6",
-            width=0.007,
-            label="truth",
+            color=color,
+            width=width,
+            label=label,
         )
-    x, y, dx, dy = distortion_map(fitted, n_grid=n_grid)
-    ax.quiver(
-        x,
-        y,
-        dx * scale,
-        dy * scale,
-        angles="xy",
-        scale_units="xy",
-        scale=1,
-        color="C3",
-        width=0.003,
-        label="fitted",
-    )
     ax.set_xlim(-20, fitted.width_px + 20)
     ax.set_ylim(fitted.height_px + 20, -20)
     ax.set_aspect("equal")

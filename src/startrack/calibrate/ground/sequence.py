@@ -36,7 +36,7 @@ from startrack.calibrate.ground.principal_point import (
     principal_point_circle,
     principal_point_shrinking,
 )
-from startrack.calibrate.ground.sky import observe_night_sky
+from startrack.calibrate.ground.sky import SkyObservations, observe_night_sky
 from startrack.calibrate.ground.tilt import tilt_from_circle, tilt_from_star_pair
 from startrack.camera import Camera
 from startrack.errors import ConfigError
@@ -229,13 +229,9 @@ def run_principal_point(cfg: GroundConfig, *, rng=None) -> Step:
     )
 
 
-def run_focal_length(
-    cfg: GroundConfig, *, camera: Camera | None = None, rng=None, fit_principal_point: bool = False
-) -> Step:
-    """Night-sky pairs near the principal point, eq. (6)."""
-    rng = cfg.rng("focal-length") if rng is None else rng
-    start = camera or cfg.initial_camera.replace(x0_mm=cfg.truth.x0_mm, y0_mm=cfg.truth.y0_mm)
-    obs = observe_night_sky(
+def _observe_sky(cfg: GroundConfig, rng) -> SkyObservations:
+    """The night-sky observations of ``cfg`` (pointings x frames, averaged centroids)."""
+    return observe_night_sky(
         cfg.measure(),
         _catalog(cfg.mag_limit),
         n_pointings=cfg.n_pointings,
@@ -244,6 +240,15 @@ def run_focal_length(
         progress=cfg.progress,
         rng=rng,
     )
+
+
+def run_focal_length(
+    cfg: GroundConfig, *, camera: Camera | None = None, rng=None, fit_principal_point: bool = False
+) -> Step:
+    """Night-sky pairs near the principal point, eq. (6)."""
+    rng = cfg.rng("focal-length") if rng is None else rng
+    start = camera or cfg.initial_camera.replace(x0_mm=cfg.truth.x0_mm, y0_mm=cfg.truth.y0_mm)
+    obs = _observe_sky(cfg, rng)
     res = fit_focal_length(
         obs,
         camera=start,
@@ -305,15 +310,7 @@ def run_distortion(
     """Night-sky pairs with one star near the principal point, eq. (7) (+ refined f)."""
     rng = cfg.rng("distortion") if rng is None else rng
     start = camera or cfg.truth.replace(k1_per_mm2=0.0, k2_per_mm4=0.0)
-    obs = observe_night_sky(
-        cfg.measure(),
-        _catalog(cfg.mag_limit),
-        n_pointings=cfg.n_pointings,
-        n_frames=cfg.n_frames,
-        mag_limit=cfg.mag_limit,
-        progress=cfg.progress,
-        rng=rng,
-    )
+    obs = _observe_sky(cfg, rng)
     res = fit_distortion(
         obs,
         camera=start,
