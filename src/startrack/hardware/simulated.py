@@ -275,8 +275,10 @@ class SimulatedSource(BaseSource):
 
     @property
     def epoch_jyear(self) -> float:
-        """Epoch of the first frame (before ``vary``), Julian year."""
+        """Epoch of the first frame (before ``vary``), Julian year (the ``time``'s with one)."""
         epoch = self.settings.get("epoch_jyear")
+        if epoch is None and self.observer.has_time:
+            return float(self.observer.epoch_jyear)
         return _DEFAULT_EPOCH_JYEAR if epoch is None else float(epoch)
 
     @classmethod
