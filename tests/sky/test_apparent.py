@@ -43,6 +43,8 @@ def test_a_time_applies_the_apparent_place_rather_than_being_ignored(bright):
     shift_arcsec = np.degrees(np.arccos(np.clip(np.sum(moved * np.eye(3), 1), -1, 1))) * 3600
     # |v| ~ 30 km/s +- 7.5: v/c sin(angle) of 5-27 arcsec for these three axes.
     assert np.all(shift_arcsec > 1.0) and np.all(shift_arcsec < 27.0)
+    # |v| <= 29.8 + 7.5 km/s: at most asin(v/c) = 25.6 arcsec; some axis is far from the apex.
+    assert shift_arcsec.max() < 25.7 and shift_arcsec.max() > 10.0
     got = project_stars(bright, Camera.seed_default(), Rotation.identity(), observer=observer)
     assert len(got) > 3
     assert np.all(np.sum(got.u_app * got.u_icrs, axis=1) < np.cos(np.radians(1.0 / 3600)))

@@ -12,6 +12,9 @@ one-call convenience.  Per frame:
    a padded canvas (stars just outside the detector still spill light in);
 5. :class:`~startrack.render.detector.Detector`: noise, fixed pattern, ADC.
 
+With an :class:`~startrack.sky.Observer` time, :mod:`~startrack.render.environment`
+adds planets, the Moon, the Sun, the Earth, stray light, exclusion and colours.
+
 The truth table lists every star whose stamp touches the detector, with its
 mid-exposure position (``in_frame`` False when its centre is off the detector).
 """
@@ -34,6 +37,7 @@ from startrack.catalog import CATALOG_EPOCH_JYEAR, DEFAULT_EPOCH_JYEAR, Catalog
 from startrack.errors import AttitudeError, ConfigError
 from startrack.frames import Frame
 from startrack.render.detector import Detector
+from startrack.render.environment import Environment, frame_environment
 from startrack.render.photometry import Photometry
 from startrack.render.psf import PSF, GaussianPSF
 from startrack.render.scene import SceneStars, field_radius_rad, select_stars
@@ -147,6 +151,9 @@ class RenderConfig:
     smear_step_px : float
         Largest spacing of sub-exposure positions along a streak, px (default
         0.5; never more than half the PSF width).
+    environment : Environment
+        Bodies, stray light and exclusion of frames with an observer time
+        (default :class:`~startrack.render.environment.Environment`: all on).
     """
 
     exposure_s: float = 0.1
@@ -155,6 +162,7 @@ class RenderConfig:
     detector: Detector = field(default_factory=Detector)
     photometry: Photometry = field(default_factory=Photometry)
     smear_step_px: float = _SMEAR_STEP_PX
+    environment: Environment = field(default_factory=Environment)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "exposure_s", _check_exposure(self.exposure_s))
@@ -174,6 +182,8 @@ class RenderConfig:
         if not 0 < step <= 1:
             raise ConfigError(f"smear_step_px must be within (0, 1], got {self.smear_step_px!r}")
         object.__setattr__(self, "smear_step_px", step)
+        if not isinstance(self.environment, Environment):
+            raise ConfigError(f"environment must be an Environment, got {self.environment!r}")
 
     def replace(self, **changes: Any) -> RenderConfig:
         """A copy with some fields changed."""
@@ -287,7 +297,8 @@ class Renderer:
         observer : Observer, optional
             When and from where (:class:`startrack.sky.Observer`, one frame):
             with a time, stars are drawn at their apparent directions
-            (parallax, the Sun's deflection, aberration) and the frame's
+            (parallax, the Sun's deflection, aberration), the real sky
+                (:attr:`RenderConfig.environment`, colours), and the frame's
             timestamp and epoch are the observer's; the frame's meta records
             it (``aberration``, ``observer_bcrs_velocity_km_s``, ...).
 
@@ -310,12 +321,24 @@ class Renderer:
         stars = self.scene(
             att, epoch_jyear=epoch, rate_deg_per_s=np.degrees(rate), observer=observer
         )
-        electrons = cfg.photometry.electrons(stars.mag, f_mm=cam.f_mm, exposure_s=t_exp)
+        margin = self._margin_px(float(np.linalg.norm(rate)) * t_exp)
+        env = frame_environment(cam, att, observer, cfg, margin_px=margin)
+        if env is not None:
+            stars, body = env.scene(stars)  # occulted stars out, planets in
+            detector = env.detector(detector)  # plus stray light
+        real_sky = env is not None
+        electrons = cfg.photometry.electrons(
+            stars.mag, f_mm=cam.f_mm, exposure_s=t_exp, bv_mag=stars.bv_mag, real_sky=real_sky
+        )
         paths = self._paths(stars, rate, t_exp)
         signal, sel, peak_e = self._draw(stars, paths, electrons)
+        if env is not None:
+            env.draw(signal, cam, cfg.psf)  # the Moon, the Sun, the Earth
         readout = detector.read_out(signal, exposure_s=t_exp, rng=gen)
         saturated = self._saturated(stars, peak_e, detector, t_exp)
         table = self._truth_table(stars, sel, electrons, saturated, peak_e, paths)
+        if env is not None:
+            env.truth(table, body[sel], stars.bv_mag[sel], detector=detector, exposure_s=t_exp)
         meta = {
             "renderer": "startrack.render",
             "psf": repr(cfg.psf),
@@ -330,6 +353,7 @@ class Renderer:
             "cosmic_rays": readout.cosmic_rays,
             "catalog": getattr(self.catalog, "name", "custom"),
             **observer.sidecar_record(),
+            **({} if env is None else env.meta()),
         }
         adc = readout.units == "adu"
         return Frame(
@@ -546,8 +570,8 @@ def render_frame(
     config : RenderConfig, optional
         Use these settings instead of the individual keywords above.
     observer : Observer, optional
-        Frame time and spacecraft state for apparent directions
-        (:meth:`Renderer.render`); default none (catalog directions).
+        Frame time and spacecraft state for apparent directions and the
+        real sky (:meth:`Renderer.render`); default none (catalog directions).
 
     Returns
     -------
