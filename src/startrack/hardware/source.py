@@ -12,9 +12,12 @@ source spec string, the form the command line uses:
     :class:`~startrack.hardware.directory.DirectorySource`; a bare path to an
     existing directory means the same.
 ``serial:DEVICE[?OPTIONS]``
-    :class:`~startrack.hardware.serial.camera.SerialCameraSource`; ``DEVICE`` is
+    :class:`~startrack.hardware.serial.capture.SerialCameraSource`; ``DEVICE`` is
     a port (``/dev/ttyACM0``, ``COM3``) or any pyserial URL (``loop://``,
     ``socket://HOST:PORT``, ``rfc2217://HOST:PORT``).
+``opencv:TARGET[?OPTIONS]``
+    :class:`~startrack.hardware.opencv.OpenCVSource`: a camera index (``0``),
+    a device (``/dev/video0``) or a video file, through OpenCV.
 ``scenario:FILE.toml[?OPTIONS]``
     :class:`~startrack.scenario.source.ScenarioSource`: the rendered frames of
     a mission scenario (orbit, attitude law, mount; ``docs/scenario.md``).
@@ -182,14 +185,14 @@ class ArraySource(BaseSource):
 
 @dataclass(frozen=True)
 class SourceSpec:
-    """A parsed source spec: ``kind`` (sim|dir|serial|scenario), ``target`` and ``options``."""
+    """A parsed source spec: ``kind`` (sim|dir|serial|opencv|scenario), ``target`` and ``options``."""
 
     kind: str
     target: str
     options: Mapping[str, str] = field(default_factory=dict)
 
 
-_KINDS = ("sim", "dir", "serial", "scenario")
+_KINDS = ("sim", "dir", "serial", "opencv", "scenario")
 
 
 def parse_options(query: str) -> dict[str, str]:
@@ -215,7 +218,10 @@ def parse_source_spec(spec: str) -> SourceSpec:
     from pathlib import Path
 
     text = str(spec).strip()
-    allowed = "allowed: sim, dir:PATH, serial:DEVICE[?baud=921600], scenario:FILE.toml"
+    allowed = (
+        "allowed: sim, dir:PATH, serial:DEVICE[?baud=921600], opencv:CAMERA|FILE, "
+        "scenario:FILE.toml"
+    )
     if not text:
         raise ConfigError(f"empty source spec; {allowed}")
     kind, sep, rest = text.partition(":")
@@ -293,9 +299,13 @@ def _factory(kind: str) -> Callable[..., FrameSource]:
 
         return DirectorySource.from_options
     if kind == "serial":
-        from startrack.hardware.serial.camera import SerialCameraSource
+        from startrack.hardware.serial.capture import SerialCameraSource
 
         return SerialCameraSource.from_options
+    if kind == "opencv":
+        from startrack.hardware.opencv import OpenCVSource
+
+        return OpenCVSource.from_options
     if kind == "scenario":
         from startrack.scenario.source import ScenarioSource
 

@@ -32,16 +32,20 @@ incidence; night side dark), on a 20 x 40 polar grid in the disk.
 :class:`PointSourceTransmittance` is a table interpolated linearly in
 ``log10 PST`` against the off-axis angle.  Its default is a generic two-stage
 baffle: 1e-3 at 10 deg falling a decade per 5 deg to 1e-8 at 35 deg, 1e-9 from
-45 deg and 1e-10 beyond 90 deg; the order of magnitude that published star
+45 deg and 1e-10 at 90 deg; the order of magnitude that published star
 sensor baffles reach (attenuation ~1e-9 beyond the exclusion angle:
 Haghshenas & Johari 2014, SPIE 9264 92641R; Donati 1990, SPIE 1165;
-Marciniak et al. 2013, SSC13-III-8).  Replace it with the sensor's measured
-curve.  :func:`stray_light_gradient` gives the linear gradient across the
-frame in the detector's ``sky_gradient`` convention.
+Marciniak et al. 2013, SSC13-III-8).  Beyond 90 deg the source is behind the
+entrance aperture's plane and reaches the baffle only by scattering off the
+spacecraft: the default falls to 1e-12 at 120 deg and holds (a Sun behind
+the sensor then adds 0.1 e-/px/s, against 40 of zodiacal light).  Replace it
+with the sensor's measured curve.  :func:`stray_light_gradient` gives the
+linear gradient across the frame in the detector's ``sky_gradient`` convention.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -55,14 +59,19 @@ from startrack.sky.apparent_place import angle_between_rad
 from startrack.sky.bodies import EARTH_RADIUS_KM, SUN_V_MAG_AT_1AU, earth_limb
 
 if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
+
     from startrack.camera import Camera
+    from startrack.sky.observer import Observer
 
 __all__ = [
     "EARTH_ALBEDO",
+    "EXCLUDED_STATUS",
     "Exclusion",
     "ExclusionAngles",
     "PointSourceTransmittance",
     "earth_stray_light_e_per_px_s",
+    "excluded_by",
     "exclusion",
     "off_axis_angle_rad",
     "photon_irradiance",
@@ -73,6 +82,9 @@ __all__ = [
 #: Earth's Lambertian albedo for the stray-light integral (Bond albedo ~0.3).
 EARTH_ALBEDO = 0.3
 _ZERO_POINT = 1.9e10  # photons s^-1 m^-2 for mag 0 (docs/conventions.md)
+#: The identification status of a frame judged inside an exclusion (the
+#: pipeline reports it instead of trying to identify; see :func:`excluded_by`).
+EXCLUDED_STATUS = "excluded"
 
 
 def _unit(v: ArrayLike, name: str) -> NDArray[np.float64]:
@@ -199,8 +211,68 @@ def exclusion(
     )
 
 
-_DEFAULT_PST_DEG = (10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 60.0, 90.0, 180.0)
-_DEFAULT_PST = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 3e-9, 1e-9, 5e-10, 1e-10, 1e-10)
+def excluded_by(
+    attitude: Rotation | ArrayLike,
+    observer: Observer | None,
+    angles: ExclusionAngles | None = None,
+    *,
+    ephemeris: object = None,
+) -> tuple[str, ...]:
+    """The bodies whose exclusion the boresight of ``attitude`` is inside, for one frame.
+
+    The pipeline's test before identifying a frame: with the prior attitude
+    while tracking (or the true one in simulation), a non-empty result means
+    the frame is reported with status :data:`EXCLUDED_STATUS` instead of
+    being identified.
+
+    Parameters
+    ----------
+    attitude : Rotation or (ra_deg, dec_deg, roll_deg)
+        ``R_cam_from_icrs`` (its boresight, camera +z, is what is judged).
+    observer : Observer or None
+        The frame's time and spacecraft state (:class:`startrack.sky.Observer`);
+        the Earth-limb test needs its GCRS position.  Without a time: ``()``
+        (no ephemeris, nothing to judge).
+    angles : ExclusionAngles, optional
+        The sensor's half-angles (default :class:`ExclusionAngles`).
+    ephemeris : optional
+        As for :func:`startrack.sky.ephemeris.solar_system` (default DE421).
+
+    Returns
+    -------
+    tuple of str
+        ``"sun"``, ``"earth"``, ``"moon"`` in that order, those violated.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from startrack.sky.body_states import frame_bodies
+
+    if observer is None or not observer.has_time:
+        return ()
+    if not isinstance(attitude, Rotation):
+        from startrack.attitude import from_radec_roll
+
+        values = np.asarray(attitude, dtype=float)
+        if values.shape != (3,):
+            raise ConfigError(
+                f"attitude must be a Rotation or (ra_deg, dec_deg, roll_deg), got {values.shape}"
+            )
+        attitude = from_radec_roll(*values)
+    if not attitude.single:
+        raise ConfigError("excluded_by judges one frame: give a single attitude")
+    bodies = frame_bodies(observer, ephemeris=ephemeris)
+    result = exclusion(
+        attitude.as_matrix()[2],  # the boresight in ICRS: R^T e_z
+        sun_direction=bodies.direction("sun"),
+        moon_direction=bodies.direction("moon"),
+        observer_gcrs_position_km=bodies.observer_position_km,
+        angles=angles,
+    )
+    return result.excluded[0]
+
+
+_DEFAULT_PST_DEG = (10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 60.0, 90.0, 120.0, 180.0)
+_DEFAULT_PST = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 3e-9, 1e-9, 5e-10, 1e-10, 1e-12, 1e-12)
 
 
 @dataclass(frozen=True)
@@ -393,13 +465,34 @@ def stray_light_gradient(
     """
     pst = PointSourceTransmittance() if pst is None else pst
     d = _unit(body_direction_cam, "body_direction_cam")
+    # Centre, left, right, top, bottom edges: one angle evaluation for all bodies.
+    probes = _edge_probes(camera)  # (5, 3)
+    theta = angle_between_rad(probes[(slice(None),) + (None,) * (d.ndim - 1)], d[None])
+    slope = pst.log_slope_per_rad(theta[0])
+    gx = slope * (theta[2] - theta[1])
+    gy = slope * (theta[4] - theta[3])
+    return np.clip(np.stack([gx, gy], axis=-1), -2.0, 2.0)
+
+
+def _edge_probes(camera: Camera) -> NDArray[np.float64]:
+    """Unit vectors of the frame's centre and its left, right, top and bottom edge midpoints."""
+    try:
+        return _edge_probes_cached(camera)
+    except TypeError:  # an unhashable camera model
+        return _edge_probes_uncached(camera)
+
+
+@functools.lru_cache(maxsize=16)
+def _edge_probes_cached(camera: Camera) -> NDArray[np.float64]:
+    return _edge_probes_uncached(camera)
+
+
+def _edge_probes_uncached(camera: Camera) -> NDArray[np.float64]:
     w, h = camera.width_px, camera.height_px
     cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
-    edges_x = camera.pixel_to_vector(np.array([-0.5, w - 0.5]), np.array([cy, cy]))
-    edges_y = camera.pixel_to_vector(np.array([cx, cx]), np.array([-0.5, h - 0.5]))
-    centre = camera.pixel_to_vector(np.array([cx]), np.array([cy]))[0]
-    theta_c = off_axis_angle_rad(centre, d)
-    slope = pst.log_slope_per_rad(theta_c)
-    gx = slope * (off_axis_angle_rad(edges_x[1], d) - off_axis_angle_rad(edges_x[0], d))
-    gy = slope * (off_axis_angle_rad(edges_y[1], d) - off_axis_angle_rad(edges_y[0], d))
-    return np.clip(np.stack([gx, gy], axis=-1), -2.0, 2.0)
+    x = np.array([cx, -0.5, w - 0.5, cx, cx])
+    y = np.array([cy, cy, cy, -0.5, h - 0.5])
+    v = np.asarray(camera.pixel_to_vector(x, y), dtype=np.float64)
+    v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    v.flags.writeable = False
+    return v
