@@ -34,3 +34,26 @@ def realsky_dir() -> Path:
     if not REALSKY_DIR.is_dir() or not any(REALSKY_DIR.iterdir()):
         pytest.skip("real-sky frames (../shared/realsky) not available")
     return REALSKY_DIR
+
+
+def _toml_text(data: dict) -> str:
+    """A scenario dict as TOML: top-level scalars, then one ``[table]`` of scalars/lists each."""
+    import json
+
+    lines = [f"{k} = {json.dumps(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for table, keys in data.items():
+        if isinstance(keys, dict):
+            lines.append(f"[{table}]")
+            lines += [f"{k} = {json.dumps(v)}" for k, v in keys.items()]
+    return "\n".join(lines) + "\n"
+
+
+@pytest.fixture(scope="session")
+def write_toml():
+    """``write_toml(path, data) -> path``: a scenario dict written as a TOML file."""
+
+    def write(path: Path, data: dict) -> Path:
+        path.write_text(_toml_text(data))
+        return path
+
+    return write

@@ -98,15 +98,14 @@ def test_tracker_falls_back_and_propagates(seed_camera, catalog):
     assert modes == ["lost_in_space", "tracking", "tracking", "none", "tracking", "tracking"]
 
 
-def test_run_tracks_a_scenario_source(tmp_path, capsys):
+def test_run_tracks_a_scenario_source(tmp_path, capsys, write_toml):
     """startrack run --source scenario:FILE.toml renders, tracks and counts modes."""
     from startrack.cli.main import main
 
     data = copy.deepcopy(SLEW)
     data["time"].update(duration_s=3.0, rate_hz=5.0)
     data["tracking"] = {"chunk_frames": 8}
-    path = tmp_path / "slew.toml"
-    path.write_text(_toml(data))
+    path = write_toml(tmp_path / "slew.toml", data)
     code = main(
         [
             "run",
@@ -125,12 +124,3 @@ def test_run_tracks_a_scenario_source(tmp_path, capsys):
     assert s["identified"] == 15 and s["wrong_stars"] == 0
     assert s["lost_in_space_frames"] == 2 and s["tracking_frames"] == 13
     assert s["modes"]["tracking"]["frames"] == 13
-
-
-def _toml(data: dict) -> str:
-    lines = []
-    for table, keys in data.items():
-        lines.append(f"[{table}]")
-        for k, v in keys.items():
-            lines.append(f"{k} = {json.dumps(v)}")
-    return "\n".join(lines) + "\n"

@@ -1,4 +1,4 @@
-"""Availability: Earth-limb and Sun exclusion at the orbit phases an independent geometry predicts."""
+"""Availability: Earth-limb and Sun exclusion at the orbit phases a separate geometry predicts."""
 
 from __future__ import annotations
 

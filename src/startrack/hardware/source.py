@@ -185,7 +185,7 @@ class ArraySource(BaseSource):
 
 @dataclass(frozen=True)
 class SourceSpec:
-    """A parsed source spec: ``kind`` (sim|dir|serial|opencv|scenario), ``target`` and ``options``."""
+    """A parsed source spec: ``kind`` (one of ``_KINDS``), ``target`` and ``options``."""
 
     kind: str
     target: str
