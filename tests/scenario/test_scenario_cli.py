@@ -119,9 +119,7 @@ def test_calibrate_writes_the_convergence_plot(tmp_path, capsys, as_dict, write_
     assert (tmp_path / "r" / "calibration_convergence.png").stat().st_size > 0
 
 
-def test_sweep_over_the_rate_plots_availability_and_nea(
-    tmp_path, capsys, as_dict, write_toml
-):
+def test_sweep_over_the_rate_plots_availability_and_nea(tmp_path, capsys, as_dict, write_toml):
     data = as_dict(
         time={"duration_s": 10, "rate_hz": 2.0},
         attitude={

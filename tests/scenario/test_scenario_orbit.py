@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from startrack.scenario.orbit import (
-    EARTH_MU_KM3_S2,
     EARTH_RADIUS_KM,
     J2,
     KeplerianOrbit,
@@ -17,6 +16,8 @@ from startrack.scenario.orbit import (
     teme_to_gcrs_matrix,
 )
 
+#: Earth's GM (IERS 2010 / EGM96), km^3/s^2: the analytic references' own value.
+EARTH_MU_KM3_S2 = 398600.4418
 # 360 deg per tropical year: the mean Sun's motion a sun-synchronous node must follow.
 SUN_RATE_DEG_PER_DAY = 360.0 / 365.2422
 

@@ -10,6 +10,7 @@ from typing import Any
 from startrack.fileio import dumps_json
 
 __all__ = [
+    "add_cluster_arguments",
     "add_observer_arguments",
     "finite_float",
     "load_camera",
@@ -157,3 +158,20 @@ def observer_from_args(args: argparse.Namespace):
             )
         return None
     return Observer(time=time, gcrs_position_km=position, gcrs_velocity_km_s=velocity)
+
+
+def add_cluster_arguments(p: argparse.ArgumentParser, *, scheduler_note: str = "") -> None:
+    """``--workers K`` | ``--scheduler ADDR`` (mutually exclusive) of the Dask commands."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        metavar="K",
+        help="worker processes (K > 1 starts a local Dask cluster; default 1: this process)",
+    )
+    g.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="use a running Dask scheduler" + (f" ({scheduler_note})" if scheduler_note else ""),
+    )

@@ -7,6 +7,7 @@ import dataclasses
 import sys
 
 from startrack.cli._common import (
+    add_cluster_arguments,
     add_observer_arguments,
     non_negative_int,
     observer_from_args,
@@ -16,21 +17,7 @@ from startrack.cli._common import (
 
 __all__ = ["register"]
 
-
-def _add_cluster_flags(p: argparse.ArgumentParser) -> None:
-    g = p.add_mutually_exclusive_group()
-    g.add_argument(
-        "--workers",
-        type=positive_int,
-        default=1,
-        metavar="K",
-        help="worker processes (K > 1 starts a local Dask cluster; default 1: this process)",
-    )
-    g.add_argument(
-        "--scheduler",
-        metavar="tcp://HOST:PORT",
-        help="use a running Dask scheduler (its workers must see --out at the same path)",
-    )
+_SEE_OUT = "its workers must see --out at the same path"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -91,7 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "scenario's, else 100); fixed chunks make the result independent of --workers",
     )
     run.add_argument("--out", required=True, metavar="DIR", help="report directory")
-    _add_cluster_flags(run)
+    add_cluster_arguments(run, scheduler_note=_SEE_OUT)
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--json", action="store_true", help="print the report summary as JSON")
     run.set_defaults(func=_run)
@@ -109,7 +96,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ds.add_argument("--frames", type=positive_int, metavar="N")
     ds.add_argument("--out", metavar="DIR")
     ds.add_argument("--format", default="fits", choices=("fits", "png", "tiff", "exr"))
-    _add_cluster_flags(ds)
+    add_cluster_arguments(ds, scheduler_note=_SEE_OUT)
     ds.add_argument(
         "--attitudes",
         default="random",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import positive_int, print_json
+from startrack.cli._common import add_cluster_arguments, positive_int, print_json
 
 __all__ = ["register"]
 
@@ -21,15 +21,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--frames", type=positive_int, metavar="N", help="only the first N frames (a quick look)"
     )
-    g = p.add_mutually_exclusive_group()
-    g.add_argument(
-        "--workers",
-        type=positive_int,
-        default=1,
-        metavar="K",
-        help="worker processes (K > 1 starts a local Dask cluster; default 1: this process)",
-    )
-    g.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="use a running Dask scheduler")
+    add_cluster_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
 

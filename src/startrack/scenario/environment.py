@@ -1,68 +1,23 @@
-"""The space environment of a scenario's frames: the observer (aberration) and stray light.
-
-:func:`observer_for` gives the projector the frames' observer (time,
-position and velocity) when ``[environment] aberration`` is on and the
-projector models apparent directions at a time; until the space-environment
-work provides them (``startrack.sky.apparent_directions`` refuses an
-observer with a time), the frames are projected at their catalog directions
-and :func:`aberration_applied` says so, for the report.
+"""The space environment of a scenario's frames: the stray light of the Sun, Moon and Earth.
 
 :func:`stray_light_e_per_px_s` is the background the Sun, the Moon and the
 sunlit Earth add through the baffle at each frame
 (:mod:`startrack.sky.exclusion`'s point-source transmittance), for the image level.
+
+Aberration is not simulated: identification (:func:`startrack.identify.identify`)
+matches catalog directions and takes no observer yet, so the frames are
+projected at catalog directions too, and the report is that of a tracker that
+corrects aberration exactly (``"aberration": false`` in ``report.json``).
 """
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["aberration_applied", "observer_for", "stray_light_e_per_px_s"]
-
-
-@functools.lru_cache(maxsize=1)
-def _projector_models_time() -> bool:
-    """Whether apparent directions at a time are implemented (probed once per process)."""
-    from startrack.sky import Observer, apparent_directions
-
-    try:
-        apparent_directions(
-            np.array([[1.0, 0.0, 0.0]]), observer=Observer(time="2027-01-01T00:00:00")
-        )
-    except NotImplementedError:
-        return False
-    return True
-
-
-def _identify_takes_observer() -> bool:
-    import inspect
-
-    from startrack.identify import identify
-
-    return "observer" in inspect.signature(identify).parameters
-
-
-def aberration_applied(scenario: Any) -> bool:
-    """True when the frames are projected (and identified) with aberration."""
-    return bool(
-        scenario.environment.aberration and _projector_models_time() and _identify_takes_observer()
-    )
-
-
-def observer_for(scenario: Any, timeline: Any):
-    """The :class:`~startrack.sky.Observer` of a chunk's frames, or None (no aberration)."""
-    if not aberration_applied(scenario):
-        return None
-    from startrack.sky import Observer
-
-    return Observer(
-        time=timeline.times(),
-        gcrs_position_km=timeline.position_km,
-        gcrs_velocity_km_s=timeline.velocity_km_s,
-    )
+__all__ = ["stray_light_e_per_px_s"]
 
 
 def stray_light_e_per_px_s(scenario: Any, timeline: Any) -> NDArray[np.float64]:

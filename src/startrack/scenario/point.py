@@ -118,12 +118,6 @@ def identify_config(calibrating: bool) -> Any:
     return IdentifyConfig(final_gate_sigma=CALIBRATION_GATE_SIGMA)
 
 
-def _observer(scenario: Any, timeline: Timeline):
-    from startrack.scenario.environment import observer_for
-
-    return observer_for(scenario, timeline)
-
-
 def point_chunk(scenario: Any, timeline: Timeline, *, collect_matches: bool = False):
     """Simulate and identify one chunk of frames at point level.
 
@@ -160,7 +154,6 @@ def point_chunk(scenario: Any, timeline: Timeline, *, collect_matches: bool = Fa
         catalog,
         cameras,
         timeline.attitude_true,
-        observer=_observer(scenario, timeline),
         mag_limit_mag=float(sensor.mag_limit),
         radius_rad=field_radius_rad(widest),
     )

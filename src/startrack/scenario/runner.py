@@ -68,8 +68,6 @@ class ScenarioResult:
         :func:`~startrack.scenario.calibration.calibrate_scenario`'s score.
     calibration_error : str
         Why the calibration could not run (empty otherwise).
-    aberration : bool
-        Whether the frames were projected and identified with aberration.
     wall_s, timeline_s, frames_s, calibration_s : float
         Wall times: all, the truth, the frame loop, the calibration, s.
     workers : int
@@ -81,7 +79,6 @@ class ScenarioResult:
     records: FrameRecords
     calibration: dict[str, Any] | None
     calibration_error: str
-    aberration: bool
     wall_s: float
     timeline_s: float
     frames_s: float
@@ -157,7 +154,7 @@ class ScenarioResult:
             "modes": {
                 m: {"frames": v["frames"], "identified": v["identified"]} for m, v in modes.items()
             },
-            "aberration": self.aberration,
+            "aberration": False,  # catalog directions (startrack.scenario.environment)
             "calibration_error": self.calibration_error or None,
             "tracking": {
                 "enabled": self.scenario.tracking.enabled,
@@ -294,8 +291,6 @@ def _finish(scenario, level, timeline, parts, calibrate, timeline_s, frames_s, w
             calibration = calibrate_scenario(scenario, matches, timeline, method=calibrate)
         except CalibrationError as exc:
             cal_error = str(exc).splitlines()[0]
-    from startrack.scenario.environment import aberration_applied
-
     return ScenarioResult(
         scenario=scenario,
         level=level,
@@ -303,7 +298,6 @@ def _finish(scenario, level, timeline, parts, calibrate, timeline_s, frames_s, w
         records=records,
         calibration=calibration,
         calibration_error=cal_error,
-        aberration=aberration_applied(scenario),
         wall_s=time.perf_counter() - t_start,
         timeline_s=timeline_s,
         frames_s=frames_s,

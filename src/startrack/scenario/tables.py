@@ -544,16 +544,11 @@ class CalibrationConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class EnvironmentConfig:
-    """``[environment]``: ``aberration`` and ``stray_light`` (both default true).
+    """``[environment]``: ``stray_light`` (default true; image level)."""
 
-    Aberration applies where the projector supports frame times (the
-    space-environment issue); until then the report says it was off.
-    """
-
-    aberration: bool = True
     stray_light: bool = True
 
     @classmethod
     def read(cls, data: Any) -> EnvironmentConfig:
-        r = TableReader("[environment]", data, ("aberration", "stray_light"))
-        return cls(aberration=r.flag("aberration", True), stray_light=r.flag("stray_light", True))
+        r = TableReader("[environment]", data, ("stray_light",))
+        return cls(stray_light=r.flag("stray_light", True))

@@ -237,14 +237,9 @@ def build_timeline(scenario: Any, *, n_frames: int | None = None) -> Timeline:
         observer_gcrs_position_km=state.position_km,
         angles=sensor.exclusion,
     )
-    limits = sensor.exclusion
-    bits = np.zeros(n, dtype=np.int8)
-    for angle, limit_deg, bit in (
-        (ex.sun_angle_rad, limits.sun_deg, EXCLUSION_BITS["sun"]),
-        (ex.earth_limb_angle_rad, limits.earth_limb_deg, EXCLUSION_BITS["earth"]),
-        (ex.moon_angle_rad, limits.moon_deg, EXCLUSION_BITS["moon"]),
-    ):
-        bits |= np.where(angle < math.radians(limit_deg), bit, 0).astype(np.int8)
+    bits = np.array(
+        [sum(EXCLUSION_BITS[name] for name in names) for names in ex.excluded], dtype=np.int8
+    ).reshape(n)
     cam = sensor.camera
     drift = scenario.thermal.offsets_mm(t, orbit_period_s=scenario.orbit_period_s)
     rate_norm = np.degrees(np.linalg.norm(rate_true, axis=1))
