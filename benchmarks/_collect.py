@@ -21,6 +21,7 @@ ORDER = (
     "calibrate_ground",
     "hardware",
     "pipeline",
+    "scenario",
 )
 INTRO = """# startrack benchmarks
 

@@ -153,30 +153,33 @@ def day_run(n_frames: int, workers: int) -> dict:
 
 
 def image_level(n_frames: int, repeat: int) -> list[list[str]]:
+    """Frame-loop rates (warm, steady state) of the scenario's image level and ``startrack run``."""
+    import contextlib
+    import io
+    import json
+
     from startrack.cli.main import main
 
     sc = scenario()
     run_scenario(sc, level="image", n_frames=3, progress=False)  # warm
-    img_w, img_c, run_w, run_c = [], [], [], []
+    img, run = [], []
     tmp = Path(tempfile.mkdtemp(prefix="bench-scenario-"))
-    argv = ["run", "--source", "sim", "--frames", str(n_frames), "--no-progress"]
+    argv = ["run", "--source", "sim", "--frames", str(n_frames), "--no-progress", "--json"]
     for k in range(repeat):
-        _, w, c = timed(lambda: run_scenario(sc, level="image", n_frames=n_frames, progress=False))
-        img_w.append(w)
-        img_c.append(c)
-        out = tmp / f"run{k}"
-        _, w, c = timed(lambda out=out: main([*argv, "--out", str(out)]))
-        run_w.append(w)
-        run_c.append(c)
-    rows = []
-    base = statistics.median(run_w)
-    for name, ws, cs in (
-        ("scenario, image level (tracking)", img_w, img_c),
-        ("startrack run --source sim (baseline)", run_w, run_c),
-    ):
-        w, c = statistics.median(ws), statistics.median(cs)
-        rows.append([name, f"{n_frames / w:.2f}", f"{n_frames / c:.2f}", f"{base / w:.2f}x"])
-    return rows
+        res = run_scenario(sc, level="image", n_frames=n_frames, progress=False)
+        img.append(res.summary()["timing"]["frames_per_s"])
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            main([*argv, "--out", str(tmp / f"run{k}")])
+        run.append(json.loads(buf.getvalue())["summary"]["frames_per_s"])
+    base = statistics.median(run)
+    return [
+        [name, f"{statistics.median(v):.2f}", f"{statistics.median(v) / base:.2f}x"]
+        for name, v in (
+            ("scenario, image level (render, centroid, tracking identification)", img),
+            ("startrack run --source sim (render, centroid, lost-in-space; baseline)", run),
+        )
+    ]
 
 
 def table(header: list[str], rows: list[list[str]]) -> list[str]:
@@ -190,9 +193,15 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer frames (a smoke run)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--skip-day", action="store_true", help="skip the 24-hour run")
+    ap.add_argument(
+        "--day-frames",
+        type=int,
+        default=86_400,
+        help="frames of the day run (fewer: its first hours, the time scaled to 86,400)",
+    )
     args = ap.parse_args()
     n_point = 600 if args.quick else 3000
-    n_day = 3600 if args.quick else 86_400
+    n_day = 3600 if args.quick else args.day_frames
     n_image = 5 if args.quick else 20
     load0 = os.getloadavg()[0]
     rows, info = point_level(n_point, args.repeat)
@@ -236,7 +245,15 @@ def main() -> None:
             f"## 24-hour sun-synchronous scenario, 1 Hz ({day['frames']} frames, point level), "
             "2 workers",
             "",
-            "Target: <= 120 s.",
+            "Target: <= 120 s for 86,400 frames."
+            + (
+                ""
+                if day["frames"] == 86_400
+                else f" Run on the first {day['frames']} frames; scaled to 86,400 (the chunks "
+                f"are independent, so the time is linear in frames): "
+                f"{day['wall_s'] * 86_400 / day['frames']:.0f} s wall; from the one-core "
+                f"CPU rate above, {86_400 / info['cpu_fps'] / 2:.0f} s on two free cores."
+            ),
             "",
             *table(
                 [
@@ -267,9 +284,7 @@ def main() -> None:
     lines += [
         f"## Image level, one core: {n_image} frames",
         "",
-        *table(
-            ["case", "frames/s (wall)", "frames/s (CPU)", "speed vs baseline (wall)"], img_rows
-        ),
+        *table(["case", "frames/s (wall, frame loop)", "ratio to baseline"], img_rows),
         "",
     ]
     RESULTS.write_text("\n".join(lines))
