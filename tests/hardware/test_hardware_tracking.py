@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
+from startrack.attitude import from_radec_roll
 from startrack.camera import Camera
+from startrack.cli.main import main
 from startrack.hardware import open_source
 from startrack.hardware.serial import PtyEmulator
 from startrack.hardware.simulated import AttitudeProfile, SimulatedSource
@@ -38,6 +42,22 @@ def test_on_board_centroids_alone_identify_the_attitude():
     ident = identify(stars, SEED)
     assert ident.identified
     assert _error_arcsec(ident.attitude, truth.attitude) < ATTITUDE_TOL_ARCSEC
+
+
+def test_run_identifies_from_on_board_centroids_alone(tmp_path, capsys):
+    """`startrack run --source "serial:DEVICE?centroids=onboard"` (issue 17): no pixels cross."""
+    sim = SimulatedSource(SEED, profile=ORION, rng=14)
+    truth = SimulatedSource(SEED, profile=ORION, rng=14).frame(0)
+    out = tmp_path / "run"
+    with PtyEmulator(sim) as emu:
+        spec = f"serial:{emu.port}?centroids=onboard&count=1&timeout_s=20"
+        argv = ["run", "--source", spec, "--frames", "1", "--camera", "seed", "--out", str(out)]
+        assert main([*argv, "--no-progress", "--json"]) == 0
+    capsys.readouterr()
+    (frame,) = json.loads((out / "report.json").read_text())["frames"]
+    assert frame["status"] == "identified" and frame["n_stars"] > 20
+    found = from_radec_roll(frame["ra_deg"], frame["dec_deg"], frame["roll_deg"])
+    assert _error_arcsec(found, truth.attitude) < ATTITUDE_TOL_ARCSEC
 
 
 def test_tracking_reads_windows_around_the_predicted_stars():

@@ -123,7 +123,8 @@ def _stretch(image: np.ndarray) -> np.ndarray:
 
 def plot_frame(result: Any, path: Path) -> Path | None:
     """The kept frame with centroids marked and identified stars labelled by HIP."""
-    frame = next((f for f in result.frames if f.image is not None), None)
+    # On-board centroids carry no pixels: nothing to draw for those frames.
+    frame = next((f for f in result.frames if f.image is not None and f.image.size), None)
     if frame is None:
         return None
     fig = _figure((7.5, 7.5))

@@ -78,14 +78,17 @@ def render_frame(
 
 
 def find_stars(frame_or_image: Any, **options: Any):
-    """Centroids of a frame (:func:`startrack.centroid.find_stars`), brightest first.
+    """Centroids of a frame, brightest first, whatever the source sent.
 
-    A :class:`~startrack.frames.Frame` is passed whole: the centroider takes
-    its gain (shot noise in the uncertainties) and saturation level from it.
+    A full frame goes to :func:`startrack.centroid.find_stars` whole (the
+    centroider takes its gain and saturation level from it); a window read-out
+    (``meta["windows"]``) is centroided per window in sensor pixels, and
+    on-board centroids (``meta["centroids"]``) are used as sent, through
+    :func:`startrack.hardware.windows.frame_stars`.
     """
-    from startrack.centroid import find_stars as _find_stars
+    from startrack.hardware.windows import frame_stars
 
-    return _find_stars(frame_or_image, **options)
+    return frame_stars(frame_or_image, **options)
 
 
 def identification_database(camera: Camera) -> Any:

@@ -82,7 +82,7 @@ def _frame_arrays(observer: Observer) -> tuple[Any, NDArray | None, NDArray | No
     if observer is None or not observer.has_time:
         raise ConfigError("solar-system bodies need an observer with a time")
     n = observer.n_frames or 1
-    time = observer.time
+    time = observer.time_tdb  # converted once per observer (one leap-second warning)
     if time.isscalar:
         time = time.reshape((1,))[np.zeros(n, dtype=np.intp)]
     pos, vel = observer.gcrs_position_km, observer.gcrs_velocity_km_s
@@ -92,7 +92,7 @@ def _frame_arrays(observer: Observer) -> tuple[Any, NDArray | None, NDArray | No
 
 
 def _keys(time: Any, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[tuple]:
-    jd = np.round(np.atleast_1d(time.utc.jd1) + np.atleast_1d(time.utc.jd2), 9)  # 86 us
+    jd = np.round(np.atleast_1d(time.jd1) + np.atleast_1d(time.jd2), 9)  # TDB; 86 us
     p = None if pos is None else np.round(pos, 6)
     v = None if vel is None else np.round(vel, 9)
     return [

@@ -225,6 +225,28 @@ class Observer:
         )
 
     @functools.cached_property
+    def time_tdb(self):
+        """The observer's time(s) in the TDB scale (the one UTC conversion, cached).
+
+        Every ephemeris evaluation of this observer (its barycentric
+        :attr:`state`, the solar-system bodies of its frames) starts from this,
+        so a date past the leap-second table warns once, not once per use.
+
+        Raises
+        ------
+        ConfigError
+            For an observer without a time.
+        """
+        if self.time is None:
+            raise ConfigError("an observer without a time has no TDB time")
+        from astropy.time import Time
+
+        from startrack.sky.timescale import tdb_jd
+
+        jd1, jd2 = tdb_jd(self.time)
+        return Time(jd1, jd2, format="jd", scale="tdb")
+
+    @functools.cached_property
     def state(self):
         """Barycentric :class:`~startrack.sky.apparent_place.ObserverState` (the one conversion).
 
@@ -244,7 +266,7 @@ class Observer:
             raise ConfigError("an observer without a time has no barycentric state")
         from startrack.sky.ephemeris import observer_state
 
-        time = self.time
+        time = self.time_tdb
         n = self.n_frames
         if n is not None and time.isscalar:
             time = time.reshape((1,))[np.zeros(n, dtype=np.intp)]

@@ -342,8 +342,13 @@ def serve(emulator: CameraEmulator, transport: Any, *, stop: threading.Event) ->
                     answers = []
             if answers:
                 _transmit(emulator, transport, answers)
-        except (ConnectionError, TimeoutError):
+        except ConnectionError:
             return "lost"
+        except TimeoutError:
+            # A host busy elsewhere (compiling, centroiding) stopped reading: as a
+            # real camera, drop what did not fit and keep the line; the host
+            # frames the cut packet as a loss and asks again.
+            continue
         if hung_up:
             emulator.stats.hangups += 1
             return "hangup"
