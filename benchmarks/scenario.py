@@ -192,6 +192,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer frames (a smoke run)")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument(
+        "--point-frames", type=int, default=3000, help="frames of the point-level case"
+    )
     ap.add_argument("--skip-day", action="store_true", help="skip the 24-hour run")
     ap.add_argument(
         "--day-frames",
@@ -200,7 +203,7 @@ def main() -> None:
         help="frames of the day run (fewer: its first hours, the time scaled to 86,400)",
     )
     args = ap.parse_args()
-    n_point = 600 if args.quick else 3000
+    n_point = 600 if args.quick else args.point_frames
     n_day = 3600 if args.quick else args.day_frames
     n_image = 5 if args.quick else 20
     load0 = os.getloadavg()[0]
