@@ -12,7 +12,14 @@ Estimators: :func:`lse` (per frame, the paper's baseline), :func:`paper_ekf`
 simulation.  See ``docs/calibrate-onorbit.md``.
 """
 
-from .angles import ALL_PARAMETERS, FrameStack, ParameterSpace, inter_star_cosines, linearize
+from .angles import (
+    ALL_PARAMETERS,
+    DEFAULT_PARAMETERS,
+    FrameStack,
+    ParameterSpace,
+    inter_star_cosines,
+    linearize,
+)
 from .batch import batch, noise_scale
 from .crb import crb, crb_centroid_space, fisher_per_frame
 from .ekf import DEFAULT_P0_SIGMA, PAPER_R_NOISE, ekf, paper_ekf
@@ -34,6 +41,7 @@ from .simulate import PAPER_MAG_LIMIT, SimulatedRun, simulate_matches
 __all__ = [
     "ALL_PARAMETERS",
     "DEFAULT_P0_SIGMA",
+    "DEFAULT_PARAMETERS",
     "ESTIMATORS",
     "MATCH_COLUMNS",
     "METHODS",

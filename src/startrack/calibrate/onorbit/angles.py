@@ -46,6 +46,7 @@ from .matches import Matches
 
 __all__ = [
     "ALL_PARAMETERS",
+    "DEFAULT_PARAMETERS",
     "FrameGroup",
     "FrameStack",
     "Linearization",
@@ -56,7 +57,8 @@ __all__ = [
 
 #: Every parameter the on-orbit calibrators can estimate, in state order.
 ALL_PARAMETERS = ("x0_mm", "y0_mm", "f_mm", "k1_per_mm2", "k2_per_mm4")
-_DEFAULT_PARAMETERS = ("x0_mm", "y0_mm", "f_mm")
+#: What they estimate unless told otherwise: the seed paper's x0, y0, f.
+DEFAULT_PARAMETERS = ("x0_mm", "y0_mm", "f_mm")
 # Sub-batch size: frames * pairs * 2 stars-coordinates kept below this many floats.
 _MAX_BLOCK_FLOATS = 3_000_000
 
@@ -75,7 +77,7 @@ class ParameterSpace:
     """
 
     camera: Camera
-    names: tuple[str, ...] = _DEFAULT_PARAMETERS
+    names: tuple[str, ...] = DEFAULT_PARAMETERS
     index: NDArray[np.int64] = field(init=False, repr=False)
     scale: NDArray[np.float64] = field(init=False, repr=False)
 

@@ -25,7 +25,7 @@ from scipy.optimize import least_squares
 from startrack.camera import Camera
 from startrack.errors import CalibrationError
 
-from .angles import FrameStack, ParameterSpace, linearize
+from .angles import DEFAULT_PARAMETERS, FrameStack, ParameterSpace, linearize
 from .ekf import default_p0
 from .gating import gate_frames
 from .matches import Matches
@@ -75,7 +75,7 @@ def batch(
     matches: Matches,
     initial: Camera,
     *,
-    names: Sequence[str] = ("x0_mm", "y0_mm", "f_mm"),
+    names: Sequence[str] = DEFAULT_PARAMETERS,
     loss: str = "huber",
     f_scale: float = 3.0,
     gate_probability: float | None = 0.999,
@@ -180,7 +180,7 @@ def noise_scale(
     matches: Matches,
     initial: Camera,
     *,
-    names: Sequence[str] = ("x0_mm", "y0_mm", "f_mm"),
+    names: Sequence[str] = DEFAULT_PARAMETERS,
     min_stars: int = 4,
     iterations: int = 3,
 ) -> float:

@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from startrack.camera import Camera
 
-from .angles import FrameStack, ParameterSpace, linearize
+from .angles import DEFAULT_PARAMETERS, FrameStack, ParameterSpace, linearize
 from .matches import Matches
 
 __all__ = ["crb", "crb_centroid_space", "fisher_per_frame"]
@@ -37,7 +37,7 @@ def fisher_per_frame(
     matches: Matches,
     camera: Camera,
     *,
-    names: Sequence[str] = ("x0_mm", "y0_mm", "f_mm"),
+    names: Sequence[str] = DEFAULT_PARAMETERS,
     min_stars: int = 3,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Frame ids and per-frame Fisher information (F, p, p), physical units."""
@@ -52,7 +52,7 @@ def crb(
     matches: Matches,
     camera: Camera,
     *,
-    names: Sequence[str] = ("x0_mm", "y0_mm", "f_mm"),
+    names: Sequence[str] = DEFAULT_PARAMETERS,
     cumulative: bool = False,
     min_stars: int = 3,
 ) -> NDArray[np.float64]:
@@ -93,7 +93,7 @@ def crb_centroid_space(
     sigma_px: float,
     camera: Camera,
     *,
-    names: Sequence[str] = ("x0_mm", "y0_mm", "f_mm"),
+    names: Sequence[str] = DEFAULT_PARAMETERS,
     step: dict[str, float] | None = None,
 ) -> NDArray[np.float64]:
     """CRB (p, p) from centroids with per-frame attitude nuisance (independent check).

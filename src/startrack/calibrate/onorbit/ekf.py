@@ -45,7 +45,7 @@ from scipy.stats import chi2 as chi2_dist
 from startrack.camera import Camera
 from startrack.errors import CalibrationError
 
-from .angles import FrameStack, Linearization, ParameterSpace, linearize
+from .angles import DEFAULT_PARAMETERS, FrameStack, Linearization, ParameterSpace, linearize
 from .gating import gate_frames
 from .matches import Matches
 from .result import CalibrationResult
@@ -274,7 +274,7 @@ def paper_ekf(
     matches: Matches,
     initial: Camera,
     *,
-    names: Sequence[str] = ("x0_mm", "y0_mm", "f_mm"),
+    names: Sequence[str] = DEFAULT_PARAMETERS,
     p0_sigma: dict[str, float] | None = None,
     r_noise: float = PAPER_R_NOISE,
     min_stars: int = 3,
@@ -328,7 +328,7 @@ def ekf(
     matches: Matches,
     initial: Camera,
     *,
-    names: Sequence[str] = ("x0_mm", "y0_mm", "f_mm"),
+    names: Sequence[str] = DEFAULT_PARAMETERS,
     p0_sigma: dict[str, float] | None = None,
     process_noise: dict[str, float] | None = None,
     gate_probability: float | None = 0.999,

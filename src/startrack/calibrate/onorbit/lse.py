@@ -21,7 +21,7 @@ from scipy.optimize import least_squares
 from startrack.camera import Camera
 from startrack.errors import CalibrationError
 
-from .angles import FrameStack, ParameterSpace, linearize
+from .angles import DEFAULT_PARAMETERS, FrameStack, ParameterSpace, linearize
 from .matches import Matches
 from .result import CalibrationResult
 
@@ -34,7 +34,7 @@ def lse_frame(
     u_icrs: ArrayLike,
     initial: Camera,
     *,
-    names: Sequence[str] = ("x0_mm", "y0_mm", "f_mm"),
+    names: Sequence[str] = DEFAULT_PARAMETERS,
 ) -> NDArray[np.float64]:
     """One frame's least-squares (x0, y0, f) by :func:`scipy.optimize.least_squares`.
 
@@ -71,7 +71,7 @@ def lse(
     matches: Matches,
     initial: Camera,
     *,
-    names: Sequence[str] = ("x0_mm", "y0_mm", "f_mm"),
+    names: Sequence[str] = DEFAULT_PARAMETERS,
     weighting: str = "diagonal",
     min_stars: int = 4,
     max_iterations: int = 30,

@@ -12,6 +12,7 @@ import numpy as np
 
 from startrack.camera import Camera
 
+from .angles import ALL_PARAMETERS, DEFAULT_PARAMETERS
 from .batch import batch
 from .crb import crb
 from .ekf import ekf, paper_ekf
@@ -25,8 +26,8 @@ __all__ = [
     "study_misidentification",
 ]
 
-DISTORTION_NAMES = ("x0_mm", "y0_mm", "f_mm", "k1_per_mm2", "k2_per_mm4")
-_BASE = ("x0_mm", "y0_mm", "f_mm")
+#: The parameters of the distortion study (all of them; kept for callers of this name).
+DISTORTION_NAMES = ALL_PARAMETERS
 
 
 def corner_k1_per_mm2(camera: Camera, corner_px: float = 1.0) -> float:
@@ -57,15 +58,15 @@ def study_misidentification(
         dirty = simulate_matches(
             frames, misid_fraction=fraction, rng=np.random.default_rng(seeds[r])
         )
-        errs["ekf_clean"].append(_err(ekf(clean.matches, init), truth, _BASE))
-        errs["batch_clean"].append(_err(batch(clean.matches, init), truth, _BASE))
+        errs["ekf_clean"].append(_err(ekf(clean.matches, init), truth, DEFAULT_PARAMETERS))
+        errs["batch_clean"].append(_err(batch(clean.matches, init), truth, DEFAULT_PARAMETERS))
         gated = ekf(dirty.matches, init)
-        errs["ekf_gated"].append(_err(gated, truth, _BASE))
+        errs["ekf_gated"].append(_err(gated, truth, DEFAULT_PARAMETERS))
         errs["ekf_ungated"].append(
-            _err(ekf(dirty.matches, init, gate_probability=None), truth, _BASE)
+            _err(ekf(dirty.matches, init, gate_probability=None), truth, DEFAULT_PARAMETERS)
         )
-        errs["paper_ekf"].append(_err(paper_ekf(dirty.matches, init), truth, _BASE))
-        errs["batch_gated"].append(_err(batch(dirty.matches, init), truth, _BASE))
+        errs["paper_ekf"].append(_err(paper_ekf(dirty.matches, init), truth, DEFAULT_PARAMETERS))
+        errs["batch_gated"].append(_err(batch(dirty.matches, init), truth, DEFAULT_PARAMETERS))
         bad = np.nonzero(dirty.misidentified)[0]
         injected += bad.size
         caught += np.isin(bad, gated.rejected_rows).sum()
@@ -95,7 +96,7 @@ def study_distortion(
         e_batch.append(
             _err(batch(run.matches, init, names=DISTORTION_NAMES), truth, DISTORTION_NAMES)
         )
-        e_none.append(_err(ekf(run.matches, init), truth, _BASE))
+        e_none.append(_err(ekf(run.matches, init), truth, DEFAULT_PARAMETERS))
         bounds.append(np.sqrt(np.diag(crb(run.matches, truth, names=DISTORTION_NAMES))))
     bound = np.mean(bounds, axis=0)
     return {
