@@ -130,6 +130,36 @@ def _pinhole_vectors(dx_mm: NDArray, dy_mm: NDArray, f_mm: float) -> NDArray[np.
     return v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
+def _central_pairs(
+    obs: SkyObservations, camera: Camera, *, central_radius_px: float, n_params: int, what: str
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Star pairs ``(i, j)`` whose star ``i`` is within ``central_radius_px`` of the principal
+    point; enough of them to fit ``n_params`` parameters, else a :class:`CalibrationError`."""
+    radius = radius_from_principal_point(camera, obs)
+    i, j = star_pairs(obs, radius_px=radius, central_radius_px=central_radius_px)
+    if i.size < n_params + 2:
+        raise CalibrationError(
+            f"{what}: only {i.size} pairs with a star within {central_radius_px:g} px of "
+            "the principal point; use more pointings or a larger central radius"
+        )
+    return i, j
+
+
+def _result(
+    best: Camera, *, sigma: dict[str, float], n_pairs: int, rms_arcsec: float
+) -> DistortionResult:
+    """The :class:`DistortionResult` of the fitted camera ``best``."""
+    return DistortionResult(
+        camera=best,
+        k1_per_mm2=best.k1_per_mm2,
+        k2_per_mm4=best.k2_per_mm4,
+        sigma=sigma,
+        n_pairs=n_pairs,
+        rms_arcsec=rms_arcsec,
+        corner_distortion_px=corner_distortion_px(best),
+    )
+
+
 def fit_distortion_eq7(
     obs: SkyObservations,
     *,
@@ -157,15 +187,14 @@ def fit_distortion_eq7(
         pointing, since the pairs of one central star share its error;
         ``rms_arcsec`` is the RMS of the eq. (7) residuals expressed as angles.
     """
-    radius = radius_from_principal_point(camera, obs)
-    i, j = star_pairs(obs, radius_px=radius, central_radius_px=central_radius_px)
     names = ["k1_per_mm2"] + (["k2_per_mm4"] if fit_k2 else [])
-    if i.size < len(names) + 2:
-        raise CalibrationError(
-            f"distortion (eq. 7): only {i.size} pairs with a star within "
-            f"{central_radius_px:g} px of the principal point; use more pointings or a "
-            "larger central radius"
-        )
+    i, j = _central_pairs(
+        obs,
+        camera,
+        central_radius_px=central_radius_px,
+        n_params=len(names),
+        what="distortion (eq. 7)",
+    )
     xm, ym = camera.pixel_to_focal(obs.x_px, obs.y_px)
     dx, dy = xm - camera.x0_mm, ym - camera.y0_mm
     r_m = np.hypot(dx[j], dy[j])
@@ -195,15 +224,7 @@ def fit_distortion_eq7(
     best = camera.replace(**values)
     # Radial error at the edge star -> angle, for a residual comparable with fit_distortion's.
     rms_arcsec = float(np.sqrt(np.mean((resid / camera.f_mm) ** 2)) * ARCSEC_PER_RAD)
-    return DistortionResult(
-        camera=best,
-        k1_per_mm2=best.k1_per_mm2,
-        k2_per_mm4=best.k2_per_mm4,
-        sigma=sigma,
-        n_pairs=int(i.size),
-        rms_arcsec=rms_arcsec,
-        corner_distortion_px=corner_distortion_px(best),
-    )
+    return _result(best, sigma=sigma, n_pairs=int(i.size), rms_arcsec=rms_arcsec)
 
 
 def fit_distortion(
@@ -228,15 +249,11 @@ def fit_distortion(
     fit_focal_length : bool
         Refine ``f`` jointly (decorrelates the scale and ``k1`` for wide pairs).
     """
-    radius = radius_from_principal_point(camera, obs)
-    i, j = star_pairs(obs, radius_px=radius, central_radius_px=central_radius_px)
     names = ["k1_per_mm2"] + (["k2_per_mm4"] if fit_k2 else [])
     names += ["f_mm"] if fit_focal_length else []
-    if i.size < len(names) + 2:
-        raise CalibrationError(
-            f"distortion: only {i.size} pairs with a star within {central_radius_px:g} px of "
-            "the principal point; use more pointings or a larger central radius"
-        )
+    i, j = _central_pairs(
+        obs, camera, central_radius_px=central_radius_px, n_params=len(names), what="distortion"
+    )
     # Scale each parameter by the value that moves the corner by ~1 px.
     r_max = 0.5 * math.hypot(camera.width_px, camera.height_px) * camera.pitch_mm
     scales = {
@@ -255,14 +272,8 @@ def fit_distortion(
     res = sol.fun
     sig = lsq_sigmas(sol, names)
     best = camera.replace(**dict(zip(names, (float(v) for v in sol.x), strict=True)))
-    return DistortionResult(
-        camera=best,
-        k1_per_mm2=best.k1_per_mm2,
-        k2_per_mm4=best.k2_per_mm4,
-        sigma=sig,
-        n_pairs=int(i.size),
-        rms_arcsec=float(np.sqrt(np.mean(res * res))),
-        corner_distortion_px=corner_distortion_px(best),
+    return _result(
+        best, sigma=sig, n_pairs=int(i.size), rms_arcsec=float(np.sqrt(np.mean(res * res)))
     )
 
 
