@@ -30,7 +30,12 @@ from startrack.calibrate.ground.equipment import (
     Turntable,
     seed_truth_camera,
 )
-from startrack.calibrate.ground.field import FieldSite, field_calibration, observe_field
+from startrack.calibrate.ground.field import (
+    FieldObservation,
+    FieldSite,
+    field_calibration,
+    observe_field,
+)
 from startrack.calibrate.ground.focal_length import fit_focal_length
 from startrack.calibrate.ground.principal_point import (
     principal_point_circle,
@@ -374,16 +379,21 @@ def run_coefficient(cfg: GroundConfig, *, rng=None, orders: tuple[int, ...] | No
 def run_field(cfg: GroundConfig, *, rng=None, order: int = 3) -> Step:
     """Zenith field observation at Beijing: refraction ignored vs modelled."""
     rng = cfg.rng("field") if rng is None else rng
-    cat = _catalog(min(cfg.mag_limit, 6.5))
-    obs = observe_field(
-        cfg.measure(),
-        cat,
-        site=FieldSite(),
-        clock_jitter_s=cfg.clock_jitter_s,
-        clock_offset_s=cfg.clock_offset_s,
-        mag_limit=min(cfg.mag_limit, 6.5),
-        rng=rng,
-    )
+    mag_limit = min(cfg.mag_limit, 6.5)
+    cat = _catalog(mag_limit)
+
+    def observe(site: FieldSite, rng: np.random.Generator) -> FieldObservation:
+        return observe_field(
+            cfg.measure(),
+            cat,
+            site=site,
+            clock_jitter_s=cfg.clock_jitter_s,
+            clock_offset_s=cfg.clock_offset_s,
+            mag_limit=mag_limit,
+            rng=rng,
+        )
+
+    obs = observe(FieldSite(), rng)
     ignored = field_calibration(obs, truth=cfg.truth, order=order, model_refraction=False)
     modelled = field_calibration(obs, truth=cfg.truth, order=order, model_refraction=True)
     est = {
@@ -393,15 +403,7 @@ def run_field(cfg: GroundConfig, *, rng=None, order: int = 3) -> Step:
         "modelled_px": modelled.error_rms_px,
     }
     # Reference: the same run in vacuum (what the noise alone allows).
-    vac = observe_field(
-        cfg.measure(),
-        cat,
-        site=FieldSite(pressure_hpa=0.0),
-        clock_jitter_s=cfg.clock_jitter_s,
-        clock_offset_s=cfg.clock_offset_s,
-        mag_limit=min(cfg.mag_limit, 6.5),
-        rng=cfg.rng("field"),
-    )
+    vac = observe(FieldSite(pressure_hpa=0.0), cfg.rng("field"))
     base = field_calibration(vac, truth=cfg.truth, order=order, model_refraction=False)
     truth = {"vacuum_error_rms_px": base.error_rms_px}
     return Step(
