@@ -14,12 +14,12 @@ import itertools
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from startrack.camera import Camera
-from startrack.fileio import atomic_path, atomic_write_text
+from startrack.figures import new_figure, save_figure
+from startrack.fileio import atomic_write_text
 
 __all__ = [
     "plot_circle",
@@ -37,23 +37,9 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     return atomic_write_text(path, text, mkdir=True)
 
 
-def _figure(figsize: tuple[float, float]) -> Any:
-    """A Figure drawn by the Agg canvas, without pyplot (the caller's backend is left alone)."""
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=figsize)
-
-
-def _save(fig, path: str | Path) -> Path:
-    path = Path(path)
-    with atomic_path(path, mkdir=True) as tmp:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    return path
-
-
 def plot_circle(result, path: str | Path, *, truth_px: tuple[float, float] | None = None) -> Path:
     """Radial residuals of the fitted circle(s) against azimuth, and the centre vs truth."""
-    fig = _figure((10, 4.5))
+    fig = new_figure((10, 4.5))
     (ax, ax2) = fig.subplots(1, 2)
     for obs, circ in zip(result.observations, result.circles, strict=False):
         phi = np.arctan2(obs.y_px - circ.yc_px, obs.x_px - circ.xc_px)
@@ -97,13 +83,12 @@ def plot_circle(result, path: str | Path, *, truth_px: tuple[float, float] | Non
     ax2.ticklabel_format(useOffset=False)
     for label in ax2.get_xticklabels():
         label.set_rotation(30)
-    out = _save(fig, path)
-    return out
+    return save_figure(fig, path, tight=True, mkdir=True)
 
 
 def plot_residual_profile(results: Sequence, path: str | Path, *, title: str = "") -> Path:
     """RMS residual against radius (fraction of the half-diagonal), one line per fit."""
-    fig = _figure((6.5, 4.5))
+    fig = new_figure((6.5, 4.5))
     ax = fig.subplots()
     for r in results:
         mids = [0.5 * (b["r_lo"] + b["r_hi"]) for b in r.profile]
@@ -115,8 +100,7 @@ def plot_residual_profile(results: Sequence, path: str | Path, *, title: str = "
     ax.set_title(title or "coefficient method residuals")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    out = _save(fig, path)
-    return out
+    return save_figure(fig, path, tight=True, mkdir=True)
 
 
 def plot_distortion_quiver(
@@ -125,7 +109,7 @@ def plot_distortion_quiver(
     """Quiver map of the eq. (4) correction (fitted, and truth in grey), arrows x50."""
     from startrack.calibrate.ground.distortion import distortion_map
 
-    fig = _figure((6, 6))
+    fig = new_figure((6, 6))
     ax = fig.subplots()
     scale = 50.0
     layers = [(truth, "0.6", 0.007, "truth")] if truth is not None else []
@@ -150,8 +134,7 @@ def plot_distortion_quiver(
     corner = float(np.max(np.hypot(dx, dy)))
     ax.set_title(f"distortion correction x{scale:g} (max {corner:.2f} px)")
     ax.legend(loc="upper right", fontsize=8)
-    out = _save(fig, path)
-    return out
+    return save_figure(fig, path, tight=True, mkdir=True)
 
 
 def plot_pair_residuals(
@@ -170,7 +153,7 @@ def plot_pair_residuals(
     )
     from startrack.calibrate.ground.sky import star_pairs
 
-    fig = _figure((6.5, 4.5))
+    fig = new_figure((6.5, 4.5))
     ax = fig.subplots()
     for label, cam in cameras.items():
         radius = radius_from_principal_point(cam, obs)
@@ -193,13 +176,12 @@ def plot_pair_residuals(
     ax.set_title("night-sky pair residual vs radius")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    out = _save(fig, path)
-    return out
+    return save_figure(fig, path, tight=True, mkdir=True)
 
 
 def plot_tilt(results: Sequence, path: str | Path) -> Path:
     """The tilt signal of each method against image azimuth, with its first-harmonic fit."""
-    fig = _figure((5 * len(results), 4))
+    fig = new_figure((5 * len(results), 4))
     axes = fig.subplots(1, len(results), squeeze=False)
     for ax, r in zip(axes[0], results, strict=True):
         scale, unit = (1e3, "um") if r.method == "circle" else (206264.806, "arcsec")
@@ -213,8 +195,7 @@ def plot_tilt(results: Sequence, path: str | Path) -> Path:
             f"tilt {r.method}: {math.degrees(r.tilt_rad):.3f} deg at "
             f"{math.degrees(r.tilt_azimuth_rad):.1f} deg"
         )
-    out = _save(fig, path)
-    return out
+    return save_figure(fig, path, tight=True, mkdir=True)
 
 
 def plot_series(
@@ -229,7 +210,7 @@ def plot_series(
     logy: bool = True,
 ) -> Path:
     """Simple line plot of several named series (campaign planning curves)."""
-    fig = _figure((6.5, 4.5))
+    fig = new_figure((6.5, 4.5))
     ax = fig.subplots()
     for name, ys in series.items():
         ax.plot(x, ys, "o-", label=name)
@@ -242,5 +223,4 @@ def plot_series(
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    out = _save(fig, path)
-    return out
+    return save_figure(fig, path, tight=True, mkdir=True)

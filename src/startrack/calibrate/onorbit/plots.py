@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from startrack.camera import Camera
-from startrack.fileio import atomic_path
+from startrack.figures import new_figure, save_figure
 
 from .crb import crb
 
@@ -21,25 +21,11 @@ def _units(v: np.ndarray, pitch: float) -> np.ndarray:
     return np.asarray(v, float) * np.array([1 / pitch, 1 / pitch, 1.0])
 
 
-def _save(fig, path: Path) -> Path:
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    return path
-
-
-def _figure(figsize: tuple[float, float]) -> Any:
-    """A Figure drawn by the Agg canvas, without pyplot (the caller's backend is left alone)."""
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=figsize)
-
-
 def plot_estimates(results: dict[str, Any], truth: Camera, path: str | Path) -> Path:
     """Fig. 4: per-frame LSE estimates and the recursive estimates vs frame number."""
     pitch = truth.pitch_mm
     true = _units([truth.x0_mm, truth.y0_mm, truth.f_mm], pitch)
-    fig = _figure((8, 8))
+    fig = new_figure((8, 8))
     axes = fig.subplots(3, 1, sharex=True)
     for name, style in (("lse", "."), ("paper-ekf", "-"), ("ekf", "-"), ("batch", "--")):
         res = results.get(name)
@@ -64,15 +50,14 @@ def plot_estimates(results: dict[str, Any], truth: Camera, path: str | Path) -> 
     axes[-1].set_xlabel("frame")
     fig.suptitle("On-orbit calibration: estimates (cf. seed paper Fig. 4)")
     fig.tight_layout()
-    out = _save(fig, path)
-    return out
+    return save_figure(fig, path)
 
 
 def plot_errors(results: dict[str, Any], truth: Camera, path: str | Path) -> Path:
     """Fig. 5: |error| of the recursive estimators vs frame, with the CRB."""
     pitch = truth.pitch_mm
     true = np.array([truth.x0_mm, truth.y0_mm, truth.f_mm])
-    fig = _figure((8, 8))
+    fig = new_figure((8, 8))
     axes = fig.subplots(3, 1, sharex=True)
     matches = results.get("_matches")
     if matches is not None:
@@ -104,15 +89,14 @@ def plot_errors(results: dict[str, Any], truth: Camera, path: str | Path) -> Pat
     axes[-1].set_xlabel("frames")
     fig.suptitle("On-orbit calibration: errors (cf. seed paper Fig. 5)")
     fig.tight_layout()
-    out = _save(fig, path)
-    return out
+    return save_figure(fig, path)
 
 
 def plot_convergence(result, truth: Camera | None, path: str | Path) -> Path:
     """One estimator's history (with 1-sigma band) for ``calibrate onorbit --plot``."""
     pitch = result.camera.pitch_mm
     n = len(result.names)
-    fig = _figure((8, 2.4 * n + 1))
+    fig = new_figure((8, 2.4 * n + 1))
     axes = fig.subplots(n, 1, sharex=True, squeeze=False)
     k = np.arange(1, len(result.history) + 1)
     for i, (ax, name) in enumerate(zip(axes[:, 0], result.names, strict=True)):
@@ -134,5 +118,4 @@ def plot_convergence(result, truth: Camera | None, path: str | Path) -> Path:
     axes[-1, 0].set_xlabel("frame")
     fig.suptitle(f"calibrate onorbit --method {result.method}")
     fig.tight_layout()
-    out = _save(fig, path)
-    return out
+    return save_figure(fig, path)
