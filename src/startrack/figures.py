@@ -17,6 +17,9 @@ from startrack.fileio import atomic_path
 
 __all__ = ["new_figure", "save_figure"]
 
+# Every plot at one resolution: readable on screen, small enough to commit.
+_DPI = 110
+
 
 def new_figure(figsize_in: tuple[float, float]) -> Any:
     """An empty ``Figure`` of ``figsize_in`` (width, height), inches."""
@@ -26,27 +29,14 @@ def new_figure(figsize_in: tuple[float, float]) -> Any:
 
 
 def save_figure(
-    fig: Any,
-    path: str | os.PathLike[str],
-    *,
-    dpi: float = 110,
-    tight: bool = False,
-    mkdir: bool = False,
+    fig: Any, path: str | os.PathLike[str], *, tight: bool = False, mkdir: bool = False
 ) -> Path:
-    """Write ``fig`` to ``path`` (format from the suffix, e.g. ``.png``); returns the path.
+    """Write ``fig`` to ``path`` at 110 dpi (format from the suffix, e.g. ``.png``).
 
-    Parameters
-    ----------
-    fig : matplotlib.figure.Figure
-    path : path-like
-    dpi : float
-        Resolution, dots per inch.
-    tight : bool
-        Crop to the drawn content (``bbox_inches="tight"``).
-    mkdir : bool
-        Create the parent directory first.
+    ``tight`` crops to the drawn content (``bbox_inches="tight"``); ``mkdir``
+    creates the parent directory first.  Returns the path.
     """
     path = Path(path)
     with atomic_path(path, mkdir=mkdir) as tmp:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight" if tight else None)
+        fig.savefig(tmp, dpi=_DPI, bbox_inches="tight" if tight else None)
     return path

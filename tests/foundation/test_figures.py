@@ -1,4 +1,4 @@
-"""startrack.figures: pyplot-free figures saved atomically at the requested size."""
+"""startrack.figures: pyplot-free figures saved atomically at figsize x 110 dpi."""
 
 from __future__ import annotations
 
@@ -18,21 +18,21 @@ def _png_size_px(path) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
-def test_saved_png_has_figsize_times_dpi_pixels(tmp_path):
+def test_saved_png_has_figsize_times_110_dpi_pixels(tmp_path):
     fig = new_figure((3.0, 2.0))
     fig.subplots().plot([0, 1], [0, 1])
-    out = save_figure(fig, tmp_path / "a.png", dpi=50)
+    out = save_figure(fig, tmp_path / "a.png")
     assert out == tmp_path / "a.png"
-    assert _png_size_px(out) == (150, 100)
+    assert _png_size_px(out) == (330, 220)
 
 
 def test_tight_crops_to_the_drawn_content(tmp_path):
     fig = new_figure((6.0, 6.0))
     fig.text(0.5, 0.5, "x")
-    full = _png_size_px(save_figure(fig, tmp_path / "full.png", dpi=40))
-    tight = _png_size_px(save_figure(fig, tmp_path / "tight.png", dpi=40, tight=True))
-    assert full == (240, 240)
-    assert tight[0] < 60 and tight[1] < 60
+    full = _png_size_px(save_figure(fig, tmp_path / "full.png"))
+    tight = _png_size_px(save_figure(fig, tmp_path / "tight.png", tight=True))
+    assert full == (660, 660)
+    assert tight[0] < 100 and tight[1] < 100
 
 
 def test_mkdir_and_missing_directory(tmp_path):
