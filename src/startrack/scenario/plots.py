@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from startrack.pipeline.report import _figure, _save
+from startrack.figures import new_figure, save_figure
 from startrack.scenario.records import CAUSES
 
 __all__ = [
@@ -77,7 +77,7 @@ def plot_attitude_error(result: Any, path: Path) -> Path | None:
         return None
     t = r.t_s[ok]
     e = r.error_rad[ok] * _ARCSEC
-    fig = _figure((9, 7))
+    fig = new_figure((9, 7))
     axes = fig.subplots(3, 1, sharex=True)
     idx = _thin(t.size)
     window = result.scenario.report.low_pass_s
@@ -93,13 +93,13 @@ def plot_attitude_error(result: Any, path: Path) -> Path | None:
     axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time from start [s]")
     fig.suptitle("attitude error (estimate vs nominal-mount truth, sensor axes)")
-    return _save(fig, path)
+    return save_figure(fig, path, tight=True)
 
 
 def plot_availability(result: Any, path: Path) -> Path:
     """Availability by cause against orbit phase, and the ground track by cause."""
     r, tl = result.records, result.timeline
-    fig = _figure((10, 8))
+    fig = new_figure((10, 8))
     ax1, ax2 = fig.subplots(2, 1)
     bins = np.linspace(0.0, 360.0, 37)
     which = np.clip(np.digitize(tl.phase_deg, bins) - 1, 0, 35)
@@ -134,7 +134,7 @@ def plot_availability(result: Any, path: Path) -> Path:
     ax2.set_ylabel("geocentric latitude [deg]")
     ax2.set_title("ground track")
     ax2.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path, tight=True)
 
 
 def _circle_lonlat(centre: NDArray, radius_deg: float) -> tuple[NDArray, NDArray]:
@@ -161,7 +161,7 @@ def plot_sky_track(result: Any, path: Path) -> Path:
     """Boresight track (coloured by cause) with the Sun and Moon exclusion zones."""
     r, tl = result.records, result.timeline
     ex = result.scenario.sensor.exclusion
-    fig = _figure((10, 5.5))
+    fig = new_figure((10, 5.5))
     ax = fig.add_subplot(111, projection="mollweide")
     idx = _thin(len(r))
     lon, lat = _lonlat(tl.boresight[idx])
@@ -195,7 +195,7 @@ def plot_sky_track(result: Any, path: Path) -> Path:
         pad=18,
     )
     ax.legend(loc="lower center", bbox_to_anchor=(0.5, -0.32), ncol=3, fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path, tight=True)
 
 
 def plot_calibration(result: Any, path: Path) -> Path | None:
@@ -207,7 +207,7 @@ def plot_calibration(result: Any, path: Path) -> Path | None:
     names = [n for n in ("f_mm", "x0_mm", "y0_mm") if n in hist]
     if not names:
         return None
-    fig = _figure((9, 2.6 * len(names)))
+    fig = new_figure((9, 2.6 * len(names)))
     axes = np.atleast_1d(fig.subplots(len(names), 1, sharex=True))
     t = np.asarray(hist["t_s"], float)
     idx = _thin(t.size)
@@ -230,4 +230,4 @@ def plot_calibration(result: Any, path: Path) -> Path | None:
         ax.set_title(f"{name}: {100 * within:.1f} % of frames within 3 sigma", fontsize=9)
     axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time from start [s]")
-    return _save(fig, path)
+    return save_figure(fig, path, tight=True)

@@ -184,7 +184,7 @@ def _num(value: Any) -> str:
 
 def plot_sweep(data: dict[str, Any], path: Path) -> Path | None:
     """Availability and NEA against the first swept key (numeric keys only)."""
-    from startrack.pipeline.report import _figure, _save
+    from startrack.figures import new_figure, save_figure
 
     key = data["keys"][0]
     points = [p for p in data["points"] if p is not None]
@@ -196,7 +196,7 @@ def plot_sweep(data: dict[str, Any], path: Path) -> Path | None:
     groups: dict[str, list[int]] = {}
     for i, p in enumerate(points):
         groups.setdefault(_label({k: p["values"][k] for k in others}), []).append(i)
-    fig = _figure((8, 6.5))
+    fig = new_figure((8, 6.5))
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     for label, rows in groups.items():
         rows = sorted(rows, key=lambda i: x_all[i])
@@ -215,4 +215,4 @@ def plot_sweep(data: dict[str, Any], path: Path) -> Path | None:
     ax2.set_xlabel(key)
     ax2.legend(fontsize=8)
     fig.suptitle(f"scenario sweep over {key}")
-    return _save(fig, path)
+    return save_figure(fig, path, tight=True)
