@@ -144,19 +144,34 @@ def sidecar_from_header(header) -> dict[str, Any]:
 def read(path: Path) -> tuple[NDArray, dict | None]:
     """Pixels and sidecar of a FITS file (the first HDU holding a 2-D image)."""
     from astropy.io import fits
+
+    try:
+        return _read_hdus(path)
+    except fits.VerifyError as exc:  # an unparsable header card (not a ValueError)
+        raise FrameFormatError(f"{path}: malformed FITS header ({exc})") from None
+
+
+def _image_data(hdu) -> NDArray | None:
+    """The HDU's 2-D image array, or None (astropy's ``_CorruptedHDU`` has no data)."""
+    if not hdu.is_image:
+        return None
+    data = getattr(hdu, "data", None)
+    return data if data is not None and data.ndim >= 2 else None
+
+
+def _read_hdus(path: Path) -> tuple[NDArray, dict | None]:
+    from astropy.io import fits
     from astropy.table import Table
 
     with fits.open(path, memmap=False) as hdul:
-        hdu = next(
-            (h for h in hdul if h.is_image and h.data is not None and h.data.ndim >= 2), None
-        )
+        hdu = next((h for h in hdul if _image_data(h) is not None), None)
         if hdu is None:
             raise FrameFormatError(f"{path}: no FITS HDU holds a 2-D image")
         image = np.array(hdu.data)
         if image.dtype.byteorder not in ("=", "|"):
             image = image.astype(image.dtype.newbyteorder("="))
         if "SIDECAR" in hdul:
-            data = hdul["SIDECAR"].data
+            data = getattr(hdul["SIDECAR"], "data", None)
             if isinstance(data, np.ndarray) and data.dtype == np.uint8:
                 side = json.loads(data.tobytes().decode("utf-8"))
             else:  # files written before the byte layout: a one-cell table
