@@ -84,11 +84,10 @@ def test_model_round_trip():
     assert np.max(np.hypot(px - x, py - y)) < 1e-6
 
 
-def test_bundle_is_efficient_with_absorbed_compression():
-    """Errors / CRB over 6 trials: chi-square per dof within its 0.1 %-99.9 % range; the
-    reported 1-sigma matches the CRB within 15 %."""
-    z2, ratios = [], []
-    for seed in range(6):
+def _efficiency(seeds) -> tuple[np.ndarray, np.ndarray]:
+    """Errors / CRB (z) and reported sigma / CRB of every camera parameter over trials."""
+    z, ratios = [], []
+    for seed in seeds:
         rng = np.random.default_rng(100 + seed)
         stars, _, sigma, atts, refr = _synthetic(rng)
         cam0, att0 = _start(atts, rng)
@@ -96,12 +95,27 @@ def test_bundle_is_efficient_with_absorbed_compression():
         _, crb = bundle_crb(stars, TRUTH, atts, sigma_px=sigma, refraction=refr)
         sig = np.sqrt(np.diag(crb))
         err = np.array([getattr(res.camera, n) - getattr(TRUTH, n) for n in NAMES])
-        z2.extend((err / sig) ** 2)
+        z.extend(err / sig)
         ratios.extend(np.sqrt(np.diag(res.camera_covariance)) / sig)
         assert np.all(res.inlier)  # Gaussian noise: nothing beyond the 1e-4 gate here
-    dof = len(z2)
-    assert chi2.ppf(0.001, dof) / dof < np.mean(z2) < chi2.ppf(0.999, dof) / dof
-    assert np.all(np.abs(np.array(ratios) - 1.0) < 0.15)
+    return np.array(z), np.array(ratios)
+
+
+def test_bundle_is_efficient_with_absorbed_compression():
+    """One trial: the reported 1-sigma matches the CRB within 15 %, and the errors / CRB
+    are within 4 sigma each (the chi-square over many trials is the slow test below)."""
+    z, ratios = _efficiency([0])
+    assert np.all(np.abs(z) < 4.0)
+    assert np.all(np.abs(ratios - 1.0) < 0.15)
+
+
+@pytest.mark.slow
+def test_bundle_is_efficient_over_trials():
+    """Errors / CRB over 6 trials: chi-square per dof within its 0.1 %-99.9 % range."""
+    z, ratios = _efficiency(range(6))
+    dof = z.size
+    assert chi2.ppf(0.001, dof) / dof < np.mean(z**2) < chi2.ppf(0.999, dof) / dof
+    assert np.all(np.abs(ratios - 1.0) < 0.15)
 
 
 def test_compression_recovered():

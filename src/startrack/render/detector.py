@@ -2,8 +2,9 @@
 
 Per pixel, in this order (Janesick, *Photon Transfer*, ch. 2 and 5):
 
-1. photo-signal ``S = PRNU * (stars + sky)``; ``sky`` is uniform plus an
+1. photo-signal ``S = PRNU * V * (stars + sky)``; ``sky`` is uniform plus an
    optional linear gradient; ``PRNU`` a fixed gain map ``1 + prnu_rms * N(0, 1)``;
+   ``V`` the optics' relative illumination (vignetting, default 1);
 2. dark signal ``D = dark_map * t``; the map is ``dark_current_e_per_s`` times
    ``1 + dsnu_rms * N(0, 1)`` (clipped at 0), with a fraction of hot pixels at
    ``hot_pixel_dark_e_per_s``;
@@ -114,6 +115,11 @@ class Detector:
         Pixel pitch used for the cosmic-ray area, mm (default 0.015).
     sensor_seed : int
         Seed of the fixed-pattern maps (one physical sensor).
+    vignetting : tuple of float
+        Relative illumination of the optics, ``V = 1 + a1 rho^2 + a2 rho^4 + ...``
+        (clipped at 0) with ``rho`` the distance from the detector centre over
+        the half-diagonal; the coefficients ``(a1, a2, ...)`` (default none:
+        ``V = 1``).  It dims stars and sky alike, as a lens does.
     gaussian_max_skew : float
         Background pixels are drawn as one Gaussian when the skewness of
         Poisson + read noise is below this (default 0.1; 0: always exact).
@@ -144,6 +150,7 @@ class Detector:
     cosmic_ray_mean_length_px: float = 3.0
     pitch_mm: float = 0.015
     sensor_seed: int = 0
+    vignetting: tuple[float, ...] = ()
     gaussian_max_skew: float = 0.1
     exact_threshold_e: float = 0.5
     fast_normals: bool = True
@@ -198,6 +205,10 @@ class Detector:
         set_("dark_shot_noise", bool(self.dark_shot_noise))
         set_("fast_normals", bool(self.fast_normals))
         set_("sensor_seed", int(self.sensor_seed))
+        vig = tuple(float(a) for a in np.ravel(self.vignetting))
+        if not all(math.isfinite(a) for a in vig):
+            raise ConfigError(f"vignetting must be finite coefficients, got {self.vignetting!r}")
+        set_("vignetting", vig)
 
     # ------------------------------------------------------------- presets
     def replace(self, **changes: Any) -> Detector:
@@ -260,13 +271,17 @@ class Detector:
 
     # ------------------------------------------------------------- fixed pattern
     def fixed_pattern(self, shape: tuple[int, int]) -> FixedPattern:
-        """PRNU, dark-current and hot-pixel maps of this sensor (cached; from ``sensor_seed``)."""
+        """PRNU (with the vignetting), dark and hot-pixel maps (cached, from ``sensor_seed``)."""
         # Keyed by the pattern's own settings: detectors that differ only in
         # gain, noise or ADC share the maps.
         settings = (self.prnu_rms, self.dark_current_e_per_s, self.dsnu_rms)
         hot = (self.hot_pixel_fraction, self.hot_pixel_dark_e_per_s)
         return fixed_pattern_maps(
-            (int(shape[0]), int(shape[1])), *settings, *hot, self.sensor_seed
+            (int(shape[0]), int(shape[1])),
+            *settings,
+            *hot,
+            self.sensor_seed,
+            vignetting=self.vignetting,
         )
 
     def sky_e(self, shape: tuple[int, int], exposure_s: float) -> float | NDArray[np.float32]:

@@ -1,5 +1,8 @@
 """A sensor's fixed pattern: PRNU, dark-signal non-uniformity and hot pixels.
 
+The photo-response map also carries the optics' relative illumination
+(vignetting, :func:`relative_illumination`): both multiply stars and sky.
+
 The maps come from the sensor's seed alone (``Detector.sensor_seed``), one
 child stream per map, so the same sensor has the same pattern in every frame
 whatever the frame's ``rng``, and changing one map's settings never changes
@@ -14,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["FixedPattern", "fixed_pattern_maps"]
+__all__ = ["FixedPattern", "fixed_pattern_maps", "relative_illumination"]
 
 
 @dataclass(frozen=True)
@@ -24,7 +27,7 @@ class FixedPattern:
     Attributes
     ----------
     prnu : ndarray or None
-        Photo-response gain per pixel (mean ~1).
+        Photo-response gain per pixel (mean ~1), times the vignetting.
     dark_e_per_s : ndarray or None
         Dark current per pixel, e-/s (DSNU and hot pixels included).
     hot_pixels : ndarray of bool or None
@@ -45,6 +48,8 @@ def fixed_pattern_maps(
     hot_fraction: float,
     hot_dark_e_per_s: float,
     sensor_seed: int,
+    *,
+    vignetting: tuple[float, ...] = (),
 ) -> FixedPattern:
     """The fixed-pattern maps of one sensor (cached; the arrays are read-only).
 
@@ -60,6 +65,8 @@ def fixed_pattern_maps(
         Fraction of hot pixels and their dark current, e-/s.
     sensor_seed : int
         Which physical sensor.
+    vignetting : tuple of float
+        Coefficients of :func:`relative_illumination` (empty: none).
     """
     # One child stream per map: changing one map's settings never changes another.
     prnu_ss, dsnu_ss, hot_ss = np.random.SeedSequence([sensor_seed, 0x5EED]).spawn(3)
@@ -67,6 +74,9 @@ def fixed_pattern_maps(
     if prnu_rms > 0:
         g = np.random.default_rng(prnu_ss).standard_normal(shape, dtype=np.float32)
         prnu = np.clip(1.0 + np.float32(prnu_rms) * g, 0.0, None).astype(np.float32)
+    if any(a != 0.0 for a in vignetting):
+        v = relative_illumination(shape, vignetting)
+        prnu = v if prnu is None else (prnu * v).astype(np.float32)
     dark = None
     hot = None
     if dsnu_rms > 0 or hot_fraction > 0:
@@ -81,3 +91,20 @@ def fixed_pattern_maps(
         if arr is not None:
             arr.flags.writeable = False
     return FixedPattern(prnu=prnu, dark_e_per_s=dark, hot_pixels=hot)
+
+
+def relative_illumination(
+    shape: tuple[int, int], coefficients: tuple[float, ...]
+) -> NDArray[np.float32]:
+    """Vignetting ``V = 1 + a1 rho^2 + a2 rho^4 + ...`` (clipped at 0) over a detector.
+
+    ``rho`` is the distance of a pixel centre from the detector centre over
+    the half-diagonal (1 in the corners); ``coefficients`` are ``(a1, a2, ...)``.
+    """
+    h, w = int(shape[0]), int(shape[1])
+    half_diag = 0.5 * float(np.hypot(w, h))
+    x = (np.arange(w) - (w - 1) / 2) / half_diag
+    y = (np.arange(h) - (h - 1) / 2) / half_diag
+    rho2 = y[:, None] ** 2 + x[None, :] ** 2
+    v = np.polynomial.polynomial.polyval(rho2, [1.0, *coefficients])
+    return np.clip(v, 0.0, None).astype(np.float32)

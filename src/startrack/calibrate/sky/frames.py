@@ -40,6 +40,7 @@ __all__ = [
     "DEFAULT_MIN_SNR",
     "IDENTIFY_FOCAL_UNCERTAINTY",
     "SkyFrame",
+    "catalog_at_epoch",
     "faint_database",
     "frame_time",
     "load_sky_frames",
@@ -259,7 +260,7 @@ def faint_database(
     """
     from startrack.identify import PairDatabase
 
-    catalog = _catalog(round(float(epoch_jyear), 3))
+    catalog = catalog_at_epoch(epoch_jyear)
     idx = np.unique(
         np.concatenate(
             [
@@ -271,6 +272,11 @@ def faint_database(
     sub = catalog[idx]
     limit = float(mag_limit) if math.isfinite(mag_limit) else float(np.nanmax(sub.mag)) + 1.0
     return PairDatabase.build(sub, mag_limit=limit, max_separation_deg=_FAINT_MAX_SEPARATION_DEG)
+
+
+def catalog_at_epoch(epoch_jyear: float):
+    """The whole Hipparcos catalog at an epoch (rounded to 0.001 yr; cached per process)."""
+    return _catalog(round(float(epoch_jyear), 3))
 
 
 @functools.lru_cache(maxsize=2)

@@ -1,0 +1,118 @@
+"""Digital twin (issue 15): ``startrack twin`` on each of the 8 ESA frames, time and fidelity.
+
+Run: ``.venv/bin/python benchmarks/twin.py [--repeats N]``.
+
+Frames: ``../shared/realsky/*.tiff``; camera from ``calibrate sky`` on the 8
+frames; gain by photon transfer over them.  Every thread pool is pinned to
+one thread, so one process is one core.  Per frame: the median of
+``--repeats`` runs (after a warm-up that loads the catalog and compiles the
+kernels) of
+
+* the twin (``digital_twin``: measure, render, measure the twin, up to two
+  re-renders tuning the PSF width and zero point);
+* the baseline it cannot avoid, in the same run: centroid + lost-in-space
+  identification of the frame (``find_stars`` + ``identify``), the first
+  step of every twin;
+
+and the comparison numbers of the twin (the issue's must-show).  Results go
+to ``benchmarks/results/twin.md``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS",
+             "RAYON_NUM_THREADS", "NUMEXPR_NUM_THREADS", "STARTRACK_RENDER_THREADS"):  # fmt: skip
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from startrack.calibrate.sky import calibrate_sky, load_sky_frames  # noqa: E402
+from startrack.calibrate.sky.frames import IDENTIFY_FOCAL_UNCERTAINTY  # noqa: E402
+from startrack.camera import Camera  # noqa: E402
+from startrack.centroid import find_stars  # noqa: E402
+from startrack.fileio import atomic_write_text  # noqa: E402
+from startrack.frames import read_frame  # noqa: E402
+from startrack.identify import IdentifyConfig, identify  # noqa: E402
+from startrack.twin import digital_twin, photon_transfer_of_images  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+FRAMES_DIR = HERE.parent.parent / "shared" / "realsky"
+NOMINAL = Camera(width_px=1024, height_px=768, pitch_mm=0.0069, f_mm=35.0)
+
+
+def _timed(fn) -> tuple[float, object]:
+    t0 = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t0, out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per frame (3)")
+    args = p.parse_args()
+    paths = sorted(FRAMES_DIR.glob("*.tiff"))
+    if len(paths) != 8:
+        raise SystemExit(f"need the 8 ESA TIFFs in {FRAMES_DIR}")
+    camera = calibrate_sky(load_sky_frames(paths, NOMINAL), NOMINAL).camera
+    frames = [read_frame(q) for q in paths]
+    ptc = photon_transfer_of_images([f.image for f in frames])
+    config = IdentifyConfig(focal_uncertainty=IDENTIFY_FOCAL_UNCERTAINTY, fit_focal=True)
+    digital_twin(frames[0], camera, photon_transfer=ptc)  # warm-up
+    rows = []
+    for path, frame in zip(paths, frames, strict=True):
+        t_twin, t_base = [], []
+        twin = None
+        for _ in range(args.repeats):
+            dt, twin = _timed(lambda f=frame: digital_twin(f, camera, photon_transfer=ptc))
+            t_twin.append(dt)
+            dt, _ = _timed(lambda f=frame: identify(find_stars(f), camera, config=config))
+            t_base.append(dt)
+        c = twin.comparison()
+        rows.append((path.name, statistics.median(t_twin), statistics.median(t_base), c, twin))
+        print(path.name, f"{rows[-1][1]:.2f} s", flush=True)
+    load = os.getloadavg()[0]
+    lines = [
+        "## Digital twin benchmark (8 ESA frames, ../shared/realsky)",
+        "",
+        f"Camera from `calibrate sky` on the 8 frames (f = {camera.f_mm:.4f} mm); gain by "
+        f"photon transfer over them: {ptc.gain_e_per_adu:.4f} +- "
+        f"{ptc.gain_sigma_e_per_adu:.4f} e-/ADU. All thread pools pinned to one thread. "
+        f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}; "
+        f"load average {load:.1f} at the end of the run. Median of {args.repeats} runs.",
+        "",
+        "| frame | twin s | centroid + identify s | ratio | detected real / twin | "
+        "ZP diff mag | FWHM diff | background diff | noise diff | faint stars |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, tt, tb, c, twin in rows:
+        n = c["n_detected"]
+        lines.append(
+            f"| {name[18:-10]} | {tt:.2f} | {tb:.2f} | {tt / tb:.1f} | "
+            f"{n['real']:.0f} / {n['twin']:.0f} ({100 * n['relative']:+.1f} %) | "
+            f"{c['zero_point_mag']['difference']:+.3f} | {100 * c['fwhm_px']['relative']:+.1f} % | "
+            f"{100 * c['background_adu']['relative']:+.2f} % | "
+            f"{100 * c['noise_adu']['relative']:+.2f} % | {twin.n_faint_stars} |"
+        )
+    med_t = statistics.median(r[1] for r in rows)
+    med_ratio = statistics.median(r[1] / r[2] for r in rows)
+    lines += [
+        "",
+        f"- twin, median over frames: **{med_t:.2f} s** (target <= 5 s a frame): "
+        f"{'PASS' if med_t <= 5 else 'FAIL'}; worst {max(r[1] for r in rows):.2f} s. "
+        f"On a loaded machine the ratio to centroid + identify of the same frame "
+        f"(median {med_ratio:.1f}x) is the steadier figure.",
+        "- issue targets: detected within 15 %, ZP within 0.2 mag, FWHM within 10 %, "
+        "background and noise within 10 %.",
+    ]
+    atomic_write_text(HERE / "results" / "twin.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
