@@ -1,6 +1,6 @@
 """Digital twin (issue 15): ``startrack twin`` on each of the 8 ESA frames, time and fidelity.
 
-Run: ``.venv/bin/python benchmarks/twin.py [--repeats N]``.
+Run: ``.venv/bin/python benchmarks/twin.py [--repeats N] [--figures]``.
 
 Frames: ``../shared/realsky/*.tiff``; camera from ``calibrate sky`` on the 8
 frames; gain by photon transfer over them.  Every thread pool is pinned to
@@ -15,7 +15,8 @@ kernels) of
   step of every twin;
 
 and the comparison numbers of the twin (the issue's must-show).  Results go
-to ``benchmarks/results/twin.md``.
+to ``benchmarks/results/twin.md``; ``--figures`` also writes
+``docs/images/twin_esa_alt60_azi45.png``.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ def _timed(fn) -> tuple[float, object]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=3, help="timed runs per frame (3)")
+    p.add_argument("--figures", action="store_true", help="also write the docs/images PNG")
     args = p.parse_args()
     paths = sorted(FRAMES_DIR.glob("*.tiff"))
     if len(paths) != 8:
@@ -76,6 +78,12 @@ def main() -> None:
         c = twin.comparison()
         rows.append((path.name, statistics.median(t_twin), statistics.median(t_base), c, twin))
         print(path.name, f"{rows[-1][1]:.2f} s", flush=True)
+        if args.figures and "Alt60_Azi45_" in path.name:
+            from startrack.twin.plots import plot_twin
+
+            plot_twin(
+                twin, HERE.parent / "docs" / "images" / "twin_esa_alt60_azi45.png", camera=camera
+            )
     load = os.getloadavg()[0]
     lines = [
         "## Digital twin benchmark (8 ESA frames, ../shared/realsky)",

@@ -24,7 +24,7 @@ import pytest
 
 from startrack.cli.main import main
 
-pytestmark = pytest.mark.realsky
+pytestmark = [pytest.mark.realsky, pytest.mark.xdist_group("calibrate_sky_realsky")]
 
 #: tetra3rs calibrate_camera focal lengths on the same centroids (see the module docstring), mm.
 TETRA3RS_F_MM = {"radial": 35.293, "polynomial": 35.315}

@@ -14,7 +14,7 @@ import json
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.realsky
+pytestmark = [pytest.mark.realsky, pytest.mark.xdist_group("twin_realsky")]
 
 NOMINAL = """model = "pinhole-radial"
 width_px = 1024
@@ -65,6 +65,11 @@ def test_twin_photometry_psf_and_background(esa_twins):
         assert abs(c["fwhm_px"]["relative"]) < 0.10, twin.name
         assert abs(c["background_adu"]["relative"]) < 0.10, twin.name
         assert abs(c["noise_adu"]["relative"]) < 0.10, twin.name
+        # The colour term is rendered too: the twin's comes back within 0.15 mag/mag
+        # (each is fitted to 20-150 stars to +-0.02-0.05).
+        assert abs(c["colour_term"]["difference"]) < 0.15, twin.name
+        # A silicon sensor is redder than Hp: red stars give more electrons (c < 0).
+        assert twin.real.zero_point.colour_term < -0.1, twin.name
         # The frame's photometry is a fit over tens of stars, not a guess.
         assert twin.real.zero_point.n_stars >= 20, twin.name
         assert twin.real.zero_point.zero_point_sigma_mag < 0.05, twin.name
