@@ -72,13 +72,14 @@ def todays_chain(stars) -> dict:
     from startrack.calibrate.onorbit import Matches, batch, noise_scale
     from startrack.identify import identify
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ids = [identify(s, NOMINAL) for s in stars]
     matches = Matches.from_identifications(ids)
     scale = noise_scale(matches, NOMINAL)
     names = ("x0_mm", "y0_mm", "f_mm", "k1_per_mm2", "k2_per_mm4")
     cam = batch(matches.with_sigma_scale(scale), NOMINAL, names=names).camera
     seconds = time.perf_counter() - t0
+    cpu_seconds = time.process_time() - c0
     r2 = []
     for k in matches.frame_ids:
         sel = matches.frame == k
@@ -93,6 +94,7 @@ def todays_chain(stars) -> dict:
         "f": cam.f_mm,
         "sigma_scale": scale,
         "seconds": seconds,
+        "cpu_seconds": cpu_seconds,
     }
 
 
@@ -154,12 +156,17 @@ def ours(frames0, snr: float, **config) -> dict:
     }
 
 
-def end_to_end(paths) -> float:
-    """The default CLI path in-process: read, centroid, identify, calibrate (s)."""
-    t0 = time.perf_counter()
+def end_to_end(paths) -> tuple[float, float]:
+    """The default CLI path in-process: read, centroid, identify, calibrate (wall s, CPU s).
+
+    With every thread pool pinned to one thread the process's CPU time is the
+    wall time it would take on a core of its own: the figure to compare with
+    the target when the machine is shared.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
     frames = load_sky_frames(paths, NOMINAL)
     calibrate_sky(frames, NOMINAL)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def figures(frames0) -> list[str]:
@@ -211,10 +218,13 @@ def main() -> None:
     end_to_end(paths)  # warm-up: catalog cache, identification database, numba
     t_ours = [end_to_end(paths) for _ in range(repeats)]
     stars = _centroids(paths)
-    t_chain, chain = [], None
+    t_chain, c_chain, chain = [], [], None
     for _ in range(repeats):
         chain = todays_chain(stars)
         t_chain.append(chain["seconds"])
+        c_chain.append(chain["cpu_seconds"])
+    c_ours = [c for _, c in t_ours]
+    t_ours = [t for t, _ in t_ours]
     t3, t3_seconds = tetra3rs_runs(stars)
     frames0 = load_sky_frames(paths, NOMINAL, min_snr=0.0)
     curve = [ours(frames0, snr) for snr in (SNR_LIMITS if not args.quick else (10.0, 15.0))]
@@ -232,18 +242,21 @@ def main() -> None:
         "",
         "### Time (target: `calibrate sky` on the 8 frames <= 10 s)",
         "",
-        "| what | median s | runs |",
-        "|---|---:|---:|",
+        "| what | median wall s | median CPU s | runs |",
+        "|---|---:|---:|---:|",
         f"| `calibrate sky` end to end (read, centroid, identify, re-match, fit) | "
-        f"{med(t_ours):.2f} | {len(t_ours)} |",
+        f"{med(t_ours):.2f} | {med(c_ours):.2f} | {len(t_ours)} |",
         f"| today's chain: identify + onorbit batch (centroids given) | {med(t_chain):.2f} | "
-        f"{len(t_chain)} |",
-        f"| tetra3rs solve + calibrate_camera (centroids given, db 15 deg) | {t3_seconds:.2f} | 1 |",
+        f"{med(c_chain):.2f} | {len(t_chain)} |",
+        f"| tetra3rs solve + calibrate_camera (centroids given, db 15 deg) | {t3_seconds:.2f} "
+        "| | 1 |",
         "",
-        f"- end to end: **{med(t_ours):.2f} s** (target <= 10 s): "
-        f"{'PASS' if med(t_ours) <= 10 else 'FAIL'}; on a loaded machine the ratio to today's "
-        f"chain ({med(t_ours) / med(t_chain):.1f}x, which does less: no centroiding, no faint "
-        "re-matching) is the steadier figure.",
+        f"- end to end: **{med(t_ours):.2f} s wall, {med(c_ours):.2f} s CPU** (target <= 10 s): "
+        f"{'PASS' if med(c_ours) <= 10 else 'FAIL'} on CPU time (one thread: the wall time on "
+        f"a core of its own), {'PASS' if med(t_ours) <= 10 else 'FAIL'} on this run's wall "
+        f"time at load {load:.1f} on {os.cpu_count()} cores; the ratio to today's chain "
+        f"({med(c_ours) / med(c_chain):.2f}x CPU, {med(t_ours) / med(t_chain):.2f}x wall; the "
+        "chain does less: no centroiding, no faint re-matching) is the steadier figure.",
         "",
         "### Residual and star count (same centroids)",
         "",

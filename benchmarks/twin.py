@@ -47,10 +47,11 @@ FRAMES_DIR = HERE.parent.parent / "shared" / "realsky"
 NOMINAL = Camera(width_px=1024, height_px=768, pitch_mm=0.0069, f_mm=35.0)
 
 
-def _timed(fn) -> tuple[float, object]:
-    t0 = time.perf_counter()
+def _timed(fn) -> tuple[float, float, object]:
+    """Wall and CPU seconds of ``fn()`` (one thread: CPU is the wall time on a free core)."""
+    t0, c0 = time.perf_counter(), time.process_time()
     out = fn()
-    return time.perf_counter() - t0, out
+    return time.perf_counter() - t0, time.process_time() - c0, out
 
 
 def main() -> None:
@@ -68,16 +69,18 @@ def main() -> None:
     digital_twin(frames[0], camera, photon_transfer=ptc)  # warm-up
     rows = []
     for path, frame in zip(paths, frames, strict=True):
-        t_twin, t_base = [], []
+        t_twin, c_twin, c_base = [], [], []
         twin = None
         for _ in range(args.repeats):
-            dt, twin = _timed(lambda f=frame: digital_twin(f, camera, photon_transfer=ptc))
+            dt, dc, twin = _timed(lambda f=frame: digital_twin(f, camera, photon_transfer=ptc))
             t_twin.append(dt)
-            dt, _ = _timed(lambda f=frame: identify(find_stars(f), camera, config=config))
-            t_base.append(dt)
+            c_twin.append(dc)
+            _, dc, _ = _timed(lambda f=frame: identify(find_stars(f), camera, config=config))
+            c_base.append(dc)
         c = twin.comparison()
-        rows.append((path.name, statistics.median(t_twin), statistics.median(t_base), c, twin))
-        print(path.name, f"{rows[-1][1]:.2f} s", flush=True)
+        med = statistics.median
+        rows.append((path.name, med(t_twin), med(c_twin), med(c_base), c, twin))
+        print(path.name, f"{rows[-1][1]:.2f} s wall, {rows[-1][2]:.2f} s CPU", flush=True)
         if args.figures and "Alt60_Azi45_" in path.name:
             from startrack.twin.plots import plot_twin
 
@@ -94,27 +97,32 @@ def main() -> None:
         f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}; "
         f"load average {load:.1f} at the end of the run. Median of {args.repeats} runs.",
         "",
-        "| frame | twin s | centroid + identify s | ratio | detected real / twin | "
-        "ZP diff mag | FWHM diff | background diff | noise diff | faint stars |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| frame | twin wall s | twin CPU s | centroid + identify CPU s | CPU ratio | "
+        "detected real / twin | ZP diff mag | FWHM diff | background diff | noise diff | "
+        "faint stars |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for name, tt, tb, c, twin in rows:
+    for name, tt, tc, tb, c, twin in rows:
         n = c["n_detected"]
         lines.append(
-            f"| {name[18:-10]} | {tt:.2f} | {tb:.2f} | {tt / tb:.1f} | "
+            f"| {name[18:-10]} | {tt:.2f} | {tc:.2f} | {tb:.2f} | {tc / tb:.1f} | "
             f"{n['real']:.0f} / {n['twin']:.0f} ({100 * n['relative']:+.1f} %) | "
             f"{c['zero_point_mag']['difference']:+.3f} | {100 * c['fwhm_px']['relative']:+.1f} % | "
             f"{100 * c['background_adu']['relative']:+.2f} % | "
             f"{100 * c['noise_adu']['relative']:+.2f} % | {twin.n_faint_stars} |"
         )
     med_t = statistics.median(r[1] for r in rows)
-    med_ratio = statistics.median(r[1] / r[2] for r in rows)
+    med_c = statistics.median(r[2] for r in rows)
+    worst_c = max(r[2] for r in rows)
+    med_ratio = statistics.median(r[2] / r[3] for r in rows)
     lines += [
         "",
-        f"- twin, median over frames: **{med_t:.2f} s** (target <= 5 s a frame): "
-        f"{'PASS' if med_t <= 5 else 'FAIL'}; worst {max(r[1] for r in rows):.2f} s. "
-        f"On a loaded machine the ratio to centroid + identify of the same frame "
-        f"(median {med_ratio:.1f}x) is the steadier figure.",
+        f"- twin, median over frames: **{med_c:.2f} s CPU** (worst {worst_c:.2f} s), "
+        f"{med_t:.2f} s wall at load {load:.1f} (target <= 5 s a frame): "
+        f"{'PASS' if worst_c <= 5 else 'FAIL'} on CPU time (one thread: the wall time on a "
+        f"core of its own), {'PASS' if med_t <= 5 else 'FAIL'} on this run's wall time. The "
+        f"ratio to centroid + identify of the same frame (median {med_ratio:.1f}x CPU) is the "
+        "steadier figure.",
         "- issue targets: detected within 15 %, ZP within 0.2 mag, FWHM within 10 %, "
         "background and noise within 10 %.",
     ]

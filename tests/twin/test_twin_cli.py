@@ -38,7 +38,7 @@ def test_bad_input_one_line_exit_2(flat_frame, capsys, extra, message):
     assert code == 2
     assert message in err
     assert len(err.strip().splitlines()) == 1
-    assert not (d / "out" / "twin.json").exists()
+    assert not (d / "out" / "comparison.json").exists()
 
 
 def test_unidentifiable_frame_exit_2(flat_frame, capsys):

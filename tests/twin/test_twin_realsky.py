@@ -98,7 +98,7 @@ def test_twin_detected_counts_all_within_15_percent(esa_twins):
 
 
 def test_twin_cli_writes_fits_png_json(realsky_dir, tmp_path, esa_twins):
-    """``startrack twin`` on one frame: twin.fits (the frame's size), twin.png, JSON keys."""
+    """``startrack twin`` on one frame: twin.fits (the frame's size), comparison.png, JSON keys."""
     import contextlib
     import io
 
@@ -130,6 +130,11 @@ def test_twin_cli_writes_fits_png_json(realsky_dir, tmp_path, esa_twins):
     }  # fmt: skip
     data = fits.getdata(tmp_path / "out" / "twin.fits")
     assert data.shape == (768, 1024)
-    assert (tmp_path / "out" / "twin.png").stat().st_size > 50_000
-    on_disk = json.loads((tmp_path / "out" / "twin.json").read_text())
+    # The twin's truth sidecar (twin.json) stays beside it: it reads back as a frame.
+    from startrack.frames import read_frame
+
+    back = read_frame(tmp_path / "out" / "twin.fits")
+    assert back.stars is not None and len(back.stars) > 100
+    assert (tmp_path / "out" / "comparison.png").stat().st_size > 50_000
+    on_disk = json.loads((tmp_path / "out" / "comparison.json").read_text())
     assert on_disk["comparison"] == d["comparison"]

@@ -19,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Solve a real frame with its calibrated camera, measure its background, noise, "
             "photometric zero point, colour term and PSF, render the same field at the solved "
             "attitude with those parameters to DIR/twin.fits, and write the comparison "
-            "(DIR/twin.png, DIR/twin.json). See docs/twin.md."
+            "(DIR/comparison.png, DIR/comparison.json). See docs/twin.md."
         ),
     )
     p.add_argument("frame", metavar="FRAME", help="the real frame (FITS, TIFF, PNG...)")
@@ -121,11 +121,14 @@ def _twin(args: argparse.Namespace) -> int:
         time_utc=time_utc,
         name=Path(args.frame).name,
     )
-    written = [str(write_frame(twin.twin_frame, out / "twin.fits"))]
-    written.append(str(plot_twin(twin, out / "twin.png", camera=camera)))
+    from startrack.frames.sidecar import sidecar_path
+
+    image_path = write_frame(twin.twin_frame, out / "twin.fits")
+    written = [str(image_path), str(sidecar_path(image_path))]
+    written.append(str(plot_twin(twin, out / "comparison.png", camera=camera)))
     record = twin.to_dict()
-    record["written"] = [*written, str(out / "twin.json")]
-    atomic_write_json(out / "twin.json", to_jsonable(record))
+    record["written"] = [*written, str(out / "comparison.json")]
+    atomic_write_json(out / "comparison.json", to_jsonable(record))
     if args.json:
         print_json(record)
         return 0

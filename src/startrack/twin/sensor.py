@@ -176,7 +176,7 @@ def noise_model(
     if bias_adu is None and smallest > 0:
         bias, source = smallest, "assumed: read noise negligible against the sky"
     elif bias_adu is None:
-        bias, source = 0.0, "assumed 0 (the variance exceeds the sky's shot noise)"
+        bias, source = 0.0, "assumed 0: the variance exceeds the sky's shot noise"
     elif bias_adu < smallest:
         bias, source = smallest, "given bias raised: the variance is below its shot noise"
     else:
