@@ -170,10 +170,8 @@ def end_to_end(paths) -> tuple[float, float]:
 
 
 def figures(frames0) -> list[str]:
-    from matplotlib.figure import Figure
-
     from startrack.calibrate.sky.plots import quiver_frames
-    from startrack.fileio import atomic_path
+    from startrack.figures import new_figure, save_figure
 
     out = HERE.parent / "docs" / "images"
     frames = [dataclasses.replace(f, result=_keep_snr(f.result, 10.0)) for f in frames0]
@@ -183,7 +181,8 @@ def figures(frames0) -> list[str]:
         for mode in ("off", "absorb")
     }
     low = [k for k, p in enumerate(cals["off"].fitted) if "Alt40" in cals["off"].frames[p].name]
-    fig = Figure(figsize=(13, 7.0), layout="constrained")
+    fig = new_figure((13, 7.0))
+    fig.set_layout_engine("constrained")
     top, bottom = fig.subfigures(2, 1)
     kw = {"frames": low, "cells": (4, 3), "cell_gain": 3.0}
     quiver_frames(top, cals["off"], **kw)
@@ -191,8 +190,7 @@ def figures(frames0) -> list[str]:
     top.suptitle("refraction off: the 40 deg frames' residuals shrink vertically", fontsize=10)
     bottom.suptitle("refraction absorbed (two terms a frame): the pattern is gone", fontsize=10)
     path = out / "calibrate_sky_quiver.png"
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90)
+    save_figure(fig, path)
     written.append(str(path))
     from startrack.calibrate.sky.plots import plot_residuals
 

@@ -24,11 +24,10 @@ def _instrumental(m, zero_point_mag: float) -> np.ndarray:
 
 def plot_twin(twin: Twin, path: str | Path, *, camera) -> Path:
     """Write the comparison PNG of ``twin`` to ``path`` (atomically); returns the path."""
-    from matplotlib.figure import Figure
+    from startrack.figures import new_figure, save_figure
 
-    from startrack.fileio import atomic_path
-
-    fig = Figure(figsize=(15, 9.5), layout="constrained")
+    fig = new_figure((15, 9.5))
+    fig.set_layout_engine("constrained")
     axes = fig.subplots(2, 3)
     real_img = np.asarray(twin.frame.image, float)
     twin_img = np.asarray(twin.twin_frame.image, float)
@@ -106,10 +105,7 @@ def plot_twin(twin: Twin, path: str | Path, *, camera) -> Path:
     ax.set_title("background histogram")
     ax.legend(fontsize=8)
 
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    return path
+    return save_figure(fig, path)
 
 
 def _fwhm_per_width(psf) -> float:

@@ -13,7 +13,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from startrack.fileio import atomic_path, check_writable_dir
+from startrack.figures import new_figure, save_figure
+from startrack.fileio import check_writable_dir
 
 __all__ = ["binned_rms", "plot_residuals", "quiver_field", "quiver_frames"]
 
@@ -22,15 +23,13 @@ _KEY_PX = 0.1
 
 
 def _figure(figsize: tuple[float, float]) -> Any:
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=figsize, layout="constrained")
+    fig = new_figure(figsize)
+    fig.set_layout_engine("constrained")
+    return fig
 
 
 def _save(fig: Any, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    return path
+    return save_figure(fig, path)
 
 
 def binned_rms(x: NDArray, r: NDArray, edges: NDArray) -> tuple[NDArray, NDArray, NDArray]:
