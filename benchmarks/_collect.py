@@ -19,6 +19,8 @@ ORDER = (
     "identify",
     "calibrate_onorbit",
     "calibrate_ground",
+    "calibrate_sky",
+    "twin",
     "hardware",
     "pipeline",
 )

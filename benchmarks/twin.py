@@ -61,7 +61,8 @@ def main() -> None:
     args = p.parse_args()
     paths = sorted(FRAMES_DIR.glob("*.tiff"))
     if len(paths) != 8:
-        raise SystemExit(f"need the 8 ESA TIFFs in {FRAMES_DIR}")
+        print(f"benchmarks/twin.py: skipped, the 8 ESA TIFFs are not in {FRAMES_DIR}")
+        return
     camera = calibrate_sky(load_sky_frames(paths, NOMINAL), NOMINAL).camera
     frames = [read_frame(q) for q in paths]
     ptc = photon_transfer_of_images([f.image for f in frames])

@@ -132,3 +132,45 @@ def test_zero_point_and_colour_term_recovered():
     assert abs(zp.colour_term + 0.3) < 4 * zp.colour_term_sigma
     assert zp.rms_mag == pytest.approx(0.05, rel=0.15)
     assert zp.n_rejected >= 18
+
+
+def test_faint_stars_follow_the_counts():
+    """A field complete to 7.5 only gets the all-sky counts' share beyond it (Poisson, 4 sigma).
+
+    The field's share is set by its own stars at 5-7.5; the reference is the
+    tabulated cumulative counts, integrated here independently (log-linear).
+    """
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    from startrack.catalog import Catalog, vectors_to_radec
+    from startrack.twin.faint import ALL_SKY_COUNTS, add_faint_stars
+
+    rng = np.random.default_rng(2)
+    radius = np.radians(8.0)
+    n_bright = 300
+    cos_t = rng.uniform(np.cos(radius), 1.0, n_bright)
+    phi = rng.uniform(0, 2 * np.pi, n_bright)
+    s = np.sqrt(1 - cos_t**2)
+    v = np.column_stack([s * np.cos(phi), s * np.sin(phi), cos_t])
+    ra, dec = vectors_to_radec(v)
+    mag = rng.uniform(5.0, 7.5, n_bright)
+    cat = Catalog.from_arrays(hip=np.arange(n_bright), ra_rad=ra, dec_rad=dec, mag=mag)
+    # Boresight +z (R_cam_from_icrs = identity); faint limit ZP - 2.5 log10(2 noise) = 10.
+    real = SimpleNamespace(attitude=Rotation.identity(), zero_point=SimpleNamespace(
+        zero_point_mag=10.0 + 2.5 * np.log10(2.0)))  # fmt: skip
+    out, n_added = add_faint_stars(cat, real, None, noise_adu=1.0, rng=rng)
+    m_tab, n_tab = np.array(ALL_SKY_COUNTS).T
+
+    def cumulative(m):
+        return 10 ** np.interp(m, m_tab, np.log10(n_tab))
+
+    share = n_bright / (cumulative(7.5) - cumulative(5.0))
+    expected = share * (cumulative(10.0) - cumulative(7.5))
+    assert abs(n_added - expected) < 4 * np.sqrt(expected)
+    assert len(out) == n_bright + n_added
+    added = out.mag[n_bright:]
+    assert added.min() >= 7.5 and added.max() <= 10.0 + 0.25
+    # They are in the field's cone.
+    assert np.all(out.vectors[n_bright:, 2] >= np.cos(radius) - 1e-9)

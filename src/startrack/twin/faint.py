@@ -1,17 +1,20 @@
 """Stars fainter than the catalog's completeness, so that a twin shows as many stars as the sky.
 
-Hipparcos is complete to about V = 7.3-9 (ESA 1997, vol. 1, sec. 1.2): a
-camera that detects stars to magnitude 9-10 sees many stars the catalog does
-not hold.  The twin adds them statistically, with random positions: in each
-0.25-mag bin fainter than :data:`COMPLETE_MAG` (to where a star's flux is
-twice the background noise, far below detection) it draws (Poisson) the
-number of stars the all-sky counts predict for the field beyond those the
-catalog has there.  The counts follow the cumulative number of stars brighter
-than ``V`` over the whole sky (:data:`ALL_SKY_COUNTS`: about 2.8x per
-magnitude at V 7-11; Allen's Astrophysical Quantities, star counts),
-scaled to the field by the catalog's own count in its complete range
-(:data:`NORMALISE_MAG`), which carries the field's galactic latitude.  The
-added stars get the colour of the catalog's faintest complete stars in the field.
+Hipparcos is complete to about V = 7.3-9 (ESA 1997, *The Hipparcos and
+Tycho Catalogues*, vol. 1): a camera that detects stars to magnitude 9-10
+sees many stars the catalog does not hold.  The twin adds them
+statistically, with random positions: in each 0.25-mag bin fainter than
+:data:`COMPLETE_MAG` (to where a star's flux is twice the background noise,
+far below detection) it draws (Poisson) the number of stars the all-sky
+counts predict for the field beyond those the catalog has there.  The counts
+are :data:`ALL_SKY_COUNTS`, the number of stars brighter than each magnitude
+over the whole sky in the combined Tycho-2 and UCAC4 catalogues (HNSKY's
+star-count table, hnsky.com/star_count.htm: about 2.8x per magnitude at
+7-11), scaled to the field by the catalog's own count in its complete range
+(:data:`NORMALISE_MAG`), which carries the field's star density at the
+bright end.  Toward the galactic plane the counts steepen with magnitude
+more than the all-sky average does, so there the twin adds too few.  The
+added stars get the colours of the catalog's faint stars in the field.
 """
 
 from __future__ import annotations
@@ -25,18 +28,19 @@ from startrack.catalog import Catalog, vectors_to_radec
 
 __all__ = ["ALL_SKY_COUNTS", "COMPLETE_MAG", "FIRST_FAINT_ID", "NORMALISE_MAG", "add_faint_stars"]
 
-#: (V, number of stars brighter than V over the whole sky).
+#: (magnitude, number of stars brighter over the whole sky): Tycho-2 + UCAC4 (HNSKY).
 ALL_SKY_COUNTS = (
-    (4.0, 5.3e2),
-    (5.0, 1.6e3),
-    (6.0, 4.8e3),
-    (7.0, 1.4e4),
-    (8.0, 4.1e4),
-    (9.0, 1.2e5),
-    (10.0, 3.2e5),
-    (11.0, 8.7e5),
-    (12.0, 2.2e6),
-    (13.0, 5.3e6),
+    (3.0, 191.0),
+    (4.0, 558.0),
+    (5.0, 1744.0),
+    (6.0, 5326.0),
+    (7.0, 16503.0),
+    (8.0, 48559.0),
+    (9.0, 139375.0),
+    (10.0, 382925.0),
+    (11.0, 1048084.0),
+    (12.0, 2955951.0),
+    (13.0, 7346735.0),
 )
 #: Fainter than this the catalog is topped up.
 COMPLETE_MAG = 7.5
