@@ -70,10 +70,14 @@ def todays_chain(stars) -> dict:
     """identify (nominal) -> matches -> onorbit batch --distortion --auto-sigma -> residual."""
     from startrack.attitude import wahba_svd
     from startrack.calibrate.onorbit import Matches, batch, noise_scale
-    from startrack.identify import identify
+    from startrack.calibrate.sky.frames import IDENTIFY_MAX_TIME_S
+    from startrack.identify import IdentifyConfig, identify
 
+    # Default settings but the wall-time guard: at load 15 the default 5 s cut the
+    # search of every frame short (no frame identified); the work bound limits it.
+    config = IdentifyConfig(max_time_s=IDENTIFY_MAX_TIME_S)
     t0, c0 = time.perf_counter(), time.process_time()
-    ids = [identify(s, NOMINAL) for s in stars]
+    ids = [identify(s, NOMINAL, config=config) for s in stars]
     matches = Matches.from_identifications(ids)
     scale = noise_scale(matches, NOMINAL)
     names = ("x0_mm", "y0_mm", "f_mm", "k1_per_mm2", "k2_per_mm4")

@@ -34,7 +34,10 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from startrack.calibrate.sky import calibrate_sky, load_sky_frames  # noqa: E402
-from startrack.calibrate.sky.frames import IDENTIFY_FOCAL_UNCERTAINTY  # noqa: E402
+from startrack.calibrate.sky.frames import (  # noqa: E402
+    IDENTIFY_FOCAL_UNCERTAINTY,
+    IDENTIFY_MAX_TIME_S,
+)
 from startrack.camera import Camera  # noqa: E402
 from startrack.centroid import find_stars  # noqa: E402
 from startrack.fileio import atomic_write_text  # noqa: E402
@@ -66,7 +69,11 @@ def main() -> None:
     camera = calibrate_sky(load_sky_frames(paths, NOMINAL), NOMINAL).camera
     frames = [read_frame(q) for q in paths]
     ptc = photon_transfer_of_images([f.image for f in frames])
-    config = IdentifyConfig(focal_uncertainty=IDENTIFY_FOCAL_UNCERTAINTY, fit_focal=True)
+    config = IdentifyConfig(
+        focal_uncertainty=IDENTIFY_FOCAL_UNCERTAINTY,
+        fit_focal=True,
+        max_time_s=IDENTIFY_MAX_TIME_S,
+    )
     digital_twin(frames[0], camera, photon_transfer=ptc)  # warm-up
     rows = []
     for path, frame in zip(paths, frames, strict=True):

@@ -205,12 +205,20 @@ def _centroids(frame: Any, options: dict, psf_sigma_px: float | None) -> Any:
 def _identify(stars: Any, camera: Camera, attitude: Rotation | None, epoch_jyear: float):
     """Lost in space (unless ``attitude`` is given), then the faint re-match from it."""
     from startrack.attitude import boresight_icrs
-    from startrack.calibrate.sky.frames import IDENTIFY_FOCAL_UNCERTAINTY, faint_database
+    from startrack.calibrate.sky.frames import (
+        IDENTIFY_FOCAL_UNCERTAINTY,
+        IDENTIFY_MAX_TIME_S,
+        faint_database,
+    )
     from startrack.identify import IdentifyConfig, identify
 
     scale = 1.0
     if attitude is None:
-        config = IdentifyConfig(focal_uncertainty=IDENTIFY_FOCAL_UNCERTAINTY, fit_focal=True)
+        config = IdentifyConfig(
+            focal_uncertainty=IDENTIFY_FOCAL_UNCERTAINTY,
+            fit_focal=True,
+            max_time_s=IDENTIFY_MAX_TIME_S,
+        )
         first = identify(stars, camera, config=config)
         if not first.identified:
             raise IdentificationError(

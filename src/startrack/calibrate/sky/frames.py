@@ -39,6 +39,7 @@ from startrack.errors import ConfigError
 __all__ = [
     "DEFAULT_MIN_SNR",
     "IDENTIFY_FOCAL_UNCERTAINTY",
+    "IDENTIFY_MAX_TIME_S",
     "SkyFrame",
     "catalog_at_epoch",
     "faint_database",
@@ -53,6 +54,12 @@ __all__ = [
 DEFAULT_MIN_SNR = 10.0
 #: Relative focal-length uncertainty identification searches over (nominal lens).
 IDENTIFY_FOCAL_UNCERTAINTY = 0.02
+#: Wall-time guard of each identification, s.  The search's work bound
+#: (``max_hypotheses``) is what limits it; the default 5 s guard, meant for
+#: hopeless inputs in real time, cuts real frames short on a loaded machine
+#: (an ESA frame needs ~2000 hypotheses), which would make an offline
+#: calibration depend on the machine's load.
+IDENTIFY_MAX_TIME_S = 120.0
 # Pairs of the faint database: tracking needs none; a tiny range keeps it small.
 _FAINT_MAX_SEPARATION_DEG = 0.01
 
@@ -173,7 +180,11 @@ def load_sky_frames(
             f"got {len(times)}"
         )
     checked = [_check_time(t) for t in times] if times else None
-    config = IdentifyConfig(focal_uncertainty=IDENTIFY_FOCAL_UNCERTAINTY, fit_focal=True)
+    config = IdentifyConfig(
+        focal_uncertainty=IDENTIFY_FOCAL_UNCERTAINTY,
+        fit_focal=True,
+        max_time_s=IDENTIFY_MAX_TIME_S,
+    )
     out = []
     items: Any = list(enumerate(paths))
     if progress:
