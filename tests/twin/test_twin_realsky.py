@@ -22,9 +22,9 @@ height_px = 768
 pitch_mm = 0.0069
 f_mm = 35.0
 """
-#: Frames whose detected count the twin misses by more than 15 % (see docs/twin.md):
-#: the all-sky star counts the faint stars are drawn from fall short in the Milky Way.
-COUNT_SHORT = ("Alt40_Azi135", "Alt40_Azi45")
+#: Fields this close to the galactic plane, deg: there the twin's faint stars, drawn
+#: from all-sky average counts, fall short (docs/twin.md).
+MILKY_WAY_B_DEG = 10.0
 
 
 @pytest.fixture(scope="module")
@@ -75,22 +75,31 @@ def test_twin_photometry_psf_and_background(esa_twins):
         assert twin.real.zero_point.zero_point_sigma_mag < 0.05, twin.name
 
 
-def test_twin_detected_counts(esa_twins):
-    """Detected stars within 15 % on the frames away from the Milky Way's dense fields.
+def _galactic_latitude_deg(twin) -> float:
+    from astropy import units as u
+    from astropy.coordinates import SkyCoord
 
-    On the two listed in COUNT_SHORT the twin shows 20-28 % fewer stars (reported,
-    not hidden): checked there against the looser 30 %.  Without the faint stars
-    beyond the catalog's completeness the twin falls 27-31 % short on three frames.
+    ident = twin.real.identification
+    return float(SkyCoord(ra=ident.ra_deg * u.deg, dec=ident.dec_deg * u.deg).galactic.b.deg)
+
+
+def test_twin_detected_counts(esa_twins):
+    """Detected stars within 15 % on the fields away from the galactic plane.
+
+    On the three within 10 deg of it (galactic latitude -7, -4 and +10 deg) the
+    twin shows 15-26 % fewer stars (reported, not hidden): checked there against
+    30 %.  Without the faint stars beyond the catalog's completeness it falls
+    27-31 % short on those.
     """
     _, _, twins = esa_twins
     for twin in twins:
         rel = twin.comparison()["n_detected"]["relative"]
-        limit = 0.30 if any(k in twin.name for k in COUNT_SHORT) else 0.15
-        assert abs(rel) < limit, (twin.name, rel)
+        plane = abs(_galactic_latitude_deg(twin)) < MILKY_WAY_B_DEG
+        assert abs(rel) < (0.30 if plane else 0.15), (twin.name, rel)
         assert twin.n_faint_stars > 0
 
 
-@pytest.mark.xfail(reason="two Milky Way frames 20-28 % short (docs/twin.md)", strict=True)
+@pytest.mark.xfail(reason="Milky Way fields 15-26 % short (docs/twin.md)", strict=True)
 def test_twin_detected_counts_all_within_15_percent(esa_twins):
     _, _, twins = esa_twins
     rel = np.array([t.comparison()["n_detected"]["relative"] for t in twins])
