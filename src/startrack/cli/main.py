@@ -27,6 +27,7 @@ from startrack.cli import (
     pipeline,
     render,
     scenario,
+    twin,
 )
 from startrack.errors import StartrackError
 
@@ -44,6 +45,7 @@ _COMMAND_MODULES = (
     pipeline,
     scenario,
     demo,
+    twin,
 )
 
 

@@ -185,6 +185,7 @@ def process_frame(
     index: int,
     name: str,
     centroid_options: Mapping[str, Any] | None = None,
+    identify_options: Mapping[str, Any] | None = None,
     keep_image: bool = False,
     source_ms: float = math.nan,
     tracker: Any = None,
@@ -200,6 +201,8 @@ def process_frame(
         Where the frame came from (for the record).
     centroid_options : dict, optional
         Passed to :func:`startrack.centroid.find_stars`.
+    identify_options : dict, optional
+        Passed to :func:`startrack.identify.identify` (``config``, ``database``...).
     keep_image : bool
         Keep the pixels and the labels in the result (for the report's picture).
     source_ms : float
@@ -233,9 +236,10 @@ def process_frame(
         t1 = time.perf_counter()
         t_s = frame_time_s(frame)
         if tracker is None:
-            ident = stage_calls.identify(stars, cam)
+            ident = stage_calls.identify(stars, cam, **dict(identify_options or {}))
             mode = ident.mode
         else:
+            # The tracker holds its own identification options.
             step = tracker.step(stars, index=index, t_s=t_s, rate_rad_s=frame_rate_rad_s(frame))
             ident, mode = step.identification, step.mode
         t2 = time.perf_counter()
