@@ -27,6 +27,15 @@ def render_markdown(runs: dict, comp: dict) -> str:
         f"(once after install; `startrack.identify.warmup()`), load from the disk cache "
         f"{comp['load_s']:.2f} s. First calls below are timed apart from the steady state."
     )
+    pdb = one.get("pair_db")
+    if pdb:
+        lines += [
+            "",
+            f"Pair database of the seed sensor (default magnitude limit Hp "
+            f"{pdb['mag_limit']:.2f}: {pdb['n_stars']} stars, {pdb['n_pairs']} pairs): built in "
+            f"{pdb['build_s']:.2f} s in a fresh cache, loaded from it in {pdb['load_s']:.3f} s "
+            "(median of 5).",
+        ]
     for th in ("1", "all"):
         run = runs.get(th)
         if run is None:

@@ -438,6 +438,40 @@ def run_realsky(repeats: int) -> dict:
     }
 
 
+def time_pair_database() -> dict:
+    """Build (fresh cache) and load (from that cache) of the seed sensor's pair database."""
+    from startrack.camera import Camera
+    from startrack.catalog import Catalog
+    from startrack.identify import PairDatabase
+
+    cat = Catalog.load()
+    cam = Camera.seed_default()
+    old = os.environ.get("STARTRACK_CACHE_DIR")
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["STARTRACK_CACHE_DIR"] = tmp
+        try:
+            t0 = time.perf_counter()
+            db = PairDatabase.for_camera(cam, catalog=cat)
+            build_s = time.perf_counter() - t0
+            loads = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                PairDatabase.for_camera(cam, catalog=cat)
+                loads.append(time.perf_counter() - t0)
+        finally:
+            if old is None:
+                os.environ.pop("STARTRACK_CACHE_DIR", None)
+            else:
+                os.environ["STARTRACK_CACHE_DIR"] = old
+    return {
+        "build_s": build_s,
+        "load_s": float(np.median(loads)),
+        "n_stars": db.n_stars,
+        "n_pairs": db.n_pairs,
+        "mag_limit": db.mag_limit,
+    }
+
+
 def run_worker(args) -> dict:
     if args.threads == "1":
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
@@ -447,6 +481,7 @@ def run_worker(args) -> dict:
     warm_s = warmup()
     out = {"threads": args.threads, "warmup_s": warm_s, "import_and_warmup_s": 0.0}
     out["import_and_warmup_s"] = time.perf_counter() - t0
+    out["pair_db"] = time_pair_database()
     out.update(run_cases(args.n, with_tetra3=not args.no_tetra3, n_tune=args.n_tune))
     out["rendered"] = run_rendered(6, args.repeats, with_tetra3=not args.no_tetra3)
     out["unidentifiable"] = run_unidentifiable(20)
