@@ -41,9 +41,18 @@ def test_spec_parsing():
         ("webcam:0", "unknown source spec 'webcam:0'; allowed: sim, dir:PATH, serial:DEVICE"),
         ("", "empty source spec"),
         ("serial:", "names no device"),
-        ("sim?colour=red", "unknown option.*colour.*allowed: count, dec_deg"),
+        (
+            "sim?colour=red",
+            r"unknown option.*colour.*allowed: attitudes, count, dec_deg.*"
+            r"or a render setting \(adc_bits",
+        ),
         ("sim?count=x", "bad value 'x' for option 'count'"),
-        ("sim?profile=spin", "profile 'spin' unknown; allowed: fixed, random, slew"),
+        ("sim?profile=spin", "profile 'spin' unknown; allowed: random, fixed, slew, table"),
+        ("sim?profile=random&ra_deg=10", "profile=random takes no ra_deg"),
+        ("sim?profile=fixed&rate_deg_per_s=0,0,1", "profile=fixed takes no rate_deg_per_s"),
+        ("sim?profile=table", "attitudes=FILE goes with profile=table"),
+        ("sim?rate_deg_per_s=0,0,1&rate_x_deg_per_s=2", "smears frames without moving them"),
+        ("sim?read_noise=3", r"unknown option\(s\) read_noise"),
     ],
 )
 def test_bad_specs_are_one_line_errors(spec, match):
@@ -168,6 +177,35 @@ def test_simulated_fixed_points_where_asked(small_camera):
     )
     ra, dec = vectors_to_radec(boresight_icrs(frame.attitude))
     assert (float(np.degrees(ra)), float(np.degrees(dec))) == pytest.approx((10.0, 20.0))
+
+
+def test_with_settings_changes_the_signal_and_keeps_the_sequence(small_camera):
+    src = SimulatedSource(
+        small_camera, profile=AttitudeProfile(kind="fixed"), exposure_s=0.5, noiseless=True, rng=2
+    )
+    bias_adu = 100.0  # the renderer's default detector
+    a = src.frame(0).image.astype(np.int64) - bias_adu
+    # Sky, dark current and star light are all e- per second: twice the
+    # exposure, or half the e- per ADU, is twice the ADU in every pixel, to
+    # the quantisation: |rint(2 s) - 2 rint(s)| <= 1 ADU.
+    longer = src.with_settings(exposure_s=1.0).frame(0)
+    higher_gain = src.with_settings(gain_e_per_adu=src.gain_e_per_adu / 2).frame(0)
+    assert longer.exposure_s == 1.0 and higher_gain.gain_e_per_adu == src.gain_e_per_adu / 2
+    for frame in (longer, higher_gain):
+        b = frame.image.astype(np.int64) - bias_adu
+        assert b.max() > 2 * 50 and np.abs(b - 2 * a).max() <= 1
+    # The same attitudes and noise streams, frame by frame (random profile, noisy).
+    noisy = SimulatedSource(small_camera, count=3, rng=4)
+    variant = noisy.with_settings(exposure_s=0.3)
+    assert variant.count == 3 and variant.exposure_s == 0.3 and noisy.exposure_s == 0.1
+    for i in range(3):
+        assert variant.frame(i).attitude.approx_equal(noisy.frame(i).attitude)
+    assert np.array_equal(noisy.with_settings().frame(1).image, noisy.frame(1).image)
+    with pytest.raises(ConfigError, match="unknown render setting"):
+        noisy.with_settings(colour=1.0)
+    drawn = SimulatedSource(small_camera, vary=[("exposure_s", 0.1, 0.2)], rng=4)
+    with pytest.raises(ConfigError, match="exposure_s is drawn per frame"):
+        drawn.with_settings(exposure_s=0.3)
 
 
 @pytest.mark.realsky

@@ -10,6 +10,7 @@ from astropy.coordinates import SkyCoord
 from astropy.io import fits
 from astropy.wcs import WCS
 
+from startrack.camera import PolynomialCamera
 from startrack.errors import FrameFormatError, FrameIOError
 from startrack.frames import (
     STAR_COLUMNS,
@@ -93,8 +94,39 @@ def test_plain_images_without_sidecar(tmp_path):
     np.testing.assert_array_equal(f.image, gray)
     assert f.camera is None and f.stars is None and f.units == "adu"
     j = read_frame(tmp_path / "c.jpg")
-    assert j.image.shape == (20, 30) and j.image.dtype == np.uint8
-    assert np.abs(j.image.astype(int) - gray).max() <= 8  # JPEG is lossy
+    # Colour -> float32 luminance; a grey image in three channels comes back grey.
+    assert j.image.shape == (20, 30) and j.image.dtype == np.float32
+    assert np.abs(j.image - gray).max() <= 8  # JPEG is lossy
+
+
+# ITU-R BT.709-6, item 3.2: Y = 0.2126 R + 0.7152 G + 0.0722 B (the published
+# constants; skimage's 0.2125/0.7154/0.0721 round the primaries differently).
+_BT709 = (0.2126, 0.7152, 0.0722)
+
+
+@pytest.mark.parametrize("fmt", ["png", "tiff", "npz"])
+def test_every_reader_turns_colour_grey_by_bt709(tmp_path, fmt):
+    from PIL import Image
+
+    # One pure channel per third of the image, 200 ADU: each third reads 200 w_c.
+    rgb = np.zeros((6, 9, 3), np.uint8)
+    for c in range(3):
+        rgb[:, 3 * c : 3 * c + 3, c] = 200
+    path = tmp_path / f"rgb.{fmt}"
+    if fmt == "png":
+        Image.fromarray(rgb).save(path)
+    elif fmt == "tiff":
+        import tifffile
+
+        tifffile.imwrite(path, rgb, photometric="rgb")
+    else:
+        np.savez(path, image=rgb)
+    img = read_frame(path).image
+    assert img.shape == (6, 9)
+    for c, weight in enumerate(_BT709):
+        # 3e-4 of 200 ADU: the rounding of the constants, far below the 33-143 ADU
+        # between these weights and the plain mean (66.7 ADU each).
+        np.testing.assert_allclose(img[:, 3 * c : 3 * c + 3], 200 * weight, atol=0.06)
 
 
 @pytest.mark.realsky
@@ -106,10 +138,61 @@ def test_real_camera_tiff(realsky_dir):
     assert f.image.ndim == 2 and f.image.dtype == np.uint16
 
 
-@pytest.mark.parametrize("distortion", [False, True, "tilt"])
+def _polynomial_camera(seed_camera, *, surface: str, order: int = 3) -> PolynomialCamera:
+    """Eq. (2) fitted to a distorted, tilted pinhole (what a ground calibration gives)."""
+    truth = seed_camera.replace(k1_per_mm2=-2e-4, tilt_rad=0.01, tilt_azimuth_rad=0.5)
+    g = np.linspace(-0.5, 1023.5, 33)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    v = truth.pixel_to_vector(x, y)
+    return PolynomialCamera.fit(
+        x, y, v, order=order, width_px=1024, height_px=1024, pitch_mm=0.015, surface=surface
+    )
+
+
+@pytest.fixture(scope="module")
+def poly_frames(seed_camera, catalog):
+    def frame(surface):
+        cam = _polynomial_camera(seed_camera, surface=surface)
+        return render_frame(cam, (120.0, -30.0, 10.0), catalog=catalog, rng=3)
+
+    return {surface: frame(surface) for surface in ("direction", "tangent")}
+
+
+@pytest.mark.parametrize(
+    ("surface", "fmt"), [*(("direction", fmt) for fmt in FORMATS), ("tangent", "fits")]
+)
+def test_polynomial_camera_frames_round_trip(poly_frames, tmp_path, surface, fmt):
+    f = poly_frames[surface]
+    cam = f.camera
+    path = write_frame(f, tmp_path / f"p.{fmt}")
+    back = read_frame(path)
+    assert back.camera == cam
+    np.testing.assert_array_equal(back.image, f.image)
+    np.testing.assert_array_equal(back.stars["x_px"], f.stars["x_px"])
+    np.testing.assert_allclose(back.attitude.as_matrix(), f.attitude.as_matrix(), atol=1e-15)
+    sidecar_path(path).unlink()
+    assert read_frame(path).camera == cam  # the file alone
+    if fmt == "fits":
+        # Without the SIDECAR HDU the header's CAM cards (kx, ky as CAM KX <k>) still
+        # describe it, to the 14-16 digits a header card holds: 1e-13 rad is 3e-7 px.
+        with fits.open(path) as hdul:
+            assert hdul[0].header["CAM MODEL"] == "polynomial"
+            fits.HDUList([hdul[0], hdul["STARS"]]).writeto(tmp_path / "h.fits")
+        header_cam = read_frame(tmp_path / "h.fits").camera
+        assert header_cam.replace(kx=cam.kx, ky=cam.ky) == cam
+        g = np.linspace(-0.5, 1023.5, 9)
+        gx, gy = np.meshgrid(g, g)
+        np.testing.assert_allclose(
+            header_cam.pixel_to_vector(gx, gy), cam.pixel_to_vector(gx, gy), rtol=0, atol=1e-13
+        )
+
+
+@pytest.mark.parametrize("distortion", [False, True, "tilt", "direction", "tangent"])
 def test_fits_wcs_maps_truth_to_catalog(seed_camera, catalog, tmp_path, distortion):
     cam = seed_camera
-    if distortion:
+    if distortion in ("direction", "tangent"):
+        cam = _polynomial_camera(seed_camera, surface=distortion)
+    elif distortion:
         cam = cam.replace(k1_per_mm2=-2e-4, k2_per_mm4=3e-7, p1=2e-5, p2=-1e-5)
     if distortion == "tilt":
         cam = cam.replace(tilt_rad=0.01, tilt_azimuth_rad=0.5, rotation_rad=0.003)

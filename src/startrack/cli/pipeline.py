@@ -3,21 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
-from startrack.cli._common import positive_int, print_json
+from startrack.cli._common import (
+    add_observer_arguments,
+    non_negative_int,
+    observer_from_args,
+    positive_int,
+    print_json,
+)
 
 __all__ = ["register"]
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
 
 
 def _add_cluster_flags(p: argparse.ArgumentParser) -> None:
@@ -50,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--source",
         default="sim",
         metavar="SPEC",
-        help="sim[?key=value&...] | dir:PATH | serial:DEVICE[?baud=B] (default sim)",
+        help="sim[?key=value&...] (options in docs/hardware.md: profile, ra_deg, rate_deg_per_s, "
+        "render settings...) | dir:PATH | serial:DEVICE[?baud=B] (default sim: random attitudes)",
     )
     run.add_argument("--frames", type=positive_int, required=True, metavar="N")
     run.add_argument(
@@ -64,8 +62,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="F.toml",
         help="camera the 'sim' source renders with (default: the seed sensor)",
     )
-    run.add_argument("--calibrate", choices=("ekf", "batch"), help="on-orbit calibration")
-    run.add_argument("--seed", type=_seed, default=0, help="seed of simulated frames")
+    from startrack.cli.calibrate import estimator_name
+
+    run.add_argument(
+        "--calibrate",
+        type=estimator_name,
+        metavar="METHOD",
+        help="on-orbit calibration after identification: ekf, batch, paper-ekf or lse "
+        "(startrack.calibrate.onorbit.ESTIMATORS)",
+    )
+    run.add_argument("--seed", type=non_negative_int, default=0, help="seed of simulated frames")
     run.add_argument(
         "--centroid-method", default="iwcog", choices=("cog", "wcog", "iwcog", "gauss")
     )
@@ -110,10 +116,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         nargs="+",
         default=[],
         metavar="NAME=VALUE",
-        help="fix a render setting for every frame (e.g. exposure_s=0.2)",
+        help="fix an option of the simulated frames for every frame: a render setting "
+        "(exposure_s=0.2, noiseless=true) or the attitude profile (profile=slew, "
+        "rate_deg_per_s=0,0,0.5, ra_deg=10, interval_s=0.5); see docs/hardware.md",
     )
     ds.add_argument("--camera", metavar="F.toml", help="camera (default: the seed sensor)")
-    ds.add_argument("--seed", type=_seed, default=0, help="master seed (default 0)")
+    ds.add_argument("--seed", type=non_negative_int, default=0, help="master seed (default 0)")
     ds.add_argument("--no-progress", action="store_true", help="no progress bar")
     ds.add_argument("--json", action="store_true", help="machine-readable output")
     ds.set_defaults(func=_dataset)
@@ -131,7 +139,10 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Join per-frame identifications (startrack identify --out id.json) into the "
             "matches table that 'startrack calibrate onorbit' reads: frame, hip, x_px, y_px, "
             "sigma_px, ux_icrs, uy_icrs, uz_icrs. ICRS vectors come from the catalog by HIP "
-            "(at the identification epoch, J2026.0), sigma_px from the stars files."
+            "(at the identification epoch, J2026.0, or the frames' time), sigma_px from the "
+            "stars files. When the frame times are known (--sidecars, the identification "
+            "files, or --time), it adds ux_app, uy_app, uz_app: the apparent directions "
+            "(aberration), which on-orbit calibration then fits."
         ),
     )
     mt.add_argument("ids", nargs="+", metavar="ID.json", help="identification files, frame order")
@@ -144,7 +155,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     mt.add_argument(
         "--sigma-px", type=float, default=0.1, help="sigma_px without stars files (0.1)"
     )
-    mt.add_argument("--epoch-jyear", type=float, default=None, help="catalog epoch (2026.0)")
+    mt.add_argument(
+        "--epoch-jyear",
+        type=float,
+        default=None,
+        help="catalog epoch (default: the frames' time, else 2026.0)",
+    )
+    mt.add_argument(
+        "--sidecars",
+        nargs="+",
+        metavar="FRAME",
+        help=(
+            "the frame of each identification (its .json sidecar or the image beside it, "
+            "same order), for its time and observer"
+        ),
+    )
+    add_observer_arguments(
+        mt, what="one time (and observer) for every frame, overriding what the files record"
+    )
     mt.add_argument("--out", required=True, metavar="matches.ecsv")
     mt.add_argument("--json", action="store_true", help="machine-readable output")
     mt.set_defaults(func=_matches)
@@ -152,12 +180,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 # ---------------------------------------------------------------------- handlers
 def _run(args: argparse.Namespace) -> int:
-    from startrack.cli._common import load_camera
+    from startrack.cli._common import load_camera, require_pinhole
     from startrack.pipeline.report import write_report
     from startrack.pipeline.run import RunConfig, run_pipeline
 
     camera = None if args.camera is None else load_camera(args.camera)
     true_camera = load_camera(args.true_camera)
+    if args.calibrate:
+        # On-orbit calibration estimates the pinhole's f, x0, y0 from its start
+        # (--camera, else the simulated camera) and reports errors against the truth.
+        start = camera if camera is not None else true_camera
+        spec = args.camera if camera is not None else args.true_camera
+        require_pinhole(start, what="run --calibrate (it estimates f_mm, x0_mm, y0_mm)", spec=spec)
+        require_pinhole(
+            true_camera,
+            what="run --calibrate (errors against the --true-camera's f_mm, x0_mm, y0_mm)",
+            spec=args.true_camera,
+        )
     config = RunConfig(
         source=args.source,
         n_frames=args.frames,
@@ -186,6 +225,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _parse_set(items: list[str]) -> dict:
+    """``NAME=VALUE`` strings -> options (values are converted by the configuration)."""
     from startrack.errors import ConfigError
 
     out: dict = {}
@@ -193,20 +233,14 @@ def _parse_set(items: list[str]) -> dict:
         name, sep, value = item.partition("=")
         if not sep or not name:
             raise ConfigError(f"--set expects NAME=VALUE, got {item!r}")
-        if value.lower() in ("true", "false"):
-            out[name] = value.lower() == "true"
-            continue
-        try:
-            out[name] = float(value)
-        except ValueError:
-            raise ConfigError(f"--set {name}: value must be a number, got {value!r}") from None
+        out[name.strip()] = value.strip()
     return out
 
 
 def _dataset(args: argparse.Namespace) -> int:
-    from startrack.cli._common import load_camera
+    from startrack.camera import Camera
+    from startrack.cli._common import load_camera, require_pinhole
     from startrack.errors import ConfigError
-    from startrack.pipeline import _stages
     from startrack.pipeline.dataset import (
         DatasetConfig,
         generate_dataset,
@@ -219,24 +253,27 @@ def _dataset(args: argparse.Namespace) -> int:
             "dataset needs --frames N and --out DIR (or 'startrack dataset verify DIR')"
         )
     render = _parse_set(args.set)
-    allowed = set(_stages.render_setting_names())
-    bad = sorted(set(render) - allowed)
-    if bad:
-        raise ConfigError(
-            f"--set: unknown render setting(s) {', '.join(bad)}; "
-            f"allowed: {', '.join(sorted(allowed))}"
-        )
     table = None
     if args.attitudes != "random":
         table = load_attitudes(args.attitudes)
+    camera = load_camera(args.camera)
+    vary = parse_vary(args.vary)
+    pinhole_fields = {f.name for f in dataclasses.fields(Camera)}
+    for name, _, _ in vary:
+        if name in pinhole_fields:
+            require_pinhole(
+                camera,
+                what=f"dataset --vary {name} (a pinhole-radial parameter)",
+                spec=args.camera,
+            )
     config = DatasetConfig(
         n_frames=args.frames,
         seed=args.seed,
         format=args.format,
-        camera=load_camera(args.camera),
+        camera=camera,
         attitudes=args.attitudes,
         attitude_table=table,
-        vary=parse_vary(args.vary),
+        vary=vary,
         render=render,
     )
     result = generate_dataset(
@@ -290,18 +327,30 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def _matches(args: argparse.Namespace) -> int:
-    from startrack.pipeline.stages import matches_from_files
+    from startrack.pipeline.stage_calls import matches_from_files
 
     m = matches_from_files(
         args.ids,
         stars=args.stars,
         default_sigma_px=args.sigma_px,
         epoch_jyear=args.epoch_jyear,
+        sidecars=args.sidecars,
+        observer=observer_from_args(args),
         out_path=args.out,
     )
-    info = {"out": args.out, "n_matches": len(m), "n_frames": m.n_frames}
+    info = {
+        "out": args.out,
+        "n_matches": len(m),
+        "n_frames": m.n_frames,
+        "apparent": m.has_apparent,
+    }
     if args.json:
         print_json(info)
     else:
-        print(f"wrote {len(m)} matched stars of {m.n_frames} frames to {args.out}")
+        directions = (
+            "catalog and apparent directions"
+            if m.has_apparent
+            else "catalog directions only (no frame time: aberration not corrected)"
+        )
+        print(f"wrote {len(m)} matched stars of {m.n_frames} frames to {args.out}: {directions}")
     return 0

@@ -12,9 +12,12 @@ source spec string, the form the command line uses:
     :class:`~startrack.hardware.directory.DirectorySource`; a bare path to an
     existing directory means the same.
 ``serial:DEVICE[?OPTIONS]``
-    :class:`~startrack.hardware.serial.camera.SerialCameraSource`; ``DEVICE`` is
+    :class:`~startrack.hardware.serial.capture.SerialCameraSource`; ``DEVICE`` is
     a port (``/dev/ttyACM0``, ``COM3``) or any pyserial URL (``loop://``,
     ``socket://HOST:PORT``, ``rfc2217://HOST:PORT``).
+``opencv:TARGET[?OPTIONS]``
+    :class:`~startrack.hardware.opencv.OpenCVSource`: a camera index (``0``),
+    a device (``/dev/video0``) or a video file, through OpenCV.
 
 ``OPTIONS`` is ``key=value`` pairs joined by ``&`` (each source documents its
 keys; an unknown key is an error that lists the allowed ones), for example
@@ -85,6 +88,12 @@ class BaseSource:
     def len_hint(self) -> int | None:
         return self.count
 
+    def _capped_len(self, n_items: int, *, loop: bool) -> int | None:
+        """``len_hint`` of a source of ``n_items`` (endless when it loops), capped by ``count``."""
+        if loop:
+            return self.count
+        return n_items if self.count is None else min(n_items, self.count)
+
     def _frames(self) -> Iterator[Any]:  # pragma: no cover - abstract
         raise NotImplementedError
 
@@ -150,10 +159,7 @@ class ArraySource(BaseSource):
 
     @property
     def len_hint(self) -> int | None:
-        if self.loop:
-            return self.count
-        n = len(self._items)
-        return n if self.count is None else min(n, self.count)
+        return self._capped_len(len(self._items), loop=self.loop)
 
     def _frames(self) -> Iterator[Any]:
         from startrack.hardware._frame import make_frame
@@ -183,7 +189,7 @@ class SourceSpec:
     options: Mapping[str, str] = field(default_factory=dict)
 
 
-_KINDS = ("sim", "dir", "serial")
+_KINDS = ("sim", "dir", "serial", "opencv")
 
 
 def parse_options(query: str) -> dict[str, str]:
@@ -209,7 +215,7 @@ def parse_source_spec(spec: str) -> SourceSpec:
     from pathlib import Path
 
     text = str(spec).strip()
-    allowed = "allowed: sim, dir:PATH, serial:DEVICE[?baud=921600]"
+    allowed = "allowed: sim, dir:PATH, serial:DEVICE[?baud=921600], opencv:CAMERA|FILE"
     if not text:
         raise ConfigError(f"empty source spec; {allowed}")
     kind, sep, rest = text.partition(":")
@@ -286,9 +292,13 @@ def _factory(kind: str) -> Callable[..., FrameSource]:
 
         return DirectorySource.from_options
     if kind == "serial":
-        from startrack.hardware.serial.camera import SerialCameraSource
+        from startrack.hardware.serial.capture import SerialCameraSource
 
         return SerialCameraSource.from_options
+    if kind == "opencv":
+        from startrack.hardware.opencv import OpenCVSource
+
+        return OpenCVSource.from_options
     raise ConfigError(f"unknown source kind {kind!r}; allowed: {', '.join(_KINDS)}")
 
 
@@ -296,14 +306,21 @@ def _factory(kind: str) -> Callable[..., FrameSource]:
 
 
 def take_options(
-    where: str, options: Mapping[str, Any], schema: Mapping[str, Callable[[Any], Any]]
+    where: str,
+    options: Mapping[str, Any],
+    schema: Mapping[str, Callable[[Any], Any]],
+    *,
+    allowed: str | None = None,
 ) -> dict[str, Any]:
-    """Convert ``options`` with ``schema`` (name -> converter); reject unknown names."""
+    """Convert ``options`` with ``schema`` (name -> converter); reject unknown names.
+
+    ``allowed`` replaces the sorted list of names in the error message.
+    """
     unknown = sorted(set(options) - set(schema))
     if unknown:
         raise ConfigError(
             f"{where}: unknown option(s) {', '.join(unknown)}; "
-            f"allowed: {', '.join(sorted(schema))}"
+            f"allowed: {allowed or ', '.join(sorted(schema))}"
         )
     out: dict[str, Any] = {}
     for key, value in options.items():

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from startrack.camera import Camera, is_camera
 from startrack.errors import IdentificationError
 from startrack.identify.centroid_field import CentroidField
 from startrack.identify.config import IdentifyConfig
@@ -256,12 +257,10 @@ def _too_few(field: CentroidField, need: int, what: str, t0: float) -> Identific
 
 
 def _check_camera(camera) -> None:
-    for name in ("pixel_to_vector", "vector_to_pixel", "width_px", "height_px"):
-        if not hasattr(camera, name):
-            raise IdentificationError(
-                f"camera must be a startrack camera model (Camera or PolynomialCamera), "
-                f"got {type(camera).__name__}"
-            )
+    if not is_camera(camera):
+        raise IdentificationError(
+            f"camera must be a startrack camera model, got {type(camera).__name__}"
+        )
 
 
 def identify(
@@ -284,12 +283,13 @@ def identify(
         Columns ``x_px, y_px`` (and optionally ``sigma_px`` in px, ``flux``), or
         an (N, 2) array of ``(x_px, y_px)`` brightest first (an optional third
         column is flux).  With ``flux`` the list is sorted brightest first.
-    camera : Camera or PolynomialCamera
-        Camera model.  A pinhole :class:`~startrack.camera.Camera` may be
-        uncalibrated (focal length within ``config.fallback_focal_uncertainty``,
-        principal point tens of px off): the plate scale is then found by the
-        pattern hash and returned as :attr:`Identification.focal_scale`.  A
-        model without a focal length (eq. 2) is used at its own scale.
+    camera : CameraModel
+        Camera model.  A ``Camera`` (pinhole-radial) may be uncalibrated
+        (focal length within ``config.fallback_focal_uncertainty``, principal
+        point tens of px off): the plate scale is then found by the pattern
+        hash and returned as :attr:`Identification.focal_scale`.  Any other
+        model (e.g. a ``PolynomialCamera``) is taken as calibrated: no
+        plate-scale fit and no plate-scale stage.
     database : PairDatabase, optional
         Pair database; default :func:`default_database` for ``camera``.
     patterns : PatternDatabase, optional
@@ -317,6 +317,13 @@ def identify(
     del rng  # deterministic search
     cfg = config if config is not None else _DEFAULT_CONFIG
     _check_camera(camera)
+    if cfg.fit_focal and not isinstance(camera, Camera):
+        # Fitting the plate scale changes f_mm, a parameter of the pinhole only:
+        # any other model (eq. 2 coefficients) is taken as calibrated.
+        raise IdentificationError(
+            f"fit_focal=True searches the focal length, a parameter of a 'pinhole-radial' "
+            f"camera only; got a {camera.model!r} one (used at its own scale: fit_focal=None)"
+        )
     field = CentroidField.from_input(centroids, default_sigma_px=cfg.default_sigma_px)
     if field.n < 3:
         return _too_few(field, 3, "identification", t0)
@@ -330,11 +337,6 @@ def identify(
         database = default_database(camera, mag_limit=mag_limit)
         t0 += time.perf_counter() - t_db
     geo = camera_geometry(camera)
-    if cfg.fit_focal and not geo.has_focal_length:
-        raise IdentificationError(
-            f"fit_focal=True searches the focal length, which a {type(camera).__name__} "
-            "(eq. 2 coefficients) does not have: it is used at its own scale (fit_focal=None)"
-        )
     search = _Search.start(field, camera, geo, cfg, t0)
     full_field, field = field, search.field
     _, cat = database.kernel_arrays

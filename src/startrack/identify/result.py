@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 __all__ = ["STATUSES", "Identification"]
 
 #: Possible values of :attr:`Identification.status`.
-STATUSES = ("identified", "too_few_stars", "no_match", "ambiguous")
+STATUSES = ("identified", "too_few_stars", "no_match", "ambiguous", "excluded")
 
 _EMPTY_I = np.zeros(0, dtype=np.int64)
 _EMPTY_F = np.zeros(0)
@@ -31,7 +31,9 @@ class Identification:
     Attributes
     ----------
     status : str
-        ``identified``, ``too_few_stars``, ``no_match`` or ``ambiguous``.
+        ``identified``, ``too_few_stars``, ``no_match``, ``ambiguous``, or
+        ``excluded`` (not tried: the prior attitude is inside a Sun, Earth or
+        Moon exclusion, :func:`startrack.sky.exclusion.excluded_by`).
     attitude_matrix : ndarray (3, 3) or None
         ``R_cam_from_icrs`` refined with all matches (weighted Wahba).
     attitude : Rotation or None

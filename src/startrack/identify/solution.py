@@ -18,6 +18,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from startrack.camera import Camera
 from startrack.errors import IdentificationError
 from startrack.identify.centroid_field import CentroidField
 from startrack.identify.numerics import median_of
@@ -127,7 +128,9 @@ def camera_geometry(camera) -> CameraGeometry:
     if hit is not None and hit[0] == camera:
         return hit[1]
     w, h = int(camera.width_px), int(camera.height_px)
-    has_f = hasattr(camera, "f_mm") and hasattr(camera, "pitch_mm")
+    # Only the pinhole's focal length is a parameter a plate-scale search may
+    # change (a coefficient camera's f_mm is derived from its coefficients).
+    has_f = isinstance(camera, Camera)
     if has_f:
         f_px = float(camera.f_mm) / float(camera.pitch_mm)
     else:

@@ -12,6 +12,9 @@ one-call convenience.  Per frame:
    a padded canvas (stars just outside the detector still spill light in);
 5. :class:`~startrack.render.detector.Detector`: noise, fixed pattern, ADC.
 
+With an :class:`~startrack.sky.Observer` time, :mod:`~startrack.render.environment`
+adds planets, the Moon, the Sun, the Earth, stray light, exclusion and colours.
+
 The truth table lists every star whose stamp touches the detector, with its
 mid-exposure position (``in_frame`` False when its centre is off the detector).
 """
@@ -29,15 +32,17 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
-from startrack.camera import Camera
+from startrack.camera import Camera, is_camera
 from startrack.catalog import CATALOG_EPOCH_JYEAR, DEFAULT_EPOCH_JYEAR, Catalog
 from startrack.errors import AttitudeError, ConfigError
 from startrack.frames import Frame
 from startrack.render.detector import Detector
+from startrack.render.environment import Environment, frame_environment
 from startrack.render.photometry import Photometry
 from startrack.render.psf import PSF, GaussianPSF
 from startrack.render.scene import SceneStars, field_radius_rad, select_stars
 from startrack.render.smear import as_rate_rad_per_s, path_vectors, sample_times_s
+from startrack.sky import Observer
 
 __all__ = ["DEFAULT_MAG_LIMIT_MAG", "RenderConfig", "Renderer", "default_catalog", "render_frame"]
 
@@ -76,7 +81,9 @@ def _check_exposure(exposure_s: Any) -> float:
     return value
 
 
-def _check_epoch(epoch_jyear: Any) -> float:
+def _check_epoch(epoch_jyear: Any, observer: Observer | None = None) -> float:
+    if epoch_jyear is None and observer is not None and observer.has_time:
+        return float(observer.epoch_jyear)  # proper motion to the frame time
     if epoch_jyear is None:
         return DEFAULT_EPOCH_JYEAR
     try:
@@ -144,6 +151,9 @@ class RenderConfig:
     smear_step_px : float
         Largest spacing of sub-exposure positions along a streak, px (default
         0.5; never more than half the PSF width).
+    environment : Environment
+        Bodies, stray light and exclusion of frames with an observer time
+        (default :class:`~startrack.render.environment.Environment`: all on).
     """
 
     exposure_s: float = 0.1
@@ -152,6 +162,7 @@ class RenderConfig:
     detector: Detector = field(default_factory=Detector)
     photometry: Photometry = field(default_factory=Photometry)
     smear_step_px: float = _SMEAR_STEP_PX
+    environment: Environment = field(default_factory=Environment)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "exposure_s", _check_exposure(self.exposure_s))
@@ -171,6 +182,8 @@ class RenderConfig:
         if not 0 < step <= 1:
             raise ConfigError(f"smear_step_px must be within (0, 1], got {self.smear_step_px!r}")
         object.__setattr__(self, "smear_step_px", step)
+        if not isinstance(self.environment, Environment):
+            raise ConfigError(f"environment must be an Environment, got {self.environment!r}")
 
     def replace(self, **changes: Any) -> RenderConfig:
         """A copy with some fields changed."""
@@ -200,8 +213,8 @@ class Renderer:
         *,
         catalog: Catalog | None = None,
     ) -> None:
-        if not isinstance(camera, Camera):
-            raise ConfigError(f"camera must be a Camera, got {type(camera).__name__}")
+        if not is_camera(camera):
+            raise ConfigError(f"camera must be a camera model, got {type(camera).__name__}")
         self.camera = camera
         self.config = RenderConfig() if config is None else config
         if not isinstance(self.config, RenderConfig):
@@ -227,10 +240,12 @@ class Renderer:
         *,
         epoch_jyear: float | None = None,
         rate_deg_per_s: ArrayLike | None = None,
+        observer: Observer | None = None,
     ) -> SceneStars:
-        """Stars near the field at mid-exposure (before any drawing)."""
+        """Stars near the field at mid-exposure (before any drawing), at their
+        apparent directions for ``observer`` (catalog directions without a time)."""
         att = as_attitude(attitude)
-        epoch = _check_epoch(epoch_jyear)
+        epoch = _check_epoch(epoch_jyear, observer)
         rate = as_rate_rad_per_s(rate_deg_per_s)
         smear = float(np.linalg.norm(rate)) * self.config.exposure_s
         margin = self._margin_px(smear)
@@ -246,6 +261,7 @@ class Renderer:
             extra_radius_rad=0.5 * smear,
             radius_rad=self._radius_cache[key],
             mag_limit_mag=self.config.mag_limit_mag,
+            observer=observer,
         )
 
     # ------------------------------------------------------------------ render
@@ -258,6 +274,7 @@ class Renderer:
         noiseless: bool = False,
         rng: np.random.Generator | int | None = None,
         timestamp: str | None = None,
+        observer: Observer | None = None,
     ) -> Frame:
         """Render one frame.
 
@@ -275,7 +292,15 @@ class Renderer:
             Source of the frame's noise (``np.random.default_rng(rng)``); the
             fixed pattern comes from ``detector.sensor_seed`` instead.
         timestamp : str, optional
-            ISO-8601 UTC mid-exposure time (default: the epoch's).
+            ISO-8601 UTC mid-exposure time (default: the observer's time, else
+            the epoch's); a timestamp alone never switches aberration on.
+        observer : Observer, optional
+            When and from where (:class:`startrack.sky.Observer`, one frame):
+            with a time, stars are drawn at their apparent directions
+            (parallax, the Sun's deflection, aberration), the real sky
+                (:attr:`RenderConfig.environment`, colours), and the frame's
+            timestamp and epoch are the observer's; the frame's meta records
+            it (``aberration``, ``observer_bcrs_velocity_km_s``, ...).
 
         Returns
         -------
@@ -284,18 +309,36 @@ class Renderer:
         cfg = self.config
         cam = self.camera
         att = as_attitude(attitude)
-        epoch = _check_epoch(epoch_jyear)
+        observer = Observer() if observer is None else observer
+        if observer.has_time and timestamp is not None:
+            raise ConfigError("give a timestamp or an observer with a time, not both")
+        timestamp = observer.iso_utc if timestamp is None else timestamp
+        epoch = _check_epoch(epoch_jyear, observer)
         rate = as_rate_rad_per_s(rate_deg_per_s)
         gen = np.random.default_rng(rng)
         detector = cfg.detector.noiseless() if noiseless else cfg.detector
         t_exp = cfg.exposure_s
-        stars = self.scene(att, epoch_jyear=epoch, rate_deg_per_s=np.degrees(rate))
-        electrons = cfg.photometry.electrons(stars.mag, f_mm=cam.f_mm, exposure_s=t_exp)
+        stars = self.scene(
+            att, epoch_jyear=epoch, rate_deg_per_s=np.degrees(rate), observer=observer
+        )
+        margin = self._margin_px(float(np.linalg.norm(rate)) * t_exp)
+        env = frame_environment(cam, att, observer, cfg, margin_px=margin)
+        if env is not None:
+            stars, body = env.scene(stars)  # occulted stars out, planets in
+            detector = env.detector(detector)  # plus stray light
+        real_sky = env is not None
+        electrons = cfg.photometry.electrons(
+            stars.mag, f_mm=cam.f_mm, exposure_s=t_exp, bv_mag=stars.bv_mag, real_sky=real_sky
+        )
         paths = self._paths(stars, rate, t_exp)
         signal, sel, peak_e = self._draw(stars, paths, electrons)
+        if env is not None:
+            env.draw(signal, cam, cfg.psf)  # the Moon, the Sun, the Earth
         readout = detector.read_out(signal, exposure_s=t_exp, rng=gen)
         saturated = self._saturated(stars, peak_e, detector, t_exp)
         table = self._truth_table(stars, sel, electrons, saturated, peak_e, paths)
+        if env is not None:
+            env.truth(table, body[sel], stars.bv_mag[sel], detector=detector, exposure_s=t_exp)
         meta = {
             "renderer": "startrack.render",
             "psf": repr(cfg.psf),
@@ -309,6 +352,8 @@ class Renderer:
             "noise_mode": readout.noise_mode,
             "cosmic_rays": readout.cosmic_rays,
             "catalog": getattr(self.catalog, "name", "custom"),
+            **observer.sidecar_record(),
+            **({} if env is None else env.meta()),
         }
         adc = readout.units == "adu"
         return Frame(
@@ -492,6 +537,7 @@ def render_frame(
     sensor_seed: int | None = None,
     timestamp: str | None = None,
     config: RenderConfig | None = None,
+    observer: Observer | None = None,
 ) -> Frame:
     """Render one frame (the one-call form of :class:`Renderer`).
 
@@ -523,6 +569,9 @@ def render_frame(
         ISO-8601 UTC mid-exposure time (default: from the epoch).
     config : RenderConfig, optional
         Use these settings instead of the individual keywords above.
+    observer : Observer, optional
+        Frame time and spacecraft state for apparent directions and the
+        real sky (:meth:`Renderer.render`); default none (catalog directions).
 
     Returns
     -------
@@ -546,4 +595,5 @@ def render_frame(
         noiseless=noiseless,
         rng=rng,
         timestamp=timestamp,
+        observer=observer,
     )
