@@ -13,6 +13,7 @@ reading 50 MB on every load.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from pathlib import Path
@@ -336,12 +337,19 @@ class Catalog:
             raise CatalogError(f"mag_limit must be finite, got {mag_limit!r}")
         return self[self.mag <= mag_limit]
 
+    @functools.cached_property
+    def _hip_sorted(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        # Sorting 118,000 numbers per lookup cost more than the per-frame work
+        # that looks up a few hundred (apparent directions of matched stars).
+        order = np.argsort(self.hip, kind="stable")
+        return order, self.hip[order]
+
     def index_of(self, hip: ArrayLike) -> NDArray[np.int64]:
         """Row indices of HIP numbers (-1 where absent)."""
-        order = np.argsort(self.hip)
+        order, sorted_hip = self._hip_sorted
         hip = np.asarray(hip, dtype=np.int64)
-        pos = np.clip(np.searchsorted(self.hip[order], hip), 0, max(len(self) - 1, 0))
-        found = self.hip[order][pos] == hip if len(self) else np.zeros(hip.shape, bool)
+        pos = np.minimum(np.searchsorted(sorted_hip, hip), max(len(self) - 1, 0))
+        found = sorted_hip[pos] == hip if len(self) else np.zeros(hip.shape, bool)
         return np.where(found, order[pos], -1)
 
     # ------------------------------------------------------------------ epochs

@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from startrack.cli._common import finite_float, print_json
+from startrack.cli._common import (
+    add_observer_arguments,
+    finite_float,
+    observer_from_args,
+    print_json,
+)
 from startrack.fileio import atomic_write_text
 
 __all__ = ["register"]
@@ -35,6 +40,11 @@ def _add_camera_flags(p: argparse.ArgumentParser) -> None:
         "--mag-limit", type=finite_float, default=None, help="database magnitude limit (auto)"
     )
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_observer_arguments(
+        p,
+        what="matches against the stars' apparent directions and reports the attitude in "
+        "ICRS (default: the frame's or table's own time and observer, if it records them)",
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -119,7 +129,18 @@ def _fov_range(args: argparse.Namespace) -> tuple[float, float]:
     return lo, hi
 
 
-def _solve_blind(stars, args: argparse.Namespace, width_px: int | None, height_px: int | None):
+def _observer(given, record):
+    """The command line's observer ``given``, else the one ``record`` (frame/table meta) holds."""
+    from startrack.sky import Observer
+
+    if given is None and record and record.get("aberration"):
+        return Observer.from_sidecar(record)
+    return given
+
+
+def _solve_blind(
+    stars, args: argparse.Namespace, width_px: int | None, height_px: int | None, observer
+):
     from startrack.errors import ConfigError
     from startrack.identify import identify_blind
 
@@ -129,7 +150,9 @@ def _solve_blind(stars, args: argparse.Namespace, width_px: int | None, height_p
             "--fov-range-deg needs the image size: give --width-px and --height-px "
             "(or width_px/height_px in the table metadata)"
         )
-    return identify_blind(stars, width_px=width_px, height_px=height_px, fov_range_deg=(lo, hi))
+    return identify_blind(
+        stars, width_px=width_px, height_px=height_px, fov_range_deg=(lo, hi), observer=observer
+    )
 
 
 def _prior(args: argparse.Namespace):
@@ -203,8 +226,9 @@ def _identify(args: argparse.Namespace) -> int:
     meta = table.meta or {}
     width = args.width_px or meta.get("width_px")
     height = args.height_px or meta.get("height_px")
+    observer = _observer(observer_from_args(args), meta)
     if args.fov_range_deg is not None:
-        return _report(_solve_blind(table, args, width, height), args)
+        return _report(_solve_blind(table, args, width, height, observer), args)
     camera = _camera_for(args, width, height, None)
     prior = _prior(args)
     result = identify(
@@ -214,6 +238,7 @@ def _identify(args: argparse.Namespace) -> int:
         prior_sigma_deg=args.prior_sigma_deg if prior is not None else None,
         mag_limit=args.mag_limit,
         config=_config(args),
+        observer=observer,
     )
     return _report(result, args)
 
@@ -225,17 +250,21 @@ def _solve(args: argparse.Namespace) -> int:
 
     if args.fov_range_deg is not None:
         _fov_range(args)  # a bad range fails before any centroiding
+    given = observer_from_args(args)  # bad observer flags fail before any centroiding too
     results = []
     for path in args.frame:
         frame = read_frame(path)
         height, width = frame.image.shape[:2]
+        observer = _observer(given, {**frame.meta, "timestamp": frame.timestamp})
         if args.fov_range_deg is not None:
             stars = find_stars(frame, threshold_sigma=args.threshold_sigma)
-            result = _solve_blind(stars, args, width, height)
+            result = _solve_blind(stars, args, width, height, observer)
         else:
             camera = _camera_for(args, width, height, frame.camera)
             stars = find_stars(frame, threshold_sigma=args.threshold_sigma)
-            result = identify(stars, camera, mag_limit=args.mag_limit, config=_config(args))
+            result = identify(
+                stars, camera, mag_limit=args.mag_limit, config=_config(args), observer=observer
+            )
         results.append((path, result))
     if len(results) == 1:
         return _report(results[0][1], args)

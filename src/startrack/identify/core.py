@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 
 from startrack.camera import Camera, is_camera
 from startrack.errors import IdentificationError
+from startrack.identify.apparent import apparent_catalog, check_observer, default_catalog
 from startrack.identify.centroid_field import CentroidField
 from startrack.identify.config import IdentifyConfig
 from startrack.identify.database import (
@@ -35,6 +36,9 @@ from startrack.identify.verify import finalize_kernel
 
 if TYPE_CHECKING:
     from scipy.spatial.transform import Rotation
+
+    from startrack.catalog import Catalog
+    from startrack.sky import Observer
 
 __all__ = ["default_database", "default_pattern_database", "identify", "identify_blind"]
 
@@ -274,6 +278,8 @@ def identify(
     rng: np.random.Generator | int | None = None,
     config: IdentifyConfig | None = None,
     mag_limit: float | None = None,
+    observer: Observer | None = None,
+    catalog: Catalog | None = None,
 ) -> Identification:
     """Identify the stars of one image and solve its attitude.
 
@@ -307,6 +313,15 @@ def identify(
         Tolerances and limits.
     mag_limit : float, optional
         Magnitude limit of the default database, mag.
+    observer : Observer, optional
+        When (and from where, moving how) the image was taken: the stars are
+        matched against their apparent directions (aberration, parallax,
+        light deflection; :mod:`startrack.identify.apparent`) and the attitude
+        is reported in ICRS.  Without one, or without its time, catalog
+        directions are matched (an attitude off by up to ``v / c``, ~25 arcsec).
+    catalog : Catalog, optional
+        The databases' source catalog, for the apparent directions (proper
+        motion to the observer's epoch, parallax); default Hipparcos-2.
 
     Returns
     -------
@@ -321,8 +336,8 @@ def identify(
         # Fitting the plate scale changes f_mm, a parameter of the pinhole only:
         # any other model (eq. 2 coefficients) is taken as calibrated.
         raise IdentificationError(
-            f"fit_focal=True searches the focal length, a parameter of a 'pinhole-radial' "
-            f"camera only; got a {camera.model!r} one (used at its own scale: fit_focal=None)"
+            f"fit_focal needs a 'pinhole-radial' camera (it searches the focal length), "
+            f"got a {camera.model!r} one (used at its own scale: fit_focal=None)"
         )
     field = CentroidField.from_input(centroids, default_sigma_px=cfg.default_sigma_px)
     if field.n < 3:
@@ -336,6 +351,11 @@ def identify(
         t_db = time.perf_counter()
         database = default_database(camera, mag_limit=mag_limit)
         t0 += time.perf_counter() - t_db
+    observer = check_observer(observer)
+    if observer is not None and catalog is None:
+        t_cat = time.perf_counter()
+        catalog = default_catalog()  # loaded once per process: not timed
+        t0 += time.perf_counter() - t_cat
     geo = camera_geometry(camera)
     search = _Search.start(field, camera, geo, cfg, t0)
     full_field, field = field, search.field
@@ -345,13 +365,18 @@ def identify(
     def done(fin, fmp, mode, stage, cut=np.inf) -> Identification:
         result = to_identification(
             fin, fmp=fmp, field=field, hip=database.hip, vectors=cat[0],
-            geo=geo, mode=mode, t0=search.t0,
+            geo=geo, mode=mode, t0=search.t0, n_centroids=full_field.n,
         )  # fmt: skip
-        if full_field.n == field.n:
-            return result
-        return _match_full_field(
-            result, fin, full_field, camera, geo, database, stage, cfg, search.t0
-        )
+        matched = field
+        if full_field.n > field.n:
+            full = _rematch(result, full_field, camera, geo, database, stage, cfg, search.t0)
+            matched, result = (full_field if full is not result else field), full
+        if observer is not None:
+            result = _rematch(
+                result, matched, camera, geo, database, stage, cfg, search.t0,
+                sky=(observer, catalog),
+            )  # fmt: skip
+        return result
 
     if prior is not None:
         prior_m = prior.as_matrix() if hasattr(prior, "as_matrix") else prior
@@ -394,9 +419,8 @@ def identify(
     return search.failure()
 
 
-def _match_full_field(
+def _rematch(
     result: Identification,
-    fin: tuple,
     full_field: CentroidField,
     camera,
     geo: CameraGeometry,
@@ -405,24 +429,46 @@ def _match_full_field(
     cfg: IdentifyConfig,
     t0: float,
     mag_cut: float = np.inf,
+    *,
+    sky: tuple | None = None,
 ) -> Identification:
-    """Re-match an attitude found on the brightest centroids against all of them."""
+    """Re-match and refine an attitude against every centroid of ``full_field``.
+
+    Without ``sky``: the attitude was found on the brightest centroids, and the
+    faint ones join (the search's answer is kept if they lose pairs).  With
+    ``sky = (observer, catalog)``: the same against the apparent directions of
+    the database stars (:func:`startrack.identify.apparent.apparent_catalog`).
+    """
     cat = db.kernel_arrays[1]
+    vectors = cat[0]
+    if sky is not None:
+        cat, vectors = apparent_catalog(
+            cat, db.hip, result.attitude_matrix, math.atan(geo.t_max / result.focal_scale),
+            sky[0], sky[1],
+        )  # fmt: skip
     img = image_context(full_field, camera, geo)
     radius = cfg.n_sigma * math.hypot(float(img[4][4]), stage.model_error_px / cfg.n_sigma)
     settings = np.array(
         [stage.model_error_px, cfg.n_sigma, cfg.final_gate_sigma, cfg.mag_tolerance_mag]
     )
     final = finalize_kernel(
-        cat, img, fin[1], fin[2], max(radius, 1.0), _EMPTY_I, _EMPTY_I, stage.fit_focal,
-        settings, mag_cut,
+        cat, img, result.attitude_matrix, 1.0 / result.focal_scale, max(radius, 1.0),
+        _EMPTY_I, _EMPTY_I, stage.fit_focal, settings, mag_cut,
     )  # fmt: skip
-    # Keep the search's answer if matching the faint detections lost pairs.
-    if not final[0] or final[3].shape[0] < result.n_matches:
+    if sky is None and (not final[0] or final[3].shape[0] < result.n_matches):
         return result
+    if not final[0]:
+        # A shift of arcseconds cannot lose a solution matched at pixel gates;
+        # should it happen, say so rather than report catalog directions as ICRS.
+        raise IdentificationError(
+            "the solution found on catalog directions did not survive matching at "
+            "apparent directions (observer time or velocity wrong?)"
+        )
     return to_identification(
         final, fmp=result.false_match_probability, field=full_field, hip=db.hip,
-        vectors=cat[0], geo=geo, mode=result.mode, t0=t0,
+        vectors=vectors, geo=geo, mode=result.mode, t0=t0,
+        apparent=None if sky is None else cat[0], observer=None if sky is None else sky[0],
+        n_centroids=result.n_centroids,
     )  # fmt: skip
 
 
@@ -434,6 +480,8 @@ def identify_blind(
     fov_range_deg: tuple[float, float],
     patterns: PatternDatabase | None = None,
     config: IdentifyConfig | None = None,
+    observer: Observer | None = None,
+    catalog: Catalog | None = None,
 ) -> Identification:
     """Identify an image whose field of view is known only to lie in a range.
 
@@ -455,6 +503,8 @@ def identify_blind(
     config : IdentifyConfig, optional
         Tolerances and limits (the plate-scale stage uses its ``fallback_*``
         principal-point and model errors).
+    observer, catalog : optional
+        As for :func:`identify` (matching against apparent directions).
 
     Returns
     -------
@@ -474,11 +524,12 @@ def identify_blind(
     field = CentroidField.from_input(centroids, default_sigma_px=cfg.default_sigma_px)
     if field.n < 4:
         return _too_few(field, 4, "a blind solve", t0)
-    pdb = patterns
-    if pdb is None:
-        t_db = time.perf_counter()
-        pdb = default_pattern_database(lo, hi)
-        t0 += time.perf_counter() - t_db
+    observer = check_observer(observer)
+    t_db = time.perf_counter()
+    pdb = patterns if patterns is not None else default_pattern_database(lo, hi)
+    if observer is not None and catalog is None:
+        catalog = default_catalog()
+    t0 += time.perf_counter() - t_db  # one-time loads: not timed
     mid = math.sqrt(lo * hi)
     camera = Camera.from_fov(fov_deg=mid, width_px=width_px, height_px=height_px, pitch_mm=1.0)
     geo = camera_geometry(camera)
@@ -497,10 +548,15 @@ def identify_blind(
     fin, fmp, mag_cut = found
     result = to_identification(
         fin, fmp=fmp, field=field, hip=pdb.hip, vectors=cat[0], geo=geo,
-        mode="lost_in_space", t0=search.t0,
+        mode="lost_in_space", t0=search.t0, n_centroids=full_field.n,
     )  # fmt: skip
-    if full_field.n == field.n:
-        return result
-    return _match_full_field(
-        result, fin, full_field, camera, geo, pdb, stage, cfg, search.t0, mag_cut
-    )
+    matched = field
+    if full_field.n > field.n:
+        full = _rematch(result, full_field, camera, geo, pdb, stage, cfg, search.t0, mag_cut)
+        matched, result = (full_field if full is not result else field), full
+    if observer is not None:
+        result = _rematch(
+            result, matched, camera, geo, pdb, stage, cfg, search.t0, mag_cut,
+            sky=(observer, catalog),
+        )  # fmt: skip
+    return result

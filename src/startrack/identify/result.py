@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
-from functools import cached_property
+from dataclasses import MISSING, dataclass, field, fields
+from functools import cached_property, lru_cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -48,7 +48,11 @@ class Identification:
     x_px, y_px, sigma_px : ndarray
         Measured position and its uncertainty, px.
     icrs_vectors : ndarray, shape (M, 3)
-        Catalog ICRS unit vectors (at the database epoch).
+        Catalog ICRS unit vectors (at the database epoch; at the observer's
+        epoch when an observer was given).
+    apparent_vectors : ndarray, shape (M, 3)
+        Apparent directions of the same stars (ICRS axes) the attitude was
+        fitted to, when an observer with a time was given; else empty.
     cam_vectors : ndarray, shape (M, 3)
         Observed camera-frame unit vectors (through the camera with
         :attr:`focal_scale` applied).
@@ -69,6 +73,9 @@ class Identification:
         Database stars predicted inside the image at the final attitude.
     message : str
         Why identification failed (empty when identified).
+    observer : Observer or None
+        The observer whose apparent directions were matched (None: catalog
+        directions).
     """
 
     status: str
@@ -89,10 +96,26 @@ class Identification:
     n_predicted: int = 0
     fov_deg: float = math.nan
     message: str = ""
+    apparent_vectors: NDArray[np.float64] = field(default_factory=lambda: _EMPTY_V)
+    observer: Any = None
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
             raise ValueError(f"status must be one of {', '.join(STATUSES)}, got {self.status!r}")
+
+    @classmethod
+    def _fast(cls, **values: Any) -> Identification:
+        """The constructor of the per-frame path: the same object as ``cls(**values)``.
+
+        A frozen dataclass sets each of its 18 fields through
+        ``object.__setattr__``, which costs more than a tracking solve's
+        kernels; filling the instance dictionary directly does not.
+        """
+        if values.get("status") not in STATUSES:
+            return cls(**values)  # the usual error
+        obj = object.__new__(cls)
+        obj.__dict__.update(_defaults(), **values)
+        return obj
 
     @cached_property
     def attitude(self) -> Rotation | None:
@@ -172,11 +195,16 @@ class Identification:
     def to_matches(self, *, frame: int | str = 0):
         """The calibration "matches" table of this frame.
 
-        Columns ``frame, hip, x_px, y_px, sigma_px, ux_icrs, uy_icrs, uz_icrs``.
+        Columns ``frame, hip, x_px, y_px, sigma_px, ux_icrs, uy_icrs, uz_icrs``,
+        and ``ux_app, uy_app, uz_app`` when matched against apparent directions.
         """
         from astropy.table import Table
 
-        return Table({"frame": np.full(self.n_matches, frame), **self._star_columns()})
+        cols = {"frame": np.full(self.n_matches, frame), **self._star_columns()}
+        if self.observer is not None:
+            app = self.apparent_vectors
+            cols.update(ux_app=app[:, 0], uy_app=app[:, 1], uz_app=app[:, 2])
+        return Table(cols)
 
     @property
     def q_cam_from_icrs_xyzw(self) -> list[float] | None:
@@ -211,11 +239,32 @@ class Identification:
                 float(np.sqrt(np.mean(self.residual_arcsec**2))) if self.n_matches else math.nan
             ),
             "message": self.message,
+            **self._observer_keys(),
         }
+
+    def _observer_keys(self) -> dict[str, Any]:
+        """The frame sidecar's observer keys and ``timestamp`` (what was matched against)."""
+        from startrack.frames.sidecar import OBSERVER_KEYS
+
+        if self.observer is None:
+            return {"timestamp": None, **dict.fromkeys(OBSERVER_KEYS), "aberration": False}
+        return {"timestamp": self.observer.iso_utc, **self.observer.sidecar_record()}
 
     def to_json(self, *, indent: int | None = 2) -> str:
         """Strict JSON (NaN -> null) of :meth:`to_dict`."""
         return json.dumps(self.to_dict(), indent=indent, allow_nan=False)
+
+
+@lru_cache(maxsize=1)
+def _defaults() -> dict[str, Any]:
+    """Default values of the fields of :class:`Identification` (factories called once)."""
+    out = {}
+    for f in fields(Identification):
+        if f.default is not MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not MISSING:
+            out[f.name] = f.default_factory()
+    return out
 
 
 def _num(value: float) -> float | None:

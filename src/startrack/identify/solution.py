@@ -209,10 +209,20 @@ def to_identification(
     geo: CameraGeometry,
     mode: str,
     t0: float,
+    apparent: NDArray[np.float64] | None = None,
+    observer=None,
+    n_centroids: int | None = None,
 ) -> Identification:
-    """An identified result from a finalize tuple ``(ok, M, k, cen, star, res, n_pred, b)``."""
+    """An identified result from a finalize tuple ``(ok, M, k, cen, star, res, n_pred, b)``.
+
+    ``vectors`` are the catalog directions of the database stars; ``apparent``
+    (when matched against them) their apparent directions, seen by ``observer``.
+    ``n_centroids`` is the number given (default ``field.n``).
+    """
     _, m, k, cen, stars, res, n_pred, b = fin
-    return Identification(
+    extra = {} if apparent is None else {"apparent_vectors": apparent[stars], "observer": observer}
+    return Identification._fast(
+        **extra,
         status="identified",
         attitude_matrix=m,
         centroid_index=field.order[cen],
@@ -227,7 +237,7 @@ def to_identification(
         focal_scale=1.0 / float(k),
         time_ms=(time.perf_counter() - t0) * 1e3,
         mode=mode,
-        n_centroids=field.n,
+        n_centroids=field.n if n_centroids is None else n_centroids,
         n_predicted=int(n_pred),
         fov_deg=geo.fov_deg(float(k)),
     )
