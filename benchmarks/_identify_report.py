@@ -18,8 +18,9 @@ def render_markdown(runs: dict, comp: dict) -> str:
     lines.append(
         f"Seed sensor (1024^2, 15 um, f 43.3 mm, 20.1 deg), stars to Hp 5.5, "
         f"{next(iter(one['cases'].values()))['n']} random attitudes per case (fixed seeds). "
-        "Wall-clock medians per call, Python overhead included; ratios = startrack / tetra3rs "
-        "in the same run."
+        "Wall-clock medians per call, Python overhead included (CPU time of the process "
+        "beside it: the machine is shared); ratios = startrack / tetra3rs wall medians in the "
+        "same run."
     )
     lines.append("")
     lines.append(
@@ -43,9 +44,10 @@ def render_markdown(runs: dict, comp: dict) -> str:
         label = "one thread each (pinned to one core)" if th == "1" else "all threads each"
         lines += ["", f"### Point level, {label} (load {run['load']:.1f})", ""]
         lines.append(
-            "| case | solver | correct | wrong | median ms | p99 ms | first call ms | ours / this |"
+            "| case | solver | correct | wrong | median ms | CPU median ms | p99 ms | "
+            "first call ms | ours / this |"
         )
-        lines.append("|---|---|---|---|---|---|---|---|")
+        lines.append("|---|---|---|---|---|---|---|---|---|")
         for name, c in run["cases"].items():
             n = c["n"]
             for s in c["counts"]:
@@ -56,7 +58,8 @@ def render_markdown(runs: dict, comp: dict) -> str:
                 ratio = c["median_ms"]["ours"] / c["median_ms"][s]
                 lines.append(
                     f"| {name} | {_SOLVER[s]} | {_pct(cnt, n, 'correct')} | {wrong} | "
-                    f"{c['median_ms'][s]:.3f} | {c['p99_ms'][s]:.2f} | "
+                    f"{c['median_ms'][s]:.3f} | {c.get('cpu_median_ms', {}).get(s, math.nan):.3f} | "
+                    f"{c['p99_ms'][s]:.2f} | "
                     f"{c['first_ms'].get(s, math.nan):.1f} | "
                     f"{'-' if s == 'ours' else f'{ratio:.2f}x'} |"
                 )

@@ -205,6 +205,7 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int) -> dict:
         solvers = ["ours"] + (["t3_default", "t3_tuned"] if t3dbs else [])
         counts = {s: {"correct": 0, "wrong": 0, "failed": 0, "attitude_only": 0} for s in solvers}
         times = {s: [] for s in solvers}
+        cpu = {s: [] for s in solvers}
         first = {}
         for i in range(n):
             field = simulate_field(cat, cam, rots[i], config=fcfg, rng=rng)
@@ -216,10 +217,11 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int) -> dict:
             table = field.to_table()
             # Both solvers get the prior as a matrix made outside their timing.
             prior_m = None if prior is None else prior.as_matrix()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = identify(table, id_cam, database=db, prior=prior_m, prior_sigma_deg=prior_deg)
             _ = res.ra_deg  # the result as a user reads it
             ms = (time.perf_counter() - t0) * 1e3
+            cpu["ours"].append((time.process_time() - c0) * 1e3)
             if i == 0:
                 first["ours"] = ms
             times["ours"].append(ms)
@@ -234,7 +236,9 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int) -> dict:
                     ("t3_default", (0.001, {})),
                     ("t3_tuned", (tuned[0], tuned[1])),
                 ):
+                    c0 = time.process_time()
                     b, ms = _t3_solve(t3dbs[dbk][0], xyf, id_cam, model, prior_m, settings)
+                    cpu[s].append((time.process_time() - c0) * 1e3)
                     if i == 0:
                         first[s] = ms
                     times[s].append(ms)
@@ -244,6 +248,7 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int) -> dict:
             "counts": counts,
             "median_ms": {s: float(np.median(times[s])) for s in solvers},
             "p99_ms": {s: float(np.percentile(times[s], 99)) for s in solvers},
+            "cpu_median_ms": {s: float(np.median(cpu[s])) for s in solvers},
             "first_ms": first,
             "tuned": None if tuned is None else {"pattern_max_error": tuned[0], **tuned[1]},
         }
