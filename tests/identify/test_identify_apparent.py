@@ -33,26 +33,26 @@ ARCSEC = math.radians(1.0 / 3600.0)
 
 
 def _astropy_apparent(u: np.ndarray) -> np.ndarray:
-    """Apparent direction of ICRS unit vector ``u`` for the observer, by astropy (GCRS)."""
+    """Apparent directions of ICRS unit vectors ``u`` (N, 3) for the observer (astropy GCRS)."""
     import astropy.units as un
     from astropy.coordinates import GCRS, ICRS, CartesianRepresentation, SkyCoord
     from astropy.time import Time
 
-    c = SkyCoord(
-        CartesianRepresentation(*(u * 1e9), unit=un.au), frame=ICRS()
-    )  # a star 1e9 au away: no parallax
+    u = np.atleast_2d(u)
+    # Stars 1e9 au away: no parallax.
+    c = SkyCoord(CartesianRepresentation(*(u.T * 1e9), unit=un.au), frame=ICRS())
     frame = GCRS(
         obstime=Time(TIME, scale="utc"),
         obsgeoloc=CartesianRepresentation(*POSITION_KM, unit=un.km),
         obsgeovel=CartesianRepresentation(*VELOCITY_KM_S, unit=un.km / un.s),
     )
-    g = c.transform_to(frame).cartesian.xyz.value
-    return g / np.linalg.norm(g)
+    g = c.transform_to(frame).cartesian.xyz.value.T
+    return g / np.linalg.norm(g, axis=1, keepdims=True)
 
 
 @pytest.fixture(scope="module")
 def solved(seed_camera):
-    """Per frame: true boresight, solved with / without the observer, and a no-aberration twin."""
+    """Per frame: truth, solves with / without the observer, no-aberration twin, result, R."""
     observer = Observer(time=TIME, gcrs_position_km=POSITION_KM, gcrs_velocity_km_s=VELOCITY_KM_S)
     config = RenderConfig(environment=Environment(bodies=False, stray_light=False))
     rots = random_attitudes(N_FRAMES, rng=2027)
@@ -74,6 +74,7 @@ def solved(seed_camera):
                 boresight_icrs(without.attitude),
                 boresight_icrs(reference.attitude),
                 with_obs,
+                rots[i],
             )
         )
     return rows
@@ -97,16 +98,27 @@ def test_apparent_solve_as_accurate_as_without_aberration(solved):
 
 
 def test_uncorrected_solve_is_off_by_v_over_c(solved):
-    """Solved on catalog directions, the boresight moves by -(apparent - catalog), astropy's."""
-    shift = np.array([r[2] - r[0] for r in solved]) / ARCSEC
-    expected = np.array([-(_astropy_apparent(r[0]) - r[0]) for r in solved]) / ARCSEC
-    sizes = np.linalg.norm(expected, axis=1)
-    assert np.max(sizes) > 15.0  # the frames do see the aberration
+    """Solved on catalog directions, the attitude is astropy's aberrated one.
+
+    The expected attitude of such a solve: the rotation that takes the matched
+    stars' catalog directions to where the true attitude images their
+    apparent directions (astropy), fitted by scipy's ``align_vectors``.
+    """
+    from scipy.spatial.transform import Rotation
+
+    shift, expected = [], []
+    for truth, _, without, _, ident, rot in solved:
+        seen = rot.apply(_astropy_apparent(ident.icrs_vectors))
+        r_exp, _ = Rotation.align_vectors(seen, ident.icrs_vectors)
+        shift.append((without - truth) / ARCSEC)
+        expected.append((boresight_icrs(r_exp) - truth) / ARCSEC)
+    shift, expected = np.array(shift), np.array(expected)
+    assert np.max(np.linalg.norm(expected, axis=1)) > 15.0  # the frames do see v/c
     # Same size and direction: the regression slope of the shift on the
-    # expected one is 1 (its noise is ~0.3"/20" / sqrt(20) < 0.005) ...
+    # expected one is 1 (noise ~0.35" on shifts of ~20", 20 frames: < 0.01) ...
     slope = float(np.sum(shift * expected) / np.sum(expected * expected))
     assert slope == pytest.approx(1.0, abs=0.03)
-    # ... and what is left is the solve's own noise (same bound as above).
+    # ... and what is left is the solve's own noise (as for the corrected solve).
     residual = np.linalg.norm(shift - expected, axis=1)
     assert np.median(residual) <= 1.0
 
@@ -122,7 +134,7 @@ def test_apparent_result_records_the_observer(solved):
     icrs = np.column_stack([m["ux_icrs"], m["uy_icrs"], m["uz_icrs"]])
     # Catalog columns stay catalog directions (a contract); apparent ones are
     # astropy's apparent place of them (to 0.05": parallax ignored here).
-    sep = [_angle_arcsec(a, _astropy_apparent(u)) for a, u in zip(app, icrs, strict=True)]
+    sep = [_angle_arcsec(a, b) for a, b in zip(app, _astropy_apparent(icrs), strict=True)]
     assert max(sep) <= 0.05
     assert np.median([_angle_arcsec(a, u) for a, u in zip(app, icrs, strict=True)]) > 5.0
 
