@@ -266,13 +266,18 @@ def _gather(vectors, star):
 
 
 @njit(cache=True, nogil=True)
-def _weighted_wahba(q, cen, k, f_px, vectors, stars, sigma, model_sigma):
-    """Attitude from pairs, weights ``1 / (sigma^2 + model_sigma^2)``: (M, b, r)."""
+def _weighted_wahba(q, cen, k, f_px, vectors, stars, sigma, model_sigma, floor_sigma):
+    """Attitude from pairs, weights ``1 / (max(sigma, floor)^2 + model_sigma^2)``: (M, b, r).
+
+    The floor (the field's median sigma) keeps a saturated star, whose
+    centroider sigma is often far too small, from pulling the attitude alone.
+    """
     b = cam_vectors(q, cen, k, f_px)
     r = _gather(vectors, stars)
     w = np.empty(cen.shape[0])
     for t in range(cen.shape[0]):
-        w[t] = 1.0 / (sigma[cen[t]] ** 2 + model_sigma**2)
+        s = max(sigma[cen[t]], floor_sigma)
+        w[t] = 1.0 / (s * s + model_sigma**2)
     return wahba_matrix(b, r, w), b, r
 
 
@@ -391,7 +396,7 @@ def finalize_kernel(
             k_new = _fit_scale(q, cen, vectors, stars, m, f_px)
             if k_new > 0.0 and math.isfinite(k_new):
                 k = k_new
-        m, b, r = _weighted_wahba(q, cen, k, f_px, vectors, stars, sigma, model_sigma)
+        m, b, r = _weighted_wahba(q, cen, k, f_px, vectors, stars, sigma, model_sigma, med_sigma)
         if cen.shape[0] >= 10:
             # Residual scatter beyond the centroid noise is camera-model error;
             # the median of a 2-D Gaussian radius is 1.177 sigma.
@@ -430,7 +435,7 @@ def finalize_kernel(
         stars = stars[keep]
     if cen.shape[0] < 2:
         return False, m, k, cen, stars, np.zeros(0), n_pred, np.zeros((0, 3))
-    m, b, r = _weighted_wahba(q, cen, k, f_px, vectors, stars, sigma, model_sigma)
+    m, b, r = _weighted_wahba(q, cen, k, f_px, vectors, stars, sigma, model_sigma, med_sigma)
     res = np.empty(cen.shape[0])
     for t in range(cen.shape[0]):
         p0 = m[0, 0] * r[t, 0] + m[0, 1] * r[t, 1] + m[0, 2] * r[t, 2]
