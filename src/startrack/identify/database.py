@@ -18,33 +18,56 @@ separation range.
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
 import math
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
+from functools import cached_property
+from typing import ClassVar
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-from startrack.catalog import Catalog, cache_dir
+from startrack.catalog import Catalog
 from startrack.errors import IdentificationError
-from startrack.fileio import atomic_path
+from startrack.identify.skygrid import build_sky_grid
+from startrack.identify.store import StoredDatabase, bright_stars, catalog_digest
 
 __all__ = [
+    "STARS_PER_FIELD",
     "PairDatabase",
     "default_mag_limit",
     "default_max_separation_deg",
+    "field_mag_limit",
+    "field_of_view_deg",
+    "kvector_range",
+    "sky_cell_deg",
 ]
 
-_FORMAT_VERSION = 2
 # Expected catalog stars per field for the default magnitude limit: enough
 # that a triangle plus a dozen verification stars are in view almost always.
-_STARS_PER_FIELD = 35.0
+STARS_PER_FIELD = 35.0
 # The separation range covers the field diagonal enlarged by the widest focal
 # scale tolerance, so an uncalibrated camera's sides are still in range.
 _SEPARATION_MARGIN = 1.12
+
+
+def field_of_view_deg(camera) -> tuple[float, float, float]:
+    """Horizontal, vertical and diagonal field of view of any camera model, deg.
+
+    The model's own ``fov_deg``, ``fov_y_deg``, ``fov_diagonal_deg`` when it
+    has them, else the angles between edge midpoints (corners) through its
+    ``pixel_to_vector``.
+    """
+    if all(hasattr(camera, a) for a in ("fov_deg", "fov_y_deg", "fov_diagonal_deg")):
+        return float(camera.fov_deg), float(camera.fov_y_deg), float(camera.fov_diagonal_deg)
+    w, h = float(camera.width_px), float(camera.height_px)
+    cx, cy = 0.5 * (w - 1.0), 0.5 * (h - 1.0)
+    xs = np.array([-0.5, w - 0.5, cx, cx, -0.5, w - 0.5])
+    ys = np.array([cy, cy, -0.5, h - 0.5, -0.5, h - 0.5])
+    v = np.asarray(camera.pixel_to_vector(xs, ys), dtype=np.float64)
+    ang = [math.degrees(math.acos(float(np.clip(v[i] @ v[i + 1], -1.0, 1.0)))) for i in (0, 2, 4)]
+    return ang[0], ang[1], ang[2]
 
 
 def default_max_separation_deg(camera) -> float:
@@ -54,7 +77,7 @@ def default_max_separation_deg(camera) -> float:
     still finds every in-field pair.  Rounding lets similar cameras share a
     cached database.
     """
-    return math.ceil(camera.fov_diagonal_deg * _SEPARATION_MARGIN * 2.0) / 2.0
+    return math.ceil(field_of_view_deg(camera)[2] * _SEPARATION_MARGIN * 2.0) / 2.0
 
 
 def default_mag_limit(camera, catalog: Catalog | None = None) -> float:
@@ -73,35 +96,35 @@ def default_mag_limit(camera, catalog: Catalog | None = None) -> float:
         Magnitude limit, mag, clipped to [4.0, 9.0].
     """
     cat = catalog if catalog is not None else Catalog.load()
-    fx = math.radians(camera.fov_deg)
-    fy = math.radians(camera.fov_y_deg)
-    # Solid angle of a rectangular pyramid with full angles fx, fy.
+    fov_x, fov_y, _ = field_of_view_deg(camera)
+    return field_mag_limit(fov_x, fov_y, cat, clip=(4.0, 9.0))
+
+
+def field_mag_limit(
+    fov_x_deg: float, fov_y_deg: float, catalog: Catalog, *, clip: tuple[float, float]
+) -> float:
+    """Magnitude (rounded up to 0.1 mag) with about 35 catalog stars in a field, mag.
+
+    The field is a rectangular pyramid of full angles ``fov_x_deg`` by
+    ``fov_y_deg``; the result is clipped to ``clip``.
+    """
+    fx = math.radians(fov_x_deg)
+    fy = math.radians(fov_y_deg)
     omega_sr = 4.0 * math.asin(math.sin(fx / 2) * math.sin(fy / 2))
-    n_needed = _STARS_PER_FIELD * 4.0 * math.pi / omega_sr
-    mags = np.sort(cat.mag[np.isfinite(cat.mag)])
+    n_needed = STARS_PER_FIELD * 4.0 * math.pi / omega_sr
+    mags = np.sort(catalog.mag[np.isfinite(catalog.mag)])
     k = min(math.ceil(n_needed), len(mags) - 1)
-    return float(np.clip(math.ceil(mags[k] * 10.0) / 10.0, 4.0, 9.0))
-
-
-def _catalog_digest(catalog: Catalog) -> str:
-    h = hashlib.blake2b(digest_size=8)
-    for arr in (catalog.hip, catalog.ra_rad, catalog.dec_rad, catalog.mag):
-        h.update(np.ascontiguousarray(arr).tobytes())
-    return h.hexdigest()
+    return float(np.clip(math.ceil(mags[k] * 10.0) / 10.0, *clip))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
-class PairDatabase:
+class PairDatabase(StoredDatabase):
     """Catalog stars and their pairs sorted by angular separation, with a k-vector.
 
     Attributes
     ----------
-    hip : ndarray of int64, shape (S,)
-        HIP numbers of the database stars (brightest first).
-    vectors : ndarray, shape (S, 3)
-        ICRS unit vectors at :attr:`epoch_jyear`.
-    mag : ndarray, shape (S,)
-        Catalog magnitudes, mag.
+    hip, vectors, mag, mag_limit, epoch_jyear, catalog_key, build_time_s
+        The stars (brightest first) and provenance; see :class:`StoredDatabase`.
     pair_star : ndarray of uint16 (int32 beyond 65535 stars), shape (P, 2)
         Star indices of each pair (``pair_star[:, 0] < pair_star[:, 1]``).
     pair_angle_rad : ndarray of float32, shape (P,)
@@ -110,33 +133,34 @@ class PairDatabase:
         Mortari k-vector: ``kvector[k]`` = number of angles ``<= slope * k + intercept``.
     kvector_slope_rad, kvector_intercept_rad : float
         The k-vector line, rad.
-    mag_limit : float
-        Faintest magnitude included, mag.
     min_separation_rad, max_separation_rad : float
         Separation range of the pairs, rad.
-    epoch_jyear : float
-        Epoch of the star positions (Julian year).
-    catalog_key : str
-        Hash of the catalog arrays the database was built from.
-    build_time_s : float
-        Wall time of the build (0 when loaded), s.
     """
 
-    hip: NDArray[np.int64]
-    vectors: NDArray[np.float64]
-    mag: NDArray[np.float64]
+    KIND: ClassVar[str] = "pairs"
+    FORMAT_VERSION: ClassVar[int] = 2
+    ARRAYS: ClassVar[tuple[str, ...]] = (
+        *StoredDatabase.ARRAYS,
+        "pair_star",
+        "pair_angle_rad",
+        "kvector",
+    )
+    SCALARS: ClassVar[tuple[str, ...]] = (
+        "kvector_slope_rad",
+        "kvector_intercept_rad",
+        "mag_limit",
+        "min_separation_rad",
+        "max_separation_rad",
+        "epoch_jyear",
+    )
+
     pair_star: NDArray[np.integer]
     pair_angle_rad: NDArray[np.float32]
     kvector: NDArray[np.int32]
     kvector_slope_rad: float
     kvector_intercept_rad: float
-    mag_limit: float
     min_separation_rad: float
     max_separation_rad: float
-    epoch_jyear: float
-    catalog_key: str
-    build_time_s: float = 0.0
-    _tree: list = field(default_factory=list, repr=False, compare=False)
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -172,14 +196,8 @@ class PairDatabase:
         if not math.isfinite(mag_limit):
             raise IdentificationError(f"mag_limit must be finite, got {mag_limit!r}")
         cat = catalog if catalog is not None else Catalog.load(epoch_jyear=epoch_jyear)
-        key = _catalog_digest(cat)
-        sub = cat[np.flatnonzero(cat.mag <= mag_limit)]
-        order = np.argsort(sub.mag, kind="stable")
-        sub = sub[order]
-        if len(sub) < 3:
-            raise IdentificationError(
-                f"only {len(sub)} catalog stars are brighter than {mag_limit:g} mag; need >= 3"
-            )
+        key = catalog_digest(cat)
+        sub = bright_stars(cat, mag_limit, need=3)
         from scipy.spatial import cKDTree
 
         vec = sub.vectors
@@ -252,107 +270,47 @@ class PairDatabase:
             mag_limit = default_mag_limit(camera, cat)
         if max_separation_deg is None:
             max_separation_deg = default_max_separation_deg(camera)
-        key = _catalog_digest(cat)
         name = (
-            f"pairs-{key}-J{cat.epoch_jyear:.3f}-m{mag_limit:.2f}"
-            f"-s0.000-{max_separation_deg:.3f}-v{_FORMAT_VERSION}.npz"
+            f"{catalog_digest(cat)}-J{cat.epoch_jyear:.3f}-m{mag_limit:.2f}"
+            f"-s0.000-{max_separation_deg:.3f}"
         )
-        path = cache_dir() / "identify" / name
-        if use_cache and path.is_file():
-            try:
-                return cls.load(path)
-            except (OSError, ValueError, KeyError):
-                pass  # corrupt cache: rebuild and overwrite
-        db = cls.build(cat, mag_limit=mag_limit, max_separation_deg=max_separation_deg)
-        if use_cache:
-            # A read-only cache must not stop identification.
-            with contextlib.suppress(OSError):
-                db.save(path)
-        return db
-
-    # ------------------------------------------------------------------ files
-    def save(self, path: str | Path) -> None:
-        """Write the database as ``.npz`` atomically (tmp file + ``os.replace``)."""
-        with atomic_path(path, mkdir=True) as tmp, open(tmp, "wb") as fh:
-            np.savez(
-                fh,
-                format_version=np.int64(_FORMAT_VERSION),
-                hip=self.hip,
-                vectors=self.vectors,
-                mag=self.mag,
-                pair_star=self.pair_star,
-                pair_angle_rad=self.pair_angle_rad,
-                kvector=self.kvector,
-                scalars=np.array(
-                    [
-                        self.kvector_slope_rad,
-                        self.kvector_intercept_rad,
-                        self.mag_limit,
-                        self.min_separation_rad,
-                        self.max_separation_rad,
-                        self.epoch_jyear,
-                    ]
-                ),
-                catalog_key=np.array(self.catalog_key),
-            )
-
-    @classmethod
-    def load(cls, path: str | Path) -> PairDatabase:
-        """Read a database written by :meth:`save`."""
-        with np.load(Path(path)) as data:
-            if int(data["format_version"]) != _FORMAT_VERSION:
-                raise ValueError(f"{path}: database format {int(data['format_version'])}")
-            s = data["scalars"]
-            return cls(
-                hip=data["hip"],
-                vectors=data["vectors"],
-                mag=data["mag"],
-                pair_star=data["pair_star"],
-                pair_angle_rad=data["pair_angle_rad"],
-                kvector=data["kvector"],
-                kvector_slope_rad=float(s[0]),
-                kvector_intercept_rad=float(s[1]),
-                mag_limit=float(s[2]),
-                min_separation_rad=float(s[3]),
-                max_separation_rad=float(s[4]),
-                epoch_jyear=float(s[5]),
-                catalog_key=str(data["catalog_key"]),
-            )
+        return cls.cached(
+            name,
+            lambda: cls.build(cat, mag_limit=mag_limit, max_separation_deg=max_separation_deg),
+            use_cache=use_cache,
+        )
 
     # ------------------------------------------------------------------ queries
-    @property
-    def n_stars(self) -> int:
-        return int(self.hip.shape[0])
-
     @property
     def n_pairs(self) -> int:
         return int(self.pair_angle_rad.shape[0])
 
-    @property
-    def size_bytes(self) -> int:
-        """Memory held by the arrays, bytes."""
-        return int(
-            sum(
-                a.nbytes
-                for a in (
-                    self.hip,
-                    self.vectors,
-                    self.mag,
-                    self.pair_star,
-                    self.pair_angle_rad,
-                    self.kvector,
-                )
-            )
+    @cached_property
+    def sky_grid(self) -> tuple:
+        """Sky grid of the star vectors for compiled cone queries (built on first use)."""
+        return build_sky_grid(self.vectors, cell_deg=sky_cell_deg(self.n_stars))
+
+    @cached_property
+    def kernel_arrays(self) -> tuple[tuple, tuple]:
+        """``(pairs, catalog)`` tuples for the compiled kernels (built on first use).
+
+        ``pairs = (pair_star int32 (P, 2), pair_angle_rad float32, kvector int64,
+        [slope, intercept, max_separation_rad])``; ``catalog = (vectors, mag, sky grid)``.
+        """
+        pairs = (
+            np.ascontiguousarray(self.pair_star, dtype=np.int32),
+            np.ascontiguousarray(self.pair_angle_rad, dtype=np.float32),
+            np.ascontiguousarray(self.kvector, dtype=np.int64),
+            np.array(
+                [self.kvector_slope_rad, self.kvector_intercept_rad, self.max_separation_rad]
+            ),
         )
-
-    @property
-    def tree(self):
-        """``cKDTree`` on the star vectors (built on first use)."""
-        if not self._tree:
-            from scipy.spatial import cKDTree
-
-            self._tree.append(cKDTree(self.vectors))
-        return self._tree[0]
+        cat = (
+            np.ascontiguousarray(self.vectors, dtype=np.float64),
+            np.ascontiguousarray(self.mag, dtype=np.float64),
+            self.sky_grid,
+        )
+        return pairs, cat
 
     def range_indices(self, lo_rad: float, hi_rad: float) -> tuple[int, int]:
         """Sorted-pair index range ``[start, stop)`` of separations within ``[lo, hi]`` rad.
@@ -360,25 +318,15 @@ class PairDatabase:
         Constant time: the k-vector gives a slightly wider range, whose ends
         are trimmed by comparing at most a few angles.
         """
-        n = self.pair_angle_rad.shape[0]
-        m, q = self.kvector_slope_rad, self.kvector_intercept_rad
-        jb = math.floor((lo_rad - q) / m)
-        jt = math.ceil((hi_rad - q) / m)
-        # Empty ranges beyond either end, placed where a binary search puts them.
-        if jt < 0:
-            return 0, 0
-        if jb > n:
-            return n, n
-        jb = min(max(jb, 0), n)
-        jt = min(max(jt, 0), n)
-        start = int(self.kvector[jb])
-        stop = int(self.kvector[jt])
-        a = self.pair_angle_rad
-        while start < stop and a[start] < lo_rad:
-            start += 1
-        while stop > start and a[stop - 1] > hi_rad:
-            stop -= 1
-        return start, stop
+        start, stop = kvector_range(
+            self.kvector,
+            self.pair_angle_rad,
+            self.kvector_slope_rad,
+            self.kvector_intercept_rad,
+            float(lo_rad),
+            float(hi_rad),
+        )
+        return int(start), int(stop)
 
     def pairs_in_range(self, lo_rad: float, hi_rad: float) -> NDArray[np.integer]:
         """Star-index pairs (K, 2) whose separation is within ``[lo, hi]`` rad."""
@@ -407,3 +355,30 @@ def _build_kvector(angle: NDArray[np.float64]) -> tuple[NDArray[np.int64], float
     z = slope * np.arange(n + 1) + intercept
     kvec = np.searchsorted(angle, z, side="right").astype(np.int64)
     return kvec, slope, intercept
+
+
+def sky_cell_deg(n_stars: int) -> float:
+    """Sky-grid cell size for ``n_stars`` over the sphere: a few stars per cell, deg."""
+    return float(np.clip(math.sqrt(4.0 * 41253.0 / max(n_stars, 1)), 0.5, 6.0))
+
+
+@njit(cache=True, nogil=True)
+def kvector_range(kvec, angle, slope, intercept, lo_rad, hi_rad):
+    """Index range ``[start, stop)`` of the sorted ``angle`` within ``[lo, hi]`` (k-vector)."""
+    n = angle.shape[0]
+    jb = math.floor((lo_rad - intercept) / slope)
+    jt = math.ceil((hi_rad - intercept) / slope)
+    # Empty ranges beyond either end, placed where a binary search puts them.
+    if jt < 0:
+        return 0, 0
+    if jb > n:
+        return n, n
+    jb = min(max(jb, 0), n)
+    jt = min(max(jt, 0), n)
+    start = int(kvec[jb])
+    stop = int(kvec[jt])
+    while start < stop and angle[start] < lo_rad:
+        start += 1
+    while stop > start and angle[stop - 1] > hi_rad:
+        stop -= 1
+    return start, stop

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
-from functools import cached_property
-from typing import Any
+from dataclasses import MISSING, dataclass, field, fields
+from functools import cached_property, lru_cache
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
 
 __all__ = ["STATUSES", "Identification"]
 
@@ -32,10 +34,13 @@ class Identification:
         ``identified``, ``too_few_stars``, ``no_match``, ``ambiguous``, or
         ``excluded`` (not tried: the prior attitude is inside a Sun, Earth or
         Moon exclusion, :func:`startrack.sky.exclusion.excluded_by`).
-    attitude : Rotation or None
+    attitude_matrix : ndarray (3, 3) or None
         ``R_cam_from_icrs`` refined with all matches (weighted Wahba).
+    attitude : Rotation or None
+        The same as a ``scipy`` rotation (made on first access).
     ra_deg, dec_deg, roll_deg : float
-        Boresight angles of :attr:`attitude`, deg (NaN when not identified).
+        Boresight angles of :attr:`attitude`, deg (NaN when not identified;
+        computed on first access).
     centroid_index : ndarray of int64
         Row of each matched centroid in the input list.
     hip : ndarray of int64
@@ -43,7 +48,11 @@ class Identification:
     x_px, y_px, sigma_px : ndarray
         Measured position and its uncertainty, px.
     icrs_vectors : ndarray, shape (M, 3)
-        Catalog ICRS unit vectors (at the database epoch).
+        Catalog ICRS unit vectors (at the database epoch; at the observer's
+        epoch when an observer was given).
+    apparent_vectors : ndarray, shape (M, 3)
+        Apparent directions of the same stars (ICRS axes) the attitude was
+        fitted to, when an observer with a time was given; else empty.
     cam_vectors : ndarray, shape (M, 3)
         Observed camera-frame unit vectors (through the camera with
         :attr:`focal_scale` applied).
@@ -64,13 +73,13 @@ class Identification:
         Database stars predicted inside the image at the final attitude.
     message : str
         Why identification failed (empty when identified).
+    observer : Observer or None
+        The observer whose apparent directions were matched (None: catalog
+        directions).
     """
 
     status: str
-    attitude: Rotation | None = None
-    ra_deg: float = math.nan
-    dec_deg: float = math.nan
-    roll_deg: float = math.nan
+    attitude_matrix: NDArray[np.float64] | None = None
     centroid_index: NDArray[np.int64] = field(default_factory=lambda: _EMPTY_I)
     hip: NDArray[np.int64] = field(default_factory=lambda: _EMPTY_I)
     x_px: NDArray[np.float64] = field(default_factory=lambda: _EMPTY_F)
@@ -87,10 +96,55 @@ class Identification:
     n_predicted: int = 0
     fov_deg: float = math.nan
     message: str = ""
+    apparent_vectors: NDArray[np.float64] = field(default_factory=lambda: _EMPTY_V)
+    observer: Any = None
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
             raise ValueError(f"status must be one of {', '.join(STATUSES)}, got {self.status!r}")
+
+    @classmethod
+    def _fast(cls, **values: Any) -> Identification:
+        """The constructor of the per-frame path: the same object as ``cls(**values)``.
+
+        A frozen dataclass sets each of its 18 fields through
+        ``object.__setattr__``, which costs more than a tracking solve's
+        kernels; filling the instance dictionary directly does not.
+        """
+        if values.get("status") not in STATUSES:
+            return cls(**values)  # the usual error
+        obj = object.__new__(cls)
+        obj.__dict__.update(_defaults(), **values)
+        return obj
+
+    @cached_property
+    def attitude(self) -> Rotation | None:
+        if self.attitude_matrix is None:
+            return None
+        from scipy.spatial.transform import Rotation
+
+        return Rotation.from_matrix(self.attitude_matrix, assume_valid=True)
+
+    @cached_property
+    def _radec_roll(self) -> tuple[float, float, float]:
+        if self.attitude_matrix is None:
+            return math.nan, math.nan, math.nan
+        from startrack.attitude import matrix_to_radec_roll
+
+        ra, dec, roll = matrix_to_radec_roll(self.attitude_matrix)
+        return float(ra), float(dec), float(roll)
+
+    @property
+    def ra_deg(self) -> float:
+        return self._radec_roll[0]
+
+    @property
+    def dec_deg(self) -> float:
+        return self._radec_roll[1]
+
+    @property
+    def roll_deg(self) -> float:
+        return self._radec_roll[2]
 
     @property
     def identified(self) -> bool:
@@ -112,53 +166,50 @@ class Identification:
             f"P_false {self.false_match_probability:.1e}, {self.time_ms:.2f} ms>"
         )
 
+    def _star_columns(self) -> dict[str, NDArray]:
+        """Columns every pair table holds: HIP, position, sigma, ICRS vector."""
+        return {
+            "hip": self.hip,
+            "x_px": self.x_px,
+            "y_px": self.y_px,
+            "sigma_px": self.sigma_px,
+            "ux_icrs": self.icrs_vectors[:, 0],
+            "uy_icrs": self.icrs_vectors[:, 1],
+            "uz_icrs": self.icrs_vectors[:, 2],
+        }
+
     @cached_property
     def pairs(self):
         """Matched pairs as an astropy Table (built on first access)."""
         from astropy.table import Table
 
-        return Table(
-            {
-                "centroid_index": self.centroid_index,
-                "hip": self.hip,
-                "x_px": self.x_px,
-                "y_px": self.y_px,
-                "sigma_px": self.sigma_px,
-                "ux_icrs": self.icrs_vectors[:, 0],
-                "uy_icrs": self.icrs_vectors[:, 1],
-                "uz_icrs": self.icrs_vectors[:, 2],
-                "cx_cam": self.cam_vectors[:, 0],
-                "cy_cam": self.cam_vectors[:, 1],
-                "cz_cam": self.cam_vectors[:, 2],
-                "residual_arcsec": self.residual_arcsec,
-            }
+        cols = {"centroid_index": self.centroid_index, **self._star_columns()}
+        cols.update(
+            cx_cam=self.cam_vectors[:, 0],
+            cy_cam=self.cam_vectors[:, 1],
+            cz_cam=self.cam_vectors[:, 2],
+            residual_arcsec=self.residual_arcsec,
         )
+        return Table(cols)
 
     def to_matches(self, *, frame: int | str = 0):
         """The calibration "matches" table of this frame.
 
-        Columns ``frame, hip, x_px, y_px, sigma_px, ux_icrs, uy_icrs, uz_icrs``.
+        Columns ``frame, hip, x_px, y_px, sigma_px, ux_icrs, uy_icrs, uz_icrs``,
+        and ``ux_app, uy_app, uz_app`` when matched against apparent directions.
         """
         from astropy.table import Table
 
-        n = self.n_matches
-        return Table(
-            {
-                "frame": np.full(n, frame),
-                "hip": self.hip,
-                "x_px": self.x_px,
-                "y_px": self.y_px,
-                "sigma_px": self.sigma_px,
-                "ux_icrs": self.icrs_vectors[:, 0],
-                "uy_icrs": self.icrs_vectors[:, 1],
-                "uz_icrs": self.icrs_vectors[:, 2],
-            }
-        )
+        cols = {"frame": np.full(self.n_matches, frame), **self._star_columns()}
+        if self.observer is not None:
+            app = self.apparent_vectors
+            cols.update(ux_app=app[:, 0], uy_app=app[:, 1], uz_app=app[:, 2])
+        return Table(cols)
 
     @property
     def q_cam_from_icrs_xyzw(self) -> list[float] | None:
         """Attitude quaternion, scalar last (scipy order)."""
-        if self.attitude is None:
+        if self.attitude_matrix is None:
             return None
         return [float(v) for v in self.attitude.as_quat()]
 
@@ -188,11 +239,32 @@ class Identification:
                 float(np.sqrt(np.mean(self.residual_arcsec**2))) if self.n_matches else math.nan
             ),
             "message": self.message,
+            **self._observer_keys(),
         }
+
+    def _observer_keys(self) -> dict[str, Any]:
+        """The frame sidecar's observer keys and ``timestamp`` (what was matched against)."""
+        from startrack.frames.sidecar import OBSERVER_KEYS
+
+        if self.observer is None:
+            return {"timestamp": None, **dict.fromkeys(OBSERVER_KEYS), "aberration": False}
+        return {"timestamp": self.observer.iso_utc, **self.observer.sidecar_record()}
 
     def to_json(self, *, indent: int | None = 2) -> str:
         """Strict JSON (NaN -> null) of :meth:`to_dict`."""
         return json.dumps(self.to_dict(), indent=indent, allow_nan=False)
+
+
+@lru_cache(maxsize=1)
+def _defaults() -> dict[str, Any]:
+    """Default values of the fields of :class:`Identification` (factories called once)."""
+    out = {}
+    for f in fields(Identification):
+        if f.default is not MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not MISSING:
+            out[f.name] = f.default_factory()
+    return out
 
 
 def _num(value: float) -> float | None:

@@ -1,0 +1,129 @@
+"""Centroid input of identification: a table or array -> positions, sigmas, brightness order."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from startrack.errors import IdentificationError
+from startrack.identify.numerics import stable_argsort
+
+__all__ = ["CentroidField"]
+
+_EMPTY = np.zeros(0)
+
+
+@njit(cache=True, nogil=True)
+def _clean_sort(x, y, sigma, flux, has_sigma, has_flux, default_sigma):
+    """Finite rows, brightest first (stable), a default for missing or bad sigmas."""
+    n = x.shape[0]
+    idx = np.empty(n, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        ok = np.isfinite(x[i]) and np.isfinite(y[i])
+        if has_flux:
+            ok = ok and np.isfinite(flux[i])
+        if ok:
+            idx[m] = i
+            m += 1
+    idx = idx[:m]
+    if has_flux:
+        # Brightest first: a stable sort keeps the input order among ties.
+        neg = np.empty(m)
+        for t in range(m):
+            neg[t] = -flux[idx[t]]
+        idx = idx[stable_argsort(neg)]
+    xs = np.empty(m)
+    ys = np.empty(m)
+    ss = np.empty(m)
+    fs = np.empty(m if has_flux else 0)
+    for t in range(m):
+        i = idx[t]
+        xs[t] = x[i]
+        ys[t] = y[i]
+        s = sigma[i] if has_sigma else default_sigma
+        ss[t] = s if (np.isfinite(s) and s > 0.0) else default_sigma
+        if has_flux:
+            fs[t] = flux[i]
+    return idx, xs, ys, ss, fs
+
+
+@dataclass
+class CentroidField:
+    """Centroids of one image prepared for identification.
+
+    Attributes
+    ----------
+    x_px, y_px, sigma_px : ndarray
+        Positions and their uncertainty, px.
+    flux : ndarray or None
+        Brightness (any unit), used for the magnitude check.
+    order : ndarray of int
+        Input rows sorted brightest first (the input order when no flux is given).
+    """
+
+    x_px: NDArray[np.float64]
+    y_px: NDArray[np.float64]
+    sigma_px: NDArray[np.float64]
+    flux: NDArray[np.float64] | None
+    order: NDArray[np.int64]
+
+    @classmethod
+    def from_input(cls, centroids, *, default_sigma_px: float) -> CentroidField:
+        """Accept an astropy Table / mapping with ``x_px, y_px`` or an (N, 2) array."""
+        flux = None
+        sigma = None
+        # An astropy Table's columns are a mapping: reading them there is much
+        # faster than through Table.__getitem__ (this is the per-frame path).
+        cols = getattr(centroids, "columns", None)
+        if not isinstance(cols, Mapping):
+            cols = centroids if isinstance(centroids, Mapping) else None
+        if cols is not None:
+            if "x_px" not in cols or "y_px" not in cols:
+                raise IdentificationError(
+                    f"centroids need columns x_px and y_px; found {', '.join(map(str, cols))}"
+                )
+            x = np.asarray(cols["x_px"], dtype=np.float64)
+            y = np.asarray(cols["y_px"], dtype=np.float64)
+            if "sigma_px" in cols:
+                sigma = np.asarray(cols["sigma_px"], dtype=np.float64)
+            if "flux" in cols:
+                flux = np.asarray(cols["flux"], dtype=np.float64)
+        else:
+            arr = np.asarray(centroids, dtype=np.float64)
+            if arr.ndim != 2 or arr.shape[1] not in (2, 3):
+                raise IdentificationError(
+                    "centroids must be a table with x_px, y_px or an (N, 2) array of "
+                    f"(x_px, y_px) (optionally a 3rd flux column), got shape {arr.shape}"
+                )
+            x, y = arr[:, 0].copy(), arr[:, 1].copy()
+            if arr.shape[1] == 3:
+                flux = arr[:, 2].copy()
+        if x.shape != y.shape or x.ndim != 1:
+            raise IdentificationError("x_px and y_px must be 1-D arrays of the same length")
+        for name, col in (("sigma_px", sigma), ("flux", flux)):
+            if col is not None and col.shape != x.shape:
+                raise IdentificationError(f"{name} must have the length of x_px ({x.size})")
+        idx, xs, ys, ss, fs = _clean_sort(
+            x, y, _EMPTY if sigma is None else sigma, _EMPTY if flux is None else flux,
+            sigma is not None, flux is not None, float(default_sigma_px),
+        )  # fmt: skip
+        return cls(x_px=xs, y_px=ys, sigma_px=ss, flux=None if flux is None else fs, order=idx)
+
+    @property
+    def n(self) -> int:
+        return int(self.x_px.shape[0])
+
+    def brightest(self, n: int) -> CentroidField:
+        """The ``n`` brightest centroids (the field is sorted brightest first)."""
+        return CentroidField(
+            x_px=self.x_px[:n],
+            y_px=self.y_px[:n],
+            sigma_px=self.sigma_px[:n],
+            flux=None if self.flux is None else self.flux[:n],
+            order=self.order[:n],
+        )
