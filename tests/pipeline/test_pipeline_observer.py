@@ -162,3 +162,19 @@ def test_matches_reads_the_frame_times_and_writes_apparent_directions(tmp_path, 
     argv = ["matches", *ids, "--sidecars", sidecars[0], str(plain_frame), "--out", str(out)]
     assert main(argv) == 2
     assert "some frames record a time" in capsys.readouterr().err
+
+
+def test_run_identifies_aberrated_frames_against_apparent_directions(tmp_path, capsys):
+    """`startrack run` reads each frame's observer: the attitude comes out in ICRS."""
+    # v/c for |v| ~ 30 km/s is ~21 arcsec: uncorrected, the boresight is off by
+    # that much; corrected, by the centroid noise (~0.4 arcsec median on the
+    # seed sensor, issue 13's identify test), so 3 arcsec separates the two.
+    spec = f"sim?time={TIME}&observer_velocity_km_s=0,7.5,0&interval_s=60&seed=3"
+    spec += "&ra_deg=200&dec_deg=-30"  # 62 deg from the apex: ~18 arcsec of aberration
+    out = tmp_path / "run"
+    argv = ["run", "--source", spec, "--frames", "3", "--tracking", "off", "--out", str(out)]
+    assert main([*argv, "--no-progress", "--json"]) == 0
+    capsys.readouterr()
+    frames = json.loads((out / "report.json").read_text())["frames"]
+    assert [f["status"] for f in frames] == ["identified"] * 3
+    assert max(f["cross_err_arcsec"] for f in frames) < 3.0

@@ -25,6 +25,7 @@ from startrack.errors import StartrackError
 __all__ = [
     "FrameResult",
     "count_wrong",
+    "frame_observer",
     "frame_rate_rad_s",
     "frame_time_s",
     "process_frame",
@@ -171,6 +172,21 @@ class FrameResult:
         }
 
 
+def frame_observer(frame: Any) -> Any:
+    """The observer a frame records (its time and state when ``meta["aberration"]``), else None.
+
+    A frame rendered with a time (``render --time``, ``sim?time=...``) is
+    identified against apparent directions; a timestamp alone never switches
+    aberration on (:meth:`startrack.sky.Observer.from_sidecar`).
+    """
+    meta = getattr(frame, "meta", None) or {}
+    if not meta.get("aberration"):
+        return None
+    from startrack.sky import Observer
+
+    return Observer.from_sidecar({"timestamp": getattr(frame, "timestamp", None), **meta})
+
+
 def rms(x: NDArray) -> float:
     """Root mean square of ``x`` (NaN when empty)."""
     x = np.asarray(x, float)
@@ -235,12 +251,20 @@ def process_frame(
         stars = stage_calls.find_stars(frame, **dict(centroid_options or {}))
         t1 = time.perf_counter()
         t_s = frame_time_s(frame)
+        observer = frame_observer(frame)
         if tracker is None:
-            ident = stage_calls.identify(stars, cam, **dict(identify_options or {}))
+            options = {"observer": observer, **dict(identify_options or {})}
+            ident = stage_calls.identify(stars, cam, **options)
             mode = ident.mode
         else:
             # The tracker holds its own identification options.
-            step = tracker.step(stars, index=index, t_s=t_s, rate_rad_s=frame_rate_rad_s(frame))
+            step = tracker.step(
+                stars,
+                index=index,
+                t_s=t_s,
+                rate_rad_s=frame_rate_rad_s(frame),
+                observer=observer,
+            )
             ident, mode = step.identification, step.mode
         t2 = time.perf_counter()
     except (StartrackError, ValueError) as exc:

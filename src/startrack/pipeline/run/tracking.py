@@ -171,7 +171,13 @@ class Tracker:
         return prior, cfg.prior_sigma_deg + cfg.rate_sigma_deg_per_s * abs(dt)
 
     def step(
-        self, centroids: Any, *, index: int, t_s: float, rate_rad_s: NDArray | None = None
+        self,
+        centroids: Any,
+        *,
+        index: int,
+        t_s: float,
+        rate_rad_s: NDArray | None = None,
+        observer: Any = None,
     ) -> TrackStep:
         """Identify one frame (tracking when a prior is known) and update the prior.
 
@@ -185,6 +191,9 @@ class Tracker:
             Frame time, s (any origin, increasing).
         rate_rad_s : array_like of 3, optional
             Body rate in the sensor frame at this frame, rad/s.
+        observer : startrack.sky.Observer, optional
+            The frame's time and observer: match against apparent directions
+            (:func:`startrack.identify.identify`); default catalog directions.
         """
         from startrack.identify import identify
 
@@ -201,6 +210,7 @@ class Tracker:
             prior=prior,
             prior_sigma_deg=None if prior is None else sigma,
             config=self.identify_config,
+            observer=observer,
             **self.identify_options,
         )
         time_ms = (time.perf_counter() - t0) * 1e3
