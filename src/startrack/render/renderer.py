@@ -8,8 +8,10 @@ one-call convenience.  Per frame:
 1. :func:`~startrack.render.scene.select_stars`: catalog cone, epoch, projection;
 2. :mod:`~startrack.render.photometry`: magnitudes -> electrons;
 3. :mod:`~startrack.render.smear`: sub-exposure positions along each streak;
-4. :class:`~startrack.render.psf.PSF`: one postage stamp per star, added into
-   a padded canvas (stars just outside the detector still spill light in);
+4. :class:`~startrack.render.psf.PSF` (bound to the camera by
+   :meth:`~startrack.render.psf.PSF.for_camera`): one postage stamp per star,
+   added into the canvas by a compiled kernel (stars just outside the
+   detector still spill light in);
 5. :class:`~startrack.render.detector.Detector`: noise, fixed pattern, ADC.
 
 The truth table lists every star whose stamp touches the detector, with its
@@ -35,7 +37,7 @@ from startrack.errors import AttitudeError, ConfigError
 from startrack.frames import Frame
 from startrack.render.detector import Detector
 from startrack.render.photometry import Photometry
-from startrack.render.psf import PSF, GaussianPSF
+from startrack.render.psf import PSF, GaussianPSF, field_positions
 from startrack.render.scene import SceneStars, field_radius_rad, select_stars
 from startrack.render.smear import as_rate_rad_per_s, path_vectors, sample_times_s
 
@@ -49,8 +51,6 @@ DEFAULT_MAG_LIMIT_MAG = 8.0
 # the continuous one is exp(-2 pi^2 sigma^2 / step^2) <= exp(-79) at step =
 # sigma / 2, i.e. the sum is the continuous streak.
 _SMEAR_STEP_PX = 0.5
-# Batch size (values of N * K * (nx + ny)) when drawing stamps.
-_DRAW_BATCH = 2_000_000
 
 
 @functools.lru_cache(maxsize=4)
@@ -208,7 +208,10 @@ class Renderer:
             raise ConfigError(f"config must be a RenderConfig, got {type(config).__name__}")
         self.catalog = default_catalog(self.config.mag_limit_mag) if catalog is None else catalog
         half_field_deg = math.degrees(field_radius_rad(camera))
-        self._psf_radius_px = float(self.config.psf.radius_px(half_field_deg * 1.1))
+        #: The configured PSF bound to this camera (an optical or file PSF is
+        #: sampled over the field once, here).
+        self.psf = self.config.psf.for_camera(camera, f_number=self.config.photometry.f_number)
+        self._psf_radius_px = float(self.psf.radius_px(half_field_deg * 1.1))
         self._rad_per_px = camera.pitch_mm / camera.f_mm
         self._radius_cache: dict[float, float] = {}
         self._local = threading.local()
@@ -328,7 +331,7 @@ class Renderer:
     # ------------------------------------------------------------------ steps
     def _paths(self, stars: SceneStars, rate: NDArray, t_exp: float) -> _Paths:
         """Sub-exposure positions (N, K) and streak ends (-T/2, +T/2) of every star."""
-        cam, psf = self.camera, self.config.psf
+        cam, psf = self.camera, self.psf
         n = len(stars)
         if not (np.any(rate) and t_exp > 0 and n):
             x, y = stars.x_px[:, None], stars.y_px[:, None]
@@ -353,10 +356,10 @@ class Renderer:
         self, stars: SceneStars, paths: _Paths, electrons: NDArray
     ) -> tuple[NDArray[np.float32], NDArray[np.intp], NDArray]:
         """Expected star electrons per pixel; indices of the stars drawn; their peaks."""
-        psf = self.config.psf
+        psf = self.psf
         h, w = self.camera.shape
         px, py = paths.x, paths.y
-        n, k = px.shape
+        n = px.shape[0]
         ok = np.all(np.isfinite(px), axis=1) & np.all(np.isfinite(py), axis=1)
         # One stamp size for all stars (batched drawing): widest PSF + longest streak.
         widest = float(np.max(psf.width_px(stars.field_angle_deg), initial=psf.base_width_px))
@@ -375,27 +378,27 @@ class Renderer:
         # A star is drawn (and listed) when its stamp touches the detector.
         sel = np.flatnonzero(ok & (x0 + nx > 0) & (x0 < w) & (y0 + ny > 0) & (y0 < h))
         signal = self._signal_buffer()
-        flat = signal.ravel()
         peak_e = np.zeros(n)
-        batch = max(1, _DRAW_BATCH // max(1, k * (nx + ny)))
-        for start in range(0, sel.size, batch):
-            chunk = sel[start : start + batch]
-            stamps = psf.draw(
-                px[chunk],
-                py[chunk],
-                x0_px=x0[chunk],
-                y0_px=y0[chunk],
+        if sel.size:
+            field = field_positions(
+                stars.s_cam[sel],
+                stars.x_px[sel],
+                stars.y_px[sel],
+                angle_deg=stars.field_angle_deg[sel],
+            )
+            # The kernel adds star by star, in order: the canvas is a pure
+            # function of the stars (no reordering, no threads).
+            peak_e[sel] = psf.add_to_canvas(
+                signal,
+                px[sel],
+                py[sel],
+                x0_px=x0[sel],
+                y0_px=y0[sel],
                 nx=nx,
                 ny=ny,
-                field_angle_deg=stars.field_angle_deg[chunk],
+                electrons=electrons[sel],
+                field=field,
             )
-            stamps *= electrons[chunk][:, None, None]
-            # Scatter-add the on-detector part of every stamp in one call.
-            rows = y0[chunk][:, None, None] + np.arange(ny)[None, :, None]
-            cols = x0[chunk][:, None, None] + np.arange(nx)[None, None, :]
-            valid = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
-            peak_e[chunk] = np.where(valid, stamps, 0.0).reshape(len(chunk), -1).max(axis=1)
-            np.add.at(flat, (rows * w + cols)[valid], stamps[valid].astype(np.float32))
         return signal, sel, peak_e
 
     def _signal_buffer(self) -> NDArray[np.float32]:
@@ -435,7 +438,7 @@ class Renderer:
     ):
         from astropy.table import Table
 
-        widths = np.broadcast_to(self.config.psf.width_px(stars.field_angle_deg), (len(stars),))
+        widths = np.broadcast_to(self.psf.width_px(stars.field_angle_deg), (len(stars),))
         return Table(
             {
                 "hip": stars.hip[sel],
