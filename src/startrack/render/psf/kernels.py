@@ -18,7 +18,8 @@ Kernels (``njit(cache=True, nogil=True)``, no Python objects):
   quadrature inside each pixel;
 * :func:`add_sampled` -- oversampled effective-PSF stamps (cubic B-spline
   coefficients) of up to four field nodes blended bilinearly
-  (:class:`~startrack.render.psf.sampled.SampledPSF`).
+  (:class:`~startrack.render.psf.sampled.SampledPSF`), and
+  :func:`sampled_stamps`, the same as unit-flux float64 stamps.
 """
 
 from __future__ import annotations
@@ -26,7 +27,14 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["add_moffat", "add_sampled", "add_separable", "add_stamps", "bspline3_weights"]
+__all__ = [
+    "add_moffat",
+    "add_sampled",
+    "add_separable",
+    "add_stamps",
+    "bspline3_weights",
+    "sampled_stamps",
+]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -154,22 +162,56 @@ def bspline3_weights(t):
 
 
 @numba.njit(cache=True, nogil=True)
-def _axis_weights(pos, offset, oversampling, centre, m_size, idx, wts):
+def _axis_weights(pos, oversampling, centre, m_size, idx, wts):
     """B-spline base index and weights along one axis for stamp pixels 0..len(idx)-1.
 
-    Grid coordinate of pixel ``p`` is ``(p - pos) * oversampling + centre``;
+    The grid coordinate of pixel ``p`` is ``(p - pos) * oversampling + centre``;
     ``idx[p] = -1`` when the 4-tap support leaves the coefficient array.
     """
     for p in range(idx.size):
-        g = (p + offset - pos) * oversampling + centre
+        g = (p - pos) * oversampling + centre
         f = np.floor(g)
         i0 = int(f)
         if i0 < 1 or i0 + 2 >= m_size:
             idx[p] = -1
             continue
         idx[p] = i0 - 1
-        t = g - f
-        wts[p, 0], wts[p, 1], wts[p, 2], wts[p, 3] = bspline3_weights(t)
+        wts[p, 0], wts[p, 1], wts[p, 2], wts[p, 3] = bspline3_weights(g - f)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sampled_pixel(coef, nodes_i, node_w_i, w_i, ix, iy, wx, wy, r, c):
+    """Unit-flux value of one stamp pixel: sub-exposures x field nodes x 4x4 spline taps."""
+    total = 0.0
+    for j in range(w_i.size):
+        by = iy[j, r]
+        bx = ix[j, c]
+        if by < 0 or bx < 0:
+            continue
+        acc = 0.0
+        for m in range(4):
+            nw = node_w_i[m]
+            if nw == 0.0:
+                continue
+            node = nodes_i[m]
+            s = 0.0
+            for a in range(4):
+                s += wy[j, r, a] * (
+                    wx[j, c, 0] * coef[node, by + a, bx]
+                    + wx[j, c, 1] * coef[node, by + a, bx + 1]
+                    + wx[j, c, 2] * coef[node, by + a, bx + 2]
+                    + wx[j, c, 3] * coef[node, by + a, bx + 3]
+                )
+            acc += nw * s
+        total += w_i[j] * acc
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def _star_weights(x_i, y_i, oversampling, centre, m_size, ix, iy, wx, wy):
+    for j in range(x_i.size):
+        _axis_weights(x_i[j], oversampling, centre, m_size, ix[j], wx[j])
+        _axis_weights(y_i[j], oversampling, centre, m_size, iy[j], wy[j])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -179,13 +221,13 @@ def add_sampled(
     """Effective-PSF stamps (cubic B-spline on an oversampled grid) added into ``canvas``.
 
     ``coef`` (n_nodes, M, M) B-spline coefficients of each field node's
-    pixel-integrated PSF sampled at ``1/oversampling`` px, whose chief-ray
-    point is at grid coordinate ``centre`` (both axes); ``nodes`` and
-    ``node_w`` (N, 4) the nodes each star blends and their bilinear weights;
-    ``x, y`` (N, K) star centres relative to each stamp's pixel [0, 0] and
-    ``w`` (N, K) the sub-exposure weights.  A pixel at offset ``d`` from the
-    star holds the effective PSF at ``d`` (it is already the integral over
-    the pixel); outside the coefficient array the PSF is zero.
+    pixel-integrated PSF sampled at ``1/oversampling`` px, whose reference
+    (chief-ray) point is at grid coordinate ``centre`` on both axes;
+    ``nodes`` and ``node_w`` (N, 4) the nodes each star blends and their
+    bilinear weights; ``x, y`` (N, K) star centres relative to each stamp's
+    pixel [0, 0] and ``w`` (N, K) the sub-exposure weights.  A pixel at offset
+    ``d`` from the star holds the effective PSF at ``d`` (already the integral
+    over the pixel); outside the coefficient array the PSF is zero.
     """
     h, wd = canvas.shape
     n, k = x.shape
@@ -195,9 +237,7 @@ def add_sampled(
     wx = np.empty((k, nx, 4))
     wy = np.empty((k, ny, 4))
     for i in range(n):
-        for j in range(k):
-            _axis_weights(x[i, j], 0.0, oversampling, centre, m_size, ix[j], wx[j])
-            _axis_weights(y[i, j], 0.0, oversampling, centre, m_size, iy[j], wy[j])
+        _star_weights(x[i], y[i], oversampling, centre, m_size, ix, iy, wx, wy)
         e = electrons[i]
         best = 0.0
         for r in range(ny):
@@ -208,30 +248,27 @@ def add_sampled(
                 xx = x0[i] + c
                 if xx < 0 or xx >= wd:
                     continue
-                total = 0.0
-                for j in range(k):
-                    by = iy[j, r]
-                    bx = ix[j, c]
-                    if by < 0 or bx < 0:
-                        continue
-                    acc = 0.0
-                    for m in range(4):
-                        nw = node_w[i, m]
-                        if nw == 0.0:
-                            continue
-                        node = nodes[i, m]
-                        s = 0.0
-                        for a in range(4):
-                            s += wy[j, r, a] * (
-                                wx[j, c, 0] * coef[node, by + a, bx]
-                                + wx[j, c, 1] * coef[node, by + a, bx + 1]
-                                + wx[j, c, 2] * coef[node, by + a, bx + 2]
-                                + wx[j, c, 3] * coef[node, by + a, bx + 3]
-                            )
-                        acc += nw * s
-                    total += w[i, j] * acc
-                v = total * e
+                v = _sampled_pixel(coef, nodes[i], node_w[i], w[i], ix, iy, wx, wy, r, c) * e
                 canvas[yy, xx] += np.float32(v)
                 if v > best:
                     best = v
         peak[i] = best
+
+
+@numba.njit(cache=True, nogil=True)
+def sampled_stamps(out, coef, centre, oversampling, nodes, node_w, x, y, w):
+    """:func:`add_sampled`'s unit-flux stamps written into ``out`` (N, ny, nx), float64."""
+    n, ny, nx = out.shape
+    k = x.shape[1]
+    m_size = coef.shape[1]
+    ix = np.empty((k, nx), np.int64)
+    iy = np.empty((k, ny), np.int64)
+    wx = np.empty((k, nx, 4))
+    wy = np.empty((k, ny, 4))
+    for i in range(n):
+        _star_weights(x[i], y[i], oversampling, centre, m_size, ix, iy, wx, wy)
+        for r in range(ny):
+            for c in range(nx):
+                out[i, r, c] = _sampled_pixel(
+                    coef, nodes[i], node_w[i], w[i], ix, iy, wx, wy, r, c
+                )
