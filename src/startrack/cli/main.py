@@ -25,6 +25,7 @@ from startrack.cli import (
     hardware,
     identify,
     pipeline,
+    psf,
     render,
 )
 from startrack.errors import StartrackError
@@ -36,6 +37,7 @@ _COMMAND_MODULES = (
     camera,
     catalog,
     render,
+    psf,
     centroid,
     identify,
     calibrate,

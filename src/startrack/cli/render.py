@@ -44,7 +44,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--epoch-jyear", type=finite_float, default=None, help="epoch (J2026.0)")
     p.add_argument(
-        "--psf-sigma-px", type=finite_float, default=1.0, help="Gaussian PSF sigma, px (1.0)"
+        "--psf",
+        default="gaussian",
+        metavar="gaussian|moffat|optical|FILE.fits",
+        help="PSF: Gaussian (default), Moffat, the optical (diffraction) PSF of a defocused "
+        "f/2 lens with field-dependent Seidel terms, or a PSF grid FITS file "
+        "(e.g. from 'startrack psf fit')",
+    )
+    p.add_argument(
+        "--psf-sigma-px",
+        type=finite_float,
+        default=1.0,
+        help="Gaussian PSF sigma, px (1.0); a Moffat gets the FWHM of that Gaussian",
     )
     p.add_argument(
         "--out",
@@ -61,7 +72,7 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from startrack.frames import resolve_frame_format, sidecar_path, write_frame
-    from startrack.render import Detector, GaussianPSF, RenderConfig, Renderer, write_preview
+    from startrack.render import Detector, RenderConfig, Renderer, psf_from_spec, write_preview
 
     # Fail fast on bad output paths, before rendering.
     fmt = resolve_frame_format(args.out)
@@ -74,7 +85,7 @@ def _run(args: argparse.Namespace) -> int:
     config = RenderConfig(
         exposure_s=args.exposure_s,
         mag_limit_mag=args.mag_limit,
-        psf=GaussianPSF(sigma_px=args.psf_sigma_px),
+        psf=psf_from_spec(args.psf, sigma_px=args.psf_sigma_px),
         detector=Detector(sensor_seed=args.sensor_seed),
     )
     t0 = time.perf_counter()
@@ -108,6 +119,7 @@ def _run(args: argparse.Namespace) -> int:
         "exposure_s": frame.exposure_s,
         "epoch_jyear": frame.epoch_jyear,
         "noise_mode": frame.meta.get("noise_mode"),
+        "psf": args.psf,
         "render_ms": render_ms,
     }
     if args.json:

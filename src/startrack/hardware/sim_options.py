@@ -8,8 +8,10 @@ wherever it is built (``startrack run --source sim?...``, ``startrack dataset
   rate_deg_per_s=WX,WY,WZ, attitudes=FILE, interval_s``;
 * the sequence: ``count, seed``;
 * flat render settings (JSON scalars, :func:`render_setting_names`):
-  ``exposure_s, mag_limit_mag, smear_step_px, psf_sigma_px,
+  ``exposure_s, mag_limit_mag, smear_step_px, psf, psf_sigma_px,
   psf_field_slope_px_per_deg, rate_{x,y,z}_deg_per_s, epoch_jyear, noiseless``
+  (``psf`` is ``gaussian|moffat|optical|FILE.fits``, the others numbers or
+  booleans)
   and every numeric field of :class:`startrack.render.detector.Detector` and
   :class:`startrack.render.photometry.Photometry`.
 
@@ -32,6 +34,7 @@ __all__ = [
     "camera_field_names",
     "check_vary",
     "convert_sim_options",
+    "opt_psf",
     "render_config",
     "render_setting_names",
     "sim_option_names",
@@ -40,6 +43,7 @@ __all__ = [
 # Flat render settings -> where they live in RenderConfig.
 _RENDER_TOP = ("exposure_s", "mag_limit_mag", "smear_step_px")
 _RENDER_EXTRA = (
+    "psf",
     "psf_sigma_px",
     "psf_field_slope_px_per_deg",
     "rate_x_deg_per_s",
@@ -48,6 +52,8 @@ _RENDER_EXTRA = (
     "epoch_jyear",
     "noiseless",
 )
+# Render settings that are not numbers (not drawable by --vary).
+_NOT_NUMERIC = ("psf", "noiseless")
 #: Options that say how the boresight moves (converter of each).
 PROFILE_OPTIONS: Mapping[str, Callable[[Any], Any]] = {
     "profile": str,
@@ -77,8 +83,10 @@ def _numeric_fields(cls: type) -> tuple[str, ...]:
 def render_setting_names() -> tuple[str, ...]:
     """Flat names of the render settings (``sim?NAME=``, ``--set``, ``--vary``).
 
-    ``exposure_s, mag_limit_mag, smear_step_px``; ``psf_sigma_px,
-    psf_field_slope_px_per_deg`` (Gaussian PSF); ``rate_{x,y,z}_deg_per_s``
+    ``exposure_s, mag_limit_mag, smear_step_px``; ``psf``
+    (``gaussian|moffat|optical|FILE.fits``, :func:`startrack.render.psf.psf_from_spec`),
+    ``psf_sigma_px, psf_field_slope_px_per_deg`` (its width: Gaussian sigma,
+    or the Moffat FWHM of that sigma's Gaussian); ``rate_{x,y,z}_deg_per_s``
     (smear without attitude motion); ``epoch_jyear``; ``noiseless``; and every
     numeric field of :class:`startrack.render.detector.Detector`
     (``read_noise_e``, ``sky_e_per_px_per_s``...) and
@@ -124,10 +132,25 @@ def convert_sim_options(
     schema: dict[str, Callable[[Any], Any]] = dict(PROFILE_OPTIONS)
     if allow_sequence:
         schema.update(SEQUENCE_OPTIONS)
-    schema.update({n: (opt_bool if n == "noiseless" else opt_float) for n in render})
+    converters = {"noiseless": opt_bool, "psf": opt_psf}
+    schema.update({n: converters.get(n, opt_float) for n in render})
     own = sorted(set(schema) - set(render))
     allowed = f"{', '.join(own)}, or a render setting ({', '.join(sorted(render))})"
     return take_options(where, options, schema, allowed=allowed)
+
+
+def opt_psf(value: Any) -> str:
+    """A ``psf`` option: a PSF name (lower case) or a PSF grid file's absolute path.
+
+    The spec is checked now (a file is read) so a bad one fails before any frame.
+    """
+    from pathlib import Path
+
+    from startrack.render.psf import PSF_NAMES, psf_from_spec
+
+    spec = str(value).strip()
+    psf_from_spec(spec)
+    return spec.lower() if spec.lower() in PSF_NAMES else str(Path(spec).resolve())
 
 
 def camera_field_names(camera: Any) -> tuple[str, ...]:
@@ -150,11 +173,11 @@ def check_vary(vary: Any, camera: Any) -> tuple[tuple[str, float, float], ...]:
     cam_fields = camera_field_names(camera)
     render = render_setting_names()
     for name, lo, hi in out:
-        if name not in cam_fields and (name not in render or name == "noiseless"):
+        if name not in cam_fields and (name not in render or name in _NOT_NUMERIC):
             raise ConfigError(
                 f"--vary {name}: unknown parameter; allowed: camera fields "
                 f"({', '.join(cam_fields)}) or render settings "
-                f"({', '.join(n for n in render if n != 'noiseless')})"
+                f"({', '.join(n for n in render if n not in _NOT_NUMERIC)})"
             )
         if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
             raise ConfigError(f"--vary {name}: need finite LO <= HI, got {lo:g}:{hi:g}")
@@ -173,7 +196,7 @@ def render_config(camera: Any, settings: Mapping[str, Any] | None, *, sensor_see
     """
     from startrack.render.detector import Detector
     from startrack.render.photometry import Photometry
-    from startrack.render.psf import GaussianPSF
+    from startrack.render.psf import psf_from_spec
     from startrack.render.renderer import RenderConfig
 
     settings = dict(settings or {})
@@ -190,7 +213,8 @@ def render_config(camera: Any, settings: Mapping[str, Any] | None, *, sensor_see
         det_kw["adc_bits"] = round(det_kw["adc_bits"])
     detector = Detector(pitch_mm=camera.pitch_mm, sensor_seed=int(sensor_seed), **det_kw)
     photometry = Photometry(**{k: v for k, v in settings.items() if k in phot_names})
-    psf = GaussianPSF(
+    psf = psf_from_spec(
+        settings.get("psf", "gaussian"),
         sigma_px=settings.get("psf_sigma_px", 1.0),
         field_slope_px_per_deg=settings.get("psf_field_slope_px_per_deg", 0.0),
     )

@@ -1,0 +1,150 @@
+"""The optical PSF against diffraction theory: Airy core, encircled energy, pixel integral."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import integrate, optimize, special
+
+from startrack.errors import ConfigError
+from startrack.render import OpticalPSF, RenderConfig, Renderer
+
+# 1.22 lambda/D: the first zero of J1(pi x) (j_{1,1} / pi), in units of lambda N.
+FIRST_ZERO = special.jn_zeros(1, 1)[0] / math.pi
+
+
+def _airy(obstruction: float = 0.0) -> OpticalPSF:
+    # Monochromatic, aberration-free: lambda N / p = 0.6 um * 4 / 5 um = 0.48 px.
+    return OpticalPSF(
+        f_number=4.0,
+        pitch_um=5.0,
+        band_nm=None,
+        wavelength_nm=600.0,
+        defocus_waves=0.0,
+        coma_waves=0.0,
+        astigmatism_waves=0.0,
+        field_curvature_waves=0.0,
+        obstruction=obstruction,
+        field_nodes=1,
+    )
+
+
+def _first_minimum(node, lam_f_px: float, lo: float, hi: float) -> float:
+    def profile(r):
+        return float(node.intensity_grid([r], [0.0])[0, 0])
+
+    res = optimize.minimize_scalar(
+        profile, bounds=(lo * lam_f_px, hi * lam_f_px), method="bounded", options={"xatol": 1e-8}
+    )
+    return res.x / lam_f_px
+
+
+@pytest.mark.parametrize("obstruction", [0.0, 0.3])
+def test_airy_core_first_zero(obstruction):
+    psf = _airy(obstruction)
+    lam_f = float(psf.lam_f_px()[0])
+    node = psf.node()
+    r0 = _first_minimum(node, lam_f, 0.9, 1.4)
+    if obstruction == 0:
+        ref = FIRST_ZERO  # 1.2197 lambda N (= 1.22 lambda f / D)
+    else:
+        # Annulus: the amplitude is J1(v)/v - eps^2 J1(eps v)/(eps v), zero where
+        # J1(v) = eps J1(eps v) (Mahajan 1998), v = pi r / (lambda N).
+        eps = obstruction
+        root = optimize.brentq(lambda v: special.j1(v) - eps * special.j1(eps * v), 2.5, 3.9)
+        ref = root / math.pi
+    # The pupil is sampled with >= 128 samples across; its area-weighted edge
+    # leaves a scale error of order 1 / 128^2: 1e-4 is ~10x that margin.
+    assert r0 == pytest.approx(ref, rel=1e-4)
+
+
+@pytest.mark.parametrize("obstruction", [0.0, 0.3])
+def test_peak_and_encircled_energy_match_analytic(obstruction):
+    psf = _airy(obstruction)
+    lam_f = float(psf.lam_f_px()[0])
+    node = psf.node()
+    eps = obstruction
+    # Flux normalisation: a unit-flux annular pupil's peak is pi (1 - eps^2) / (4 (lambda N)^2).
+    peak = float(node.intensity_grid([0.0], [0.0])[0, 0])
+    assert peak == pytest.approx(math.pi * (1 - eps**2) / (4 * lam_f**2), rel=1e-6)
+
+    def ee_analytic(v):
+        # Encircled energy of an annulus (Mahajan 1998, eq. for EE(r; eps)).
+        full = 1 - special.j0(v) ** 2 - special.j1(v) ** 2
+        if eps == 0:
+            return full
+        inner = 1 - special.j0(eps * v) ** 2 - special.j1(eps * v) ** 2
+        cross = integrate.quad(lambda t: special.j1(t) * special.j1(eps * t) / t, 0, v, limit=400)[
+            0
+        ]
+        return (full + eps**2 * inner - 4 * eps * cross) / (1 - eps**2)
+
+    radii = np.array([0.5, 1.0, 1.22, 1.6, 2.23, 3.0, 5.0, 10.0]) * lam_f
+    ee = node.encircled_energy(radii)
+    ref = np.array([ee_analytic(math.pi * r / lam_f) for r in radii])
+    assert np.all(np.abs(ee - ref) <= 0.01 * ref)  # the issue's 1 %
+
+
+@pytest.mark.parametrize(("obstruction", "defocus"), [(0.0, 0.0), (0.3, 2.0)])
+def test_effective_psf_is_the_pixel_integral(obstruction, defocus):
+    psf = _airy(obstruction).replace(defocus_waves=defocus)
+    node = psf.node()
+    os_ = psf.oversampling
+    half = 3 * os_
+    eff = node.effective_psf(half)
+    # Independent: Gauss-Legendre quadrature of the intensity over each pixel
+    # (the intensity is band-limited at 1/(lambda N) = 2 cycles/px: 48 nodes
+    # are exact to rounding).
+    nodes, weights = np.polynomial.legendre.leggauss(48)
+    for ix, iy in [(0, 0), (3, 2), (8, -5), (-13, 7), (24, 24)]:
+        cx, cy = ix / os_, iy / os_
+        inten = node.intensity_grid(cx + 0.5 * nodes, cy + 0.5 * nodes)
+        ref = 0.25 * float((weights[:, None] * weights[None, :] * inten).sum())
+        assert abs(eff[half + iy, half + ix] - ref) <= 1e-6 * eff.max()
+
+
+def test_renderer_stamps_hold_the_sampled_flux(seed_camera):
+    # Field-dependent default optics bound to the seed camera: every drawn
+    # stamp holds the flux of its nodes (the stamps are cropped at >= 99.5 %
+    # of the flux).  The crop's square edge is not band-limited, so the sum
+    # over a pixel lattice varies with the sub-pixel phase by ~1e-4: bounded
+    # at 5e-4, a tenth of the flux the crop leaves out.
+    sampled = OpticalPSF().for_camera(seed_camera)
+    assert np.all(sampled.flux >= 0.995) and np.all(sampled.flux <= 1.0)
+    rng = np.random.default_rng(3)
+    n = 12
+    x = 30 + rng.uniform(-0.5, 0.5, n)
+    y = 30 + rng.uniform(-0.5, 0.5, n)
+    from startrack.render.psf import FieldPositions
+
+    angle = np.zeros(n)
+    field = FieldPositions(angle, angle, angle, x, y)
+    stamps = sampled.draw(
+        x, y, x0_px=np.zeros(n, int), y0_px=np.zeros(n, int), nx=61, ny=61, field=field
+    )
+    centre = sampled.flux.reshape(sampled.shape_nodes)[2, 2]
+    assert np.all(np.abs(stamps.sum(axis=(1, 2)) - centre) <= 5e-4)
+
+
+def test_optical_psf_renders_and_grows_off_axis(seed_camera):
+    renderer = Renderer(seed_camera, RenderConfig(psf=OpticalPSF()))
+    frame = renderer.render((10.0, 20.0, 0.0), rng=1)
+    stars = frame.stars
+    assert len(stars) > 50
+    width = np.asarray(stars["psf_width_px"])
+    angle = np.asarray(stars["field_angle_deg"])
+    # Field curvature and astigmatism (W220, W222 ~ |H|^2) broaden the spot off axis.
+    assert np.corrcoef(angle, width)[0, 1] > 0.9
+
+
+def test_optical_psf_bad_parameters():
+    with pytest.raises(ConfigError, match="obstruction"):
+        OpticalPSF(obstruction=1.0)
+    with pytest.raises(ConfigError, match="band_nm"):
+        OpticalPSF(band_nm=(900.0, 400.0))
+    with pytest.raises(ConfigError, match="pitch_um and f_number"):
+        OpticalPSF(
+            field_nodes=1, coma_waves=0, astigmatism_waves=0, field_curvature_waves=0
+        ).grid()
