@@ -8,6 +8,10 @@ cases alike):
   PRNU/DSNU/hot pixels, bias, gain, 12-bit ADC);
 * ``smear``       -- full noise with a 1 deg/s rate (5 px streaks);
 * ``moffat``      -- full noise with a Moffat PSF (quadrature per pixel);
+* ``optical``     -- full noise with the default :class:`OpticalPSF` (defocused
+  f/2 lens, coma, astigmatism and field curvature over a 5 x 5 field grid;
+  its effective PSF is computed once per process, reported separately, and
+  drawn from 1/8-px B-spline stamps);
 * ``full noise, 1 thread`` -- the same renderer with its read-out pinned to
   one thread (``STARTRACK_RENDER_THREADS=1``), the like-for-like comparison
   with the single-threaded references;
@@ -23,7 +27,8 @@ Thread pools are pinned: BLAS/OpenMP pools to one thread for the whole run
 at most the CPU count) or 1 as the case says.
 
 Targets (issue 3): full noise >= 3x faster than naive, <= 1.5x the floor,
-peak memory (tracemalloc) <= 150 MB.
+peak memory (tracemalloc) <= 150 MB; issue 16: full noise <= 1.2x the floor;
+issue 15: the optical PSF within 2x the Gaussian's time (full noise, median).
 
 Usage: ``python benchmarks/render.py [--quick] [--repeats N]``.
 """
@@ -50,7 +55,7 @@ import numpy as np  # noqa: E402
 
 from startrack.attitude import random_attitudes  # noqa: E402
 from startrack.camera import Camera  # noqa: E402
-from startrack.render import Detector, MoffatPSF, RenderConfig, Renderer  # noqa: E402
+from startrack.render import Detector, MoffatPSF, OpticalPSF, RenderConfig, Renderer  # noqa: E402
 from startrack.render.readout import render_threads  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "render.md"
@@ -84,6 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     renderer = Renderer(camera)
     smear = Renderer(camera)
     moffat = Renderer(camera, RenderConfig(psf=MoffatPSF(fwhm_px=2.35)))
+    t0 = time.perf_counter()
+    optical = Renderer(camera, RenderConfig(psf=OpticalPSF()))
+    optical_bind_s = time.perf_counter() - t0
     attitudes = random_attitudes(8, rng=2026)
     det = Detector()
     ideal = Renderer(camera, RenderConfig(detector=Detector.ideal()))
@@ -120,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             lambda i: smear.render(attitudes[i], rng=i, rate_deg_per_s=(0.6, 0.8, 0)),
         ),
         "moffat": (None, lambda i: moffat.render(attitudes[i], rng=i)),
+        "optical": (None, lambda i: optical.render(attitudes[i], rng=i)),
         NAIVE: (1, naive),
         FLOOR: (1, lambda i: rng.standard_normal((1024, 1024), dtype=np.float32)),
     }
@@ -159,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     speedup, speedup_1 = naive_ms / full, naive_ms / full_1
     vs_floor, vs_floor_1 = full / floor, full_1 / floor
     vs_floor_best = best[full_n] / best[FLOOR]
+    vs_gauss = med["optical"] / full
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     lines = [
         "# Render benchmark",
@@ -194,7 +204,13 @@ def main(argv: list[str] | None = None) -> int:
         f"- full noise vs the float32 standard_normal floor (1 thread): **{vs_floor:.2f}x** "
         f"median on {threads} threads ({vs_floor_best:.2f}x best-of-run), **{vs_floor_1:.2f}x** "
         f"on 1 thread (target <= 1.5x): {'PASS' if vs_floor <= 1.5 else 'FAIL'} (median, "
-        f"{threads} threads)",
+        f"{threads} threads); issue 16's target <= 1.2x: "
+        f"{'PASS' if vs_floor <= 1.2 else 'FAIL'}",
+        f"- optical PSF (full noise) vs the Gaussian (full noise): **{vs_gauss:.2f}x** median "
+        f"({best['optical'] / best[full_n]:.2f}x best-of-run; target <= 2x): "
+        f"{'PASS' if vs_gauss <= 2 else 'FAIL'}; its effective PSF (25 field nodes, 6 computed, the rest by "
+        f"symmetry; 5 wavelengths; FFTs) is computed once per process and optics in "
+        f"{optical_bind_s:.1f} s (not in the per-frame times)",
         f"- machine load average during the run: {load:.1f} on {os.cpu_count()} CPUs "
         "(medians on a shared machine are inflated; 'best' approximates an idle one)",
         f"- peak traced memory (tracemalloc): first frame of a new renderer and sensor "

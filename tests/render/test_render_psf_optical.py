@@ -148,3 +148,28 @@ def test_optical_psf_bad_parameters():
         OpticalPSF(
             field_nodes=1, coma_waves=0, astigmatism_waves=0, field_curvature_waves=0
         ).grid()
+
+
+def test_general_crb_matches_the_gaussian_bound():
+    # The general-PSF bound (drawn stamps, numerical derivatives) against the
+    # centroid package's Gaussian bound (analytic erf derivatives), same model.
+    from startrack.centroid import crb_position
+    from startrack.render import GaussianPSF
+    from startrack.render.psf.crb import crb_position_psf
+
+    phase = np.array([0.0, 0.17, -0.31, 0.5])
+    for sigma, flux in ((0.7, 500.0), (1.3, 20000.0)):
+        sx, sy = crb_position_psf(
+            GaussianPSF(sigma_px=sigma),
+            flux,
+            20.0,
+            5.0,
+            x_px=10 + phase,
+            y_px=20 - phase,
+            half_px=8,
+        )
+        ref_x, ref_y = crb_position(
+            flux, sigma, 20.0, 5.0, x_px=phase, y_px=-phase, half_px=8, fit_width=False
+        )
+        np.testing.assert_allclose(sx, ref_x, rtol=1e-5)
+        np.testing.assert_allclose(sy, ref_y, rtol=1e-5)

@@ -13,17 +13,27 @@ detector pixels.  Two builders (Anderson & King 2000's effective PSF):
   B-spline coefficients on the ``1/oversampling`` px grid
   (:class:`~startrack.render.psf.sampled.SampledPSF`), fitted to every pixel
   of every star by weighted linear least squares (sparse, ``scipy.sparse.
-  linalg.lsqr``), alternating with per-star Gauss-Newton fits of position,
-  flux and a local background; the PSF vanishes outside the cutout's
-  inscribed circle (which fixes the background/pedestal degeneracy) and is
-  re-centred on its centroid after each pass (which fixes the shift one).
+  linalg.spsolve`` on the normal equations), alternating with per-star
+  Gauss-Newton fits of position, flux and a local background; the PSF
+  vanishes outside the cutout's inscribed circle (which fixes the
+  background/pedestal degeneracy) and is re-centred on its centroid after
+  each pass (which fixes the shift one).  A curvature penalty is annealed
+  from strong (1e2 of the data's weight) to weak (1e-2) over the passes:
+  with a weak one from the start the PSF absorbs part of every star's
+  initial position error and the alternation stalls (noiseless stars with
+  0.05 px start errors: 2 % of the peak off, against 0.1 % annealed).
   Pixels off the model by more than 5 sigma (cosmic rays, hot pixels) and
   stars fitting far worse than the rest (unseen blends) are dropped.
 * ``"epsfbuilder"`` -- photutils' ``EPSFBuilder`` (iterative stacking of the
   stars' residuals, each deposited at the nearest oversampled sample, with
-  a smoothing kernel).  On rendered frames of the defocused optical PSF
-  (sharp spot edge) it leaves residuals of 3-6 % of the peak even without
-  noise, against < 1 % for ``"lsq"`` (``docs/render.md``).
+  a smoothing kernel); slower, and no better here.
+
+Measured on rendered frames of the default detector (largest difference
+from the rendering effective PSF, in units of its peak; ``docs/render.md``):
+a Gaussian of sigma 1.2 px 0.8-1.1 % from 4-8 frames; a Moffat (FWHM 3 px,
+beta 4) 2-6 %; the default defocused optical PSF 3.7-4.1 % (EPSFBuilder
+4.6 %): a sharp-edged spot needs more samples per pixel than the stars
+constrain.
 
 The result is a :class:`~startrack.render.psf.sampled.SampledPSF` (written by
 :func:`~startrack.render.psf.grid_file.write_psf_fits`, read back like any
@@ -54,6 +64,7 @@ __all__ = ["BUILDERS", "EmpiricalPSF", "fit_empirical_psf", "select_psf_stars"]
 BUILDERS = ("lsq", "epsfbuilder")
 _PASSES = 8
 _CLIP_SIGMA = 5.0
+# Curvature-penalty weight of each pass, relative to the data's (annealed: docstring).
 _SMOOTHING = tuple(np.logspace(2.0, -2.0, _PASSES))
 
 
