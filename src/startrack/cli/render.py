@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 import time
 
-from startrack.cli._common import finite_float, load_camera, print_json
+from startrack.cli._common import (
+    add_observer_arguments,
+    finite_float,
+    load_camera,
+    observer_from_args,
+    print_json,
+)
 
 __all__ = ["register"]
 
@@ -42,7 +48,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--mag-limit", type=finite_float, default=8.0, help="faintest magnitude drawn (8.0)"
     )
-    p.add_argument("--epoch-jyear", type=finite_float, default=None, help="epoch (J2026.0)")
+    p.add_argument(
+        "--epoch-jyear",
+        type=finite_float,
+        default=None,
+        help="catalog (proper-motion) epoch (default: the --time's, else J2026.0)",
+    )
+    add_observer_arguments(
+        p, what="sets the frame's timestamp and draws the stars at their apparent directions"
+    )
     p.add_argument(
         "--psf",
         default="gaussian",
@@ -58,6 +72,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="Gaussian PSF sigma, px (1.0); a Moffat gets the FWHM of that Gaussian",
     )
     p.add_argument(
+        "--no-bodies",
+        action="store_true",
+        help="with a frame time: no planets, Moon, Sun or Earth drawn",
+    )
+    p.add_argument(
+        "--no-stray-light",
+        action="store_true",
+        help="with a frame time: no stray light from the Sun, Moon, Earth and planets",
+    )
+    p.add_argument(
+        "--photometry",
+        choices=("auto", "hp", "colour"),
+        default=None,
+        help="star electrons from Hp only ('hp'), or through the QE curve by B-V "
+        "('colour'); 'auto' (default, or the camera file's [photometry] colour): "
+        "colour when a frame time is given",
+    )
+    p.add_argument(
         "--out",
         required=True,
         metavar="FRAME",
@@ -66,6 +98,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preview", metavar="PREVIEW.png", help="also write a labelled preview PNG")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=_run)
+
+
+def _sensor_tables(args: argparse.Namespace) -> dict:
+    """Photometry and environment from the camera file's tables and the flags."""
+    from pathlib import Path
+
+    from startrack.render.environment import Environment
+    from startrack.render.photometry import Photometry
+    from startrack.render.sensor_toml import read_render_tables
+
+    is_file = bool(args.camera) and Path(args.camera).is_file()  # not a name like "seed"
+    tables = read_render_tables(args.camera) if is_file else {}
+    photometry = tables.get("photometry") or Photometry()
+    environment = tables.get("environment") or Environment()
+    if args.photometry is not None:
+        mode = {"auto": "auto", "hp": False, "colour": True}[args.photometry]
+        photometry = photometry.replace(colour=mode)
+    if args.no_bodies:
+        environment = environment.replace(bodies=False)
+    if args.no_stray_light:
+        environment = environment.replace(stray_light=False)
+    return {"photometry": photometry, "environment": environment}
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -82,11 +136,13 @@ def _run(args: argparse.Namespace) -> int:
 
         raise FrameIOError(f"cannot write {out}: directory {out.parent} does not exist")
     camera = load_camera(args.camera)
+    observer = observer_from_args(args)
     config = RenderConfig(
         exposure_s=args.exposure_s,
         mag_limit_mag=args.mag_limit,
         psf=psf_from_spec(args.psf, sigma_px=args.psf_sigma_px),
         detector=Detector(sensor_seed=args.sensor_seed),
+        **_sensor_tables(args),
     )
     t0 = time.perf_counter()
     renderer = Renderer(camera, config)
@@ -96,6 +152,7 @@ def _run(args: argparse.Namespace) -> int:
         rate_deg_per_s=args.rate_deg_per_s,
         noiseless=args.noiseless,
         rng=args.seed,
+        observer=observer,
     )
     render_ms = (time.perf_counter() - t0) * 1e3
     write_frame(frame, out, format=fmt)
@@ -118,6 +175,9 @@ def _run(args: argparse.Namespace) -> int:
         "roll_deg": args.roll_deg,
         "exposure_s": frame.exposure_s,
         "epoch_jyear": frame.epoch_jyear,
+        "timestamp": frame.timestamp,
+        "aberration": frame.meta["aberration"],
+        "observer_bcrs_velocity_km_s": frame.meta["observer_bcrs_velocity_km_s"],
         "noise_mode": frame.meta.get("noise_mode"),
         "psf": args.psf,
         "render_ms": render_ms,
