@@ -8,10 +8,8 @@ one-call convenience.  Per frame:
 1. :func:`~startrack.render.scene.select_stars`: catalog cone, epoch, projection;
 2. :mod:`~startrack.render.photometry`: magnitudes -> electrons;
 3. :mod:`~startrack.render.smear`: sub-exposure positions along each streak;
-4. :class:`~startrack.render.psf.PSF` (bound to the camera by
-   :meth:`~startrack.render.psf.PSF.for_camera`): one postage stamp per star,
-   added into the canvas by a compiled kernel (stars just outside the
-   detector still spill light in);
+4. :class:`~startrack.render.psf.PSF` (``for_camera``): one stamp per star, added
+   into the canvas by a compiled kernel (stars just off the detector spill in);
 5. :class:`~startrack.render.detector.Detector`: noise, fixed pattern, ADC.
 
 With an :class:`~startrack.sky.Observer` time, :mod:`~startrack.render.environment`
@@ -221,8 +219,7 @@ class Renderer:
             raise ConfigError(f"config must be a RenderConfig, got {type(config).__name__}")
         self.catalog = default_catalog(self.config.mag_limit_mag) if catalog is None else catalog
         half_field_deg = math.degrees(field_radius_rad(camera))
-        #: The configured PSF bound to this camera (an optical or file PSF is
-        #: sampled over the field once, here).
+        #: The PSF bound to this camera (an optical or file PSF sampled over the field once).
         self.psf = self.config.psf.for_camera(camera, f_number=self.config.photometry.f_number)
         self._psf_radius_px = float(self.psf.radius_px(half_field_deg * 1.1))
         self._rad_per_px = camera.pitch_mm / camera.f_mm
@@ -336,7 +333,7 @@ class Renderer:
         paths = self._paths(stars, rate, t_exp)
         signal, sel, peak_e = self._draw(stars, paths, electrons)
         if env is not None:
-            env.draw(signal, cam, cfg.psf)  # the Moon, the Sun, the Earth
+            env.draw(signal, cam, self.psf)  # the Moon, the Sun, the Earth
         readout = detector.read_out(signal, exposure_s=t_exp, rng=gen)
         saturated = self._saturated(stars, peak_e, detector, t_exp)
         table = self._truth_table(stars, sel, electrons, saturated, peak_e, paths)
