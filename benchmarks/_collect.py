@@ -15,6 +15,7 @@ ORDER = (
     "catalog",
     "environment",
     "render",
+    "psf",
     "centroid",
     "identify",
     "calibrate_onorbit",
