@@ -173,3 +173,30 @@ def test_general_crb_matches_the_gaussian_bound():
         )
         np.testing.assert_allclose(sx, ref_x, rtol=1e-5)
         np.testing.assert_allclose(sy, ref_y, rtol=1e-5)
+
+
+def test_moon_disk_is_blurred_by_the_bound_optical_psf(seed_camera):
+    # The Moon's disk is convolved with the renderer's PSF bound to the camera
+    # (an unbound OpticalPSF has no field radius): flux kept, shape changed.
+    import dataclasses
+
+    from startrack.catalog import vectors_to_radec
+    from startrack.render import Detector, GaussianPSF
+    from startrack.render.environment import Environment
+    from startrack.sky import Observer
+    from startrack.sky.body_states import frame_bodies
+
+    observer = Observer(time="2026-01-10T00:00:00")
+    ra, dec = np.degrees(vectors_to_radec(frame_bodies(observer).direction("moon")))
+    cfg = RenderConfig(
+        psf=OpticalPSF(),
+        detector=Detector.ideal(),
+        environment=Environment(stray_light=False, earthshine=False),
+        mag_limit_mag=-30.0,  # the Moon alone
+    )
+    att = (float(ra), float(dec), 0.0)
+    optical = Renderer(seed_camera, cfg).render(att, observer=observer).image
+    gauss_cfg = dataclasses.replace(cfg, psf=GaussianPSF())
+    gauss = Renderer(seed_camera, gauss_cfg).render(att, observer=observer).image
+    assert float(optical.sum()) == pytest.approx(float(gauss.sum()), rel=1e-4)
+    assert np.max(np.abs(optical - gauss)) > 1e-3 * float(optical.max())
