@@ -20,6 +20,8 @@ ORDER = (
     "identify",
     "calibrate_onorbit",
     "calibrate_ground",
+    "calibrate_sky",
+    "twin",
     "hardware",
     "pipeline",
 )
