@@ -24,6 +24,7 @@ ORDER = (
     "twin",
     "hardware",
     "pipeline",
+    "scenario",
 )
 INTRO = """# startrack benchmarks
 

@@ -27,6 +27,7 @@ from startrack.cli import (
     pipeline,
     psf,
     render,
+    scenario,
     twin,
 )
 from startrack.errors import StartrackError
@@ -44,6 +45,7 @@ _COMMAND_MODULES = (
     calibrate,
     hardware,
     pipeline,
+    scenario,
     demo,
     twin,
 )

@@ -18,6 +18,9 @@ source spec string, the form the command line uses:
 ``opencv:TARGET[?OPTIONS]``
     :class:`~startrack.hardware.opencv.OpenCVSource`: a camera index (``0``),
     a device (``/dev/video0``) or a video file, through OpenCV.
+``scenario:FILE.toml[?OPTIONS]``
+    :class:`~startrack.scenario.source.ScenarioSource`: the rendered frames of
+    a mission scenario (orbit, attitude law, mount; ``docs/scenario.md``).
 
 ``OPTIONS`` is ``key=value`` pairs joined by ``&`` (each source documents its
 keys; an unknown key is an error that lists the allowed ones), for example
@@ -182,14 +185,14 @@ class ArraySource(BaseSource):
 
 @dataclass(frozen=True)
 class SourceSpec:
-    """A parsed source spec: ``kind`` (sim|dir|serial), ``target`` and ``options``."""
+    """A parsed source spec: ``kind`` (one of ``_KINDS``), ``target`` and ``options``."""
 
     kind: str
     target: str
     options: Mapping[str, str] = field(default_factory=dict)
 
 
-_KINDS = ("sim", "dir", "serial", "opencv")
+_KINDS = ("sim", "dir", "serial", "opencv", "scenario")
 
 
 def parse_options(query: str) -> dict[str, str]:
@@ -215,7 +218,10 @@ def parse_source_spec(spec: str) -> SourceSpec:
     from pathlib import Path
 
     text = str(spec).strip()
-    allowed = "allowed: sim, dir:PATH, serial:DEVICE[?baud=921600], opencv:CAMERA|FILE"
+    allowed = (
+        "allowed: sim, dir:PATH, serial:DEVICE[?baud=921600], opencv:CAMERA|FILE, "
+        "scenario:FILE.toml"
+    )
     if not text:
         raise ConfigError(f"empty source spec; {allowed}")
     kind, sep, rest = text.partition(":")
@@ -232,7 +238,8 @@ def parse_source_spec(spec: str) -> SourceSpec:
         raise ConfigError(f"unknown source spec {spec!r}; {allowed}")
     target, _, query = rest.partition("?")
     if not target:
-        raise ConfigError(f"source spec {spec!r} names no {'path' if kind == 'dir' else 'device'}")
+        what = "device" if kind == "serial" else "path"
+        raise ConfigError(f"source spec {spec!r} names no {what}")
     return SourceSpec(kind, target, parse_options(query))
 
 
@@ -299,6 +306,10 @@ def _factory(kind: str) -> Callable[..., FrameSource]:
         from startrack.hardware.opencv import OpenCVSource
 
         return OpenCVSource.from_options
+    if kind == "scenario":
+        from startrack.scenario.source import ScenarioSource
+
+        return ScenarioSource.from_options
     raise ConfigError(f"unknown source kind {kind!r}; allowed: {', '.join(_KINDS)}")
 
 
