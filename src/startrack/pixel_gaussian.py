@@ -8,7 +8,7 @@ of its flux in the pixel of centre ``u`` (``Phi`` the normal CDF); a circular
 2-D Gaussian star is the outer product ``E(v) E(u)``.  The renderer draws
 stars with it, the centroiders weight and fit with it, and the Cramer-Rao
 bound differentiates it: one implementation, here, below both stages (it
-needs numpy and scipy only, so the centroiders do not import the renderer).
+needs numpy and numba only, so the centroiders do not import the renderer).
 
 Precision: one CDF evaluation per pixel edge, as the tail ``t(z) = Phi(-|z|)``;
 a pixel right of the centre holds ``t(a) - t(b)``, left of it ``t(b) - t(a)``
@@ -16,31 +16,107 @@ and across it ``1 - t(a) - t(b)``.  Every difference is of small numbers, so
 far-tail pixels keep full relative precision (an ``erf`` difference loses
 them to cancellation beyond ~5 sigma).
 
-:func:`pixel_fractions_f32` is the float32 form of the same integral for
-iteration kernels (weights only need float32's ~1e-7).
+The integral itself is the compiled kernels :func:`fill_fractions` and
+:func:`fill_fractions_and_derivatives` (numba, one star's profile over
+precomputed edges): compiled code (the centroid iterations, the fit, the
+deblending) calls them directly; the array functions below loop them over
+many centres.
 """
 
 from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import erf, ndtr
 
 __all__ = [
     "centred_fractions",
     "edge_fractions_and_derivatives",
+    "fill_fractions",
+    "fill_fractions_and_derivatives",
+    "normal_tail",
     "pixel_edges",
     "pixel_fractions",
     "pixel_fractions_and_derivatives",
-    "pixel_fractions_f32",
     "pixel_integrated_gaussian_1d",
 ]
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+_SQRT1_2 = math.sqrt(0.5)
 
 
+# ------------------------------------------------------------------ kernels
+@numba.njit(cache=True, nogil=True)
+def normal_tail(z: float) -> float:  # pragma: no cover - compiled
+    """``Phi(-|z|)``, the normal tail beyond ``|z|`` (erf near 0, erfc beyond 1)."""
+    x = abs(z) * _SQRT1_2
+    if x < _SQRT1_2:
+        return 0.5 - 0.5 * math.erf(x)
+    return 0.5 * math.erfc(x)
+
+
+@numba.njit(cache=True, nogil=True)
+def _between(za: float, zb: float, ta: float, tb: float) -> float:  # pragma: no cover
+    """Flux between standardised ends ``za <= zb`` with tails ``ta, tb``."""
+    if za < 0.0 and zb > 0.0:
+        return (1.0 - ta) - tb
+    return abs(ta - tb)
+
+
+@numba.njit(cache=True, nogil=True)
+def fill_fractions(edges, centre, sigma, out):  # pragma: no cover - compiled
+    """``out[k]`` = flux of a unit Gaussian (``centre``, ``sigma``) between
+    ``edges[k]`` and ``edges[k + 1]`` (``out`` has ``edges.size - 1`` entries)."""
+    za = (edges[0] - centre) / sigma
+    ta = normal_tail(za)
+    for k in range(out.size):
+        zb = (edges[k + 1] - centre) / sigma
+        tb = normal_tail(zb)
+        out[k] = _between(za, zb, ta, tb)
+        za, ta = zb, tb
+
+
+@numba.njit(cache=True, nogil=True)
+def fill_fractions_and_derivatives(edges, centre, sigma, e, de_dc, de_ds):  # pragma: no cover
+    """:func:`fill_fractions` and its derivatives with respect to the centre and the width.
+
+    ``dE/dc = -(phi(z_b) - phi(z_a)) / s``, ``dE/ds = -(z_b phi(z_b) - z_a phi(z_a)) / s``.
+    """
+    za = (edges[0] - centre) / sigma
+    ta = normal_tail(za)
+    pa = math.exp(-0.5 * za * za) * _INV_SQRT_2PI
+    for k in range(e.size):
+        zb = (edges[k + 1] - centre) / sigma
+        tb = normal_tail(zb)
+        pb = math.exp(-0.5 * zb * zb) * _INV_SQRT_2PI
+        e[k] = _between(za, zb, ta, tb)
+        de_dc[k] = -(pb - pa) / sigma
+        de_ds[k] = -(zb * pb - za * pa) / sigma
+        za, ta, pa = zb, tb, pb
+
+
+@numba.njit(cache=True, nogil=True)
+def _fractions_many(edges, centres, sigmas, out):  # pragma: no cover - compiled
+    for i in range(centres.size):
+        fill_fractions(edges, centres[i], sigmas[i], out[i])
+
+
+@numba.njit(cache=True, nogil=True)
+def _derivatives_many(edges, centres, sigmas, e, de_dc, de_ds):  # pragma: no cover
+    for i in range(centres.size):
+        fill_fractions_and_derivatives(edges, centres[i], sigmas[i], e[i], de_dc[i], de_ds[i])
+
+
+@numba.njit(cache=True, nogil=True)
+def _intervals(lo, hi, sigma, out):  # pragma: no cover - compiled
+    for i in range(lo.size):
+        za, zb = lo[i] / sigma[i], hi[i] / sigma[i]
+        out[i] = _between(za, zb, normal_tail(za), normal_tail(zb))
+
+
+# ------------------------------------------------------------------ array API
 def pixel_edges(u_px: ArrayLike) -> NDArray[np.float64]:
     """Edges ``u - 1/2`` and the last ``u + 1/2`` of consecutive pixels of centres ``u_px``."""
     u = np.asarray(u_px, dtype=np.float64)
@@ -50,24 +126,12 @@ def pixel_edges(u_px: ArrayLike) -> NDArray[np.float64]:
     return edges
 
 
-def _between(za: NDArray, zb: NDArray, ta: NDArray, tb: NDArray) -> NDArray:
-    """Flux between standardised ends ``za <= zb`` (same shape) with tails ``t = Phi(-|z|)``.
-
-    Right of the centre ``t(a) - t(b)``, left of it ``t(b) - t(a)``: both are
-    ``|t(a) - t(b)|``; an interval across the centre holds ``1 - t(a) - t(b)``.
-    """
-    e = np.abs(ta - tb)
-    cross = (za < 0) & (zb > 0)
-    if e.ndim == 0:
-        return (1.0 - ta) - tb if cross else e
-    e[cross] = (1.0 - ta[cross]) - tb[cross]
-    return e
-
-
-def _fractions(z: NDArray) -> NDArray:
-    """Flux between consecutive standardised edges ``z`` (last axis)."""
-    t = ndtr(-np.abs(z))
-    return _between(z[..., :-1], z[..., 1:], t[..., :-1], t[..., 1:])
+def _flat_pair(centre_px: ArrayLike, sigma_px: ArrayLike):
+    """Centres and widths broadcast together and flattened (contiguous float64)."""
+    c, s = np.broadcast_arrays(
+        np.asarray(centre_px, dtype=np.float64), np.asarray(sigma_px, dtype=np.float64)
+    )
+    return c.shape, np.ascontiguousarray(c).ravel(), np.ascontiguousarray(s).ravel()
 
 
 def pixel_integrated_gaussian_1d(lo: ArrayLike, hi: ArrayLike, sigma: ArrayLike) -> NDArray:
@@ -85,8 +149,17 @@ def pixel_integrated_gaussian_1d(lo: ArrayLike, hi: ArrayLike, sigma: ArrayLike)
     ndarray
         ``Phi(hi/sigma) - Phi(lo/sigma)``, with full relative precision in the tails.
     """
-    a, b = np.broadcast_arrays(np.asarray(lo, float) / sigma, np.asarray(hi, float) / sigma)
-    return _between(a, b, ndtr(-np.abs(a)), ndtr(-np.abs(b)))
+    a, b, s = np.broadcast_arrays(
+        np.asarray(lo, np.float64), np.asarray(hi, np.float64), np.asarray(sigma, np.float64)
+    )
+    out = np.empty(a.shape)
+    _intervals(
+        np.ascontiguousarray(a).ravel(),
+        np.ascontiguousarray(b).ravel(),
+        np.ascontiguousarray(s).ravel(),
+        out.reshape(-1),
+    )
+    return out[()] if out.ndim == 0 else out
 
 
 def pixel_fractions(u_px: ArrayLike, centre_px: ArrayLike, sigma_px: ArrayLike) -> NDArray:
@@ -106,10 +179,10 @@ def pixel_fractions(u_px: ArrayLike, centre_px: ArrayLike, sigma_px: ArrayLike) 
     ndarray, shape (..., S)
     """
     edges = pixel_edges(u_px)
-    centre = np.asarray(centre_px, dtype=np.float64)
-    sigma = np.asarray(sigma_px, dtype=np.float64)
-    z = (edges - centre[..., None]) / sigma[..., None]
-    return _fractions(z)
+    shape, c, s = _flat_pair(centre_px, sigma_px)
+    out = np.empty((c.size, edges.size - 1))
+    _fractions_many(edges, c, s, out)
+    return out.reshape(*shape, edges.size - 1)
 
 
 def pixel_fractions_and_derivatives(
@@ -131,43 +204,13 @@ def pixel_fractions_and_derivatives(
 def edge_fractions_and_derivatives(
     edges_px: NDArray[np.float64], centre_px: ArrayLike, sigma_px: ArrayLike
 ) -> tuple[NDArray, NDArray, NDArray]:
-    """:func:`pixel_fractions_and_derivatives` over precomputed :func:`pixel_edges`.
-
-    For inner loops (a per-star fit evaluates it at every step).
-    """
-    centre = np.asarray(centre_px, dtype=np.float64)
-    sigma = np.asarray(sigma_px, dtype=np.float64)[..., None]
-    z = (edges_px - centre[..., None]) / sigma
-    e = _fractions(z)
-    phi = np.exp(-0.5 * z * z) * _INV_SQRT_2PI
-    zphi = z * phi
-    de_dc = -(phi[..., 1:] - phi[..., :-1]) / sigma
-    de_ds = -(zphi[..., 1:] - zphi[..., :-1]) / sigma
-    return e, de_dc, de_ds
-
-
-def pixel_fractions_f32(
-    edges_px: NDArray[np.float32], centre_px: NDArray, inv_sqrt2_sigma: NDArray[np.float32]
-) -> NDArray[np.float32]:
-    """Float32 :func:`pixel_fractions` for iteration kernels, over precomputed edges.
-
-    ``(erf((edges - c) / (sqrt(2) s)))`` differenced along the last axis: about
-    1e-7 absolute (float32), without the tail precision of the float64 form.
-
-    Parameters
-    ----------
-    edges_px : ndarray of float32, shape (S + 1,)
-    centre_px : ndarray, shape (...)
-        Cast to float32.
-    inv_sqrt2_sigma : ndarray of float32, broadcastable to ``(..., 1)``
-        ``1 / (sqrt(2) sigma)``.
-
-    Returns
-    -------
-    ndarray of float32, shape (..., S)
-    """
-    c = erf((edges_px - centre_px[..., None].astype(np.float32)) * inv_sqrt2_sigma)
-    return 0.5 * (c[..., 1:] - c[..., :-1])
+    """:func:`pixel_fractions_and_derivatives` over precomputed :func:`pixel_edges`."""
+    edges = np.ascontiguousarray(edges_px, dtype=np.float64)
+    shape, c, s = _flat_pair(centre_px, sigma_px)
+    n_px = edges.size - 1
+    e, de_dc, de_ds = (np.empty((c.size, n_px)) for _ in range(3))
+    _derivatives_many(edges, c, s, e, de_dc, de_ds)
+    return tuple(a.reshape(*shape, n_px) for a in (e, de_dc, de_ds))
 
 
 def centred_fractions(sigma_px: float, n_px: int) -> NDArray[np.float64]:

@@ -18,10 +18,8 @@ from startrack.centroid.flags import FLAG_FAILED
 from startrack.centroid.methods import measure_cog
 from startrack.centroid.stamps import Stamps
 from startrack.pixel_gaussian import (
-    pixel_edges,
     pixel_fractions,
     pixel_fractions_and_derivatives,
-    pixel_fractions_f32,
     pixel_integrated_gaussian_1d,
 )
 
@@ -66,18 +64,6 @@ def test_derivatives_match_finite_differences_of_quadrature():
     # Central differences: truncation ~h^2 E''' (1e-10) plus rounding 1e-13 / h (1e-8).
     np.testing.assert_allclose(de_dc[0], ref_dc, atol=1e-7)
     np.testing.assert_allclose(de_ds[0], ref_ds, atol=1e-7)
-
-
-def test_float32_kernel_within_float32_precision():
-    u = np.arange(-7.0, 8.0)
-    centres = np.array([[0.13, -0.42], [2.2, 0.0]])
-    sigma = np.array([0.6, 1.9])
-    ref = pixel_fractions(u, centres, sigma[:, None])
-    inv = (1.0 / (math.sqrt(2.0) * sigma))[:, None, None].astype(np.float32)
-    got = pixel_fractions_f32(pixel_edges(u).astype(np.float32), centres, inv)
-    assert got.dtype == np.float32
-    # float32 resolves ~6e-8 of 1; the edge positions carry ~5e-7 px of rounding.
-    np.testing.assert_allclose(got, ref, atol=5e-7)
 
 
 def _binomial_reference(a):

@@ -3,19 +3,18 @@
 The image is cut into boxes (default 64 x 64 px).  In each box a sigma-clipped
 mean and standard deviation are computed from a regular sub-sample of its
 pixels (every ``step_px``-th row and column): three order statistics
-(15.87, 50, 84.13 %) of the sorted sample give a robust first guess, one
+(15.87, 50, 84.13 %) of the sample (from a histogram of integer pixels, a
+sort of float ones; compiled) give a robust first guess, one
 3-sigma clipping pass gives the mean and the standard deviation (divided by
 0.9865, the standard deviation of a unit normal truncated at +-3).  Star
 pixels are a small fraction of a box and fall outside the clip.  The box
 values are median-filtered over 3 x 3 boxes (so that a bright star or a
 nebula cannot pull one box away from its neighbours) and interpolated
 bilinearly between box centres.  The global level and noise are the
-sigma-clipped (:func:`astropy.stats.sigma_clipped_stats`) medians of the box
-values.
+medians of the filtered box values.
 
 Sub-sampling by 2 keeps ~1000 samples per box (~3 % error on the noise before
-the median filter) and costs ~0.5 ms on a 1024 x 1024 frame; a full-frame
-filter would cost 15-25 ms.
+the median filter) and costs ~0.5 ms on a 1024 x 1024 frame of integers.
 """
 
 from __future__ import annotations
@@ -23,8 +22,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-from astropy.stats import sigma_clipped_stats
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
@@ -61,22 +60,19 @@ class Background:
     box_x_px: int
     shape: tuple[int, int]
 
-    def _mesh_coordinates(
-        self, x_px: NDArray[np.float64], y_px: NDArray[np.float64]
-    ) -> NDArray[np.float64]:
-        # Fractional box index: box centre j sits at (j + 0.5) * box - 0.5.
-        iy = (np.asarray(y_px, dtype=float) + 0.5) / self.box_y_px - 0.5
-        ix = (np.asarray(x_px, dtype=float) + 0.5) / self.box_x_px - 0.5
-        return np.stack([np.atleast_1d(iy), np.atleast_1d(ix)])
-
     def at(
         self, x_px: ArrayLike, y_px: ArrayLike
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Bilinearly interpolated ``(level, noise)`` at pixel positions."""
-        coords = self._mesh_coordinates(np.asarray(x_px), np.asarray(y_px))
-        level = ndimage.map_coordinates(self.mesh_level_adu, coords, order=1, mode="nearest")
-        noise = ndimage.map_coordinates(self.mesh_noise_adu, coords, order=1, mode="nearest")
-        return level, noise
+        """Bilinearly interpolated ``(level, noise)`` at pixel positions (1-D arrays).
+
+        Box centre ``j`` sits at pixel ``(j + 0.5) * box - 0.5``; beyond the
+        outermost centres the values are constant.
+        """
+        x = np.atleast_1d(np.asarray(x_px, dtype=np.float64)).ravel()
+        y = np.atleast_1d(np.asarray(y_px, dtype=np.float64)).ravel()
+        out = np.empty((2, x.size))
+        _mesh_at(self.mesh_level_adu, self.mesh_noise_adu, self.box_y_px, self.box_x_px, x, y, out)
+        return out[0], out[1]
 
     def level_map(self) -> NDArray[np.float32]:
         """Full-size background level map (costs a full-frame interpolation)."""
@@ -94,36 +90,166 @@ class Background:
         return ndimage.map_coordinates(mesh, grid, order=1, mode="nearest").astype(np.float32)
 
 
+@numba.njit(cache=True, nogil=True)
+def _clipped_stats(m0, m1, m2, p50):  # pragma: no cover - compiled
+    """Mean and standard deviation from the clipped sample's count and centred sums."""
+    count = max(m0, 2.0)
+    m1 /= count
+    m2 /= count
+    var = max(m2 - m1 * m1, 0.0) * count / (count - 1.0)
+    return p50 + m1, math.sqrt(var) / _TRUNCATED_STD_3SIGMA
+
+
+@numba.njit(cache=True, nogil=True)
+def _ranks(n):  # pragma: no cover - compiled
+    """Ranks of the 15.87, 50 and 84.13 % order statistics in a sample of ``n``."""
+    return round(0.1587 * (n - 1)), (n - 1) // 2, round(0.8413 * (n - 1))
+
+
+#: Levels of the per-box histogram (above the box's minimum); higher values
+#: are counted in an overflow bin (stars: they lie beyond the clip anyway).
+_HIST_LEVELS = 4096
+
+
+@numba.njit(cache=True, nogil=True)
+def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no cover
+    """:func:`_box_stats` of integer pixels, from a histogram of each box's sample.
+
+    Exact order statistics without a sort: one pass for the box minimum, one
+    to count the levels above it (the last bin collects everything beyond
+    :data:`_HIST_LEVELS`), then the occupied levels.  A box whose 84.13 %
+    point or clip range reaches the overflow bin is sorted instead.
+    """
+    n = sy * sx
+    k16, k50, k84 = _ranks(n)
+    top = _HIST_LEVELS
+    cnt = np.zeros(top + 1, np.int64)
+    buf = np.empty(n, np.float64)
+    sample = np.empty(n, np.int64)
+    sub = np.zeros((4, top + 1), np.int64)
+    for j in range(ny):
+        for i in range(nx):
+            k = 0
+            for a in range(sy):
+                row = image[(j * sy + a) * step, i * sx * step :]
+                for b in range(sx):
+                    sample[k] = row[b * step]
+                    k += 1
+            lo = sample.min()
+            hi = 0
+            # Four interleaved histograms: background values fall in a few
+            # levels, and one counter incremented back to back waits for itself.
+            for k in range(0, n - 3, 4):
+                for q in range(4):
+                    v = min(sample[k + q] - lo, top)
+                    sub[q, v] += 1
+                    hi = max(hi, v)
+            for k in range(n - n % 4, n):
+                v = min(sample[k] - lo, top)
+                sub[0, v] += 1
+                hi = max(hi, v)
+            for v in range(hi + 1):
+                cnt[v] = sub[0, v] + sub[1, v] + sub[2, v] + sub[3, v]
+            sub[:, : hi + 1] = 0
+            c = 0
+            p16 = p50 = p84 = -1
+            for v in range(top + 1):
+                c += cnt[v]
+                if p16 < 0 and c > k16:
+                    p16 = v
+                if p50 < 0 and c > k50:
+                    p50 = v
+                if c > k84:
+                    p84 = v
+                    break
+            sigma0 = max((p84 - p16) / 2.0, 0.5)
+            # Keep |v - p50| <= 3 sigma0 (sigma0 a multiple of 1/2: exact bounds).
+            reach = math.floor(3.0 * sigma0)
+            first = max(0, p50 - reach)
+            last = p50 + reach
+            if last >= top:
+                cnt[: hi + 1] = 0
+                k = 0
+                for a in range(sy):
+                    for b in range(sx):
+                        buf[k] = np.float32(image[(j * sy + a) * step, (i * sx + b) * step])
+                        k += 1
+                mean[j, i], std[j, i] = _sorted_stats(np.sort(buf))
+                continue
+            m0 = m1 = m2 = 0.0
+            for v in range(first, last + 1):
+                d = float(v - p50)
+                m0 += cnt[v]
+                m1 += cnt[v] * d
+                m2 += cnt[v] * d * d
+            cnt[: hi + 1] = 0
+            mean[j, i], std[j, i] = _clipped_stats(m0, m1, m2, float(p50 + lo))
+
+
+@numba.njit(cache=True, nogil=True)
+def _sorted_stats(srt):  # pragma: no cover - compiled
+    """Clipped mean and standard deviation of one sorted (float32-valued) sample."""
+    k16, k50, k84 = _ranks(srt.size)
+    p16, p50, p84 = np.float32(srt[k16]), np.float32(srt[k50]), np.float32(srt[k84])
+    sigma0 = max((p84 - p16) / np.float32(2.0), np.float32(0.5))
+    cut = np.float32(3.0) * sigma0
+    m0 = m1 = m2 = 0.0
+    for x in srt:
+        d = np.float32(x) - p50
+        if abs(d) <= cut:
+            m0 += 1.0
+            m1 += float(d)
+            m2 += float(d) * float(d)
+    return _clipped_stats(m0, m1, m2, float(p50))
+
+
+@numba.njit(cache=True, nogil=True)
+def _sorted_box_stats(blocks, mean, std):  # pragma: no cover - compiled
+    for j in range(blocks.shape[0]):
+        for i in range(blocks.shape[1]):
+            mean[j, i], std[j, i] = _sorted_stats(blocks[j, i])
+
+
+@numba.njit(cache=True, nogil=True)
+def _mesh_at(level, noise, by, bx, x, y, out):  # pragma: no cover - compiled
+    """Bilinear interpolation of two meshes at pixel positions (edge values beyond)."""
+    ny, nx = level.shape
+    for k in range(x.size):
+        fy = min(max((y[k] + 0.5) / by - 0.5, 0.0), ny - 1.0)
+        fx = min(max((x[k] + 0.5) / bx - 0.5, 0.0), nx - 1.0)
+        i0, j0 = int(fy), int(fx)
+        i1, j1 = min(i0 + 1, ny - 1), min(j0 + 1, nx - 1)
+        ty, tx = fy - i0, fx - j0
+        top = (1.0 - tx) * level[i0, j0] + tx * level[i0, j1]
+        bottom = (1.0 - tx) * level[i1, j0] + tx * level[i1, j1]
+        out[0, k] = (1.0 - ty) * top + ty * bottom
+        top = (1.0 - tx) * noise[i0, j0] + tx * noise[i0, j1]
+        bottom = (1.0 - tx) * noise[i1, j0] + tx * noise[i1, j1]
+        out[1, k] = (1.0 - ty) * top + ty * bottom
+
+
 def _box_stats(
     image: NDArray, ny: int, nx: int, by: int, bx: int, step: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Clipped mean and standard deviation of each box from a sub-sample."""
-    sub = image[: ny * by : step, : nx * bx : step]
-    sy, sx = sub.shape[0] // ny, sub.shape[1] // nx
-    blocks = (
-        sub[: ny * sy, : nx * sx]
-        .reshape(ny, sy, nx, sx)
-        .transpose(0, 2, 1, 3)
-        .reshape(ny, nx, sy * sx)
-        .astype(np.float32)
+    """Clipped mean and standard deviation of each box from a sub-sample.
+
+    Box ``(j, i)``'s sample is every ``step``-th pixel of its rows and columns
+    (``sy x sx`` of them); integer images are histogrammed, float images sorted
+    (numpy's SIMD sort of all boxes at once).
+    """
+    sy = -(-ny * by // step) // ny
+    sx = -(-nx * bx // step) // nx
+    mean = np.empty((ny, nx))
+    std = np.empty((ny, nx))
+    if np.issubdtype(image.dtype, np.integer):
+        _integer_box_stats(image, ny, nx, sy, sx, step, mean, std)
+        return mean, std
+    sub = image[: ny * sy * step : step, : nx * sx * step : step]
+    blocks = (sub.reshape(ny, sy, nx, sx).transpose(0, 2, 1, 3).reshape(ny, nx, sy * sx)).astype(
+        np.float32
     )
-    n = blocks.shape[-1]
-    k16, k50, k84 = round(0.1587 * (n - 1)), (n - 1) // 2, round(0.8413 * (n - 1))
-    # A full SIMD sort is ~10x faster than a partition with three kth values.
-    srt = np.sort(blocks, axis=-1)
-    p16, p50, p84 = srt[..., k16], srt[..., k50], srt[..., k84]
-    # Integer data with sub-ADU noise can have p16 == p84; keep a floor so the
-    # clip still admits the central quantisation levels.
-    sigma0 = np.maximum((p84 - p16) / 2.0, 0.5)
-    centred = srt - p50[..., None]  # small values: float32 sums are exact enough
-    keep = (np.abs(centred) <= (3.0 * sigma0)[..., None]).astype(np.float32)
-    count = np.maximum(keep.sum(axis=-1, dtype=np.float64), 2.0)
-    kc = keep * centred
-    m1 = np.einsum("...i->...", kc, dtype=np.float64) / count
-    m2 = np.einsum("...i,...i->...", kc, centred, dtype=np.float64) / count
-    var = np.maximum(m2 - m1**2, 0.0) * count / (count - 1.0)
-    mean = p50 + m1
-    return mean, np.sqrt(var) / _TRUNCATED_STD_3SIGMA
+    _sorted_box_stats(np.sort(blocks, axis=-1), mean, std)
+    return mean, std
 
 
 def estimate_background(
@@ -167,11 +293,9 @@ def estimate_background(
     if filter_boxes > 1 and (ny > 1 or nx > 1):
         mean = ndimage.median_filter(mean, size=filter_boxes, mode="nearest")
         std = ndimage.median_filter(std, size=filter_boxes, mode="nearest")
-    if mean.size >= 3:
-        _, level, _ = sigma_clipped_stats(mean, sigma=3.0, maxiters=5)
-        _, noise, _ = sigma_clipped_stats(std, sigma=3.0, maxiters=5)
-    else:
-        level, noise = float(np.median(mean)), float(np.median(std))
+    # The median filter has already removed the boxes a bright star or a
+    # nebula pulled away; the global values are the medians of the mesh.
+    level, noise = float(np.median(mean)), float(np.median(std))
     if noise_floor_adu is None:
         if np.issubdtype(img.dtype, np.integer):
             noise_floor_adu = 1.0 / math.sqrt(12.0)

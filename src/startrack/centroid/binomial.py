@@ -1,22 +1,81 @@
 """The 3 x 3 binomial filter ``[1, 2, 1] / 4`` (separably), the detection's matched filter.
 
 Close to a Gaussian of sigma 0.71 px, and cheap: two additions and a
-doubling per axis, as array slices (``scipy.ndimage`` filters cost 15-40 ms
-per 1024 x 1024 frame here).  One implementation, :func:`binomial_sum`, serves
-the full-frame detection (in cache-sized row bands), the noise ratio of the
-filtered image (on a sub-grid of pixels) and the residual stamps of the
-deblending (over a stack of stamps).
+doubling per axis.  One implementation, the compiled row kernels
+:func:`vertical_sums` and :func:`horizontal_sums`, serves the full-frame
+detection pass (one row at a time, fused with the threshold), the noise
+ratio of the filtered image (on a sub-grid of pixels), the saddle points of
+blends (:func:`binomial16_at`, single pixels) and the residual stamps of the
+deblending; :func:`binomial_sum` is the array form.
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import DTypeLike, NDArray
 
-__all__ = ["WHITE_NOISE_RATIO", "binomial_filter", "binomial_sum"]
+__all__ = [
+    "WHITE_NOISE_RATIO",
+    "binomial16_at",
+    "binomial_filter",
+    "binomial_sum",
+    "horizontal_sums",
+    "vertical_sums",
+]
 
 #: Noise of the normalised filter over white noise: sqrt(sum of squared taps) = 6/16.
 WHITE_NOISE_RATIO = 0.375
+
+
+@numba.njit(cache=True, nogil=True)
+def vertical_sums(a, r, c0, step, out):  # pragma: no cover - compiled
+    """``out[j] = a[r-1, c] + a[r+1, c] + 2 a[r, c]`` at columns ``c = c0 + j * step``,
+    in ``out``'s type (each value cast before the additions)."""
+    t = out.dtype.type
+    two = t(2)
+    above, mid, below = a[r - 1], a[r], a[r + 1]
+    if step == 1:  # unit stride: the loop vectorises
+        above, mid, below = above[c0:], mid[c0:], below[c0:]
+        for j in range(out.size):
+            out[j] = (t(above[j]) + t(below[j])) + two * t(mid[j])
+        return
+    for j in range(out.size):
+        c = c0 + j * step
+        out[j] = (t(above[c]) + t(below[c])) + two * t(mid[c])
+
+
+@numba.njit(cache=True, nogil=True)
+def horizontal_sums(v, step, out):  # pragma: no cover - compiled
+    """``out[j] = v[i - 1] + v[i + 1] + 2 v[i]`` at ``i = 1 + j * step``."""
+    two = v.dtype.type(2)
+    if step == 1:  # unit stride: the loop vectorises
+        for j in range(out.size):
+            out[j] = (v[j] + v[j + 2]) + two * v[j + 1]
+        return
+    for j in range(out.size):
+        i = 1 + j * step
+        out[j] = (v[i - 1] + v[i + 1]) + two * v[i]
+
+
+@numba.njit(cache=True, nogil=True)
+def binomial16_at(a, r, c):  # pragma: no cover - compiled
+    """The float32 16x binomial sum at pixel ``(r, c)`` (not on the border)."""
+    v = np.empty(3, np.float32)
+    vertical_sums(a, r, c - 1, 1, v)
+    m = v[1]
+    return (v[0] + v[2]) + m + m
+
+
+@numba.njit(cache=True, nogil=True)
+def _binomial_stack(a, step, out):  # pragma: no cover - compiled
+    """16x sums of a stack ``a`` (N, H, W) at ``(1 + i step, 1 + j step)`` into ``out``."""
+    w = a.shape[2]
+    v = np.empty(w, out.dtype)
+    for k in range(a.shape[0]):
+        for i in range(out.shape[1]):
+            vertical_sums(a[k], 1 + i * step, 0, 1, v)
+            horizontal_sums(v, step, out[k, i])
 
 
 def binomial_sum(
@@ -45,20 +104,16 @@ def binomial_sum(
         Centred on the pixels ``(1 + i * step, 1 + j * step)`` (valid mode: the
         outermost rows and columns have no full neighbourhood).
     """
+    a = np.asarray(a)
     dt = np.result_type(a.dtype, np.float32) if dtype is None else np.dtype(dtype)
-    if step == 1:
-        a = a.astype(dt, copy=False)  # one conversion; a sub-grid converts only its rows
     h, w = a.shape[-2:]
-    rows = np.add(a[..., 0 : h - 2 : step, :], a[..., 2:h:step, :], dtype=dt)
-    mid = a[..., 1 : h - 1 : step, :].astype(dt, copy=False)
-    rows += mid
-    rows += mid
-    mid = rows[..., 1 : w - 1 : step]
+    shape = (*a.shape[:-2], -(-(h - 2) // step), -(-(w - 2) // step))
+    res = np.empty(shape, dt)
+    stack = np.ascontiguousarray(a).reshape(-1, h, w)
+    _binomial_stack(stack, int(step), res.reshape(-1, *shape[-2:]))
     if out is None:
-        out = np.empty(mid.shape, dtype=dt)
-    np.add(rows[..., 0 : w - 2 : step], rows[..., 2:w:step], out=out)
-    out += mid
-    out += mid
+        return res
+    out[...] = res
     return out
 
 

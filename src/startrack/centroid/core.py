@@ -31,7 +31,12 @@ from astropy.table import Table
 from numpy.typing import ArrayLike, NDArray
 
 from startrack.centroid.background import Background, apply_dark_flat, estimate_background
-from startrack.centroid.deblend import append_candidates, deblend_neighbours, residual_candidates
+from startrack.centroid.deblend import (
+    append_candidates,
+    close_pairs,
+    deblend_neighbours,
+    residual_candidates,
+)
 from startrack.centroid.detect import Detections, detect_sources
 from startrack.centroid.flags import FLAG_BLENDED, FLAG_SHARP
 from startrack.centroid.frame_input import check_image, frame_defaults, to_luminance
@@ -276,6 +281,7 @@ def _add_residual_stars(
     stamps: Stamps,
     res: MethodResult,
     threshold_sigma: float,
+    pairs: NDArray[np.int64],
 ) -> tuple[_Candidates, Stamps, MethodResult, int]:
     """Faint neighbours found in the residuals added, and everything measured again.
 
@@ -284,18 +290,22 @@ def _add_residual_stars(
     and results, and the number of residual stars kept.
     """
     psf, gain = config.psf_sigma_px, config.gain_e_per_adu
-    new_x, new_y, parents = residual_candidates(stamps, res, psf, gain, threshold_sigma)
+    new_x, new_y, parents = residual_candidates(
+        stamps, res, psf, gain, threshold_sigma, pairs=pairs
+    )
     if new_x.size == 0:
         return cand, stamps, res, 0
     n_new = new_x.size
     extra = cand.extra_flags.copy()
     extra[parents] |= FLAG_BLENDED
+    n_old = len(cand)
     cand = _Candidates(
         append_candidates(cand.det, new_x, new_y, pix.img, bkg, gain),
         np.concatenate([extra, np.full(n_new, FLAG_BLENDED, dtype=np.int64)]),
         np.concatenate([cand.mask_peak, np.zeros(n_new, dtype=bool)]),
     )
-    stamps = _cut_stamps(pix, bkg, cand, stamps.half_px)
+    fresh_cand = cand.select(np.arange(len(cand)) >= n_old)
+    stamps = stamps.concat(_cut_stamps(pix, bkg, fresh_cand, stamps.half_px))
     res, fresh = _measure(config, stamps, prior=res)
     res = deblend_neighbours(res, stamps, config, fresh=fresh)
     det = cand.det
@@ -454,10 +464,11 @@ def find_stars(
     )
     stamps = _cut_stamps(pix, bkg, cand, stamp_half_px(psf_sigma_px))
     res, _ = _measure(config, stamps)
-    res = deblend_neighbours(res, stamps, config)
+    pairs = close_pairs(stamps, psf_sigma_px)
+    res = deblend_neighbours(res, stamps, config, pairs=pairs)
     if deblend_residuals and max_stars is None:
         cand, stamps, res, meta["n_residual_stars"] = _add_residual_stars(
-            pix, bkg, config, cand, stamps, res, threshold_sigma
+            pix, bkg, config, cand, stamps, res, threshold_sigma, pairs
         )
     flags, snr = final_flags_and_snr(res, stamps, cand.extra_flags, psf_sigma_px, gain)
     table = star_table(

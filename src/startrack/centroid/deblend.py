@@ -22,36 +22,28 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from startrack.centroid.background import Background
-from startrack.centroid.binomial import binomial_sum
+from startrack.centroid.deblend_kernels import (
+    CONVERGED_PX,
+    bare_passes,
+    distinct_candidates,
+    quantile_linear,
+    residual_peaks,
+    subtract_models,
+)
 from startrack.centroid.detect import Detections
-from startrack.centroid.iwcog import iwcog_positions
 from startrack.centroid.methods import MethodConfig
 from startrack.centroid.sharpness import neighbour_ratios
 from startrack.centroid.stamps import PIXEL_VAR, MethodResult, Stamps
-from startrack.pixel_gaussian import pixel_fractions
 
-__all__ = ["append_candidates", "deblend_neighbours", "residual_candidates"]
-
-# Converged when 90 % of the re-measured stars moved less than this (px).
-_CONVERGED_PX = 2e-3
+__all__ = ["append_candidates", "close_pairs", "deblend_neighbours", "residual_candidates"]
 
 
-def _close_pairs(stamps: Stamps, psf_sigma_px: float) -> NDArray[np.int64]:
+def close_pairs(stamps: Stamps, psf_sigma_px: float) -> NDArray[np.int64]:
     """Pairs ``(i, j)``, shape (K, 2), of stamps whose centres are close enough for
     one star's model to reach into the other's stamp (``half + 3 s_e``)."""
     reach = stamps.half_px + 3.0 * math.sqrt(psf_sigma_px**2 + PIXEL_VAR)
     centres = np.column_stack([stamps.x_px, stamps.y_px]).astype(float)
     return cKDTree(centres).query_pairs(reach, output_type="ndarray").reshape(-1, 2)
-
-
-def _placed_models(
-    stamps: Stamps, a: NDArray, x_b: NDArray, y_b: NDArray, flux_b: NDArray, sigma_b: NDArray
-) -> NDArray[np.float64]:
-    """Stars at image positions ``(x_b, y_b)`` drawn on the grids of stamps ``a``, (K, S, S)."""
-    u = stamps.offsets
-    ex = pixel_fractions(u, x_b - stamps.x_px[a], sigma_b)
-    ey = pixel_fractions(u, y_b - stamps.y_px[a], sigma_b)
-    return flux_b[:, None, None] * ey[:, :, None] * ex[:, None, :]
 
 
 def _merge(out: MethodResult, targets: NDArray, again: MethodResult) -> MethodResult:
@@ -73,6 +65,7 @@ def deblend_neighbours(
     *,
     n_pass: int = 3,
     fresh: NDArray[np.bool_] | None = None,
+    pairs: NDArray[np.int64] | None = None,
 ) -> MethodResult:
     """Re-measure stars with neighbours after subtracting the neighbours' PSF models.
 
@@ -88,6 +81,8 @@ def deblend_neighbours(
     fresh : ndarray of bool, optional
         Stars new since a previous round (residual candidates): only pairs
         with one of them are deblended again, and they start unsubtracted.
+    pairs : ndarray, shape (K, 2), optional
+        :func:`close_pairs` of ``stamps`` when already known.
 
     Returns
     -------
@@ -100,7 +95,8 @@ def deblend_neighbours(
     ok = np.isfinite(x) & np.isfinite(y) & (res.flux_adu > 0)
     if ok.sum() < 2:
         return res
-    pairs = _close_pairs(stamps, psf_sigma_px)
+    if pairs is None:
+        pairs = close_pairs(stamps, psf_sigma_px)
     if pairs.size == 0:
         return res
     a = np.concatenate([pairs[:, 0], pairs[:, 1]])  # stamp that receives the model
@@ -127,70 +123,101 @@ def deblend_neighbours(
     if a.size == 0:
         return res
     targets = np.unique(a)
-    out = res
-    change = np.inf
     # A star that wandered off its detection peak (pulled by a brighter
     # neighbour), or a new residual candidate, is not subtracted from its
     # neighbours in the first pass.
     unsure = np.hypot(res.dx_px, res.dy_px) > 1.5
     if fresh is not None:
         unsure |= fresh
-    bare_iwcog = config.method in ("iwcog", "gauss")
+    if config.method in ("iwcog", "gauss"):
+        return _deblend_bare(res, stamps, config, a, b, targets, unsure, n_pass)
+    return _deblend_method(res, stamps, config, a, b, targets, unsure, n_pass)
+
+
+def _deblend_bare(res, stamps, config, a, b, targets, unsure, n_pass) -> MethodResult:
+    """Deblending for IWCoG and the Gaussian fit: the intermediate passes run the
+    bare IWCoG fixed point (compiled, :func:`bare_passes`), the full method once,
+    on the final neighbour-subtracted stamps, after the positions have settled.
+
+    A fresh start at the detection pixel in every pass lets a star that
+    drifted to its brighter neighbour come back once the neighbour is
+    subtracted (warm starts lose such stars).
+    """
+    dx, dy, flux = res.dx_px.copy(), res.dy_px.copy(), res.flux_adu.copy()
+    data = np.empty((targets.size, *stamps.data.shape[1:]))
+    bare_passes(
+        stamps.data,
+        stamps.valid,
+        stamps.x_px.astype(np.float64),
+        stamps.y_px.astype(np.float64),
+        stamps.noise_adu**2,
+        float(config.psf_sigma_px),
+        float(config.gain_e_per_adu),
+        a,
+        b,
+        targets,
+        np.searchsorted(targets, a),
+        dx,
+        dy,
+        flux,
+        unsure,
+        int(n_pass),
+        data,
+    )
+    out = res.select(slice(None), dx_px=dx, dy_px=dy, flux_adu=flux)
+    sub = stamps.select(targets, data=data)
+    again = config.run(sub, out.select(targets) if config.method == "gauss" else None)
+    return _merge(out, targets, again)
+
+
+def _deblend_method(res, stamps, config, a, b, targets, unsure, n_pass) -> MethodResult:
+    """Deblending for the one-pass methods (CoG, WCoG): every pass runs the method,
+    until 90 % of the targets moved less than :data:`CONVERGED_PX` (unresolved
+    pairs may keep trading places; the pass limit stops them)."""
+    out = res
     for k in range(n_pass):
         x = stamps.x_px + out.dx_px
         y = stamps.y_px + out.dy_px
-        flux = out.flux_adu
-        if k == 0:
-            flux = np.where(unsure, 0.0, flux)
+        flux = np.where(unsure, 0.0, out.flux_adu) if k == 0 else out.flux_adu
         use = np.isfinite(x[b]) & np.isfinite(y[b]) & (flux[b] > 0)
         aa, bb = a[use], b[use]
         # Only the targets' stamps are copied and modified (every pair's
         # receiving stamp is a target by construction).
         data = stamps.data[targets]
-        if aa.size:
-            psf = np.full(aa.size, psf_sigma_px)
-            models = _placed_models(stamps, aa, x[bb], y[bb], flux[bb], psf)
-            np.subtract.at(data, np.searchsorted(targets, aa), models * stamps.valid[aa])
-        sub = stamps.select(targets, data=data)
-        # Intermediate passes only place the neighbours' models, so for IWCoG
-        # and the Gaussian fit they run the bare IWCoG fixed point (no phase
-        # correction, no uncertainties); the full method runs once, on the
-        # final neighbour-subtracted stamps, after the positions have settled.
-        last = k == n_pass - 1
-        prev = out.select(targets)
-        if bare_iwcog:
-            # A fresh start at the detection pixel in every pass lets a star that
-            # drifted to its brighter neighbour come back once the neighbour is
-            # subtracted (warm starts lose such stars).
-            if last or (k > 0 and change < _CONVERGED_PX):
-                again = config.run(sub, prev if config.method == "gauss" else None)
-                last = True
-            else:
-                dxp, dyp, fp = iwcog_positions(
-                    sub,
-                    psf_sigma_px=psf_sigma_px,
-                    gain_e_per_adu=config.gain_e_per_adu,
-                    # Enough to place a neighbour's model; the final pass converges.
-                    max_iter=5,
-                )
-                again = dataclasses.replace(prev, dx_px=dxp, dy_px=dyp, flux_adu=fp)
-        else:
-            again = config.run(sub)
-        # Converged when 90 % of the targets moved < 0.002 px (unresolved pairs
-        # may keep trading places; the pass limit stops them).
+        subtract_models(
+            data,
+            np.searchsorted(targets, aa),
+            stamps.valid,
+            aa,
+            stamps.x_px.astype(np.float64),
+            stamps.y_px.astype(np.float64),
+            x[bb],
+            y[bb],
+            flux[bb],
+            np.full(aa.size, config.psf_sigma_px),
+        )
+        again = config.run(stamps.select(targets, data=data))
         moved = np.hypot(again.dx_px - out.dx_px[targets], again.dy_px - out.dy_px[targets])
         moved = moved[np.isfinite(moved)]
-        change = float(np.percentile(moved, 90)) if moved.size else 0.0
+        change = float(quantile_linear(moved, 0.9)) if moved.size else 0.0
         out = _merge(out, targets, again)
-        if last or (not bare_iwcog and k > 0 and change < _CONVERGED_PX):
+        if k > 0 and change < CONVERGED_PX:
             break
     return out
 
 
 def residual_candidates(
-    stamps: Stamps, res: MethodResult, psf_sigma_px: float, gain: float, threshold_sigma: float
+    stamps: Stamps,
+    res: MethodResult,
+    psf_sigma_px: float,
+    gain: float,
+    threshold_sigma: float,
+    *,
+    pairs: NDArray[np.int64] | None = None,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """Significant peaks of the residual (stamps minus all measured PSF models).
+
+    ``pairs``: :func:`close_pairs` of ``stamps`` when already known.
 
     Returns
     -------
@@ -207,52 +234,45 @@ def residual_candidates(
     if not ok.any():
         return empty
     h = stamps.half_px
-    pairs = _close_pairs(stamps, psf_sigma_px)
+    if pairs is None:
+        pairs = close_pairs(stamps, psf_sigma_px)
     a = np.concatenate([np.arange(n), pairs[:, 0], pairs[:, 1]])
     b = np.concatenate([np.arange(n), pairs[:, 1], pairs[:, 0]])
     use = ok[b]
     a, b = a[use], b[use]
-    u = stamps.offsets
     # Each star's own measured width where it has one: a bright star's wings
     # must not leave a ring of residual "stars" when the frame's PSF differs.
     width = np.where(np.isfinite(res.width_px) & (res.width_px > 0.3), res.width_px, psf_sigma_px)
-    model = np.zeros_like(stamps.data)
-    np.add.at(model, a, _placed_models(stamps, a, x[b], y[b], res.flux_adu[b], width[b]))
-    resid = np.where(stamps.valid, stamps.data - model, 0.0)
-    rf = binomial_sum(resid)
-    mf = binomial_sum(model)
-    var = stamps.noise_adu[:, None, None] ** 2 + np.maximum(model[:, 1:-1, 1:-1], 0.0) / gain
-    z = rf / (6.0 * np.sqrt(var))
-    # Only where the model is well inside the stamp, away from the star's own
-    # centre (closer than 1.5 px is unresolved), and clearly above the model's
-    # own imperfections (10 % of the local model).
-    uu = u[1:-1]
-    r2 = (uu[None, None, :] - res.dx_px[:, None, None]) ** 2 + (
-        uu[None, :, None] - res.dy_px[:, None, None]
-    ) ** 2
-    good = (r2 > 1.5**2) & (rf > 0.1 * mf) & stamps.valid[:, 1:-1, 1:-1]
     bad_star = ~ok | (stamps.saturated.reshape(n, -1).any(axis=1))
-    z = np.where(good & ~bad_star[:, None, None], z, -np.inf)
-    k = np.argmax(z.reshape(n, -1), axis=1)
-    zmax = z.reshape(n, -1)[np.arange(n), k]
+    peaks = np.empty((2, n))
+    residual_peaks(
+        stamps.data,
+        stamps.valid,
+        bad_star,
+        stamps.noise_adu,
+        res.dx_px,
+        res.dy_px,
+        a,
+        stamps.x_px.astype(np.float64),
+        stamps.y_px.astype(np.float64),
+        x[b],
+        y[b],
+        res.flux_adu[b],
+        width[b],
+        float(gain),
+        peaks,
+    )
+    zmax, k = peaks[0], peaks[1].astype(np.int64)
     hit = np.flatnonzero(zmax > threshold_sigma)
     if hit.size == 0:
         return empty
-    iy, ix = np.divmod(k[hit], z.shape[2])
+    iy, ix = np.divmod(k[hit], stamps.data.shape[2] - 2)
     nx = stamps.x_px[hit] + ix + 1 - h
     ny = stamps.y_px[hit] + iy + 1 - h
     # Drop duplicates (found from two stamps) and anything near a known star.
-    keep = []
-    known = cKDTree(np.column_stack([x[ok], y[ok]]))
-    taken: list[tuple[int, int]] = []
-    for j in np.argsort(-zmax[hit]):
-        if known.query([nx[j], ny[j]])[0] < 1.5:
-            continue
-        if any(abs(nx[j] - tx) <= 1 and abs(ny[j] - ty) <= 1 for tx, ty in taken):
-            continue
-        taken.append((int(nx[j]), int(ny[j])))
-        keep.append(j)
-    keep = np.asarray(keep, dtype=np.int64)
+    order = np.argsort(-zmax[hit])
+    keep = distinct_candidates(nx[order], ny[order], x[ok], y[ok])
+    keep = order[keep]
     return nx[keep].astype(np.int64), ny[keep].astype(np.int64), hit[keep]
 
 

@@ -1,24 +1,27 @@
 """Star detection: matched filter, threshold, connected components, blends.
 
-:func:`detect_sources` runs these steps, one function each:
+:func:`detect_sources` runs these steps, the heavy ones compiled
+(:mod:`startrack.centroid.detect_kernels`):
 
 1. :func:`_filtered_background`: the threshold reference.  The image is
    smoothed with the 3 x 3 binomial filter (:mod:`startrack.centroid.binomial`);
    ``threshold = level + k * rho * noise`` per background box, where ``rho``
    (0.375 for white noise) is measured on a sub-grid of the filtered image, so
    correlated noise (e.g. JPEG) sets its own threshold.
-2. :func:`_filter_and_threshold`: the filter over cache-sized bands of rows,
-   fused with the threshold.  The outermost row and column are never detected.
-3. :func:`_label_regions`: pixels above threshold grouped into 8-connected
-   regions with :func:`skimage.measure.label` on the 2 x 2-binned mask (4x
-   fewer pixels); areas from ``np.bincount`` over the detected pixels only
-   (``regionprops`` would cost a Python loop per region).
-4. :func:`_local_maxima`: every 3 x 3 local maximum of the filtered image
-   inside a region is a candidate.
-5. :func:`_split_blends`: a region's secondary maxima are kept (and the
-   region's stars flagged blended) when they rise at least ``deblend_sigma``
-   filtered-noise units (plus shot noise, at least 5 %) above the lowest
-   point of the straight path to every brighter kept maximum of the region.
+2. :func:`_detected_pixels`: one pass over the frame (the filter row by row,
+   fused with the threshold and the 3 x 3 local-maximum test); only the
+   pixels above threshold come out.  The outermost row and column are never
+   detected.
+3. :func:`~startrack.centroid.detect_kernels.label_regions`: those pixels
+   grouped into 8-connected regions of the 2 x 2-binned mask (union-find
+   over the occupied cells), with their areas.
+4. every 3 x 3 local maximum of the filtered image inside a region of
+   acceptable area is a candidate;
+5. :func:`~startrack.centroid.detect_kernels.split_blends`: a region's
+   secondary maxima are kept (and the region's stars flagged blended) when
+   they rise at least ``deblend_sigma`` filtered-noise units (plus shot
+   noise, at least 5 %) above the lowest point of the straight path to
+   every brighter kept maximum of the region.
 6. :func:`_raw_peaks`: the brightest raw pixel next to each maximum, and its
    sharpness ratios (:func:`startrack.centroid.sharpness.neighbour_ratios`),
    with which hot pixels and cosmic rays are told from stars.
@@ -31,10 +34,14 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from skimage.measure import label
 
 from startrack.centroid.background import Background, _box_stats
-from startrack.centroid.binomial import WHITE_NOISE_RATIO, binomial_sum
+from startrack.centroid.binomial import WHITE_NOISE_RATIO, _binomial_stack
+from startrack.centroid.detect_kernels import (
+    filter_threshold_maxima,
+    label_regions,
+    split_blends,
+)
 from startrack.centroid.sharpness import neighbour_ratios
 from startrack.errors import ConfigError
 
@@ -127,15 +134,18 @@ def _filtered_background(
     the filter's noise ratio measured on the frame (0.375 for white noise;
     more for correlated noise such as JPEG's).
 
-    The ratio comes from the filter evaluated on a sub-grid of pixels only.
+    The ratio comes from the filter evaluated on a sub-grid of pixels only
+    (integer sums for integer images: exact, and histogrammed).
     """
     h, w = image.shape
     ny, nx = background.mesh_level_adu.shape
     step = max(1, min(4, (h - 2) // (4 * ny), (w - 2) // (4 * nx)))
     rows, cols = (h - 2) // step, (w - 2) // step
-    sub = binomial_sum(image[: rows * step + 2, : cols * step + 2], step=step, dtype=np.float32)
+    sub_type = np.int64 if np.issubdtype(image.dtype, np.integer) else np.float32
+    sub = np.empty((1, rows, cols), sub_type)
+    _binomial_stack(image[None], step, sub)
     by, bx = max(1, rows // ny), max(1, cols // nx)
-    _, fstd = _box_stats(sub, min(ny, rows), min(nx, cols), by, bx, 1)
+    _, fstd = _box_stats(sub[0], min(ny, rows), min(nx, cols), by, bx, 1)
     raw_noise = background.mesh_noise_adu
     ratio = float(np.median(fstd) / max(float(np.median(raw_noise)) * scale, 1e-30))
     if not (math.isfinite(ratio) and ratio > 0):
@@ -152,130 +162,27 @@ def _filtered_background(
     )
 
 
-def _filter_and_threshold(
-    image: NDArray, thr_mesh: NDArray, bkg: Background, band_px: int = 32
-) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
-    """16x binomial sum and ``sum > threshold`` in cache-sized bands of rows.
-
-    The outermost rows and columns are ``-inf`` (never detected).
-    """
+def _detected_pixels(
+    image: NDArray, thr_mesh: NDArray, bkg: Background
+) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.bool_]]:
+    """Flat index, 16x binomial sum and local-maximum flag of the pixels above threshold."""
     h, w = image.shape
     ny, nx = thr_mesh.shape
-    by, bx = bkg.box_y_px, bkg.box_x_px
-    filtered = np.empty((h, w), dtype=np.float32)
-    filtered[0] = filtered[-1] = -np.inf
-    filtered[:, 0] = filtered[:, -1] = -np.inf
-    mask = np.zeros((h, w), dtype=bool)
-    col_box = np.minimum(np.arange(w) // bx, nx - 1)
-    thr_rows = thr_mesh[:, col_box].astype(np.float32)
-    for r0 in range(1, h - 1, band_px):
-        r1 = min(r0 + band_px, h - 1)
-        binomial_sum(image[r0 - 1 : r1 + 1], out=filtered[r0:r1, 1:-1], dtype=np.float32)
-        # Threshold row vector per mesh row (bands may straddle two mesh rows).
-        jb = np.minimum(np.arange(r0, r1) // by, ny - 1)
-        if jb[0] == jb[-1]:
-            np.greater(filtered[r0:r1], thr_rows[jb[0]], out=mask[r0:r1])
-        else:
-            np.greater(filtered[r0:r1], thr_rows[jb], out=mask[r0:r1])
-    return filtered, mask
+    col_box = np.minimum(np.arange(w) // bkg.box_x_px, nx - 1)
+    thr_rows = np.ascontiguousarray(thr_mesh[:, col_box], dtype=np.float32)
+    row_box = np.minimum(np.arange(h) // bkg.box_y_px, ny - 1)
+    capacity = max(1024, h * w // 64)
+    while True:
+        idx = np.empty(capacity, np.int64)
+        val = np.empty(capacity, np.float32)
+        is_max = np.empty(capacity, np.bool_)
+        n = filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max)
+        if n <= capacity:
+            return idx[:n], val[:n], is_max[:n]
+        capacity = n
 
 
-def _label_regions(idx: NDArray, shape: tuple[int, int]) -> tuple[NDArray, NDArray]:
-    """Region label of each detected pixel (flat indices ``idx``) and the areas.
-
-    Connected components on a 2x2-binned mask: 4x fewer pixels to label.
-    Fine 8-connectivity implies coarse 8-connectivity, so a coarse region is
-    a union of fine ones; neighbours closer than ~2 px share a region and are
-    split later by their local maxima.
-    """
-    h, w = shape
-    iy, ix = np.divmod(idx, w)
-    coarse = np.zeros(((h + 1) // 2, (w + 1) // 2), dtype=bool)
-    coarse[iy >> 1, ix >> 1] = True
-    labels = label(coarse, connectivity=2)
-    lab = labels[iy >> 1, ix >> 1]
-    return lab, np.bincount(lab)
-
-
-def _local_maxima(fv: NDArray, idx: NDArray, w: int) -> NDArray[np.bool_]:
-    """Which detected pixels are 3 x 3 maxima of the (flattened) filtered image ``fv``.
-
-    Strict against earlier neighbours, non-strict against later ones: one
-    maximum per plateau (saturated tops are flat).
-    """
-    v = fv[idx]
-    is_max = np.ones(idx.size, dtype=bool)
-    for off in (-w - 1, -w, -w + 1, -1):
-        is_max &= v > fv[idx + off]
-    for off in (1, w - 1, w, w + 1):
-        is_max &= v >= fv[idx + off]
-    return is_max
-
-
-def _prominent(
-    fv: NDArray, width: int, idx_sorted: NDArray, values: NDArray, min_drop: float
-) -> NDArray[np.bool_]:
-    """Which maxima of one region (sorted brightest first) stand out of the others."""
-    keep = np.zeros(idx_sorted.size, dtype=bool)
-    keep[0] = True
-    ry, rx = np.divmod(idx_sorted, width)
-    for k in range(1, idx_sorted.size):
-        ok = True
-        for m in np.flatnonzero(keep[:k]):
-            n = int(max(abs(ry[k] - ry[m]), abs(rx[k] - rx[m]))) + 1
-            t = np.linspace(0.0, 1.0, n + 1)
-            py = np.rint(ry[k] + t * (ry[m] - ry[k])).astype(np.int64)
-            px = np.rint(rx[k] + t * (rx[m] - rx[k])).astype(np.int64)
-            saddle = np.min(fv[py * width + px])
-            if values[k] - saddle < min_drop:
-                ok = False
-                break
-        keep[k] = ok
-    return keep
-
-
-def _split_blends(
-    fv: NDArray,
-    w: int,
-    mi: NDArray,
-    ml: NDArray,
-    mv: NDArray,
-    fbkg: Background,
-    deblend_sigma: float,
-    gain_e_per_adu: float,
-) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """Which maxima (sorted by region, brightest first in each) are separate stars.
-
-    Returns ``keep`` and ``blended`` (kept maxima of regions holding several).
-    """
-    starts = np.flatnonzero(np.r_[True, ml[1:] != ml[:-1]])
-    counts = np.diff(np.r_[starts, ml.size])
-    keep = np.zeros(mi.size, dtype=bool)
-    keep[starts] = True
-    blended = np.zeros(mi.size, dtype=bool)
-    my, mx = np.divmod(mi, w)
-    fnoise = fbkg.mesh_noise_adu
-    for s, c in zip(starts[counts > 1], counts[counts > 1], strict=True):
-        sl = slice(s, s + c)
-        jy = np.minimum(my[s] // fbkg.box_y_px, fnoise.shape[0] - 1)
-        jx = np.minimum(mx[s] // fbkg.box_x_px, fnoise.shape[1] - 1)
-        noise = fnoise[jy, jx]
-        # The shot noise of a bright star's wings adds bumps: the required
-        # drop grows with the filtered signal (a 16x sum v of a smooth signal has
-        # shot variance 36 (v / 16) / g), and is at least 5 % of the fainter peak.
-        signal = max(float(mv[s + 1] - fbkg.mesh_level_adu[jy, jx]), 0.0)
-        drop = max(
-            deblend_sigma * math.sqrt(noise**2 + 2.25 * signal / gain_e_per_adu),
-            0.05 * signal,
-        )
-        k = _prominent(fv, w, mi[sl], mv[sl], drop)
-        keep[sl] = k
-        if k.sum() > 1:
-            blended[sl] = k
-    return keep, blended
-
-
-def _raw_peaks(img: NDArray, mi: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+def _raw_peaks(img: NDArray, mi: NDArray) -> tuple[NDArray, NDArray]:
     """Flat index and value of the brightest raw pixel in the 3 x 3 around each ``mi``."""
     w = img.shape[1]
     offs = np.array([-w - 1, -w, -w + 1, -1, 0, 1, w - 1, w, w + 1])
@@ -332,18 +239,16 @@ def detect_sources(
     h, w = img.shape
     if h < 3 or w < 3:
         return Detections.empty()
-    # The filtered image is kept as the unnormalised sum (16x) to save a pass;
-    # its background mesh is scaled to match.
+    # The filtered image is the unnormalised sum (16x) to save a pass; its
+    # background mesh is scaled to match.
+    img = np.ascontiguousarray(img)
     fbkg = _filtered_background(img, background, scale=16.0)
     thr_mesh = fbkg.mesh_level_adu + threshold_sigma * fbkg.mesh_noise_adu
-    filtered, mask = _filter_and_threshold(img, thr_mesh, fbkg)
-    idx = np.flatnonzero(mask)
+    idx, val, is_max = _detected_pixels(img, thr_mesh, fbkg)
     if idx.size == 0:
         return Detections.empty(fbkg)
-    lab, area = _label_regions(idx, (h, w))
-    fv = filtered.ravel()
-    is_max = _local_maxima(fv, idx, w)
-    mi, ml, mv = idx[is_max], lab[is_max], fv[idx][is_max]
+    lab, area = label_regions(idx, h, w)
+    mi, ml, mv = idx[is_max], lab[is_max], val[is_max]
     good_area = area[ml] >= min_area_px
     if max_area_px is not None:
         good_area &= area[ml] <= max_area_px
@@ -352,7 +257,22 @@ def detect_sources(
         return Detections.empty(fbkg)
     order = np.lexsort((-mv, ml))
     mi, ml, mv = mi[order], ml[order], mv[order]
-    keep, blended = _split_blends(fv, w, mi, ml, mv, fbkg, deblend_sigma, gain_e_per_adu)
+    keep = np.zeros(mi.size, dtype=bool)
+    blended = np.zeros(mi.size, dtype=bool)
+    split_blends(
+        img,
+        mi,
+        ml,
+        mv,
+        fbkg.mesh_level_adu,
+        fbkg.mesh_noise_adu,
+        fbkg.box_y_px,
+        fbkg.box_x_px,
+        float(deblend_sigma),
+        float(gain_e_per_adu),
+        keep,
+        blended,
+    )
     mi, ml, mv, blended = mi[keep], ml[keep], mv[keep], blended[keep]
     # Brightest first; cap the number of candidates.
     order = np.argsort(-mv, kind="stable")[:max_regions]

@@ -1,4 +1,4 @@
-"""Iteratively weighted centre of gravity (IWCoG), vectorised over stars.
+"""Iteratively weighted centre of gravity (IWCoG), compiled per star.
 
 The weight is the pixel-integrated Gaussian PSF ``P_i`` at the current
 position (divided, ``noise_weighted``, by the pixel variance model
@@ -9,158 +9,314 @@ noise does.  Secant steps converge in 2-4 iterations.  The uncertainty comes
 from implicit differentiation of the fixed point (the sandwich variance)
 ``var(x) = sum w_i^2 (u_i - x)^2 var_i / (dF/dx)^2``.
 
-:func:`_iterate_iwcog` is the kernel (arrays in, arrays out, no Python
-objects): the part a compiled version replaces.
+The kernels (numba, one star at a time, the separable profiles ``E(u)``
+from :func:`startrack.pixel_gaussian.fill_fractions`): :func:`_fixed_point`
+the iteration, :func:`_sandwich` the variance and the width moment,
+:func:`_measure_stars` the whole measurement of a stack of stamps.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import math
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from startrack.centroid.flags import FLAG_FAILED, FLAG_NOT_CONVERGED
 from startrack.centroid.moments import width_from_moment
-from startrack.centroid.stamps import (
-    MethodResult,
-    Stamps,
-    finish_result,
-    per_star,
-    psf_model,
-)
+from startrack.centroid.stamps import MethodResult, Stamps, finish_result, per_star
 from startrack.pixel_gaussian import (
-    pixel_edges,
-    pixel_fractions,
-    pixel_fractions_and_derivatives,
-    pixel_fractions_f32,
+    fill_fractions,
+    fill_fractions_and_derivatives,
 )
 
 __all__ = ["iwcog_positions", "measure_iwcog"]
 
-_SQRT2 = float(np.sqrt(2.0))
+# Reassociation lets the per-pixel sums vectorise (results change by rounding only).
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"reassoc", "contract"}}
 
 
-class _Iteration(NamedTuple):
-    """Settings of one IWCoG iteration (a plain tuple: a compiled kernel takes it)."""
+@numba.njit(**_JIT)
+def _nan_to_num(x):  # pragma: no cover - compiled
+    if math.isnan(x):
+        return 0.0
+    if math.isinf(x):
+        return 1.7976931348623157e308 if x > 0 else -1.7976931348623157e308
+    return x
 
-    noise_weighted: bool
-    max_iter: int
-    tol_px: float
-    lim_px: float
+
+@numba.njit(**_JIT)
+def _matched_flux(d, v, edges, x, y, psf, ex, ey):  # pragma: no cover - compiled
+    """Matched-filter flux ``sum P S / sum P^2`` of a star at ``(x, y)``."""
+    fill_fractions(edges, x, psf, ex)
+    fill_fractions(edges, y, psf, ey)
+    s = ex.size
+    num = den = 0.0
+    for i in range(s):
+        for j in range(s):
+            p = ey[i] * ex[j]
+            num += p * d[i, j]
+            if v[i, j]:
+                den += p * p
+    return _nan_to_num(num / den)
 
 
-def _iterate_iwcog(
-    data: NDArray,
-    valid: NDArray,
-    u: NDArray,
-    dx: NDArray,
-    dy: NDArray,
-    psf: NDArray,
-    noise2: NDArray,
-    gain: float,
-    it: _Iteration,
-    flux0: NDArray | None = None,
-):
-    """Fixed point of ``sum w S (u - x) = 0`` by secant steps, vectorised over stars.
+@numba.njit(**_JIT)
+def _fixed_point(
+    d, v, edges, u, x, y, psf, n2, inv_gain, nw, max_iter, tol, lim, flux, ex, ey, ready
+):  # pragma: no cover - compiled
+    """Fixed point of ``sum w S (u - x) = 0`` for one star by secant steps.
 
-    Stops a star when its step is below ``it.tol_px``, fails it beyond
-    ``it.lim_px`` from the stamp centre.  ``flux0`` is the starting flux when
-    known (default: the matched-filter estimate ``sum P S / sum P^2``).
+    ``ex, ey``: work arrays for the profiles; ``ready``: they already hold the
+    profiles at the start ``(x, y)`` (one evaluation saved).  ``v``: the
+    valid pixels as 0/1.
 
-    Works on a compacted copy of the still-active stars (flattened stamps,
-    x and y side by side), so an iteration costs a fixed handful of array
-    operations whatever the star count; the moments come from one matrix
-    product with the stamp columns ``(1, u, v)``.  The per-pixel arrays are
-    float32 (twice as fast; sums of <= 31^2 terms stay good to ~1e-6, far
-    below the 1e-4 px tolerance), positions and steps float64.
+    Stops when a step is below ``tol``, fails beyond ``lim`` from the stamp
+    centre.  The first step (and any ill-conditioned one) uses gain 1.5,
+    which contracts both for the matched Gaussian weight (ideal gain 2) and a
+    flat one (ideal gain 1); a step is at most one pixel (noise on a faint
+    star must not throw it out).
 
     Returns
     -------
-    dx, dy, flux, n_iter, active, failed : ndarray, shape (N,)
-        ``active``: still moving after ``it.max_iter`` (not converged).
+    x, y, flux, n_iter, active, failed
+        ``active``: still moving after ``max_iter`` (not converged).
     """
-    n = data.shape[0]
-    dx, dy = dx.copy(), dy.copy()
-    with np.errstate(invalid="ignore", divide="ignore"):
-        if flux0 is None:
-            p = pixel_fractions(u, dy, psf)[:, :, None] * pixel_fractions(u, dx, psf)[:, None, :]
-            flux = np.nan_to_num((p * data).sum(axis=(1, 2)) / (p * p * valid).sum(axis=(1, 2)))
+    s = u.size
+    n_iter = 0
+    failed = False
+    live = True
+    first = True
+    px = py = prx = pry = 0.0
+    for it in range(max_iter):
+        if it > 0 or not ready:
+            fill_fractions(edges, x, psf, ex)
+            fill_fractions(edges, y, psf, ey)
+        a = max(flux, 0.0) * inv_gain
+        m0 = m1 = m2 = wp = 0.0
+        for i in range(s):
+            eyi = ey[i]
+            r0 = 0.0
+            for j in range(s):
+                # Branch-free (valid as 0/1) so that the row vectorises.
+                p = eyi * ex[j]
+                w = (p / (n2 + a * p) if nw else p) * v[i, j]
+                wd = w * d[i, j]
+                r0 += wd
+                m1 += wd * u[j]
+                wp += w * p
+            m0 += r0
+            m2 += r0 * u[i]
+        ok = m0 > 0
+        rx = m1 / m0 - x
+        ry = m2 / m0 - y
+        if ok:
+            flux = m0 / wp
+        ok = ok and math.isfinite(rx) and math.isfinite(ry)
+        if not ok:
+            rx = ry = 0.0
+        if first:
+            sx, sy = 1.5 * rx, 1.5 * ry
         else:
-            flux = np.array(flux0, dtype=float)
-        n_iter = np.zeros(n, dtype=np.int64)
-        active = np.ones(n, dtype=bool)
-        failed = np.zeros(n, dtype=bool)
-        f32 = np.float32
-        s = u.size
-        edges = pixel_edges(u).astype(f32)
-        # Flattened (row-major) stamp: the column offset u varies fastest.
-        moments = np.column_stack([np.ones(s * s), np.tile(u, s), np.repeat(u, s)]).astype(f32)
-        ia = np.arange(n)
-        d_a = data.reshape(n, -1).astype(f32)
-        v_a = valid.reshape(n, -1).astype(f32)
-        q = np.column_stack([dx, dy])  # (m, 2) current position
-        f_a = flux.copy()
-        it_a = n_iter.copy()
-        fail_a = np.zeros(n, dtype=bool)
-        n2_a = noise2.astype(f32)
-        scale_a = (1.0 / (_SQRT2 * psf))[:, None, None].astype(f32)
-        inv_gain = 1.0 / gain
-        prev = None
-        live = np.ones(n, dtype=bool)
-        for _ in range(it.max_iter):
-            if not live.all():
-                done = np.flatnonzero(~live)
-                g = ia[done]
-                dx[g], dy[g] = q[done, 0], q[done, 1]
-                flux[g], n_iter[g] = f_a[done], it_a[done]
-                failed[g] |= fail_a[done]
-                active[g] = False
-                keep = np.flatnonzero(live)
-                if keep.size == 0:
-                    return dx, dy, flux, n_iter, active, failed
-                ia, d_a, v_a, q = ia[keep], d_a[keep], v_a[keep], q[keep]
-                f_a, it_a, fail_a = f_a[keep], it_a[keep], fail_a[keep]
-                n2_a, scale_a = n2_a[keep], scale_a[keep]
-                prev = (prev[0][keep], prev[1][keep])
-            e = pixel_fractions_f32(edges, q, scale_a)  # (m, 2, S): x and y profiles
-            p = (e[:, 1, :, None] * e[:, 0, None, :]).reshape(q.shape[0], -1)
-            if it.noise_weighted:
-                a = (np.maximum(f_a, 0.0) * inv_gain).astype(f32)
-                w = p / (n2_a[:, None] + a[:, None] * p) * v_a
-            else:
-                w = p * v_a
-            mom = ((w * d_a) @ moments).astype(np.float64)
-            sws = mom[:, 0]
-            ok = sws > 0
-            r = mom[:, 1:] / sws[:, None] - q
-            f_a = np.where(ok, sws / np.einsum("ij,ij->i", w, p).astype(np.float64), f_a)
-            ok &= np.isfinite(r).all(axis=1)
-            r[~ok] = 0.0
-            # Secant step on the residual r(x) = c(x) - x; the first step (and any
-            # ill-conditioned one) uses gain 1.5, which contracts both for the
-            # matched Gaussian weight (ideal gain 2) and a flat one (ideal gain 1).
-            if prev is None:
-                step = 1.5 * r
-            else:
-                sec = (q - prev[0]) / (prev[1] - r)
-                step = np.where(np.isfinite(sec) & (sec > 0.5) & (sec < 4.0), sec, 1.5) * r
-            prev = (q, r)
-            # Limit a step to one pixel: noise on a faint star must not throw it out.
-            step = np.minimum(np.maximum(step, -1.0), 1.0)
-            q = q + step
-            it_a = it_a + 1
-            out = (np.abs(q) > it.lim_px).any(axis=1)
-            fail_a = fail_a | ~ok | out
-            live = ((step * step).sum(axis=1) >= it.tol_px**2) & ok & ~out
-        dx[ia], dy[ia] = q[:, 0], q[:, 1]
-        flux[ia], n_iter[ia] = f_a, it_a
-        failed[ia] |= fail_a
-        active[ia[~live]] = False
-        return dx, dy, flux, n_iter, active, failed
+            gx = (x - px) / (prx - rx)
+            gy = (y - py) / (pry - ry)
+            sx = (gx if math.isfinite(gx) and 0.5 < gx < 4.0 else 1.5) * rx
+            sy = (gy if math.isfinite(gy) and 0.5 < gy < 4.0 else 1.5) * ry
+        first = False
+        px, py, prx, pry = x, y, rx, ry
+        sx = min(max(sx, -1.0), 1.0)
+        sy = min(max(sy, -1.0), 1.0)
+        x += sx
+        y += sy
+        n_iter += 1
+        out = abs(x) > lim or abs(y) > lim
+        failed = failed or not ok or out
+        live = (sx * sx + sy * sy >= tol * tol) and ok and not out
+        if not live:
+            break
+    return x, y, flux, n_iter, live, failed
 
 
-def _iwcog_fixed_point(
+@numba.njit(**_JIT)
+def _start(d, h):  # pragma: no cover - compiled
+    """Centre of gravity of the central 3 x 3 (saves ~2 iterations)."""
+    tot = sx = sy = 0.0
+    for i in range(-1, 2):
+        for j in range(-1, 2):
+            val = max(d[h + i, h + j], 0.0)
+            tot += val
+            sx += j * val
+            sy += i * val
+    x, y = sx / tot, sy / tot
+    return (x if math.isfinite(x) else 0.0), (y if math.isfinite(y) else 0.0)
+
+
+@numba.njit(**_JIT)
+def _sandwich(d, v, edges, u, x, y, psf, n2, gain, flux, nw, bufs):  # pragma: no cover
+    """Sandwich variances of the fixed point, ``sum w S``, and the width moment.
+
+    ``F(x) = sum w S (u - x)``, ``dF/dx = sum S (w'(u - x) - w)``; the sums
+    factor over rows and columns.  The width moment is the second moment
+    under the plain Gaussian (PSF) weight.
+    """
+    ex, dex, dsx, ey, dey, dsy, col_a, col_c, col_g, row_b, row_c, row_g = bufs
+    fill_fractions_and_derivatives(edges, x, psf, ex, dex, dsx)
+    fill_fractions_and_derivatives(edges, y, psf, ey, dey, dsy)
+    s = u.size
+    f = max(flux, 0.0)
+    col_a[:] = 0.0
+    col_c[:] = 0.0
+    col_g[:] = 0.0
+    wm = sws = 0.0
+    for i in range(s):
+        row_b[i] = row_c[i] = row_g[i] = 0.0
+        for j in range(s):
+            if not v[i, j]:
+                continue
+            p = ey[i] * ex[j]
+            model = f * p
+            var = n2 + model / gain
+            if nw:
+                w = p / var
+                shrink = n2 / (var * var)
+            else:
+                w = p
+                shrink = 1.0
+            ms = model * shrink
+            c = w * w * var
+            g = p * d[i, j]
+            wm += model * w
+            sws += w * d[i, j]
+            col_a[j] += ms * ey[i]
+            row_b[i] += ms * ex[j]
+            col_c[j] += c
+            row_c[i] += c
+            col_g[j] += g
+            row_g[i] += g
+    den_x = den_y = wm
+    vx = vy = gx = gy = sg = 0.0
+    for k in range(s):
+        ux = u[k] - x
+        vk = u[k] - y
+        den_x -= col_a[k] * dex[k] * ux
+        den_y -= row_b[k] * dey[k] * vk
+        vx += col_c[k] * ux * ux
+        vy += row_c[k] * vk * vk
+        gx += col_g[k] * ux * ux
+        gy += row_g[k] * vk * vk
+        sg += col_g[k]
+    return vx / (den_x * den_x), vy / (den_y * den_y), sws, 0.5 * (gx + gy) / sg
+
+
+@numba.njit(**_JIT)
+def _measure_stars(
+    data,
+    valid,
+    noise2,
+    psf,
+    gain,
+    start_x,
+    start_y,
+    has_start,
+    max_iter,
+    tol,
+    nw,
+    full,
+    phase,
+    out,
+):  # pragma: no cover - compiled
+    """IWCoG of every stamp of a stack into ``out`` (8, N).
+
+    Rows of ``out``: dx (NaN where failed), dy, flux, n_iter, flags
+    (``FLAG_NOT_CONVERGED``, ``FLAG_FAILED``), var_x, var_y, width.
+    ``full`` False stops after the fixed point (rows 5-7 untouched).  With
+    ``phase`` the sub-pixel-phase bias is removed: the same iteration runs
+    (2 steps) on the noiseless model placed at the result, and its offset is
+    subtracted.
+    """
+    n, s = data.shape[0], data.shape[1]
+    h = s // 2
+    u = np.arange(-h, h + 1).astype(np.float64)
+    edges = np.arange(-h, h + 2).astype(np.float64) - 0.5
+    ex = np.empty(s)
+    ey = np.empty(s)
+    model = np.empty((s, s))
+    e = np.empty((10, s))
+    bufs = (ex, e[0], e[1], ey, e[2], e[3], e[4], e[5], e[6], e[7], e[8], e[9])
+    inv_gain = 1.0 / gain
+    vf = np.empty((s, s))
+    for k in range(n):
+        d, v = data[k], valid[k]
+        for i in range(s):
+            for j in range(s):
+                vf[i, j] = 1.0 if v[i, j] else 0.0
+        if has_start:
+            x0, y0 = _nan_to_num(start_x[k]), _nan_to_num(start_y[k])
+        else:
+            x0, y0 = _start(d, h)
+        f0 = _matched_flux(d, v, edges, x0, y0, psf[k], ex, ey)
+        x, y, flux, n_iter, active, failed = _fixed_point(
+            d,
+            vf,
+            edges,
+            u,
+            x0,
+            y0,
+            psf[k],
+            noise2[k],
+            inv_gain,
+            nw,
+            max_iter,
+            tol,
+            h - 0.5,
+            f0,
+            ex,
+            ey,
+            True,
+        )
+        if full and phase:
+            f_model = max(_nan_to_num(flux), 0.0)
+            fill_fractions(edges, x, psf[k], ex)
+            fill_fractions(edges, y, psf[k], ey)
+            for i in range(s):
+                for j in range(s):
+                    model[i, j] = f_model * ey[i] * ex[j] if v[i, j] else 0.0
+            mx, my, _, _, _, _ = _fixed_point(
+                model,
+                vf,
+                edges,
+                u,
+                x,
+                y,
+                psf[k],
+                noise2[k],
+                inv_gain,
+                nw,
+                2,
+                1e-7,
+                h + 0.5,
+                f_model,
+                ex,
+                ey,
+                True,
+            )
+            x, y = 2.0 * x - mx, 2.0 * y - my
+        bits = FLAG_NOT_CONVERGED if active else 0
+        if failed:
+            bits |= FLAG_FAILED
+        if full:
+            var_x, var_y, sws, m2 = _sandwich(
+                d, v, edges, u, x, y, psf[k], noise2[k], gain, flux, nw, bufs
+            )
+            if not (sws > 0 and flux > 0):
+                bits |= FLAG_FAILED
+            out[5, k], out[6, k], out[7, k] = var_x, var_y, width_from_moment(m2, psf[k])
+        out[0, k] = np.nan if failed else x
+        out[1, k], out[2, k], out[3, k], out[4, k] = y, flux, n_iter, bits
+
+
+def _run(
     stamps: Stamps,
     psf_sigma_px: NDArray | float,
     start: tuple[NDArray, NDArray] | None,
@@ -168,27 +324,35 @@ def _iwcog_fixed_point(
     max_iter: int,
     tol_px: float,
     noise_weighted: bool,
-):
-    """The IWCoG iteration from ``start`` (default: CoG of the central 3 x 3)."""
+    full: bool,
+    correct_phase: bool = True,
+) -> tuple[NDArray, NDArray]:
+    """The compiled measurement of all stamps: ``(out (10, N), psf (N,))``."""
     n = stamps.data.shape[0]
     psf = per_star(psf_sigma_px, n)
-    h = stamps.half_px
-    if start is None:
-        # Start from the centre of gravity of the central 3 x 3 (saves ~2 iterations).
-        core3 = np.maximum(stamps.data[:, h - 1 : h + 2, h - 1 : h + 2], 0.0)
-        tot = core3.sum(axis=(1, 2))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            dx0 = (core3.sum(axis=1) @ np.array([-1.0, 0.0, 1.0])) / tot
-            dy0 = (core3.sum(axis=2) @ np.array([-1.0, 0.0, 1.0])) / tot
-        dx0 = np.where(np.isfinite(dx0), dx0, 0.0)
-        dy0 = np.where(np.isfinite(dy0), dy0, 0.0)
-    else:
-        dx0 = np.nan_to_num(np.asarray(start[0], dtype=float), nan=0.0)
-        dy0 = np.nan_to_num(np.asarray(start[1], dtype=float), nan=0.0)
-    it = _Iteration(noise_weighted, max_iter, tol_px, h - 0.5)
-    noise2, g = stamps.noise_adu**2, float(gain_e_per_adu)
-    out = _iterate_iwcog(stamps.data, stamps.valid, stamps.offsets, dx0, dy0, psf, noise2, g, it)
-    return (*out, psf)
+    out = np.zeros((8, n))
+    if n == 0:
+        return out, psf
+    has_start = start is not None
+    sx = np.asarray(start[0], dtype=float) if has_start else np.zeros(n)
+    sy = np.asarray(start[1], dtype=float) if has_start else np.zeros(n)
+    _measure_stars(
+        np.ascontiguousarray(stamps.data, dtype=np.float64),
+        np.ascontiguousarray(stamps.valid),
+        np.ascontiguousarray(stamps.noise_adu**2, dtype=np.float64),
+        psf,
+        float(gain_e_per_adu),
+        np.ascontiguousarray(sx),
+        np.ascontiguousarray(sy),
+        has_start,
+        int(max_iter),
+        float(tol_px),
+        bool(noise_weighted),
+        bool(full),
+        bool(correct_phase),
+        out,
+    )
+    return out, psf
 
 
 def iwcog_positions(
@@ -200,10 +364,9 @@ def iwcog_positions(
     No sub-pixel-phase correction and no uncertainties: the cheap inner step
     of iterative deblending, where only the neighbours' model positions matter.
     """
-    dx, dy, flux, _, _, failed, _ = _iwcog_fixed_point(
-        stamps, psf_sigma_px, None, gain_e_per_adu, max_iter, 1e-4, True
-    )
-    bad = failed | ~(flux > 0)
+    out, _ = _run(stamps, psf_sigma_px, None, gain_e_per_adu, max_iter, 1e-4, True, False)
+    dx, dy, flux = out[0], out[1], out[2]
+    bad = ~np.isfinite(dx) | ~(flux > 0)
     return np.where(bad, np.nan, dx), np.where(bad, np.nan, dy), flux
 
 
@@ -229,59 +392,21 @@ def measure_iwcog(
     With ``correct_phase`` the sub-pixel-phase bias of a weighted centroid of
     a pixel-integrated star (~0.01 px for sigma 0.7 px) is removed: the same
     iteration runs on the noiseless model placed at the result and its offset
-    is subtracted.  The uncertainty is the implicit-differentiation
-    (sandwich) variance of the fixed point under the variance model.
+    is subtracted.  The
+    uncertainty is the implicit-differentiation (sandwich) variance of the
+    fixed point under the variance model.
     """
-    u = stamps.offsets
-    noise2 = stamps.noise_adu**2
-    valid = stamps.valid
-    g = float(gain_e_per_adu)
-    h = stamps.half_px
-    dx, dy, flux, n_iter, active, failed, psf = _iwcog_fixed_point(
-        stamps, psf_sigma_px, start, g, max_iter, tol_px, noise_weighted
+    out, _ = _run(
+        stamps,
+        psf_sigma_px,
+        start,
+        gain_e_per_adu,
+        max_iter,
+        tol_px,
+        noise_weighted,
+        True,
+        correct_phase,
     )
-    if correct_phase:
-        # The model's matched-filter flux is f_model exactly: start from it.
-        f_model = np.maximum(np.nan_to_num(flux), 0.0)
-        model = f_model[:, None, None] * psf_model(stamps, dx, dy, psf) * valid
-        it = _Iteration(noise_weighted, 2, 1e-7, h + 0.5)
-        mx, my, *_ = _iterate_iwcog(model, valid, u, dx, dy, psf, noise2, g, it, f_model)
-        dx, dy = 2.0 * dx - mx, 2.0 * dy - my
-    # Sandwich variance: F(x) = sum w S (u - x), dF/dx = sum S (w'(u - x) - w).
-    ex, dex, _ = pixel_fractions_and_derivatives(u, dx, psf)
-    ey, dey, _ = pixel_fractions_and_derivatives(u, dy, psf)
-    p = ey[:, :, None] * ex[:, None, :]
-    model = np.maximum(flux, 0.0)[:, None, None] * p
-    var = noise2[:, None, None] + model / g
-    # Per-axis offsets (n, S); the sums below factor over rows and columns.
-    ux = u[None, :] - dx[:, None]
-    vy = u[None, :] - dy[:, None]
-    if noise_weighted:
-        w = p / var * valid
-        shrink = noise2[:, None, None] / var**2 * valid  # d(P/var)/dP with F fixed
-    else:
-        w = p * valid
-        shrink = valid.astype(float)
-    ms = model * shrink
-    c = w * w * var
-    wg = p * valid * stamps.data
-    with np.errstate(invalid="ignore", divide="ignore"):
-        wm = (model * w).sum(axis=(1, 2))
-        # sum model shrink ey_i dex_j ux_j (and the y counterpart).
-        den_x = wm - (np.einsum("nij,ni->nj", ms, ey) * dex * ux).sum(axis=1)
-        den_y = wm - (np.einsum("nij,nj->ni", ms, ex) * dey * vy).sum(axis=1)
-        var_x = (c.sum(axis=1) * ux**2).sum(axis=1) / den_x**2
-        var_y = (c.sum(axis=2) * vy**2).sum(axis=1) / den_y**2
-        sws = (w * stamps.data).sum(axis=(1, 2))
-        # Width from the second moment under the plain Gaussian (PSF) weight.
-        m2 = (
-            0.5
-            * ((wg.sum(axis=1) * ux**2).sum(axis=1) + (wg.sum(axis=2) * vy**2).sum(axis=1))
-            / wg.sum(axis=(1, 2))
-        )
-    width = width_from_moment(m2, psf)
-    flags = stamps.base_flags()
-    flags[active] |= FLAG_NOT_CONVERGED
-    flags[failed | ~(sws > 0) | ~(flux > 0)] |= FLAG_FAILED
-    dx = np.where(failed, np.nan, dx)
-    return finish_result(stamps, dx, dy, flux, width, var_x, var_y, flags, n_iter)
+    flags = stamps.base_flags() | out[4].astype(np.int64)
+    n_iter = out[3].astype(np.int64)
+    return finish_result(stamps, out[0], out[1], out[2], out[7], out[5], out[6], flags, n_iter)

@@ -16,6 +16,9 @@ Notation as in :mod:`startrack.centroid.methods`.
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -170,17 +173,95 @@ def measure_wcog(
     return finish_result(stamps, dx, dy, flux, width, var_x, var_y, flags, n_iter)
 
 
-def width_from_moment(m2: NDArray, psf: NDArray) -> NDArray:
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def width_from_moment(m2: float, psf: float) -> float:  # pragma: no cover - compiled
     """Star sigma from the second moment under a Gaussian weight of the PSF's width.
 
     For a Gaussian weight of variance ``s_w^2`` and a star of ``s_e^2``:
-    ``m = s_e^2 s_w^2 / (s_e^2 + s_w^2)``.
+    ``m = s_e^2 s_w^2 / (s_e^2 + s_w^2)``; NaN when ``m`` is out of range.
     """
     sw2 = psf**2 + PIXEL_VAR
-    with np.errstate(invalid="ignore", divide="ignore"):
-        se2 = m2 * sw2 / (sw2 - m2)
-        ok = (m2 > 0) & (m2 < sw2) & (se2 > PIXEL_VAR)
-        return np.where(ok, np.sqrt(np.abs(se2 - PIXEL_VAR)), np.nan)
+    se2 = m2 * sw2 / (sw2 - m2)
+    if m2 > 0 and m2 < sw2 and se2 > PIXEL_VAR:
+        return math.sqrt(abs(se2 - PIXEL_VAR))
+    return np.nan
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _adaptive_widths(data, valid, start_sigma_px, n_iter, out):  # pragma: no cover - compiled
+    """Adaptive moments of every stamp (one star at a time; separable weights)."""
+    n, s = data.shape[0], data.shape[1]
+    h = s // 2
+    lim = float(h)
+    wx = np.empty(s)
+    wy = np.empty(s)
+    vf = np.empty((s, s))
+    for k in range(n):
+        d = data[k]
+        for i in range(s):
+            for j in range(s):
+                vf[i, j] = d[i, j] if valid[k, i, j] else 0.0
+        sw = start_sigma_px
+        dx = dy = 0.0
+        m2 = np.nan
+        for _ in range(n_iter):
+            _gaussian_row(h + dx, sw, wx)
+            _gaussian_row(h + dy, sw, wy)
+            sws = mx = my = mr = 0.0
+            for i in range(s):
+                vy = i - h - dy
+                rs = rx = rxx = 0.0
+                for j in range(s):
+                    ux = j - h - dx
+                    ws = wx[j] * vf[i, j]
+                    rs += ws
+                    rx += ws * ux
+                    rxx += ws * ux * ux
+                sws += wy[i] * rs
+                mx += wy[i] * rx
+                my += wy[i] * rs * vy
+                mr += wy[i] * (rxx + rs * vy * vy)
+            dx = min(max(_finite(dx + 2.0 * mx / sws), -lim), lim)
+            dy = min(max(_finite(dy + 2.0 * my / sws), -lim), lim)
+            m2 = 0.5 * mr / sws
+            sw = math.sqrt(abs(2.0 * m2))
+            if not math.isnan(sw):
+                sw = min(max(sw, 0.3), lim / 2.0)
+        se2 = sw * sw
+        good = math.isfinite(m2) and m2 > 0 and sw < lim / 2.0 and se2 > PIXEL_VAR
+        out[k] = math.sqrt(abs(se2 - PIXEL_VAR)) if good else np.nan
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _gaussian_row(c, sigma, out):  # pragma: no cover - compiled
+    """``out[i] = exp(-(i - c)^2 / (2 sigma^2))`` by the recurrence of consecutive
+    ratios from the pixel nearest ``c`` outwards (four exponentials instead of
+    one per pixel; far pixels underflow harmlessly)."""
+    a = 0.5 / (sigma * sigma)
+    i0 = min(max(round(c), 0), out.size - 1)
+    t = i0 - c
+    q = math.exp(-2.0 * a)  # ratio of consecutive ratios
+    g0 = math.exp(-a * t * t)
+    g, r = g0, math.exp(-a * (2.0 * t + 1.0))  # g(i + 1) / g(i) at i0
+    for i in range(i0, out.size):
+        out[i] = g
+        g *= r
+        r *= q
+    g, r = g0, math.exp(-a * (1.0 - 2.0 * t))  # g(i - 1) / g(i) at i0
+    for i in range(i0, -1, -1):
+        out[i] = g
+        g *= r
+        r *= q
+
+
+@numba.njit(cache=True, nogil=True)
+def _finite(x):  # pragma: no cover - compiled
+    """``numpy.nan_to_num`` of a scalar."""
+    if math.isnan(x):
+        return 0.0
+    if math.isinf(x):
+        return 1.7976931348623157e308 if x > 0 else -1.7976931348623157e308
+    return x
 
 
 def adaptive_width(
@@ -192,23 +273,12 @@ def adaptive_width(
     per axis), whose fixed point for a Gaussian star is ``s_w = s_e``; returns
     ``sqrt(s_e^2 - 1/12)`` or NaN when it does not settle.
     """
-    n = stamps.data.shape[0]
-    sw = np.full(n, float(start_sigma_px))
-    dx = np.zeros(n)
-    dy = np.zeros(n)
-    s = stamps.data
-    lim = float(stamps.half_px)
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        for _ in range(n_iter):
-            ux, vy, w = _weighted_terms(stamps, dx, dy, sw)
-            ws = w * s
-            sws = ws.sum(axis=(1, 2))
-            dx = dx + 2.0 * (ws * ux).sum(axis=(1, 2)) / sws
-            dy = dy + 2.0 * (ws * vy).sum(axis=(1, 2)) / sws
-            dx = np.clip(np.nan_to_num(dx), -lim, lim)
-            dy = np.clip(np.nan_to_num(dy), -lim, lim)
-            m2 = 0.5 * (ws * (ux**2 + vy**2)).sum(axis=(1, 2)) / sws
-            sw = np.clip(np.sqrt(np.abs(2.0 * m2)), 0.3, lim / 2.0)
-        se2 = sw**2
-        good = np.isfinite(m2) & (m2 > 0) & (sw < lim / 2.0) & (se2 > PIXEL_VAR)
-    return np.where(good, np.sqrt(np.abs(se2 - PIXEL_VAR)), np.nan)
+    out = np.empty(stamps.data.shape[0])
+    _adaptive_widths(
+        np.ascontiguousarray(stamps.data, dtype=np.float64),
+        np.ascontiguousarray(stamps.valid),
+        float(start_sigma_px),
+        int(n_iter),
+        out,
+    )
+    return out

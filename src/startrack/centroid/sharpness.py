@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -25,6 +26,31 @@ if TYPE_CHECKING:
     from startrack.centroid.detect import Detections
 
 __all__ = ["classify_sharp", "neighbour_ratios", "psf_neighbour_ratio", "sharp_mask"]
+
+
+@numba.njit(cache=True, nogil=True)
+def _pair_ratio(image, px, py, dy, dx, level, cpos):  # pragma: no cover - compiled
+    """Mean of the two neighbours along ``(dy, dx)`` above background, over the peak."""
+    h, w = image.shape
+    ya, xa = min(max(py + dy, 0), h - 1), min(max(px + dx, 0), w - 1)
+    yb, xb = min(max(py - dy, 0), h - 1), min(max(px - dx, 0), w - 1)
+    return (0.5 * (float(image[ya, xa]) + float(image[yb, xb])) - level) / cpos
+
+
+@numba.njit(cache=True, nogil=True)
+def _neighbour_ratios(image, px, py, peak, level, noise, gain, out):  # pragma: no cover
+    for k in range(px.size):
+        c = peak[k] - level[k]
+        cpos = max(c, 1e-30)
+        x, y, lv = px[k], py[k], level[k]
+        out[0, k] = min(
+            _pair_ratio(image, x, y, 0, 1, lv, cpos), _pair_ratio(image, x, y, 1, 0, lv, cpos)
+        )
+        out[1, k] = min(
+            _pair_ratio(image, x, y, 1, 1, lv, cpos), _pair_ratio(image, x, y, 1, -1, lv, cpos)
+        )
+        shot = 0.6 * max(c, 0.0) / gain
+        out[2, k] = math.sqrt(0.5 * (noise[k] ** 2 + shot)) / cpos
 
 
 def neighbour_ratios(
@@ -53,22 +79,18 @@ def neighbour_ratios(
         ``ratio_noise``: 1-sigma noise of a pair mean over the peak (background
         plus the shot noise of neighbours at ~0.6 of the peak).
     """
-    h, w = image.shape
-    c = peak_adu - level_adu
-    cpos = np.maximum(c, 1e-30)
-
-    def pair(dy: int, dx: int) -> NDArray[np.float64]:
-        ya = np.clip(py + dy, 0, h - 1)
-        xa = np.clip(px + dx, 0, w - 1)
-        yb = np.clip(py - dy, 0, h - 1)
-        xb = np.clip(px - dx, 0, w - 1)
-        return (0.5 * (image[ya, xa].astype(float) + image[yb, xb]) - level_adu) / cpos
-
-    ratio_axis = np.minimum(pair(0, 1), pair(1, 0))
-    ratio_diag = np.minimum(pair(1, 1), pair(1, -1))
-    shot = 0.6 * np.maximum(c, 0.0) / gain_e_per_adu
-    ratio_noise = np.sqrt(0.5 * (noise_adu**2 + shot)) / cpos
-    return ratio_axis, ratio_diag, ratio_noise
+    out = np.empty((3, np.size(px)))
+    _neighbour_ratios(
+        image,
+        np.ascontiguousarray(px, dtype=np.int64),
+        np.ascontiguousarray(py, dtype=np.int64),
+        np.ascontiguousarray(peak_adu, dtype=np.float64),
+        np.ascontiguousarray(level_adu, dtype=np.float64),
+        np.ascontiguousarray(noise_adu, dtype=np.float64),
+        float(gain_e_per_adu),
+        out,
+    )
+    return out[0], out[1], out[2]
 
 
 def psf_neighbour_ratio(sigma_px: float) -> tuple[float, float]:
@@ -98,6 +120,49 @@ def sharp_mask(
     return sharp
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _second_look(image, px, py, level, noise, gain, out):  # pragma: no cover - compiled
+    """Ratios around the brightest of the 8 neighbours of each peak (the peak masked).
+
+    ``out`` (4, N): axis and diagonal ratios, their noise, and the ring sum
+    (the 8 neighbours above background).
+    """
+    h, w = image.shape
+    patch = np.empty((5, 5))
+    for k in range(px.size):
+        for i in range(5):
+            for j in range(5):
+                r = min(max(py[k] + i - 2, 0), h - 1)
+                c = min(max(px[k] + j - 2, 0), w - 1)
+                patch[i, j] = float(image[r, c]) - level[k]
+        patch[2, 2] = np.nan
+        qy = qx = -1
+        ring = 0.0
+        for i in range(1, 4):
+            for j in range(1, 4):
+                if i == 2 and j == 2:
+                    continue
+                ring += patch[i, j]
+                if qy < 0 or patch[i, j] > patch[qy, qx]:
+                    qy, qx = i, j
+        c2 = patch[qy, qx]
+        c2pos = max(c2, 1e-30)
+        ratios = np.empty(4)
+        for m, (dy, dx) in enumerate(((0, 1), (1, 0), (1, 1), (1, -1))):
+            a, b = patch[qy + dy, qx + dx], patch[qy - dy, qx - dx]
+            if math.isnan(a):
+                mean = b
+            elif math.isnan(b):
+                mean = a
+            else:
+                mean = 0.5 * (a + b)
+            ratios[m] = mean / c2pos
+        out[0, k] = min(ratios[0], ratios[1])
+        out[1, k] = min(ratios[2], ratios[3])
+        out[2, k] = math.sqrt(noise[k] ** 2 + 0.6 * max(c2, 0.0) / gain) / c2pos
+        out[3, k] = ring
+
+
 def classify_sharp(
     image: NDArray,
     det: Detections,
@@ -125,33 +190,12 @@ def classify_sharp(
     idx = np.flatnonzero(first)
     if idx.size == 0:
         return reject, mask_peak
-    h, w = image.shape
     py, px = det.peak_y_px[idx], det.peak_x_px[idx]
     level, noise = background.at(px, py)
-    d = np.arange(-2, 3)
-    rows = np.clip(py[:, None] + d, 0, h - 1)
-    cols = np.clip(px[:, None] + d, 0, w - 1)
-    patch = image[rows[:, :, None], cols[:, None, :]].astype(np.float64) - level[:, None, None]
-    patch[:, 2, 2] = np.nan
-    inner = patch[:, 1:4, 1:4].reshape(idx.size, 9)
-    k = np.nanargmax(inner, axis=1)
-    qy, qx = 1 + k // 3, 1 + k % 3
-    n = np.arange(idx.size)
-    c2 = patch[n, qy, qx]
-    c2pos = np.maximum(c2, 1e-30)
-
-    def pair(dy: int, dx: int) -> NDArray[np.float64]:
-        a = patch[n, qy + dy, qx + dx]
-        b = patch[n, qy - dy, qx - dx]
-        with np.errstate(invalid="ignore"):
-            return np.nanmean(np.stack([a, b]), axis=0) / c2pos
-
-    with np.errstate(invalid="ignore", divide="ignore"):
-        r_axis = np.minimum(pair(0, 1), pair(1, 0))
-        r_diag = np.minimum(pair(1, 1), pair(1, -1))
-        r_noise = np.sqrt(noise**2 + 0.6 * np.maximum(c2, 0.0) / gain_e_per_adu) / c2pos
+    out = np.empty((4, idx.size))
+    _second_look(image, px, py, level, noise, float(gain_e_per_adu), out)
+    r_axis, r_diag, r_noise, ring = out
     # The ring of 8 pixels around the masked peak must hold a 5-sigma signal.
-    ring = np.nansum(inner, axis=1)
     star = (ring > 5.0 * math.sqrt(8.0) * noise) & ~_is_sharp(
         r_axis, r_diag, r_noise, psf_sigma_px
     )

@@ -14,6 +14,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -99,17 +100,23 @@ class Stamps:
 
     def base_flags(self) -> NDArray[np.int64]:
         """Edge, saturation and masked-pixel flags of each stamp."""
-        n = self.data.shape[0]
-        flags = np.zeros(n, dtype=np.int64)
-        flags[self.saturated.reshape(n, -1).any(axis=1)] |= FLAG_SATURATED
-        flags[self.outside.reshape(n, -1).any(axis=1)] |= FLAG_EDGE
-        masked = ~self.valid & ~self.outside
-        flags[masked.reshape(n, -1).any(axis=1)] |= FLAG_MASKED_PIXELS
+        flags = np.empty(self.data.shape[0], dtype=np.int64)
+        rows, cols = self._image_shape
+        _base_flags(self.valid, self.saturated, self.x_px, self.y_px, rows, cols, flags)
         return flags
 
     def select(self, keep: NDArray, **changes) -> Stamps:
         """The stamps ``keep`` (boolean mask or indices); ``changes`` replace fields as given."""
         return dataclasses.replace(self, **_select_fields(self, keep, changes))
+
+    def concat(self, other: Stamps) -> Stamps:
+        """These stamps followed by ``other``'s (same size and image)."""
+        fields = {
+            f.name: np.concatenate([getattr(self, f.name), getattr(other, f.name)])
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), np.ndarray)
+        }
+        return dataclasses.replace(self, **fields)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -169,6 +176,32 @@ def stamp_half_px(psf_sigma_px: float) -> int:
     return int(min(15, max(3, math.ceil(3.0 * se + 0.5))))
 
 
+@numba.njit(cache=True, nogil=True)
+def _cut(image, xi, yi, h, bkg, invalid, sat, data, valid, saturated):  # pragma: no cover
+    """Stamps of ``image`` around ``(xi, yi)`` into ``data``, ``valid``, ``saturated``.
+
+    ``invalid``: a mask of the image's shape, or a (0, 0) array for none;
+    ``sat``: the saturation level, NaN for none.
+    """
+    rows_img, cols_img = image.shape
+    use_mask = invalid.shape[0] > 0
+    use_sat = not math.isnan(sat)
+    s = 2 * h + 1
+    for k in range(xi.size):
+        for i in range(s):
+            r = yi[k] + i - h
+            for j in range(s):
+                c = xi[k] + j - h
+                ok = 0 <= r < rows_img and 0 <= c < cols_img
+                raw = 0.0
+                if ok:
+                    raw = float(image[r, c])
+                    ok = math.isfinite(raw) and not (use_mask and invalid[r, c])
+                valid[k, i, j] = ok
+                saturated[k, i, j] = ok and use_sat and raw >= sat
+                data[k, i, j] = raw - bkg[k] if ok else 0.0
+
+
 def extract_stamps(
     image: NDArray,
     x_px: NDArray,
@@ -185,27 +218,16 @@ def extract_stamps(
     Pixels outside the image or flagged ``invalid`` get ``valid = False`` and value 0.
     """
     h = int(half_px)
-    xi = np.asarray(x_px, dtype=np.int64)
-    yi = np.asarray(y_px, dtype=np.int64)
-    rows_img, cols_img = image.shape
-    u = np.arange(-h, h + 1)
-    cols = xi[:, None] + u[None, :]
-    rows = yi[:, None] + u[None, :]
-    inside = ((rows >= 0) & (rows < rows_img))[:, :, None] & ((cols >= 0) & (cols < cols_img))[
-        :, None, :
-    ]
-    rc = np.clip(rows, 0, rows_img - 1)[:, :, None]
-    cc = np.clip(cols, 0, cols_img - 1)[:, None, :]
-    raw = image[rc, cc].astype(np.float64)
-    valid = inside & np.isfinite(raw)
-    if invalid is not None:
-        valid &= ~invalid[rc, cc]
-    if saturation_adu is not None:
-        saturated = valid & (raw >= saturation_adu)
-    else:
-        saturated = np.zeros(raw.shape, dtype=bool)
-    bkg = np.asarray(background_adu, dtype=np.float64)
-    data = np.where(valid, raw - bkg[:, None, None], 0.0)
+    xi = np.ascontiguousarray(x_px, dtype=np.int64)
+    yi = np.ascontiguousarray(y_px, dtype=np.int64)
+    n, s = xi.size, 2 * h + 1
+    bkg = np.ascontiguousarray(background_adu, dtype=np.float64)
+    data = np.empty((n, s, s))
+    valid = np.empty((n, s, s), dtype=bool)
+    saturated = np.empty((n, s, s), dtype=bool)
+    mask = np.zeros((0, 0), dtype=bool) if invalid is None else np.asarray(invalid, dtype=bool)
+    sat = math.nan if saturation_adu is None else float(saturation_adu)
+    _cut(image, xi, yi, h, bkg, mask, sat, data, valid, saturated)
     return Stamps(
         data=data,
         valid=valid,
@@ -215,7 +237,7 @@ def extract_stamps(
         background_adu=bkg,
         noise_adu=np.asarray(noise_adu, dtype=np.float64),
         half_px=h,
-        _image_shape=(rows_img, cols_img),
+        _image_shape=image.shape,
     )
 
 
@@ -246,22 +268,63 @@ def finish_result(
 ) -> MethodResult:
     """A method's :class:`MethodResult`: stars off their stamp or without a finite,
     positive variance are flagged ``FLAG_FAILED`` and their values set to NaN."""
-    h = stamps.half_px
-    bad = ~(np.isfinite(dx) & np.isfinite(dy)) | (np.abs(dx) > h) | (np.abs(dy) > h)
-    bad |= ~(np.isfinite(var_x) & np.isfinite(var_y)) | (var_x <= 0) | (var_y <= 0)
-    flags = flags.copy()
-    flags[bad] |= FLAG_FAILED
-    nan = np.where(bad, np.nan, 1.0)
-    sx, sy = np.sqrt(np.abs(var_x)) * nan, np.sqrt(np.abs(var_y)) * nan
+    n = dx.size
+    out = np.empty((7, n))
+    new_flags = np.array(flags, dtype=np.int64)
+    _finish(
+        float(stamps.half_px),
+        *(np.ascontiguousarray(a, dtype=np.float64) for a in (dx, dy, flux, width, var_x, var_y)),
+        new_flags,
+        out,
+    )
     return MethodResult(
-        dx_px=dx * nan,
-        dy_px=dy * nan,
-        flux_adu=np.where(bad, np.nan, flux),
-        width_px=np.where(bad, np.nan, width),
-        sigma_px=np.sqrt(0.5 * (sx**2 + sy**2)),
-        sigma_x_px=sx,
-        sigma_y_px=sy,
+        dx_px=out[0],
+        dy_px=out[1],
+        flux_adu=out[2],
+        width_px=out[3],
+        sigma_px=out[4],
+        sigma_x_px=out[5],
+        sigma_y_px=out[6],
         background_adu=stamps.background_adu.copy() if background is None else background,
-        flags=flags,
+        flags=new_flags,
         n_iter=n_iter,
     )
+
+
+@numba.njit(cache=True, nogil=True)
+def _finish(h, dx, dy, flux, width, var_x, var_y, flags, out):  # pragma: no cover - compiled
+    """:func:`finish_result` per star; rows of ``out``: dx, dy, flux, width, sigma,
+    sigma_x, sigma_y."""
+    for k in range(dx.size):
+        bad = not (math.isfinite(dx[k]) and math.isfinite(dy[k]))
+        bad = bad or abs(dx[k]) > h or abs(dy[k]) > h
+        bad = bad or not (math.isfinite(var_x[k]) and math.isfinite(var_y[k]))
+        bad = bad or var_x[k] <= 0 or var_y[k] <= 0
+        if bad:
+            flags[k] |= FLAG_FAILED
+            out[:, k] = np.nan
+            continue
+        sx, sy = math.sqrt(var_x[k]), math.sqrt(var_y[k])
+        out[0, k], out[1, k], out[2, k], out[3, k] = dx[k], dy[k], flux[k], width[k]
+        out[4, k] = math.sqrt(0.5 * (sx * sx + sy * sy))
+        out[5, k], out[6, k] = sx, sy
+
+
+@numba.njit(cache=True, nogil=True)
+def _base_flags(valid, saturated, x, y, rows, cols, out):  # pragma: no cover - compiled
+    """Per stamp: saturated pixel, reaching the border, invalid pixel inside the image."""
+    s = valid.shape[1]
+    h = s // 2
+    for k in range(x.size):
+        f = 0
+        for i in range(s):
+            r = y[k] + i - h
+            for j in range(s):
+                c = x[k] + j - h
+                if saturated[k, i, j]:
+                    f |= FLAG_SATURATED
+                if r < 0 or r >= rows or c < 0 or c >= cols:
+                    f |= FLAG_EDGE
+                elif not valid[k, i, j]:
+                    f |= FLAG_MASKED_PIXELS
+        out[k] = f

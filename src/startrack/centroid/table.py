@@ -88,24 +88,25 @@ def star_table(
     sort_by_flux: bool,
 ) -> Table:
     """The centroid table of measured stars (image positions, brightest first if sorted)."""
-    t = Table(
-        {
-            "x_px": stamps.x_px + res.dx_px,
-            "y_px": stamps.y_px + res.dy_px,
-            "flux": res.flux_adu,
-            "background": res.background_adu,
-            "width_px": res.width_px,
-            "snr": snr,
-            "sigma_px": res.sigma_px,
-            "flags": np.asarray(flags, dtype=np.int64),
-            "peak_adu": np.asarray(peak_adu, dtype=float),
-            "area_px": np.asarray(area_px, dtype=np.int64),
-            "sigma_x_px": res.sigma_x_px,
-            "sigma_y_px": res.sigma_y_px,
-            "n_iter": res.n_iter.astype(np.int64),
-        }
-    )
-    if not sort_by_flux:
-        return t
-    order = np.argsort(-np.nan_to_num(res.flux_adu, nan=-np.inf), kind="stable")
-    return t[order]
+    columns = {
+        "x_px": stamps.x_px + res.dx_px,
+        "y_px": stamps.y_px + res.dy_px,
+        "flux": res.flux_adu,
+        "background": res.background_adu,
+        "width_px": res.width_px,
+        "snr": snr,
+        "sigma_px": res.sigma_px,
+        "flags": np.asarray(flags, dtype=np.int64),
+        "peak_adu": np.asarray(peak_adu, dtype=float),
+        "area_px": np.asarray(area_px, dtype=np.int64),
+        "sigma_x_px": res.sigma_x_px,
+        "sigma_y_px": res.sigma_y_px,
+        "n_iter": res.n_iter.astype(np.int64),
+    }
+    if sort_by_flux:
+        order = np.argsort(-np.nan_to_num(res.flux_adu, nan=-np.inf), kind="stable")
+        columns = {k: v[order] for k, v in columns.items()}
+    else:
+        columns = {k: np.array(v) for k, v in columns.items()}  # own copies
+    # The columns are fresh arrays: no second copy.
+    return Table(columns, copy=False)

@@ -1,0 +1,292 @@
+"""Compiled kernels of the deblending (numba): neighbours' models and residual peaks.
+
+* :func:`subtract_models` -- pixel-integrated Gaussian stars drawn on other
+  stars' stamps and subtracted (one pair at a time, in order);
+* :func:`bare_passes` -- the intermediate passes of the iterative
+  deblending with the bare IWCoG fixed point;
+* :func:`residual_peaks` -- per stamp, the most significant peak of the
+  filtered residual (stamp minus every model) away from the star itself;
+* :func:`quantile_linear` -- numpy's default (linear) quantile of a sample.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from startrack.centroid.binomial import horizontal_sums, vertical_sums
+from startrack.centroid.iwcog import _fixed_point, _matched_flux, _start
+from startrack.pixel_gaussian import fill_fractions
+
+__all__ = [
+    "CONVERGED_PX",
+    "bare_passes",
+    "distinct_candidates",
+    "quantile_linear",
+    "residual_peaks",
+    "subtract_models",
+]
+
+#: Deblending has converged when 90 % of the re-measured stars moved less than this (px).
+CONVERGED_PX = 2e-3
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@numba.njit(**_JIT)
+def _add_model(out, edges, cx, cy, flux, sigma, sign, valid, ex, ey):  # pragma: no cover
+    """``out += sign * flux * E(v - cy) E(u - cx)`` (only where ``valid``)."""
+    fill_fractions(edges, cx, sigma, ex)
+    fill_fractions(edges, cy, sigma, ey)
+    s = ex.size
+    for i in range(s):
+        fy = sign * flux * ey[i]
+        for j in range(s):
+            if valid[i, j]:
+                out[i, j] += fy * ex[j]
+
+
+@numba.njit(**_JIT)
+def subtract_models(
+    data, slot, valid, a, x_img, y_img, x_b, y_b, flux_b, sigma_px
+):  # pragma: no cover
+    """Subtract star ``k``'s model (image position ``x_b[k], y_b[k]``, ``flux_b[k]``)
+    from ``data[slot[k]]``, the stamp of star ``a[k]`` centred on ``(x_img, y_img)[a[k]]``.
+
+    Only the stamp's valid pixels change.
+    """
+    s = data.shape[1]
+    h = s // 2
+    edges = np.arange(-h, h + 2).astype(np.float64) - 0.5
+    ex = np.empty(s)
+    ey = np.empty(s)
+    for k in range(a.size):
+        i = a[k]
+        _add_model(
+            data[slot[k]],
+            edges,
+            x_b[k] - x_img[i],
+            y_b[k] - y_img[i],
+            flux_b[k],
+            sigma_px[k],
+            -1.0,
+            valid[i],
+            ex,
+            ey,
+        )
+
+
+@numba.njit(**_JIT)
+def residual_peaks(
+    data, valid, bad_star, noise, dx, dy, a, x_img, y_img, x_b, y_b, flux_b, sigma_b, gain, out
+):  # pragma: no cover - compiled
+    """The most significant residual peak of each stamp: ``out`` (2, N) = (z, flat index).
+
+    The models of the pairs ``(a[k], b)`` (star b at image ``x_b, y_b`` with
+    ``flux_b, sigma_b``, drawn on stamp ``a[k]``; a star's own model
+    included) are summed per stamp; the residual and the model are
+    binomial-filtered over the stamp's inside, and ``z = r_f / (6 sqrt(var))``
+    with ``var = n^2 + model / g``.  Only where the model is well inside the
+    stamp, away from the star's own centre (closer than 1.5 px is
+    unresolved), and clearly above the model's own imperfections (10 % of
+    the local model); ``-inf`` (index -1) for stars in ``bad_star``.
+    Indices are flat over the ``(S - 2)^2`` inside.
+    """
+    n, s = data.shape[0], data.shape[1]
+    h = s // 2
+    edges = np.arange(-h, h + 2).astype(np.float64) - 0.5
+    ex = np.empty(s)
+    ey = np.empty(s)
+    model = np.zeros((n, s, s))
+    all_valid = np.ones((s, s), np.bool_)
+    for k in range(a.size):
+        i = a[k]
+        _add_model(
+            model[i],
+            edges,
+            x_b[k] - x_img[i],
+            y_b[k] - y_img[i],
+            flux_b[k],
+            sigma_b[k],
+            1.0,
+            all_valid,
+            ex,
+            ey,
+        )
+    resid = np.empty((s, s))
+    v = np.empty(s)
+    rf = np.empty((s - 2, s - 2))
+    mf = np.empty((s - 2, s - 2))
+    for k in range(n):
+        out[0, k] = -np.inf
+        out[1, k] = -1.0
+        if bad_star[k]:
+            continue
+        for i in range(s):
+            for j in range(s):
+                resid[i, j] = data[k, i, j] - model[k, i, j] if valid[k, i, j] else 0.0
+        for i in range(s - 2):
+            vertical_sums(resid, i + 1, 0, 1, v)
+            horizontal_sums(v, 1, rf[i])
+            vertical_sums(model[k], i + 1, 0, 1, v)
+            horizontal_sums(v, 1, mf[i])
+        for i in range(s - 2):
+            for j in range(s - 2):
+                r2 = (j + 1 - h - dx[k]) ** 2 + (i + 1 - h - dy[k]) ** 2
+                if not (r2 > 2.25 and rf[i, j] > 0.1 * mf[i, j] and valid[k, i + 1, j + 1]):
+                    continue
+                var = noise[k] ** 2 + max(model[k, i + 1, j + 1], 0.0) / gain
+                z = rf[i, j] / (6.0 * math.sqrt(var))
+                if z > out[0, k]:
+                    out[0, k] = z
+                    out[1, k] = i * (s - 2) + j
+
+
+@numba.njit(**_JIT)
+def quantile_linear(x, q):  # pragma: no cover - compiled
+    """``numpy.quantile(x, q)`` (method "linear") of a non-empty 1-D sample."""
+    srt = np.sort(x)
+    pos = q * (srt.size - 1)
+    lo = math.floor(pos)
+    hi = min(lo + 1, srt.size - 1)
+    t = pos - lo
+    a, b = srt[lo], srt[hi]
+    if t >= 0.5:
+        return b - (b - a) * (1.0 - t)
+    return a + (b - a) * t
+
+
+@numba.njit(**_JIT)
+def bare_passes(
+    data,
+    valid,
+    x_img,
+    y_img,
+    noise2,
+    psf,
+    gain,
+    a,
+    b,
+    targets,
+    slot,
+    dx,
+    dy,
+    flux,
+    unsure,
+    n_pass,
+    out,
+):  # pragma: no cover - compiled
+    """The intermediate passes of :func:`~startrack.centroid.deblend.deblend_neighbours`.
+
+    Each pass subtracts the models of the stars ``b`` (current ``dx, dy, flux``
+    from their stamp centres ``x_img, y_img``) from copies of the stamps of
+    ``a`` (``out[slot]``, one per target), then re-measures the targets with
+    the bare IWCoG fixed point (from the central 3 x 3 CoG, at most 5
+    iterations: enough to place a neighbour's model) and updates ``dx, dy,
+    flux`` (a failed re-measurement keeps an earlier position).  Stars in
+    ``unsure`` are not subtracted in the first pass.
+
+    Returns the index of the final pass, with ``out`` holding the targets'
+    neighbour-subtracted stamps for it: the pass limit, or the first pass
+    after 90 % of the targets moved less than :data:`CONVERGED_PX`.
+    """
+    s = data.shape[1]
+    h = s // 2
+    u = np.arange(-h, h + 1).astype(np.float64)
+    edges = np.arange(-h, h + 2).astype(np.float64) - 0.5
+    ex = np.empty(s)
+    ey = np.empty(s)
+    vf = np.empty((s, s))
+    nt = targets.size
+    new = np.empty((3, nt))
+    moved = np.empty(nt)
+    change = np.inf
+    for k in range(n_pass):
+        for t in range(nt):
+            out[t] = data[targets[t]]
+        for m in range(a.size):
+            j, i = b[m], a[m]
+            xb, yb = x_img[j] + dx[j], y_img[j] + dy[j]
+            fb = 0.0 if k == 0 and unsure[j] else flux[j]
+            if math.isfinite(xb) and math.isfinite(yb) and fb > 0:
+                _add_model(
+                    out[slot[m]],
+                    edges,
+                    xb - x_img[i],
+                    yb - y_img[i],
+                    fb,
+                    psf,
+                    -1.0,
+                    valid[i],
+                    ex,
+                    ey,
+                )
+        if k == n_pass - 1 or (k > 0 and change < CONVERGED_PX):
+            return k
+        c = 0
+        for t in range(nt):
+            i = targets[t]
+            d = out[t]
+            for p in range(s):
+                for q in range(s):
+                    vf[p, q] = 1.0 if valid[i, p, q] else 0.0
+            x0, y0 = _start(d, h)
+            f0 = _matched_flux(d, valid[i], edges, x0, y0, psf, ex, ey)
+            x, y, f, _, _, failed = _fixed_point(
+                d,
+                vf,
+                edges,
+                u,
+                x0,
+                y0,
+                psf,
+                noise2[i],
+                1.0 / gain,
+                True,
+                5,
+                1e-4,
+                h - 0.5,
+                f0,
+                ex,
+                ey,
+                True,
+            )
+            bad = failed or not f > 0
+            new[0, t] = np.nan if bad else x
+            new[1, t] = np.nan if bad else y
+            new[2, t] = f
+            dist = math.hypot(new[0, t] - dx[i], new[1, t] - dy[i])
+            if math.isfinite(dist):
+                moved[c] = dist
+                c += 1
+        change = quantile_linear(moved[:c], 0.9) if c else 0.0
+        for t in range(nt):
+            i = targets[t]
+            if math.isfinite(new[0, t]) or not math.isfinite(dx[i]):
+                dx[i], dy[i], flux[i] = new[0, t], new[1, t], new[2, t]
+    return n_pass - 1
+
+
+@numba.njit(**_JIT)
+def distinct_candidates(nx, ny, known_x, known_y):  # pragma: no cover - compiled
+    """Indices of the candidates (integer pixels, most significant first) kept:
+    none within 1.5 px of a known star, none within 1 px (each axis) of a kept one."""
+    keep = np.empty(nx.size, np.int64)
+    n_keep = 0
+    for j in range(nx.size):
+        near = False
+        for m in range(known_x.size):
+            if (nx[j] - known_x[m]) ** 2 + (ny[j] - known_y[m]) ** 2 < 2.25:
+                near = True
+                break
+        for t in range(n_keep):
+            q = keep[t]
+            if abs(nx[j] - nx[q]) <= 1 and abs(ny[j] - ny[q]) <= 1:
+                near = True
+                break
+        if not near:
+            keep[n_keep] = j
+            n_keep += 1
+    return keep[:n_keep]

@@ -1,0 +1,241 @@
+"""Compiled kernels of the detection (numba): the frame pass, the regions, the blends.
+
+* :func:`filter_threshold_maxima` -- the one pass over the frame: per row,
+  the 3 x 3 binomial sum (:mod:`startrack.centroid.binomial`) into a ring of
+  three float32 rows, the threshold, and the 3 x 3 local-maximum test of
+  every pixel above it.  Only the detected pixels leave the kernel (no
+  frame-sized output).
+* :func:`label_regions` -- 8-connected regions of the 2 x 2-binned detected
+  pixels by union-find over the occupied cells only.
+* :func:`split_blends` -- which maxima of a region are separate stars (the
+  saddle on the straight path to every brighter kept maximum).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from startrack.centroid.binomial import binomial16_at, horizontal_sums, vertical_sums
+
+__all__ = ["filter_threshold_maxima", "label_regions", "split_blends"]
+
+
+@numba.njit(cache=True, nogil=True)
+def _filtered_row(image, r, v, out):  # pragma: no cover - compiled
+    """Row ``r`` of the 16x binomial sum into ``out`` (border columns -inf)."""
+    w = image.shape[1]
+    vertical_sums(image, r, 0, 1, v)
+    horizontal_sums(v, 1, out[1 : w - 1])
+
+
+@numba.njit(cache=True, nogil=True)
+def filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max):  # pragma: no cover
+    """Pixels whose 16x binomial sum exceeds the threshold, and which are 3 x 3 maxima.
+
+    Parameters
+    ----------
+    image : (H, W) array, H, W >= 3
+    thr_rows : (ny, W) float32
+        Threshold of every column, per mesh row.
+    row_box : (H,) int
+        Mesh row of each image row.
+    idx, val, is_max : (capacity,) int64, float32, bool
+        Filled with the flat index, filtered value and local-maximum flag of
+        the pixels above threshold, in raster order.
+
+    Returns
+    -------
+    int
+        Number of pixels above threshold (only the first ``capacity`` are stored).
+
+    The outermost rows and columns are never detected and count as ``-inf``.
+    A maximum is strict against earlier neighbours and non-strict against
+    later ones: one maximum per plateau (saturated tops are flat).
+    """
+    h, w = image.shape
+    neg = np.float32(-np.inf)
+    prev = np.full(w, neg, np.float32)
+    cur = np.full(w, neg, np.float32)
+    nxt = np.full(w, neg, np.float32)
+    v = np.empty(w, np.float32)
+    _filtered_row(image, 1, v, cur)
+    n = 0
+    for r in range(1, h - 1):
+        if r + 1 < h - 1:
+            _filtered_row(image, r + 1, v, nxt)
+        else:
+            nxt[:] = neg
+        t = thr_rows[row_box[r]]
+        hit = False  # a vectorised test first: most rows have nothing above threshold
+        for c in range(1, w - 1):
+            hit |= cur[c] > t[c]
+        if hit:
+            for c in range(1, w - 1):
+                f = cur[c]
+                if f > t[c]:
+                    if n < idx.size:
+                        idx[n] = r * w + c
+                        val[n] = f
+                        is_max[n] = (
+                            f > prev[c - 1]
+                            and f > prev[c]
+                            and f > prev[c + 1]
+                            and f > cur[c - 1]
+                            and f >= cur[c + 1]
+                            and f >= nxt[c - 1]
+                            and f >= nxt[c]
+                            and f >= nxt[c + 1]
+                        )
+                    n += 1
+        prev, cur, nxt = cur, nxt, prev
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _find(parent, i):  # pragma: no cover - compiled
+    root = i
+    while parent[root] != root:
+        root = parent[root]
+    while parent[i] != root:  # path compression
+        parent[i], i = root, parent[i]
+    return root
+
+
+@numba.njit(cache=True, nogil=True)
+def label_regions(idx, h, w):  # pragma: no cover - compiled
+    """Region label of each detected pixel (flat indices ``idx``) and the areas.
+
+    Connected components (8-connectivity) of the 2 x 2-binned mask: 4x fewer
+    cells, and fine 8-connectivity implies coarse 8-connectivity, so a
+    coarse region is a union of fine ones (neighbours closer than ~2 px share
+    a region and are split later by their local maxima).  Union-find over
+    the occupied cells only; labels 1, 2, ... in raster order of each
+    region's first cell (as an image labelling would number them).
+
+    Returns
+    -------
+    lab : (N,) int64
+    area : (K + 1,) int64
+        Detected pixels per label (``area[0] = 0``).
+    """
+    cw = (w + 1) // 2
+    n = idx.size
+    pixel_node = np.empty(n, np.int64)
+    cell = np.empty(n, np.int64)  # coarse flat index of each node (occupied cell)
+    parent = np.empty(n, np.int64)
+    # Node id + 1 of the cells of the current and the previous coarse row, one
+    # column of padding each side (the pixels come in raster order, so one
+    # coarse row at a time: no frame-sized array).
+    cur = np.zeros(cw + 2, np.int64)
+    prev = np.zeros(cw + 2, np.int64)
+    prev_row, prev_first, prev_last = -2, 0, 0
+    m = k = 0
+    while k < n:
+        row = (idx[k] // w) >> 1
+        first = m
+        while k < n and (idx[k] // w) >> 1 == row:
+            cx = ((idx[k] % w) >> 1) + 1
+            if cur[cx] == 0:
+                cell[m] = row * cw + cx - 1
+                parent[m] = m
+                m += 1
+                cur[cx] = m
+            pixel_node[k] = cur[cx] - 1
+            k += 1
+        if row != prev_row + 1:  # the previous row is not a neighbour: forget it
+            for q in range(prev_first, prev_last):
+                prev[cell[q] - prev_row * cw + 1] = 0
+            prev_first = prev_last
+        for q in range(first, m):
+            cx = cell[q] - row * cw + 1
+            # West, and north-west, north, north-east: every adjacent pair once.
+            for other in (cur[cx - 1], prev[cx - 1], prev[cx], prev[cx + 1]):
+                if other == 0:
+                    continue
+                ra, rb = _find(parent, q), _find(parent, other - 1)
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+        for q in range(prev_first, prev_last):
+            prev[cell[q] - prev_row * cw + 1] = 0
+        prev, cur = cur, prev
+        prev_row, prev_first, prev_last = row, first, m
+    first_cell = np.full(m, np.iinfo(np.int64).max, np.int64)
+    root = np.empty(m, np.int64)
+    for q in range(m):
+        root[q] = _find(parent, q)
+        first_cell[root[q]] = min(first_cell[root[q]], cell[q])
+    roots = np.flatnonzero(root == np.arange(m))
+    order = roots[np.argsort(first_cell[roots])]
+    label_of_root = np.zeros(m, np.int64)
+    for i in range(order.size):
+        label_of_root[order[i]] = i + 1
+    lab = np.empty(n, np.int64)
+    area = np.zeros(order.size + 1, np.int64)
+    for k in range(n):
+        lab[k] = label_of_root[root[pixel_node[k]]]
+        area[lab[k]] += 1
+    return lab, area
+
+
+@numba.njit(cache=True, nogil=True)
+def _prominent(image, w, mi, mv, min_drop, keep):  # pragma: no cover - compiled
+    """Which maxima of one region (sorted brightest first) stand out of the others.
+
+    A maximum is kept when it rises ``min_drop`` above the lowest filtered
+    value of the straight (rounded) path to every brighter kept maximum.
+    """
+    keep[0] = True
+    for k in range(1, mi.size):
+        ok = True
+        ry, rx = divmod(mi[k], w)
+        for m in range(k):
+            if not keep[m]:
+                continue
+            my, mx = divmod(mi[m], w)
+            n = max(abs(ry - my), abs(rx - mx)) + 1
+            step = 1.0 / n
+            saddle = np.float32(np.inf)
+            for i in range(n + 1):
+                t = 1.0 if i == n else i * step
+                py = int(np.rint(ry + t * (my - ry)))
+                px = int(np.rint(rx + t * (mx - rx)))
+                saddle = min(saddle, binomial16_at(image, py, px))
+            if mv[k] - saddle < min_drop:
+                ok = False
+                break
+        keep[k] = ok
+
+
+@numba.njit(cache=True, nogil=True)
+def split_blends(
+    image, mi, ml, mv, level_mesh, noise_mesh, box_y, box_x, deblend_sigma, gain, keep, blended
+):  # pragma: no cover - compiled
+    """Which maxima (sorted by region, brightest first in each) are separate stars.
+
+    Fills ``keep`` and ``blended`` (kept maxima of regions holding several).
+    The shot noise of a bright star's wings adds bumps: the required drop
+    grows with the filtered signal (a 16x sum ``v`` of a smooth signal has
+    shot variance ``36 (v / 16) / g``), and is at least 5 % of the fainter peak.
+    """
+    w = image.shape[1]
+    ny, nx = level_mesh.shape
+    s = 0
+    while s < mi.size:
+        e = s + 1
+        while e < mi.size and ml[e] == ml[s]:
+            e += 1
+        keep[s] = True
+        if e - s > 1:
+            my, mx = divmod(mi[s], w)
+            jy = min(my // box_y, ny - 1)
+            jx = min(mx // box_x, nx - 1)
+            noise = noise_mesh[jy, jx]
+            signal = max(mv[s + 1] - level_mesh[jy, jx], 0.0)
+            drop = max(deblend_sigma * math.sqrt(noise**2 + 2.25 * signal / gain), 0.05 * signal)
+            _prominent(image, w, mi[s:e], mv[s:e], drop, keep[s:e])
+            if keep[s:e].sum() > 1:
+                blended[s:e] = keep[s:e]
+        s = e
