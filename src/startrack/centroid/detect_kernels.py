@@ -69,11 +69,21 @@ def filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max):  # prag
         else:
             nxt[:] = neg
         t = thr_rows[row_box[r]]
-        hit = False  # a vectorised test first: most rows have nothing above threshold
-        for c in range(1, w - 1):
-            hit |= cur[c] > t[c]
-        if hit:
-            for c in range(1, w - 1):
+        # Chunks of 32 columns are counted at once (a vectorised comparison);
+        # only chunks with a pixel above threshold are looked at one by one.
+        # The border columns are -inf: never above.
+        for c0 in range(0, w, 32):
+            c1 = min(c0 + 32, w)
+            k = 0
+            if c1 - c0 == 32:
+                for q in range(32):
+                    k += cur[c0 + q] > t[c0 + q]
+            else:
+                for c in range(c0, c1):
+                    k += cur[c] > t[c]
+            if k == 0:
+                continue
+            for c in range(c0, c1):
                 f = cur[c]
                 if f > t[c]:
                     if n < idx.size:
