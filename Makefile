@@ -20,6 +20,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 install: $(STAMP)
 
 demo: $(STAMP)
+	$(BIN)/startrack warmup
 	$(BIN)/startrack demo
 
 test: $(STAMP)

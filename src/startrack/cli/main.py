@@ -26,6 +26,7 @@ from startrack.cli import (
     identify,
     pipeline,
     render,
+    warmup,
 )
 from startrack.errors import StartrackError
 
@@ -42,6 +43,7 @@ _COMMAND_MODULES = (
     hardware,
     pipeline,
     demo,
+    warmup,
 )
 
 

@@ -1,0 +1,39 @@
+"""``startrack warmup``: compile the numba kernels (cached on disk) and report the time."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from startrack.cli._common import print_json
+
+__all__ = ["register"]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "warmup",
+        help="compile the compiled kernels once (cached on disk) and report the time",
+        description=(
+            "Compile every numba kernel on small synthetic frames, or load it from numba's "
+            "on-disk cache when it was compiled before; the time goes to stderr. The first "
+            "run after an install pays the compilation; later runs take well under a second."
+        ),
+    )
+    p.add_argument("--json", action="store_true", help="seconds per stage on stdout, as JSON")
+    p.set_defaults(func=_warmup)
+
+
+def _warmup(args: argparse.Namespace) -> int:
+    from startrack.warmup import warm_up
+
+    seconds = warm_up()
+    parts = ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items())
+    print(
+        f"startrack: compiled kernels ready in {sum(seconds.values()):.1f} s ({parts}; "
+        "compiled once, then loaded from the disk cache)",
+        file=sys.stderr,
+    )
+    if args.json:
+        print_json({"seconds": seconds, "total_s": sum(seconds.values())})
+    return 0

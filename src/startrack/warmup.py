@@ -1,0 +1,75 @@
+"""Compile the numba kernels ahead of first use, and say how long it took.
+
+numba compiles a kernel on its first call for each set of argument types
+and, with ``cache=True``, stores the machine code on disk (next to the
+module, or under ``NUMBA_CACHE_DIR``), so only the first run after an
+install or an upgrade pays for it.  :func:`warm_up` calls every stage's
+kernels on small synthetic inputs of the types the stages use (8- and
+16-bit integer and float32 frames), so that the first real frame runs at
+full speed; ``startrack warmup`` (which ``make demo`` runs first) reports
+the time on stderr.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+__all__ = ["STAGES", "warm_up"]
+
+
+def _synthetic_frame(rng: np.random.Generator) -> np.ndarray:
+    """A 128 x 128 float frame with stars (a close pair, a saturated one), a hot pixel."""
+    h = w = 128
+    yy, xx = np.mgrid[:h, :w]
+    img = 100.0 + rng.normal(0.0, 3.0, (h, w))
+    stars = [(30.3, 40.6, 3e4), (70.2, 90.4, 2e4), (95.7, 30.1, 1.5e4), (60.0, 60.0, 1e4)]
+    stars += [(64.5, 61.8, 3e3), (20.4, 100.2, 2e5), (110.0, 110.0, 800.0)]
+    for x, y, flux in stars:
+        img += flux / (2 * np.pi) * np.exp(-0.5 * ((xx - x) ** 2 + (yy - y) ** 2))
+    img[80, 20] += 3000.0  # a hot pixel: the sharpness kernels
+    return np.minimum(img, 4000.0)
+
+
+def _centroid() -> None:
+    from startrack.centroid import find_stars, measure_stars
+
+    img = _synthetic_frame(np.random.default_rng(0))
+    frames = [
+        np.rint(img).astype(np.uint16),
+        np.rint(img / 16.0).astype(np.uint8),
+        img.astype(np.float32),
+    ]
+    for frame in frames:
+        find_stars(frame)
+    for method in ("cog", "wcog", "gauss"):
+        find_stars(frames[0], method=method)
+    measure_stars(frames[2], [30.0, 70.0], [40.0, 90.0])
+
+
+#: Stage name -> function that calls that stage's kernels once.
+STAGES: dict[str, Callable[[], None]] = {"centroid": _centroid}
+
+
+def warm_up(stages: Sequence[str] | None = None) -> dict[str, float]:
+    """Compile (or load from the disk cache) the kernels of ``stages`` (default all).
+
+    Returns
+    -------
+    dict
+        Seconds spent per stage (compilation, or loading the cached code).
+    """
+    names = list(STAGES) if stages is None else list(stages)
+    unknown = sorted(set(names) - set(STAGES))
+    if unknown:
+        from startrack.errors import ConfigError
+
+        raise ConfigError(f"unknown warm-up stage(s) {unknown}; known: {sorted(STAGES)}")
+    seconds = {}
+    for name in names:
+        t0 = time.perf_counter()
+        STAGES[name]()
+        seconds[name] = time.perf_counter() - t0
+    return seconds

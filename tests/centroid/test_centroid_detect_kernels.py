@@ -1,0 +1,133 @@
+"""The compiled detection kernels against independent references.
+
+The frame pass (3 x 3 binomial sum, threshold, 3 x 3 local maxima), the
+union-find labelling and the background's box statistics are checked
+against scipy/numpy written out in the test: ``ndimage.correlate`` with the
+binomial kernel, neighbour comparisons by array shifts, ``ndimage.label``
+on the 2 x 2-binned mask, and sorted samples for the clipped statistics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from startrack.centroid.background import _box_stats
+from startrack.centroid.detect_kernels import filter_threshold_maxima, label_regions
+
+
+def _frame(rng, shape=(96, 130)):
+    """Integer noise with stars, a saturated (flat-topped) star and a plateau."""
+    h, w = shape
+    img = rng.poisson(20.0, size=shape).astype(np.float64)
+    yy, xx = np.mgrid[:h, :w]
+    for _ in range(25):
+        x0, y0 = rng.uniform(0, w), rng.uniform(0, h)
+        img += rng.uniform(50, 3000) * np.exp(-((xx - x0) ** 2 + (yy - y0) ** 2) / 2.5)
+    img = np.minimum(img, 1500.0)  # flat tops: one maximum per plateau
+    img[40:44, 60:66] = 900.0
+    return np.rint(img).astype(np.uint16)
+
+
+def _reference_pass(img, thr_rows, row_box):
+    """Detected pixels, their 16x sums and maximum flags, by whole-array numpy."""
+    k = np.outer([1, 2, 1], [1, 2, 1]).astype(np.float64)
+    f = ndimage.correlate(img.astype(np.float64), k, mode="constant")
+    f[0, :] = f[-1, :] = f[:, 0] = f[:, -1] = -np.inf
+    thr = thr_rows[row_box]
+    above = f > thr
+    p = np.pad(f, 1, constant_values=-np.inf)
+    h, w = f.shape
+
+    def nb(dy, dx):
+        return p[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+
+    # Strict against the neighbours before in raster order, non-strict after.
+    earlier = [(-1, -1), (-1, 0), (-1, 1), (0, -1)]
+    later = [(0, 1), (1, -1), (1, 0), (1, 1)]
+    is_max = np.ones_like(above)
+    for d in earlier:
+        is_max &= f > nb(*d)
+    for d in later:
+        is_max &= f >= nb(*d)
+    idx = np.flatnonzero(above)
+    return idx, f.ravel()[idx], is_max.ravel()[idx]
+
+
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
+def test_frame_pass_matches_ndimage(dtype):
+    rng = np.random.default_rng(11)
+    img = _frame(rng).astype(dtype)
+    h, w = img.shape
+    # Two mesh rows with different thresholds per column.
+    thr_rows = np.stack([np.full(w, 20 * 16 + 200.0), np.linspace(300.0, 900.0, w)]).astype(
+        np.float32
+    )
+    row_box = (np.arange(h) >= 50).astype(np.int64)
+    n_cap = h * w
+    idx = np.empty(n_cap, np.int64)
+    val = np.empty(n_cap, np.float32)
+    is_max = np.empty(n_cap, np.bool_)
+    n = filter_threshold_maxima(img, thr_rows, row_box, idx, val, is_max)
+    ref_idx, ref_val, ref_max = _reference_pass(img, thr_rows, row_box)
+    assert n == ref_idx.size > 500
+    np.testing.assert_array_equal(idx[:n], ref_idx)
+    np.testing.assert_array_equal(val[:n], ref_val.astype(np.float32))  # integer sums: exact
+    np.testing.assert_array_equal(is_max[:n], ref_max)
+    assert ref_max.sum() >= 20  # the stars, one per plateau
+    # A capacity too small still counts every pixel (the caller grows the buffers).
+    small = 10
+    m = filter_threshold_maxima(img, thr_rows, row_box, idx[:small], val[:small], is_max[:small])
+    assert m == n
+    np.testing.assert_array_equal(idx[:small], ref_idx[:small])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_labelling_matches_ndimage_label_of_binned_mask(seed):
+    rng = np.random.default_rng(seed)
+    h, w = 61, 77  # odd sizes: a partial last 2 x 2 cell
+    mask = ndimage.binary_dilation(rng.random((h, w)) < 0.02, iterations=int(rng.integers(1, 3)))
+    mask |= rng.random((h, w)) < 0.01  # isolated pixels
+    idx = np.flatnonzero(mask)
+    lab, area = label_regions(idx, h, w)
+    coarse = np.zeros(((h + 1) // 2, (w + 1) // 2), bool)
+    ys, xs = np.divmod(idx, w)
+    coarse[ys // 2, xs // 2] = True
+    ref, n_ref = ndimage.label(coarse, structure=np.ones((3, 3), int))
+    assert n_ref > 10
+    # ndimage numbers regions in raster order of their first cell, as documented.
+    np.testing.assert_array_equal(lab, ref[ys // 2, xs // 2])
+    np.testing.assert_array_equal(area, np.bincount(lab, minlength=n_ref + 1))
+
+
+def _reference_clipped(sample):
+    """Mean and std after one 3-sigma clip around the median (sigma from the 16-84 % points)."""
+    s = np.sort(sample.astype(np.float64).ravel())
+    n = s.size
+    p16, p50, p84 = s[round(0.1587 * (n - 1))], s[(n - 1) // 2], s[round(0.8413 * (n - 1))]
+    sigma0 = max((p84 - p16) / 2.0, 0.5)
+    kept = s[np.abs(s - p50) <= 3.0 * sigma0]
+    return kept.mean(), kept.std(ddof=1) / 0.9865
+
+
+@pytest.mark.parametrize("dtype", [np.uint16, np.int32, np.float32])
+def test_box_statistics_match_sorted_reference(dtype):
+    rng = np.random.default_rng(5)
+    h, w, box, step = 128, 192, 64, 2
+    img = rng.normal(300.0, 7.0, size=(h, w))
+    img[:64, 64:128] += 150.0  # one box brighter
+    img[70:80, 10:20] += 5000.0  # a star, in the clipped tail
+    img[100, 150] = 60000.0  # a hot pixel beyond the histogram's range
+    if np.issubdtype(dtype, np.integer):
+        img = np.rint(img)
+    img = img.astype(dtype)
+    ny, nx = h // box, w // box
+    mean, std = _box_stats(img, ny, nx, box, box, step)
+    for j in range(ny):
+        for i in range(nx):
+            sample = img[j * box : (j + 1) * box : step, i * box : (i + 1) * box : step]
+            m_ref, s_ref = _reference_clipped(sample.astype(np.float32))
+            assert mean[j, i] == pytest.approx(m_ref, rel=1e-9)
+            assert std[j, i] == pytest.approx(s_ref, rel=1e-9)
+    assert mean[0, 1] == pytest.approx(450.0, abs=1.5)  # 7 / sqrt(1024) * 5 sigma
