@@ -17,7 +17,9 @@ threshold x matched filter, then sharpness x minimum blob size, then the other
 options one at a time): the highest completeness with at most 3 false
 detections per frame, ties broken by the RMS error / CRB; it runs with the
 ADC's saturation level, and once more with its centre-of-mass positions.
-The search and its result are part of the output.  Results go to
+The search and its result are part of the output.  Warm-up is measured
+apart from the steady state: ``startrack warmup`` in a fresh process with an
+empty numba cache (compilation) and with the filled cache.  Results go to
 ``benchmarks/results/centroid.md``.
 """
 
@@ -28,6 +30,7 @@ import itertools
 import json
 import math
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -225,6 +228,8 @@ def worker(args) -> dict:
     times.update({k: [] for k in t3})
     acc: dict[str, list] = {k: [] for k in (*METHODS, *t3)}
     n_stars = []
+    for m in METHODS:  # warm-up (compilation or the disk cache) is not timed
+        find_stars(frames[0][0], method=m)
     for fr, snr, good in frames:
         img = fr.image
         f32 = img.astype(np.float32)
@@ -258,6 +263,25 @@ def worker(args) -> dict:
 
 
 # ------------------------------------------------------------------ driver side
+def warmup_cost(cache_dir: Path | None) -> dict:
+    """``startrack warmup`` in a fresh process: wall and CPU seconds (children's rusage).
+
+    With ``cache_dir`` (an empty directory) numba compiles everything; without,
+    it loads the kernels from the cache the benchmark run itself has filled.
+    """
+    env = {**os.environ, **PINNED_ENV}
+    if cache_dir is not None:
+        env["NUMBA_CACHE_DIR"] = str(cache_dir)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    cmd = [sys.executable, "-m", "startrack", "warmup", "--json"]
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"wall_s": wall, "cpu_s": cpu, "reported_s": json.loads(out.stdout)["total_s"]}
+
+
 def run_worker(extra: list[str], env_update: dict[str, str] | None, scratch: Path) -> dict:
     env = dict(os.environ)
     for k in PINNED_ENV:
@@ -322,6 +346,10 @@ def driver(args) -> int:
         print("all threads ...", flush=True)
         settings = json.dumps(one["tuned"])
         every = run_worker([*common, "--threads", "all", "--settings", settings], None, scratch)
+        print("warm-up: cold numba cache, then the filled one ...", flush=True)
+        (scratch / "numba_cache").mkdir()
+        cold = warmup_cost(scratch / "numba_cache")
+        cached = warmup_cost(None)
     labels = {
         **{m: m for m in METHODS},
         "t3_default": "tetra3rs default",
@@ -372,6 +400,15 @@ def driver(args) -> int:
             f"{ma / ba:.2f} | {target} |"
         )
     lines.append("")
+    lines.append(
+        "Warm-up (`startrack warmup` in a fresh process, threads pinned): with an empty numba "
+        f"cache (first run after an install) {cold['cpu_s']:.1f} s CPU, {cold['wall_s']:.1f} s "
+        f"wall; with the kernels cached on disk {cached['cpu_s']:.1f} s CPU, "
+        f"{cached['wall_s']:.1f} s wall (Python start-up and imports included; the command "
+        f"itself reports {cold['reported_s']:.1f} and {cached['reported_s']:.1f} s). The "
+        "times per frame above are steady state: each worker calls every method once before "
+        "timing (and takes the best of 3 calls).\n"
+    )
     lines.append(
         "Accuracy on isolated (no truth star within 6 px), unsaturated, unflagged stars of truth "
         "SNR >= 10: RMS error / Cramer-Rao bound (per star from its truth electrons, PSF width, "
