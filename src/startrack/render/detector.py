@@ -9,9 +9,14 @@ Per pixel, in this order (Janesick, *Photon Transfer*, ch. 2 and 5):
    ``hot_pixel_dark_e_per_s``;
 3. charge ``Q = Poisson(S) + Poisson(D)`` (each term deterministic when its
    shot noise is off), plus cosmic-ray deposits, clipped at the full well;
-4. read-out ``Q + N(0, read_noise_e^2)``;
+4. read-out ``Q + N(0, read_noise_e^2)`` (the read noise optionally varying
+   across the frame, ``read_noise_gradient``) plus the read-out pattern: a
+   fixed offset per column (``column_noise_e``, from ``sensor_seed``) and a
+   new offset per row in every frame (``row_noise_e``);
 5. ADC ``DN = floor((Q + read) / gain + bias + 1/2)`` clipped to
-   ``[0, 2^bits - 1]`` (``adc_bits=None`` keeps float32 electrons).
+   ``[0, 2^bits - 1]`` (``adc_bits=None`` keeps float32 electrons).  A low
+   ``bias_adu`` (e.g. 0) clips the noise at the black level, as many
+   consumer and machine-vision cameras do; ``adc_bits=8`` quantises coarsely.
 
 :class:`Detector` holds the settings and runs the read-out; the parts live in
 one module each: :mod:`~startrack.render.fixed_pattern` (PRNU, DSNU, hot
@@ -37,8 +42,14 @@ from numpy.typing import NDArray
 from startrack.errors import ConfigError
 from startrack.render.adc import AdcTransfer
 from startrack.render.cosmic_rays import cosmic_rays, public_records
-from startrack.render.fixed_pattern import FixedPattern, fixed_pattern_maps
-from startrack.render.noise import BackgroundModel, background_model, box_muller, exact_charge
+from startrack.render.fixed_pattern import FixedPattern, column_offsets_e, fixed_pattern_maps
+from startrack.render.noise import (
+    BackgroundModel,
+    background_model,
+    box_muller,
+    exact_charge,
+    row_offsets_e,
+)
 from startrack.render.readout import block_read_out
 
 __all__ = ["Detector", "FixedPattern", "ReadoutResult", "box_muller"]
@@ -54,6 +65,19 @@ def _check(name: str, value: Any, *, low: float = 0.0, allow_none: bool = False)
     if not math.isfinite(value) or value < low:
         raise ConfigError(f"{name} must be finite and >= {low:g}, got {value!r}")
     return value
+
+
+def _with_gradient(
+    value: float, gradient: tuple[float, float], shape: tuple[int, int]
+) -> float | NDArray[np.float32]:
+    """``value * (1 + gx (x - cx) / W + gy (y - cy) / H)``, clipped at 0 (scalar when flat)."""
+    gx, gy = gradient
+    if gx == 0.0 and gy == 0.0:
+        return value
+    h, w = shape
+    fx = gx * (np.arange(w, dtype=np.float32) - (w - 1) / 2) / w
+    fy = gy * (np.arange(h, dtype=np.float32) - (h - 1) / 2) / h
+    return (np.float32(value) * (1.0 + fy[:, None] + fx[None, :])).clip(0).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -82,6 +106,16 @@ class Detector:
         Poisson noise of the dark signal.
     read_noise_e : float
         Gaussian read noise, e- rms (default 5).
+    read_noise_gradient : tuple of float
+        Fractional change of the read noise across the full width and height
+        ``(gx, gy)``, as ``sky_gradient`` (default 0, 0: uniform); e.g. an
+        amplifier on one side.
+    row_noise_e : float
+        Temporal row noise: every row of every frame gets an offset drawn from
+        ``N(0, row_noise_e^2)``, e- (default 0).
+    column_noise_e : float
+        Column fixed-pattern noise: a fixed offset per column from
+        ``N(0, column_noise_e^2)`` (from ``sensor_seed``), e- (default 0).
     prnu_rms : float
         Photo-response non-uniformity, fractional rms (default 0.01).
     dsnu_rms : float
@@ -130,6 +164,9 @@ class Detector:
     dark_current_e_per_s: float = 20.0
     dark_shot_noise: bool = True
     read_noise_e: float = 5.0
+    read_noise_gradient: tuple[float, float] = (0.0, 0.0)
+    row_noise_e: float = 0.0
+    column_noise_e: float = 0.0
     prnu_rms: float = 0.01
     dsnu_rms: float = 0.3
     hot_pixel_fraction: float = 1e-4
@@ -156,6 +193,8 @@ class Detector:
         for name in (
             "dark_current_e_per_s",
             "read_noise_e",
+            "row_noise_e",
+            "column_noise_e",
             "prnu_rms",
             "dsnu_rms",
             "hot_pixel_dark_e_per_s",
@@ -188,12 +227,15 @@ class Detector:
                     f"adc_bits must be an integer 8-16 or None, got {self.adc_bits!r}"
                 )
             set_("adc_bits", int(self.adc_bits))
-        grad = tuple(float(g) for g in np.ravel(self.sky_gradient))
-        if len(grad) != 2 or not all(math.isfinite(g) for g in grad):
-            raise ConfigError(
-                f"sky_gradient must be two finite numbers, got {self.sky_gradient!r}"
-            )
-        set_("sky_gradient", grad)
+        for name in ("sky_gradient", "read_noise_gradient"):
+            raw = getattr(self, name)
+            try:
+                grad = tuple(float(g) for g in np.ravel(raw))
+            except (TypeError, ValueError):
+                grad = ()
+            if len(grad) != 2 or not all(math.isfinite(g) for g in grad):
+                raise ConfigError(f"{name} must be two finite numbers, got {raw!r}")
+            set_(name, grad)
         set_("shot_noise", bool(self.shot_noise))
         set_("dark_shot_noise", bool(self.dark_shot_noise))
         set_("fast_normals", bool(self.fast_normals))
@@ -214,6 +256,8 @@ class Detector:
             shot_noise=False,
             dark_shot_noise=False,
             read_noise_e=0.0,
+            row_noise_e=0.0,
+            column_noise_e=0.0,
             prnu_rms=0.0,
             dsnu_rms=0.0,
             hot_pixel_fraction=0.0,
@@ -271,14 +315,29 @@ class Detector:
 
     def sky_e(self, shape: tuple[int, int], exposure_s: float) -> float | NDArray[np.float32]:
         """Sky electrons per pixel in one exposure (scalar when uniform)."""
-        sky = self.sky_e_per_px_per_s * exposure_s
-        gx, gy = self.sky_gradient
-        if gx == 0.0 and gy == 0.0:
-            return sky
+        return _with_gradient(self.sky_e_per_px_per_s * exposure_s, self.sky_gradient, shape)
+
+    def read_noise_map_e(self, shape: tuple[int, int]) -> float | NDArray[np.float32]:
+        """Read noise per pixel, e- rms (scalar when uniform)."""
+        return _with_gradient(self.read_noise_e, self.read_noise_gradient, shape)
+
+    def readout_offsets_e(
+        self, shape: tuple[int, int], rng: np.random.Generator
+    ) -> NDArray[np.float32] | None:
+        """This frame's row and column offsets, e- (H, W), or None when both are off.
+
+        Drawn from ``rng`` only when row noise is on, so frames without it
+        keep their pixels.
+        """
+        if self.row_noise_e == 0.0 and self.column_noise_e == 0.0:
+            return None
         h, w = shape
-        fx = gx * (np.arange(w, dtype=np.float32) - (w - 1) / 2) / w
-        fy = gy * (np.arange(h, dtype=np.float32) - (h - 1) / 2) / h
-        return (np.float32(sky) * (1.0 + fy[:, None] + fx[None, :])).clip(0).astype(np.float32)
+        out = np.zeros(shape, np.float32)
+        if self.column_noise_e > 0:
+            out += column_offsets_e(int(w), self.column_noise_e, self.sensor_seed)[None, :]
+        if self.row_noise_e > 0:
+            out += row_offsets_e(self, int(h), rng)[:, None]
+        return out
 
     def background_mean_e(self, shape: tuple[int, int], exposure_s: float):
         """Expected background charge per pixel (sky through PRNU + dark), e-."""
@@ -311,11 +370,12 @@ class Detector:
         shape = signal.shape
         bg = background_model(self, shape, float(exposure_s))
         cosmic = cosmic_rays(self, shape, exposure_s, rng)
+        offsets = self.readout_offsets_e(shape, rng)
         adc = AdcTransfer.of(self)
         noisy = self.shot_noise or self.dark_shot_noise or self.read_noise_e > 0
         mode = bg.mode if noisy else "noiseless"
         if mode == "exact":
-            image = self._exact_read_out(signal, bg, rng, cosmic, adc)
+            image = self._exact_read_out(signal, bg, rng, cosmic, adc, offsets)
         else:
             threshold = bg.exact_above_e
             if mode == "gaussian-background":
@@ -323,7 +383,14 @@ class Detector:
             if mode == "noiseless":
                 threshold = math.inf  # deterministic: the full-well clip is exact
             image = block_read_out(
-                self, signal, bg, rng, cosmic, threshold=threshold, noisy=mode != "noiseless"
+                self,
+                signal,
+                bg,
+                rng,
+                cosmic,
+                threshold=threshold,
+                noisy=mode != "noiseless",
+                offsets_e=offsets,
             )
         return ReadoutResult(
             image=image, units=adc.units, cosmic_rays=public_records(cosmic), noise_mode=mode
@@ -336,11 +403,14 @@ class Detector:
         rng: np.random.Generator,
         cosmic: list[dict[str, Any]],
         adc: AdcTransfer,
+        offsets_e: NDArray[np.float32] | None,
     ) -> NDArray:
         """Poisson charge, normal read noise, pixel by pixel over the frame."""
         flat = signal.ravel().astype(np.float64)
         read_n = rng.standard_normal(flat.shape) if self.read_noise_e > 0 else None
         vals = exact_charge(self, bg, np.arange(flat.size), flat, read_n, rng)
+        if offsets_e is not None:
+            vals = vals + offsets_e.ravel()
         out = (vals * adc.scale + adc.offset).astype(np.float32).reshape(signal.shape)
         if cosmic:
             # Deposits add charge (already random); they saturate at the full well.

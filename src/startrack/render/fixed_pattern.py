@@ -1,4 +1,4 @@
-"""A sensor's fixed pattern: PRNU, dark-signal non-uniformity and hot pixels.
+"""A sensor's fixed pattern: PRNU, dark-signal non-uniformity, hot pixels, column offsets.
 
 The maps come from the sensor's seed alone (``Detector.sensor_seed``), one
 child stream per map, so the same sensor has the same pattern in every frame
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["FixedPattern", "fixed_pattern_maps"]
+__all__ = ["FixedPattern", "column_offsets_e", "fixed_pattern_maps"]
 
 
 @dataclass(frozen=True)
@@ -81,3 +81,16 @@ def fixed_pattern_maps(
         if arr is not None:
             arr.flags.writeable = False
     return FixedPattern(prnu=prnu, dark_e_per_s=dark, hot_pixels=hot)
+
+
+@functools.lru_cache(maxsize=4)
+def column_offsets_e(width: int, rms_e: float, sensor_seed: int) -> NDArray[np.float32]:
+    """Fixed offset of each column (column amplifiers), e-: ``rms_e * N(0, 1)`` (read-only).
+
+    From its own child stream of the sensor's seed: the other maps do not change.
+    """
+    ss = np.random.SeedSequence([sensor_seed, 0xC01])
+    g = np.random.default_rng(ss).standard_normal(width, np.float32)
+    out = (np.float32(rms_e) * g).astype(np.float32)
+    out.flags.writeable = False
+    return out

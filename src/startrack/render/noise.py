@@ -36,7 +36,7 @@ from startrack.render.fixed_pattern import FixedPattern
 if TYPE_CHECKING:
     from startrack.render.detector import Detector
 
-__all__ = ["BackgroundModel", "background_model", "box_muller", "exact_charge"]
+__all__ = ["BackgroundModel", "background_model", "box_muller", "exact_charge", "row_offsets_e"]
 
 _TWO_PI_F32 = np.float32(2.0 * np.pi)
 
@@ -83,6 +83,8 @@ class BackgroundModel:
         Largest skewness of a background pixel, and of any pixel with a star.
     exact_above_e : float
         Star signal (e-) above which a pixel may reach the full well.
+    read_e : float or ndarray
+        Read noise per pixel, e- rms (an array when it varies over the frame).
     mean_out, var_out, std_out : float32 or ndarray
         Background mean, variance and standard deviation in output units.
     prnu_scaled : float32 or ndarray
@@ -97,6 +99,7 @@ class BackgroundModel:
     skew_background: float
     skew_all: float
     exact_above_e: float
+    read_e: Any
     mean_out: Any
     var_out: Any
     std_out: Any
@@ -127,8 +130,10 @@ def background_model(det: Detector, shape: tuple[int, int], exposure_s: float) -
         dark = (fp.dark_e_per_s * np.float32(exposure_s)).astype(np.float32)
     mean_e = photo + dark
     shot = (photo if det.shot_noise else 0.0) + (dark if det.dark_shot_noise else 0.0)
-    r2 = det.read_noise_e**2
-    var_e = shot + r2
+    read_e = det.read_noise_map_e(shape)
+    var_e = shot + np.square(read_e)
+    # The skewness is largest where the read noise is smallest.
+    r2 = _extreme(read_e, np.min) ** 2
 
     # Skewness of Poisson(lam) + N(0, r^2) is lam / (lam + r^2)^1.5; it peaks at
     # lam = 2 r^2 (value 2 / (3 sqrt(3) r)) and falls off on both sides.
@@ -159,7 +164,10 @@ def background_model(det: Detector, shape: tuple[int, int], exposure_s: float) -
         exact_above_e = math.inf
     else:
         fw = det.full_well_e
-        exact_above_e = max(0.0, (fw - 6 * math.sqrt(fw + r2) - mean_max) / max(prnu_max, 1e-6))
+        r2_max = _extreme(read_e, np.max) ** 2
+        exact_above_e = max(
+            0.0, (fw - 6 * math.sqrt(fw + r2_max) - mean_max) / max(prnu_max, 1e-6)
+        )
     adc = AdcTransfer.of(det)
     scale, offset = adc.scale, adc.offset
     return BackgroundModel(
@@ -171,6 +179,7 @@ def background_model(det: Detector, shape: tuple[int, int], exposure_s: float) -
         skew_background=skew_bg,
         skew_all=skew_all,
         exact_above_e=exact_above_e,
+        read_e=read_e if np.ndim(read_e) == 0 else _frozen(read_e),
         mean_out=_frozen(mean_e * scale + offset),
         var_out=_frozen(var_e * scale * scale),
         std_out=_frozen(np.sqrt(var_e) * scale),
@@ -191,7 +200,7 @@ def exact_charge(
     """Charge + read noise (e-) of the pixels ``idx`` (flat indices), drawn exactly.
 
     Poisson photo-charge (stars ``star_e`` + sky, through the PRNU) and dark
-    charge, clipped at the full well, plus ``read_noise_e * read_n``;
+    charge, clipped at the full well, plus the read noise (``bg.read_e``) times ``read_n``;
     ``extra_e`` is charge added without shot noise (cosmic-ray deposits).
     """
     fp = bg.pattern
@@ -212,5 +221,13 @@ def exact_charge(
     if det.full_well_e is not None:
         q = np.minimum(q, det.full_well_e)
     if det.read_noise_e > 0 and read_n is not None:
-        q = q + det.read_noise_e * read_n
+        read = bg.read_e.ravel()[idx] if np.ndim(bg.read_e) else bg.read_e
+        q = q + read * read_n
     return q
+
+
+def row_offsets_e(det: Detector, height: int, rng: np.random.Generator) -> NDArray[np.float32]:
+    """This frame's offset of each row (temporal row noise), e-: ``row_noise_e * N(0, 1)``."""
+    return (np.float32(det.row_noise_e) * rng.standard_normal(height, np.float32)).astype(
+        np.float32
+    )

@@ -91,6 +91,7 @@ def block_read_out(
     *,
     threshold: float,
     noisy: bool,
+    offsets_e: NDArray[np.float32] | None = None,
 ) -> NDArray:
     """Gaussian-mode (or noiseless) read-out in row blocks processed in parallel.
 
@@ -98,7 +99,8 @@ def block_read_out(
     added to the background's, one normal per pixel scaled and shifted,
     ADC.  Afterwards pixels above ``threshold`` e- of star signal (they may
     reach the full well) and cosmic-ray pixels are redrawn exactly, each
-    with a fresh normal for its read noise.
+    with a fresh normal for its read noise.  ``offsets_e`` (row and column
+    offsets, e-) are added to every pixel before the ADC.
     """
     h, w = signal.shape
     adc = AdcTransfer.of(det)
@@ -133,6 +135,8 @@ def block_read_out(
         else:
             n = star
         n += rows(mean_out, r0, r1)
+        if offsets_e is not None:
+            n += offsets_e[r0:r1] * f_scale
         if full is not None and not noisy:
             np.minimum(n, full, out=n)
         adc.digitise_into(n, image[r0:r1])
@@ -152,5 +156,7 @@ def block_read_out(
         ex_raw = rng.standard_normal(ex.size) if noisy else None
         ex_e = flat_sig[ex].astype(np.float64)
         charge = exact_charge(det, bg, ex, ex_e, ex_raw, rng, extra_e=extra)
+        if offsets_e is not None:
+            charge = charge + offsets_e.ravel()[ex]
         image.ravel()[ex] = adc.codes(charge * adc.scale + adc.offset).astype(image.dtype)
     return image
