@@ -7,7 +7,9 @@ pixels and on small stamps.  :func:`find_stars` is a sequence of named
 steps, each a function of its own:
 
 1. :func:`_prepare_pixels` -- dark/flat, non-finite pixels masked and replaced;
-2. background -- :func:`~startrack.centroid.background.estimate_background`;
+2. background -- :func:`~startrack.centroid.background.estimate_background`,
+   and :func:`_remove_readout_pattern` (row and column offsets, when significant:
+   :mod:`~startrack.centroid.pattern`);
 3. detection -- :func:`~startrack.centroid.detect.detect_sources`;
 4. :func:`_psf_width` -- measured on bright isolated stars unless given;
 5. :func:`_reject_sharp` -- hot pixels and cosmic rays;
@@ -42,6 +44,7 @@ from startrack.centroid.flags import FLAG_BLENDED, FLAG_SHARP
 from startrack.centroid.frame_input import check_image, frame_defaults, to_luminance
 from startrack.centroid.methods import MethodConfig, check_method
 from startrack.centroid.moments import adaptive_width
+from startrack.centroid.pattern import remove_pattern, row_column_pattern
 from startrack.centroid.sharpness import classify_sharp, psf_neighbour_ratio, sharp_mask
 from startrack.centroid.stamps import MethodResult, Stamps, extract_stamps, stamp_half_px
 from startrack.centroid.table import (
@@ -131,6 +134,21 @@ def _prepare_pixels(
             invalid = ~finite
             img = np.where(finite, img, np.float32(np.median(img[finite]))).astype(np.float32)
     return _Pixels(img, raw, invalid, gain, saturation), ""
+
+
+def _remove_readout_pattern(
+    pix: _Pixels, bkg: Background, box_px: int
+) -> tuple[_Pixels, Background, list[float]]:
+    """Significant row and column offsets removed, the background measured again.
+
+    Returns the pixels, their background and the ``[row, column]`` RMS removed.
+    """
+    pattern = row_column_pattern(pix.img, bkg)
+    if not pattern.found:
+        return pix, bkg, [0.0, 0.0]
+    img = remove_pattern(pix.img, pattern)
+    bkg = estimate_background(img, box_px=box_px)
+    return dataclasses.replace(pix, img=img), bkg, list(pattern.rms_adu())
 
 
 def _psf_width(
@@ -424,6 +442,7 @@ def find_stars(
     if pix is None:
         return done(empty_table(reason))
     bkg = estimate_background(pix.img, box_px=box_px)
+    pix, bkg, meta["pattern_rms_adu"] = _remove_readout_pattern(pix, bkg, box_px)
     meta.update(background_adu=bkg.level_adu, noise_adu=bkg.noise_adu)
     det = detect_sources(
         pix.img,

@@ -285,7 +285,9 @@ def append_candidates(
     ys = np.clip(y_px, 1, h - 2)
     peak = img[ys, xs].astype(np.float64)
     level, noise = bkg.at(xs, ys)
-    r_axis, r_diag, r_noise = neighbour_ratios(img, xs, ys, peak, level, noise, gain)
+    r_axis, r_diag, r_noise, r_ring, ring_noise = neighbour_ratios(
+        img, xs, ys, peak, level, noise, gain
+    )
     add = {
         "x_px": xs,
         "y_px": ys,
@@ -299,6 +301,8 @@ def append_candidates(
         "ratio_axis": r_axis,
         "ratio_diag": r_diag,
         "ratio_noise": r_noise,
+        "ratio_ring": r_ring,
+        "ring_noise": ring_noise,
     }
     fields = {k: np.concatenate([getattr(det, k), v]) for k, v in add.items()}
     return Detections(

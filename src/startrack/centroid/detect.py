@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from startrack.centroid.background import Background, _box_stats
 from startrack.centroid.binomial import WHITE_NOISE_RATIO, _binomial_stack
@@ -71,6 +72,8 @@ class Detections:
         Smallest neighbour/peak ratio along the two axes and the two diagonals.
     ratio_noise : ndarray of float
         1-sigma noise of those ratios (from the local background noise).
+    ratio_ring, ring_noise : ndarray of float
+        Sum of the 8 neighbours over the peak (above background), and its noise.
     filtered_background : Background
         The filtered image's background mesh (threshold reference).
     n_regions : int
@@ -88,6 +91,8 @@ class Detections:
     ratio_axis: NDArray[np.float64]
     ratio_diag: NDArray[np.float64]
     ratio_noise: NDArray[np.float64]
+    ratio_ring: NDArray[np.float64]
+    ring_noise: NDArray[np.float64]
     filtered_background: Background | None
     n_regions: int
 
@@ -122,6 +127,8 @@ class Detections:
             ratio_axis=f,
             ratio_diag=f,
             ratio_noise=f,
+            ratio_ring=f,
+            ring_noise=f,
             filtered_background=filtered_background,
             n_regions=0,
         )
@@ -151,11 +158,18 @@ def _filtered_background(
     if not (math.isfinite(ratio) and ratio > 0):
         ratio = WHITE_NOISE_RATIO
     ratio *= scale
+    mesh_noise = raw_noise * ratio
+    if fstd.shape == raw_noise.shape and fstd.size > 1:
+        # Where the filtered noise is locally higher than the global ratio
+        # says (clipped or quantised noise differs across the frame), it sets
+        # the threshold; median-filtered, as the raw mesh.
+        local = ndimage.median_filter(fstd, size=3, mode="nearest")
+        mesh_noise = np.maximum(mesh_noise, local)
     return Background(
         level_adu=background.level_adu * scale,
         noise_adu=background.noise_adu * ratio,
         mesh_level_adu=background.mesh_level_adu * scale,
-        mesh_noise_adu=raw_noise * ratio,
+        mesh_noise_adu=mesh_noise,
         box_y_px=background.box_y_px,
         box_x_px=background.box_x_px,
         shape=background.shape,
@@ -284,7 +298,7 @@ def detect_sources(
     jy = np.minimum(my // fbkg.box_y_px, fbkg.mesh_level_adu.shape[0] - 1)
     jx = np.minimum(mx // fbkg.box_x_px, fbkg.mesh_level_adu.shape[1] - 1)
     fsnr = (mv - fbkg.mesh_level_adu[jy, jx]) / fbkg.mesh_noise_adu[jy, jx]
-    ratio_axis, ratio_diag, ratio_noise = neighbour_ratios(
+    ratio_axis, ratio_diag, ratio_noise, ratio_ring, ring_noise = neighbour_ratios(
         img, px, py, peak, level, noise, gain_e_per_adu
     )
     return Detections(
@@ -300,6 +314,8 @@ def detect_sources(
         ratio_axis=ratio_axis,
         ratio_diag=ratio_diag,
         ratio_noise=ratio_noise,
+        ratio_ring=ratio_ring,
+        ring_noise=ring_noise,
         filtered_background=fbkg,
         n_regions=int(area.size - 1),
     )

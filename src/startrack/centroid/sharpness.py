@@ -5,9 +5,13 @@ each of the four directions is divided by the peak (above background).  A
 PSF of width sigma never goes below the centred-star ratio ``E(1)/E(0)``
 (axes) or its square (diagonals), ``E(k)`` being the pixel-integrated
 Gaussian; a hot pixel is near 0 in every direction, a cosmic-ray track
-across its direction.  :func:`sharp_mask` flags candidates below half the
-PSF's ratio minus twice the ratio's noise; :func:`classify_sharp` gives them
-a second look with the peak pixel masked (a star under a hot pixel survives).
+across its direction.  The sum of all 8 neighbours over the peak (the ring
+ratio) is the sharper test of a lone hot pixel on a noisy background: it
+averages 8 pixels instead of taking the smaller of two pairs, and a PSF
+never puts less than the centred star's ring in it.  :func:`sharp_mask`
+flags candidates below half the PSF's ratio minus twice the ratio's noise,
+in any direction or in the ring; :func:`classify_sharp` gives them a second
+look with the peak pixel masked (a star under a hot pixel survives).
 """
 
 from __future__ import annotations
@@ -51,6 +55,17 @@ def _neighbour_ratios(image, px, py, peak, level, noise, gain, out):  # pragma: 
         )
         shot = 0.6 * max(c, 0.0) / gain
         out[2, k] = math.sqrt(0.5 * (noise[k] ** 2 + shot)) / cpos
+        ring = ring_shot = 0.0
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                if dy != 0 or dx != 0:
+                    yy = min(max(y + dy, 0), image.shape[0] - 1)
+                    xx = min(max(x + dx, 0), image.shape[1] - 1)
+                    v = float(image[yy, xx]) - lv
+                    ring += v
+                    ring_shot += max(v, 0.0)
+        out[3, k] = ring / cpos
+        out[4, k] = math.sqrt(8.0 * noise[k] ** 2 + ring_shot / gain) / cpos
 
 
 def neighbour_ratios(
@@ -61,8 +76,9 @@ def neighbour_ratios(
     level_adu: NDArray,
     noise_adu: NDArray,
     gain_e_per_adu: float,
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Smallest neighbour/peak ratios along the axes and the diagonals, and their noise.
+) -> tuple[NDArray[np.float64], ...]:
+    """Smallest neighbour/peak ratios along the axes and the diagonals, the ring ratio,
+    and their noise.
 
     Parameters
     ----------
@@ -75,11 +91,13 @@ def neighbour_ratios(
 
     Returns
     -------
-    ratio_axis, ratio_diag, ratio_noise : ndarray
+    ratio_axis, ratio_diag, ratio_noise, ratio_ring, ring_noise : ndarray
         ``ratio_noise``: 1-sigma noise of a pair mean over the peak (background
-        plus the shot noise of neighbours at ~0.6 of the peak).
+        plus the shot noise of neighbours at ~0.6 of the peak); ``ratio_ring``:
+        the sum of the 8 neighbours (above background) over the peak, and
+        ``ring_noise`` its 1-sigma noise.
     """
-    out = np.empty((3, np.size(px)))
+    out = np.empty((5, np.size(px)))
     _neighbour_ratios(
         image,
         np.ascontiguousarray(px, dtype=np.int64),
@@ -90,7 +108,7 @@ def neighbour_ratios(
         float(gain_e_per_adu),
         out,
     )
-    return out[0], out[1], out[2]
+    return out[0], out[1], out[2], out[3], out[4]
 
 
 def psf_neighbour_ratio(sigma_px: float) -> tuple[float, float]:
@@ -100,9 +118,16 @@ def psf_neighbour_ratio(sigma_px: float) -> tuple[float, float]:
     return r, r * r
 
 
-def _is_sharp(r_axis, r_diag, r_noise, psf_sigma_px: float) -> NDArray[np.bool_]:
+def _is_sharp(
+    r_axis, r_diag, r_noise, psf_sigma_px: float, ring=None, ring_noise=None
+) -> NDArray[np.bool_]:
     e_axis, e_diag = psf_neighbour_ratio(psf_sigma_px)
-    return (r_axis < 0.5 * e_axis - 2.0 * r_noise) | (r_diag < 0.5 * e_diag - 2.0 * r_noise)
+    sharp = (r_axis < 0.5 * e_axis - 2.0 * r_noise) | (r_diag < 0.5 * e_diag - 2.0 * r_noise)
+    if ring is not None:
+        # A centred star has the smallest ring: 4 axis and 4 diagonal neighbours.
+        e_ring = 4.0 * (e_axis + e_diag)
+        sharp |= ring < 0.5 * e_ring - 2.0 * ring_noise
+    return sharp
 
 
 def sharp_mask(
@@ -111,10 +136,17 @@ def sharp_mask(
     """Candidates whose peak pixel is sharper than a PSF of width ``psf_sigma_px``.
 
     A candidate is sharp when, along the axes or the diagonals, its smallest
-    neighbour/peak ratio is below ``0.5 * expected - 2 * noise``.  Saturated
+    neighbour/peak ratio, or its ring ratio, is below ``0.5 * expected - 2 * noise``.  Saturated
     peaks are never sharp (their flat tops have ratios near 1).
     """
-    sharp = _is_sharp(det.ratio_axis, det.ratio_diag, det.ratio_noise, psf_sigma_px)
+    sharp = _is_sharp(
+        det.ratio_axis,
+        det.ratio_diag,
+        det.ratio_noise,
+        psf_sigma_px,
+        det.ratio_ring,
+        det.ring_noise,
+    )
     if saturation_adu is not None:
         sharp &= det.peak_adu < saturation_adu
     return sharp

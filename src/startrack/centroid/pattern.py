@@ -1,0 +1,166 @@
+"""Row and column read-out patterns: found on the background, removed when significant.
+
+CMOS and CCD read-outs add an offset per row (temporal row noise) and per
+column (column amplifiers, a fixed pattern).  Both are lines one pixel wide
+of correlated noise: the matched filter sums them over 3 pixels along the
+line, and the threshold, set for independent pixels, lets their peaks
+through as "stars".
+
+:func:`row_column_pattern` measures both in one compiled pass over the
+frame: each pixel minus the (bilinearly interpolated) background mesh,
+clipped at 3 sigma of the local noise (stars drop out), averaged per row and
+per column.  Pure white noise leaves a scatter of ``sigma / sqrt(n)`` in those
+means; a pattern is removed only when their variance exceeds that by more
+than 5 standard deviations of the chi-square statistic, so a frame without a
+pattern is left exactly as it is.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from startrack.centroid.background import Background
+
+__all__ = ["ReadoutPattern", "remove_pattern", "row_column_pattern"]
+
+#: Significance (standard deviations of the chi-square statistic) to remove a pattern.
+_SIGNIFICANCE = 5.0
+_CLIP_SIGMA = 3.0
+
+
+@dataclass(frozen=True)
+class ReadoutPattern:
+    """Offsets of every row and column (image units; None where not significant)."""
+
+    row_adu: NDArray[np.float32] | None
+    column_adu: NDArray[np.float32] | None
+
+    @property
+    def found(self) -> bool:
+        return self.row_adu is not None or self.column_adu is not None
+
+    def rms_adu(self) -> tuple[float, float]:
+        """RMS of the row and column offsets (0 where not removed)."""
+        return tuple(
+            0.0 if a is None else float(np.sqrt(np.mean(a**2)))
+            for a in (self.row_adu, self.column_adu)
+        )
+
+
+def _interp_index(n: int, box: int, boxes: int) -> tuple[NDArray, NDArray, NDArray]:
+    """Lower mesh index, upper index and weight of every pixel along one axis."""
+    f = np.clip((np.arange(n) + 0.5) / box - 0.5, 0.0, boxes - 1.0)
+    i0 = np.floor(f).astype(np.int64)
+    i1 = np.minimum(i0 + 1, boxes - 1)
+    return i0, i1, f - i0
+
+
+@numba.njit(cache=True, nogil=True)
+def _line_sums(
+    image, level, noise, ry0, ry1, ty, cx0, cx1, tx, clip, rows, cols
+):  # pragma: no cover
+    """Clipped sums and counts of (pixel - background) per row and per column.
+
+    ``rows``, ``cols``: (2, H) and (2, W) float64, filled with sum and count.
+    """
+    h, w = image.shape
+    for r in range(h):
+        a, b, t = ry0[r], ry1[r], ty[r]
+        s = 0.0
+        m = 0.0
+        for c in range(w):
+            u = tx[c]
+            lv = (1.0 - t) * ((1.0 - u) * level[a, cx0[c]] + u * level[a, cx1[c]]) + t * (
+                (1.0 - u) * level[b, cx0[c]] + u * level[b, cx1[c]]
+            )
+            cut = clip * noise[a if t < 0.5 else b, cx0[c] if u < 0.5 else cx1[c]]
+            d = float(image[r, c]) - lv
+            if abs(d) <= cut:
+                s += d
+                m += 1.0
+                cols[0, c] += d
+                cols[1, c] += 1.0
+        rows[0, r] = s
+        rows[1, r] = m
+
+
+def _significant(sums: NDArray, noise2_adu2: NDArray) -> NDArray[np.float32] | None:
+    """Offsets of the lines (mean removed) if their scatter exceeds white noise.
+
+    ``noise2_adu2``: the mean noise variance of the pixels of each line.
+    """
+    n = sums[1]
+    ok = n > 8
+    if ok.sum() < 8:
+        return None
+    mean = np.where(ok, sums[0] / np.maximum(n, 1.0), 0.0)
+    mean[ok] -= np.mean(mean[ok])
+    # Variance of a clipped mean of white noise: sigma^2 / n (the clip's own
+    # loss of variance, 0.9865^2, is neglected: it only makes the test stricter).
+    expected = noise2_adu2[ok] / n[ok]
+    chi2 = float(np.sum(mean[ok] ** 2 / expected))
+    dof = int(ok.sum()) - 1
+    if chi2 <= dof + _SIGNIFICANCE * math.sqrt(2.0 * dof):
+        return None
+    return mean.astype(np.float32)
+
+
+def row_column_pattern(image: NDArray, background: Background) -> ReadoutPattern:
+    """Row and column offsets of ``image`` over its background (see the module docstring).
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W)
+        Finite pixels.
+    background : Background
+        The image's background (level mesh and local noise).
+
+    Returns
+    -------
+    ReadoutPattern
+        Each of the row and column offsets, or None when it is not significant.
+    """
+    h, w = image.shape
+    level = np.ascontiguousarray(background.mesh_level_adu, dtype=np.float64)
+    noise = np.ascontiguousarray(background.mesh_noise_adu, dtype=np.float64)
+    ny, nx = level.shape
+    ry0, ry1, ty = _interp_index(h, background.box_y_px, ny)
+    cx0, cx1, tx = _interp_index(w, background.box_x_px, nx)
+    rows = np.zeros((2, h))
+    cols = np.zeros((2, w))
+    _line_sums(
+        np.ascontiguousarray(image),
+        level,
+        noise,
+        ry0,
+        ry1,
+        ty,
+        cx0,
+        cx1,
+        tx,
+        _CLIP_SIGMA,
+        rows,
+        cols,
+    )
+    # The noise variance along each line, from the mesh boxes it crosses.
+    var = noise**2
+    row_box = np.minimum(np.arange(h) // background.box_y_px, ny - 1)
+    col_box = np.minimum(np.arange(w) // background.box_x_px, nx - 1)
+    row_var = var.mean(axis=1)[row_box]
+    col_var = var.mean(axis=0)[col_box]
+    return ReadoutPattern(_significant(rows, row_var), _significant(cols, col_var))
+
+
+def remove_pattern(image: NDArray, pattern: ReadoutPattern) -> NDArray[np.float32]:
+    """``image`` minus the row and column offsets (float32 copy)."""
+    out = np.asarray(image, dtype=np.float32).copy()
+    if pattern.row_adu is not None:
+        out -= pattern.row_adu[:, None]
+    if pattern.column_adu is not None:
+        out -= pattern.column_adu[None, :]
+    return out
