@@ -74,7 +74,7 @@ def _run_faulty(emulator, images, faults, *, retries, n_frames, seed):
     source = SerialCameraSource(
         emu.port, count=n_frames, on_error="skip", retries=40, gap_s=0.002, rng=seed
     )
-    source.camera.retries = retries  # set up patiently, then capture with this limit
+    source.camera.damaged_retries = retries  # set up patiently, then capture with this limit
     with source:
         frames = list(source)
     served = emu.emulator.served
@@ -132,6 +132,33 @@ def test_timeout_names_the_port():
                 cam.get_info()
             assert time.monotonic() - t0 < 1.0
     finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_a_line_of_endless_garbage_fails_in_bounded_time():
+    # A wrong baud rate: bytes keep coming, none of them a packet.
+    master, slave = os.openpty()
+    stop = threading.Event()
+
+    def noise():
+        rng = np.random.default_rng(0)
+        while not stop.is_set():
+            os.write(master, rng.integers(0, 256, 64, dtype=np.uint8).tobytes())
+            time.sleep(0.001)
+
+    thread = threading.Thread(target=noise, daemon=True)
+    thread.start()
+    try:
+        with SerialCamera(os.ttyname(slave), timeout_s=0.1, damaged_retries=3) as cam:
+            t0 = time.monotonic()
+            with pytest.raises(ProtocolError, match="4 damaged answers"):
+                cam.get_info()
+            # (damaged_retries + 1) attempts of at most timeout_s + wire time each.
+            assert time.monotonic() - t0 < 4 * (0.1 + 0.05) + 1.0
+    finally:
+        stop.set()
+        thread.join()
         os.close(master)
         os.close(slave)
 

@@ -33,7 +33,7 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     Raises
     ------
     CameraError
-        The file is missing, unreadable or not valid TOML.
+        The file is missing, unreadable, not UTF-8 or not valid TOML.
     """
     path = Path(path)
     try:
@@ -42,6 +42,8 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise CameraError(f"camera file not found: {path}") from None
     except OSError as exc:
         raise CameraError(f"cannot read camera file {path}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise CameraError(f"camera file {path} is not UTF-8 text ({exc.reason})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -44,6 +44,16 @@ def read_pil(path: Path) -> tuple[NDArray, dict | None]:
     """Pixels (grey, 16-bit kept; colour by :func:`~startrack.frames.gray.to_gray`) and sidecar."""
     from PIL import Image
 
+    try:
+        return _read_pil_image(path)
+    except (SyntaxError, Image.DecompressionBombError) as exc:
+        # PIL's ways of saying "broken file" that are not ValueError/OSError.
+        raise FrameFormatError(f"{path}: malformed image ({exc})") from None
+
+
+def _read_pil_image(path: Path) -> tuple[NDArray, dict | None]:
+    from PIL import Image
+
     with Image.open(path) as im:
         text = getattr(im, "text", {}) or {}
         side = None

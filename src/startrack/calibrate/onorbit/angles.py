@@ -46,6 +46,7 @@ from .matches import Matches
 
 __all__ = [
     "ALL_PARAMETERS",
+    "DEFAULT_PARAMETERS",
     "FrameGroup",
     "FrameStack",
     "Linearization",
@@ -56,7 +57,8 @@ __all__ = [
 
 #: Every parameter the on-orbit calibrators can estimate, in state order.
 ALL_PARAMETERS = ("x0_mm", "y0_mm", "f_mm", "k1_per_mm2", "k2_per_mm4")
-_DEFAULT_PARAMETERS = ("x0_mm", "y0_mm", "f_mm")
+#: What they estimate unless told otherwise: the seed paper's x0, y0, f.
+DEFAULT_PARAMETERS = ("x0_mm", "y0_mm", "f_mm")
 # Sub-batch size: frames * pairs * 2 stars-coordinates kept below this many floats.
 _MAX_BLOCK_FLOATS = 3_000_000
 
@@ -75,7 +77,7 @@ class ParameterSpace:
     """
 
     camera: Camera
-    names: tuple[str, ...] = _DEFAULT_PARAMETERS
+    names: tuple[str, ...] = DEFAULT_PARAMETERS
     index: NDArray[np.int64] = field(init=False, repr=False)
     scale: NDArray[np.float64] = field(init=False, repr=False)
 
@@ -146,7 +148,7 @@ class FrameGroup:
     a_mm: NDArray[np.float64]  # (F, n) measured focal-plane x, mm from the detector centre
     b_mm: NDArray[np.float64]  # (F, n)
     sigma_mm: NDArray[np.float64]  # (F, n) centroid noise per axis, mm
-    d_obs: NDArray[np.float64]  # (F, m) catalog cosines v_i . v_j
+    d_obs: NDArray[np.float64]  # (F, m) observed cosines v_i . v_j (Matches.u_observed)
     rows: NDArray[np.int64]  # (F, n) row of each star in the source Matches
 
     @property
@@ -232,7 +234,7 @@ class FrameStack:
         for n in np.unique(counts[ok]):
             sel = np.nonzero(counts[ok] == n)[0]
             rows = start[ok][sel][:, None] + np.arange(n)[None, :]
-            u = matches.u_icrs[rows]  # (F, n, 3)
+            u = matches.u_observed[rows]  # (F, n, 3): apparent directions when known
             iu, ju = np.triu_indices(int(n), 1)
             d_obs = np.einsum("fmk,fmk->fm", u[:, iu], u[:, ju])
             groups.append(
