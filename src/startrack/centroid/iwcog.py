@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from startrack.centroid.flags import FLAG_FAILED, FLAG_NOT_CONVERGED
-from startrack.centroid.moments import width_from_moment
+from startrack.centroid.moments import _finite, width_from_moment
 from startrack.centroid.stamps import MethodResult, Stamps, finish_result, per_star
 from startrack.pixel_gaussian import (
     fill_fractions,
@@ -35,15 +35,6 @@ __all__ = ["iwcog_positions", "measure_iwcog"]
 
 # Reassociation lets the per-pixel sums vectorise (results change by rounding only).
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"reassoc", "contract"}}
-
-
-@numba.njit(**_JIT)
-def _nan_to_num(x):  # pragma: no cover - compiled
-    if math.isnan(x):
-        return 0.0
-    if math.isinf(x):
-        return 1.7976931348623157e308 if x > 0 else -1.7976931348623157e308
-    return x
 
 
 @numba.njit(**_JIT)
@@ -59,7 +50,7 @@ def _matched_flux(d, v, edges, x, y, psf, ex, ey):  # pragma: no cover - compile
             num += p * d[i, j]
             if v[i, j]:
                 den += p * p
-    return _nan_to_num(num / den)
+    return _finite(num / den)
 
 
 @numba.njit(**_JIT)
@@ -252,7 +243,7 @@ def _measure_stars(
             for j in range(s):
                 vf[i, j] = 1.0 if v[i, j] else 0.0
         if has_start:
-            x0, y0 = _nan_to_num(start_x[k]), _nan_to_num(start_y[k])
+            x0, y0 = _finite(start_x[k]), _finite(start_y[k])
         else:
             x0, y0 = _start(d, h)
         f0 = _matched_flux(d, v, edges, x0, y0, psf[k], ex, ey)
@@ -276,7 +267,7 @@ def _measure_stars(
             True,
         )
         if full and phase:
-            f_model = max(_nan_to_num(flux), 0.0)
+            f_model = max(_finite(flux), 0.0)
             fill_fractions(edges, x, psf[k], ex)
             fill_fractions(edges, y, psf[k], ey)
             for i in range(s):

@@ -60,33 +60,35 @@ def _interp_index(n: int, box: int, boxes: int) -> tuple[NDArray, NDArray, NDArr
     return i0, i1, f - i0
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def _line_sums(
-    image, level, noise, ry0, ry1, ty, cx0, cx1, tx, clip, rows, cols
+    image, levx, cutx, ry0, ry1, ty, row_sum, row_n, col_sum, col_n
 ):  # pragma: no cover
     """Clipped sums and counts of (pixel - background) per row and per column.
 
-    ``rows``, ``cols``: (2, H) and (2, W) float64, filled with sum and count.
+    ``levx``, ``cutx`` (ny, W) float32: each mesh row's level interpolated
+    along the columns, and the clip (nearest box); the level is interpolated
+    between mesh rows here.  float32 and branch-free, so the inner loop
+    vectorises (the pixels are finite: fastmath is safe).
     """
     h, w = image.shape
+    one = np.float32(1.0)
     for r in range(h):
-        a, b, t = ry0[r], ry1[r], ty[r]
-        s = 0.0
-        m = 0.0
+        t = ty[r]
+        la, lb = levx[ry0[r]], levx[ry1[r]]
+        cut = cutx[ry0[r]] if t < 0.5 else cutx[ry1[r]]
+        row = image[r]
+        s = np.float32(0.0)
+        m = np.float32(0.0)
         for c in range(w):
-            u = tx[c]
-            lv = (1.0 - t) * ((1.0 - u) * level[a, cx0[c]] + u * level[a, cx1[c]]) + t * (
-                (1.0 - u) * level[b, cx0[c]] + u * level[b, cx1[c]]
-            )
-            cut = clip * noise[a if t < 0.5 else b, cx0[c] if u < 0.5 else cx1[c]]
-            d = float(image[r, c]) - lv
-            if abs(d) <= cut:
-                s += d
-                m += 1.0
-                cols[0, c] += d
-                cols[1, c] += 1.0
-        rows[0, r] = s
-        rows[1, r] = m
+            d = np.float32(row[c]) - ((one - t) * la[c] + t * lb[c])
+            k = np.float32(abs(d) <= cut[c])
+            s += d * k
+            m += k
+            col_sum[c] += d * k
+            col_n[c] += k
+        row_sum[r] = s
+        row_n[r] = m
 
 
 def _significant(sums: NDArray, noise2_adu2: NDArray) -> NDArray[np.float32] | None:
@@ -131,22 +133,26 @@ def row_column_pattern(image: NDArray, background: Background) -> ReadoutPattern
     ny, nx = level.shape
     ry0, ry1, ty = _interp_index(h, background.box_y_px, ny)
     cx0, cx1, tx = _interp_index(w, background.box_x_px, nx)
-    rows = np.zeros((2, h))
-    cols = np.zeros((2, w))
+    rows = np.zeros((2, h), np.float32)
+    cols = np.zeros((2, w), np.float32)
+    # C order (the fancy indexing gives Fortran order): the kernel's rows vectorise.
+    levx = np.ascontiguousarray((1.0 - tx) * level[:, cx0] + tx * level[:, cx1], np.float32)
+    cutx = np.ascontiguousarray(
+        _CLIP_SIGMA * np.where(tx < 0.5, noise[:, cx0], noise[:, cx1]), np.float32
+    )
     _line_sums(
         np.ascontiguousarray(image),
-        level,
-        noise,
+        levx,
+        cutx,
         ry0,
         ry1,
-        ty,
-        cx0,
-        cx1,
-        tx,
-        _CLIP_SIGMA,
-        rows,
-        cols,
+        ty.astype(np.float32),
+        rows[0],
+        rows[1],
+        cols[0],
+        cols[1],
     )
+    rows, cols = rows.astype(np.float64), cols.astype(np.float64)
     # The noise variance along each line, from the mesh boxes it crosses.
     var = noise**2
     row_box = np.minimum(np.arange(h) // background.box_y_px, ny - 1)
