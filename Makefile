@@ -23,7 +23,9 @@ demo: $(STAMP)
 	$(BIN)/startrack warmup
 	$(BIN)/startrack demo
 
+# warmup first: the kernels compile once, not once per test worker.
 test: $(STAMP)
+	$(BIN)/startrack warmup
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadgroup -q
 
 # Long statistical studies (Monte Carlo runs, paper reproduction at full size).
