@@ -26,6 +26,7 @@ from startrack.cli import (
     identify,
     pipeline,
     render,
+    twin,
     warmup,
 )
 from startrack.errors import StartrackError
@@ -43,6 +44,7 @@ _COMMAND_MODULES = (
     hardware,
     pipeline,
     demo,
+    twin,
     warmup,
 )
 
