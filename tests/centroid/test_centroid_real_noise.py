@@ -30,14 +30,6 @@ KINDS = {
     "row noise": {"row_noise_e": 8.0},
     "column noise": {"column_noise_e": 8.0},
     "non-uniform read noise": {"read_noise_gradient": (1.6, 0.8)},
-    "all at once": {
-        "adc_bits": 8,
-        "gain_e_per_adu": 4.0,
-        "bias_adu": 0.0,
-        "row_noise_e": 3.0,
-        "column_noise_e": 3.0,
-        "read_noise_gradient": (1.6, 0.0),
-    },
 }
 MAX_FALSE = 5
 

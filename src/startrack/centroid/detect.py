@@ -34,7 +34,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from startrack.centroid.background import Background, _box_stats
 from startrack.centroid.binomial import WHITE_NOISE_RATIO, _binomial_stack
@@ -159,12 +158,6 @@ def _filtered_background(
         ratio = WHITE_NOISE_RATIO
     ratio *= scale
     mesh_noise = raw_noise * ratio
-    if fstd.shape == raw_noise.shape and fstd.size > 1:
-        # Where the filtered noise is locally higher than the global ratio
-        # says (clipped or quantised noise differs across the frame), it sets
-        # the threshold; median-filtered, as the raw mesh.
-        local = ndimage.median_filter(fstd, size=3, mode="nearest")
-        mesh_noise = np.maximum(mesh_noise, local)
     return Background(
         level_adu=background.level_adu * scale,
         noise_adu=background.noise_adu * ratio,
