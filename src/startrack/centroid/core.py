@@ -7,7 +7,9 @@ pixels and on small stamps.  :func:`find_stars` is a sequence of named
 steps, each a function of its own:
 
 1. :func:`_prepare_pixels` -- dark/flat, non-finite pixels masked and replaced;
-2. background -- :func:`~startrack.centroid.background.estimate_background`;
+2. background -- :func:`~startrack.centroid.background.estimate_background`,
+   and :func:`_remove_readout_pattern` (row and column offsets, when significant:
+   :mod:`~startrack.centroid.pattern`);
 3. detection -- :func:`~startrack.centroid.detect.detect_sources`;
 4. :func:`_psf_width` -- measured on bright isolated stars unless given;
 5. :func:`_reject_sharp` -- hot pixels and cosmic rays;
@@ -31,12 +33,18 @@ from astropy.table import Table
 from numpy.typing import ArrayLike, NDArray
 
 from startrack.centroid.background import Background, apply_dark_flat, estimate_background
-from startrack.centroid.deblend import append_candidates, deblend_neighbours, residual_candidates
+from startrack.centroid.deblend import (
+    append_candidates,
+    close_pairs,
+    deblend_neighbours,
+    residual_candidates,
+)
 from startrack.centroid.detect import Detections, detect_sources
 from startrack.centroid.flags import FLAG_BLENDED, FLAG_SHARP
 from startrack.centroid.frame_input import check_image, frame_defaults, to_luminance
 from startrack.centroid.methods import MethodConfig, check_method
 from startrack.centroid.moments import adaptive_width
+from startrack.centroid.pattern import remove_pattern, row_column_pattern
 from startrack.centroid.sharpness import classify_sharp, psf_neighbour_ratio, sharp_mask
 from startrack.centroid.stamps import MethodResult, Stamps, extract_stamps, stamp_half_px
 from startrack.centroid.table import (
@@ -126,6 +134,21 @@ def _prepare_pixels(
             invalid = ~finite
             img = np.where(finite, img, np.float32(np.median(img[finite]))).astype(np.float32)
     return _Pixels(img, raw, invalid, gain, saturation), ""
+
+
+def _remove_readout_pattern(
+    pix: _Pixels, bkg: Background, box_px: int
+) -> tuple[_Pixels, Background, list[float]]:
+    """Significant row and column offsets removed, the background measured again.
+
+    Returns the pixels, their background and the ``[row, column]`` RMS removed.
+    """
+    pattern = row_column_pattern(pix.img, bkg)
+    if not pattern.found:
+        return pix, bkg, [0.0, 0.0]
+    img = remove_pattern(pix.img, pattern)
+    bkg = estimate_background(img, box_px=box_px)
+    return dataclasses.replace(pix, img=img), bkg, list(pattern.rms_adu())
 
 
 def _psf_width(
@@ -276,6 +299,7 @@ def _add_residual_stars(
     stamps: Stamps,
     res: MethodResult,
     threshold_sigma: float,
+    pairs: NDArray[np.int64],
 ) -> tuple[_Candidates, Stamps, MethodResult, int]:
     """Faint neighbours found in the residuals added, and everything measured again.
 
@@ -284,18 +308,22 @@ def _add_residual_stars(
     and results, and the number of residual stars kept.
     """
     psf, gain = config.psf_sigma_px, config.gain_e_per_adu
-    new_x, new_y, parents = residual_candidates(stamps, res, psf, gain, threshold_sigma)
+    new_x, new_y, parents = residual_candidates(
+        stamps, res, psf, gain, threshold_sigma, pairs=pairs
+    )
     if new_x.size == 0:
         return cand, stamps, res, 0
     n_new = new_x.size
     extra = cand.extra_flags.copy()
     extra[parents] |= FLAG_BLENDED
+    n_old = len(cand)
     cand = _Candidates(
         append_candidates(cand.det, new_x, new_y, pix.img, bkg, gain),
         np.concatenate([extra, np.full(n_new, FLAG_BLENDED, dtype=np.int64)]),
         np.concatenate([cand.mask_peak, np.zeros(n_new, dtype=bool)]),
     )
-    stamps = _cut_stamps(pix, bkg, cand, stamps.half_px)
+    fresh_cand = cand.select(np.arange(len(cand)) >= n_old)
+    stamps = stamps.concat(_cut_stamps(pix, bkg, fresh_cand, stamps.half_px))
     res, fresh = _measure(config, stamps, prior=res)
     res = deblend_neighbours(res, stamps, config, fresh=fresh)
     det = cand.det
@@ -414,6 +442,7 @@ def find_stars(
     if pix is None:
         return done(empty_table(reason))
     bkg = estimate_background(pix.img, box_px=box_px)
+    pix, bkg, meta["pattern_rms_adu"] = _remove_readout_pattern(pix, bkg, box_px)
     meta.update(background_adu=bkg.level_adu, noise_adu=bkg.noise_adu)
     det = detect_sources(
         pix.img,
@@ -454,10 +483,11 @@ def find_stars(
     )
     stamps = _cut_stamps(pix, bkg, cand, stamp_half_px(psf_sigma_px))
     res, _ = _measure(config, stamps)
-    res = deblend_neighbours(res, stamps, config)
+    pairs = close_pairs(stamps, psf_sigma_px)
+    res = deblend_neighbours(res, stamps, config, pairs=pairs)
     if deblend_residuals and max_stars is None:
         cand, stamps, res, meta["n_residual_stars"] = _add_residual_stars(
-            pix, bkg, config, cand, stamps, res, threshold_sigma
+            pix, bkg, config, cand, stamps, res, threshold_sigma, pairs
         )
     flags, snr = final_flags_and_snr(res, stamps, cand.extra_flags, psf_sigma_px, gain)
     table = star_table(

@@ -29,6 +29,7 @@ from startrack.cli import (
     render,
     scenario,
     twin,
+    warmup,
 )
 from startrack.errors import StartrackError
 
@@ -48,6 +49,7 @@ _COMMAND_MODULES = (
     scenario,
     demo,
     twin,
+    warmup,
 )
 
 
