@@ -49,8 +49,37 @@ def _centroid() -> None:
     measure_stars(frames[2], [30.0, 70.0], [40.0, 90.0])
 
 
+def _render() -> None:
+    from startrack.camera import Camera
+    from startrack.render import render_frame
+    from startrack.sky import Observer
+
+    camera = Camera.seed_default()
+    render_frame(camera, (83.8, -1.2, 0.0), rng=0)  # star drawing, full-noise read-out
+    # With a time: the apparent place and the bodies' kernels.
+    render_frame(camera, (83.8, -1.2, 0.0), rng=0, observer=Observer(time="2027-03-21T00:00:00"))
+
+
+def _identify() -> None:
+    from startrack.camera import Camera
+    from startrack.centroid import find_stars
+    from startrack.identify import identify
+    from startrack.render import render_frame
+
+    camera = Camera.seed_default()
+    stars = find_stars(render_frame(camera, (83.8, -1.2, 0.0), rng=0))
+    lost = identify(stars, camera)  # lost in space, verification, refinement
+    if lost.identified:
+        identify(stars, camera, prior=lost.attitude, prior_sigma_deg=0.2)  # tracking
+    identify(stars, Camera.seed_initial_guess())  # focal-length search
+
+
 #: Stage name -> function that calls that stage's kernels once.
-STAGES: dict[str, Callable[[], None]] = {"centroid": _centroid}
+STAGES: dict[str, Callable[[], None]] = {
+    "centroid": _centroid,
+    "render": _render,
+    "identify": _identify,
+}
 
 
 def warm_up(stages: Sequence[str] | None = None) -> dict[str, float]:
