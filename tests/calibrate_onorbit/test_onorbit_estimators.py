@@ -64,10 +64,11 @@ def test_ekf_converges_from_initial_guess(run1000, seed_initial_camera, seed_cam
 def test_ekf_sigma_matches_monte_carlo_scatter(seed_initial_camera, ekf_monte_carlo):
     # Independent reference: the scatter of the estimates themselves.  With
     # R runs, mean(chi2) / 3 = (scatter / sigma)^2 has a standard error of
-    # sqrt(2 / 3R) = 0.15 for R = 30, so this resolves a factor ~1.5 in the
-    # variance (the slow test resolves 20 % in sigma); each parameter's
-    # mean(z^2) has sqrt(2 / R) and its mean z (bias) 1 / sqrt(R).
-    runs = 30
+    # sqrt(2 / 3R) = 0.082 for R = 100: the 4-sigma band (+-0.33) catches a
+    # measurement variance off by 2x (mean chi2 / 3 = 0.5; R = 30 let it pass),
+    # the slow test resolves 20 % in sigma; each parameter's mean(z^2) has
+    # sqrt(2 / R) and its mean z (bias) 1 / sqrt(R).
+    runs = 100
     chi2, z = ekf_monte_carlo(seed_initial_camera, runs=runs, frames=20, seed=61)
     assert abs(chi2.mean() / 3 - 1) < 4 * np.sqrt(2 / (3 * runs)), chi2.mean() / 3
     assert np.all(np.abs(np.mean(z**2, axis=0) - 1) < 4 * np.sqrt(2 / runs))

@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from startrack.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
+from startrack.figures import new_figure, save_figure
+from startrack.fileio import atomic_write_json, atomic_write_text
 
 __all__ = [
     "Report",
@@ -98,22 +99,6 @@ def magnitude_bins(
 
 
 # ---------------------------------------------------------------------- plots
-def _figure(figsize: tuple[float, float]) -> Any:
-    """A Figure drawn by the Agg canvas, without pyplot (the caller's backend is left alone)."""
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=figsize)
-
-
-def _save(fig: Any, path: Path) -> Path:
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    atomic_write_bytes(path, buf.getvalue())
-    return path
-
-
 def _stretch(image: np.ndarray) -> np.ndarray:
     img = np.asarray(image, float)
     lo, hi = np.percentile(img, [50.0, 99.9])
@@ -127,7 +112,7 @@ def plot_frame(result: Any, path: Path) -> Path | None:
     frame = next((f for f in result.frames if f.image is not None and f.image.size), None)
     if frame is None:
         return None
-    fig = _figure((7.5, 7.5))
+    fig = new_figure((7.5, 7.5))
     ax = fig.subplots()
     ax.imshow(_stretch(frame.image), cmap="gray", origin="upper", interpolation="nearest")
     if frame.stars is not None and len(frame.stars):
@@ -170,7 +155,7 @@ def plot_frame(result: Any, path: Path) -> Path | None:
     ax.set_xlabel("x [px]")
     ax.set_ylabel("y [px]")
     ax.legend(loc="lower right", fontsize=8, framealpha=0.6)
-    return _save(fig, path)
+    return save_figure(fig, path, tight=True)
 
 
 def plot_attitude_errors(result: Any, path: Path) -> Path | None:
@@ -187,7 +172,7 @@ def plot_attitude_errors(result: Any, path: Path) -> Path | None:
         good = np.isfinite(c)
         if np.any(good):
             series.append((f"after {method} calibration", c[good], np.abs(r_[good])))
-    fig = _figure((10, 3.8))
+    fig = new_figure((10, 3.8))
     axes = fig.subplots(1, 2)
     for k, (label, c, r_) in enumerate(series):
         for ax, values in zip(axes, (c, r_), strict=True):
@@ -209,7 +194,7 @@ def plot_attitude_errors(result: Any, path: Path) -> Path | None:
         ax.set_ylabel("frames")
         ax.legend(fontsize=7)
     fig.suptitle(f"attitude error against the truth ({int(ok.sum())} identified frames)")
-    return _save(fig, path)
+    return save_figure(fig, path, tight=True)
 
 
 def plot_convergence(result: Any, path: Path) -> Path | None:
@@ -233,7 +218,7 @@ def plot_convergence(result: Any, path: Path) -> Path | None:
         scale = {"f_mm": 1.0, "x0_mm": 1e3, "y0_mm": 1e3}
         label = {"f_mm": "f [mm]", "x0_mm": "x0 [um]", "y0_mm": "y0 [um]"}
         ref = dict.fromkeys(names, 0.0)
-    fig = _figure((8, 8.5))
+    fig = new_figure((8, 8.5))
     axes = fig.subplots(3, 1, sharex=True)
     final_sigma = dict.fromkeys(names, np.inf)
     for k, (method, res) in enumerate(result.calibration.items()):
@@ -276,7 +261,7 @@ def plot_convergence(result: Any, path: Path) -> Path | None:
     axes[-1].set_xlabel("frames processed")
     axes[-1].set_xscale("log")
     fig.suptitle("on-orbit calibration convergence (band: the estimator's 1-sigma)")
-    return _save(fig, path)
+    return save_figure(fig, path, tight=True)
 
 
 def plot_centroid_errors(result: Any, path: Path) -> Path | None:
@@ -288,7 +273,7 @@ def plot_centroid_errors(result: Any, path: Path) -> Path | None:
     dy = np.concatenate([f.centroid_dy_px for f in result.frames])
     sig = np.concatenate([f.centroid_sigma_px for f in result.frames])
     err = np.hypot(dx, dy)
-    fig = _figure((8, 4.5))
+    fig = new_figure((8, 4.5))
     ax = fig.subplots()
     ax.scatter(
         mag,
@@ -316,7 +301,7 @@ def plot_centroid_errors(result: Any, path: Path) -> Path | None:
     ax.set_ylabel("centroid error [px]")
     ax.set_title("centroid error against magnitude")
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path, tight=True)
 
 
 # ---------------------------------------------------------------------- text
