@@ -84,7 +84,7 @@ def _galactic_latitude_deg(twin) -> float:
 
 
 def test_twin_detected_counts(esa_twins):
-    """Detected stars within 15 % on the fields away from the galactic plane.
+    """Detected stars within 15 % on the fields away from the galactic plane (together).
 
     On the three within 10 deg of it (galactic latitude -7, -4 and +10 deg) the
     twin shows 15-26 % fewer stars (reported, not hidden): checked there against
@@ -92,11 +92,24 @@ def test_twin_detected_counts(esa_twins):
     27-31 % short on those.
     """
     _, _, twins = esa_twins
+    real_off = twin_off = 0.0
     for twin in twins:
-        rel = twin.comparison()["n_detected"]["relative"]
+        counts = twin.comparison()["n_detected"]
+        rel = counts["relative"]
         plane = abs(_galactic_latitude_deg(twin)) < MILKY_WAY_B_DEG
-        assert abs(rel) < (0.30 if plane else 0.15), (twin.name, rel)
+        # The twin's count is one Poisson draw of its faint stars and noise:
+        # sqrt(N_twin) / N_real is 6-10 % on these 44-280-star frames, so a
+        # single frame is held to 15 % plus 3 sigma of that draw, and the
+        # off-plane frames together (~540 stars, 4 % scatter) to 15 % flat.
+        poisson = np.sqrt(max(counts["twin"], 1.0)) / counts["real"]
+        limit = 0.30 if plane else 0.15 + 3.0 * poisson
+        assert abs(rel) < limit, (twin.name, rel, limit)
         assert twin.n_faint_stars > 0
+        if not plane:
+            real_off += counts["real"]
+            twin_off += counts["twin"]
+    assert real_off > 0
+    assert abs(twin_off / real_off - 1.0) < 0.15, (twin_off, real_off)
 
 
 @pytest.mark.xfail(reason="Milky Way fields 15-26 % short (docs/twin.md)", strict=True)
