@@ -3,32 +3,15 @@
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import pytest
+import tomllib
 
 #: The issue's minimal scenario file, as a dict (``[time]`` shortened per test).
-MINIMAL = {
-    "time": {"start_utc": "2027-06-01T00:00:00", "duration_s": 5700, "rate_hz": 1.0},
-    "orbit": {
-        "altitude_km": 550.0,
-        "eccentricity": 0.0,
-        "inclination_deg": 97.6,
-        "raan_deg": 30.0,
-        "arg_perigee_deg": 0.0,
-        "true_anomaly_deg": 0.0,
-    },
-    "attitude": {"law": "nadir"},
-    "sensor": {
-        "camera": "seed",
-        "mount_euler_deg": [150.0, 0.0, 0.0],
-        "exposure_s": 0.1,
-        "centroid_noise_px": 0.1,
-        "mag_limit": 5.5,
-        "sun_exclusion_deg": 35.0,
-        "earth_exclusion_deg": 20.0,
-        "moon_exclusion_deg": 10.0,
-    },
-}
+MINIMAL = tomllib.loads(
+    (Path(__file__).resolve().parents[2] / "examples" / "scenario_minimal.toml").read_text()
+)
 
 
 def scenario_dict(**tables) -> dict:
