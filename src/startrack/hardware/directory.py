@@ -18,7 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import re
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +26,7 @@ import numpy as np
 
 from startrack.errors import FrameFormatError, FrameIOError
 from startrack.hardware._frame import jyear_from_unix, unix_from_iso
-from startrack.hardware.source import BaseSource, opt_bool, opt_int, take_options
+from startrack.hardware.source import BaseSource, opt_bool, opt_int, option_schema
 
 __all__ = ["FRAME_SUFFIXES", "DirectorySource", "natural_key"]
 
@@ -79,6 +79,9 @@ class DirectorySource(BaseSource):
     """
 
     name = "dir"
+    spec_options = option_schema(
+        (str, "pattern dark flat"), (opt_bool, "loop"), (opt_int, "count")
+    )
 
     def __init__(
         self,
@@ -126,18 +129,6 @@ class DirectorySource(BaseSource):
             if np.any(flat_norm <= 0):
                 raise FrameFormatError(f"flat {flat}: has pixels <= 0 after normalisation")
             self._flat_norm = flat_norm.astype(np.float32)
-
-    @classmethod
-    def from_options(
-        cls, target: str, options: Mapping[str, Any], *, camera: Any = None, rng: Any = None
-    ) -> DirectorySource:
-        """Build from a spec's path and ``key=value`` options."""
-        opts = take_options(
-            f"dir:{target}",
-            options,
-            {"pattern": str, "dark": str, "flat": str, "loop": opt_bool, "count": opt_int},
-        )
-        return cls(target, camera=camera, **opts)
 
     @property
     def len_hint(self) -> int | None:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ import numpy as np
 from startrack.errors import CameraDisconnected, ConfigError
 from startrack.frames.gray import to_gray
 from startrack.hardware._frame import iso_utc, jyear_from_unix, make_frame, unix_from_iso
-from startrack.hardware.source import BaseSource, opt_bool, opt_float, opt_int, take_options
+from startrack.hardware.source import BaseSource, opt_bool, opt_float, opt_int, option_schema
 
 __all__ = ["OpenCVSource"]
 
@@ -100,6 +100,12 @@ class OpenCVSource(BaseSource):
     """
 
     name = "opencv"
+    spec_options = option_schema(
+        (opt_int, "count width_px height_px"),
+        (opt_float, "exposure_s gain"),
+        (opt_bool, "loop"),
+        (str, "start"),
+    )
 
     def __init__(
         self,
@@ -147,26 +153,6 @@ class OpenCVSource(BaseSource):
         except BaseException:
             self._cap.release()
             raise
-
-    @classmethod
-    def from_options(
-        cls, target: str, options: Mapping[str, Any], *, camera: Any = None, rng: Any = None
-    ) -> OpenCVSource:
-        """Build from a spec's target and ``key=value`` options."""
-        opts = take_options(
-            f"opencv:{target}",
-            options,
-            {
-                "count": opt_int,
-                "start": str,
-                "exposure_s": opt_float,
-                "gain": opt_float,
-                "width_px": opt_int,
-                "height_px": opt_int,
-                "loop": opt_bool,
-            },
-        )
-        return cls(target, camera=camera, **opts)
 
     # ------------------------------------------------------------------ capture
 

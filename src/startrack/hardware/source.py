@@ -33,7 +33,8 @@ import itertools
 import re
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from types import MappingProxyType
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -45,6 +46,7 @@ __all__ = [
     "FrameSource",
     "SourceSpec",
     "open_source",
+    "option_schema",
     "parse_options",
     "parse_source_spec",
 ]
@@ -77,15 +79,33 @@ class BaseSource:
 
     Subclasses implement ``_frames()`` (a generator of frames) and may override
     :meth:`close`.  ``count`` (``None``: all / endless) caps the iteration.
+    A source a spec names (``KIND:TARGET?key=value``, ``KIND`` its class's
+    ``name``) lists the options it takes in ``spec_options`` (an
+    :func:`option_schema`) and gets :meth:`from_options`.
     """
 
     name = "source"
+    #: The spec options the source takes: name -> converter of the option's text.
+    spec_options: ClassVar[Mapping[str, Callable[[Any], Any]]] = MappingProxyType({})
 
     def __init__(self, *, count: int | None = None) -> None:
         if count is not None and (int(count) != count or count < 0):
             raise ConfigError(f"count must be a non-negative integer or None, got {count!r}")
         self.count = None if count is None else int(count)
         self.closed = False
+
+    @classmethod
+    def from_options(
+        cls, target: str, options: Mapping[str, Any], *, camera: Any = None, rng: Any = None
+    ) -> Any:
+        """Build from a spec's target and ``key=value`` options (see ``spec_options``)."""
+        opts = take_options(f"{cls.name}:{target}", options, cls.spec_options)
+        return cls(target, camera=camera, **cls._spec_keywords(opts, rng=rng))
+
+    @classmethod
+    def _spec_keywords(cls, opts: dict[str, Any], *, rng: Any) -> dict[str, Any]:
+        """The constructor's keywords from converted spec options (``rng`` unused here)."""
+        return opts
 
     @property
     def len_hint(self) -> int | None:
@@ -314,6 +334,18 @@ def _factory(kind: str) -> Callable[..., FrameSource]:
 
 
 # --------------------------------------------------------------------------- option parsing
+
+
+def option_schema(
+    *groups: tuple[Callable[[Any], Any], str],
+) -> Mapping[str, Callable[[Any], Any]]:
+    """The schema of :func:`take_options` from ``(converter, "name name ...")`` groups.
+
+    >>> sorted(option_schema((opt_int, "count bits"), (opt_bool, "loop")))
+    ['bits', 'count', 'loop']
+    """
+    schema = {name: convert for convert, names in groups for name in names.split()}
+    return MappingProxyType(schema)
 
 
 def take_options(

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -26,7 +26,7 @@ from startrack.hardware.source import (
     opt_float,
     opt_int,
     opt_ints,
-    take_options,
+    option_schema,
 )
 
 __all__ = ["CENTROID_MODES", "SerialCameraSource"]
@@ -83,6 +83,16 @@ class SerialCameraSource(BaseSource):
     """
 
     name = "serial"
+    spec_options = option_schema(
+        # The link options of SerialCamera, then the source's own.
+        (opt_int, "baud retries damaged_retries chunk_bytes window"),
+        (opt_float, "timeout_s gap_s frame_timeout_s"),
+        (opt_int, "count bits reconnects window_px"),
+        (opt_float, "exposure_s gain reconnect_wait_s"),
+        (opt_bool, "skip_failed overlap prefetch"),
+        (opt_ints(4), "roi"),
+        (str, "centroids"),
+    )
 
     def __init__(
         self,
@@ -138,39 +148,11 @@ class SerialCameraSource(BaseSource):
             raise
 
     @classmethod
-    def from_options(
-        cls, target: str, options: Mapping[str, Any], *, camera: Any = None, rng: Any = None
-    ) -> SerialCameraSource:
-        """Build from a spec's device and ``key=value`` options."""
-        opts = take_options(
-            f"serial:{target}",
-            options,
-            {
-                "baud": opt_int,
-                "timeout_s": opt_float,
-                "gap_s": opt_float,
-                "retries": opt_int,
-                "chunk_bytes": opt_int,
-                "window": opt_int,
-                "damaged_retries": opt_int,
-                "frame_timeout_s": opt_float,
-                "count": opt_int,
-                "bits": opt_int,
-                "roi": opt_ints(4),
-                "exposure_s": opt_float,
-                "gain": opt_float,
-                "reconnects": opt_int,
-                "reconnect_wait_s": opt_float,
-                "skip_failed": opt_bool,
-                "centroids": str,
-                "window_px": opt_int,
-                "overlap": opt_bool,
-                "prefetch": opt_bool,
-            },
-        )
+    def _spec_keywords(cls, opts: dict[str, Any], *, rng: Any) -> dict[str, Any]:
+        """``skip_failed=1`` is ``on_error="skip"``; ``rng`` seeds the link."""
         if opts.pop("skip_failed", False):
             opts["on_error"] = "skip"
-        return cls(target, camera=camera, rng=rng, **opts)
+        return {**opts, "rng": rng}
 
     def _configure(self) -> None:
         cam = self.camera
