@@ -30,11 +30,9 @@ import numpy as np
 from startrack.errors import ConfigError, HardwareError
 from startrack.hardware.serial.emulator import (
     CameraEmulator,
-    EmulatorConfig,
     EmulatorStats,
     Hangup,
 )
-from startrack.hardware.serial.faults import FaultConfig
 from startrack.hardware.serial.protocol import (
     ANY_SEQ,
     MAX_PAYLOAD_BYTES,
@@ -378,8 +376,6 @@ class PtyEmulator:
     Parameters
     ----------
     source : FrameSource
-    config, faults, rng
-        As for :class:`CameraEmulator`.
     link : path, optional
         Also make this symlink point at the pty (re-pointed after each
         hang-up, like a USB camera that re-enumerates under the same name).
@@ -394,6 +390,8 @@ class PtyEmulator:
         frame or a long line).
     on_port : callable, optional
         Called with the port's path each time a new line is offered.
+    **emulator
+        ``config, faults, rng`` of the :class:`CameraEmulator` it runs.
 
     Examples
     --------
@@ -406,20 +404,18 @@ class PtyEmulator:
         self,
         source: Any,
         *,
-        config: EmulatorConfig | None = None,
-        faults: FaultConfig | None = None,
-        rng: np.random.Generator | int | None = None,
         link: str | os.PathLike[str] | None = None,
         port: str | None = None,
         baud: int | None = None,
         latency_ms: float = 0.0,
         on_port: Callable[[str], None] | None = None,
+        **emulator: Any,
     ) -> None:
         if baud is not None and baud <= 0:
             raise ConfigError(f"baud must be > 0, got {baud}")
         if not (latency_ms >= 0 and np.isfinite(latency_ms)):
             raise ConfigError(f"latency_ms must be finite and >= 0, got {latency_ms}")
-        self.emulator = CameraEmulator(source, config=config, faults=faults, rng=rng)
+        self.emulator = CameraEmulator(source, **emulator)
         self.link = None if link is None else os.fspath(link)
         self.device = port
         self.baud = baud
