@@ -5,13 +5,20 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Iterable
 from typing import Any
 
 from startrack.fileio import dumps_json
 
 __all__ = [
+    "CENTROID_METHODS",
+    "add_actions",
+    "add_centroid_method",
     "add_cluster_arguments",
     "add_observer_arguments",
+    "add_output_flags",
+    "add_vector_argument",
+    "args_for",
     "finite_float",
     "load_camera",
     "non_negative_float",
@@ -21,8 +28,12 @@ __all__ = [
     "positive_int",
     "print_json",
     "probability",
+    "progress_option",
     "require_pinhole",
 ]
+
+#: ``--method`` / ``--centroid-method`` choices (:func:`startrack.centroid.find_stars`).
+CENTROID_METHODS = ("cog", "wcog", "iwcog", "gauss")
 
 
 def print_json(obj: Any) -> None:
@@ -106,6 +117,58 @@ def require_pinhole(camera, *, what: str, spec: str | None = None):
     return require_model(camera, what=what, source=spec)
 
 
+def add_actions(
+    sub: argparse._SubParsersAction, name: str, *, help: str, description: str | None = None
+) -> argparse._SubParsersAction:
+    """``startrack NAME ACTION ...``: a command made of actions, one of which is required.
+
+    Returns the subparsers to add the actions to; the action's name lands in
+    ``args.<name>_command``.
+    """
+    p = sub.add_parser(name, help=help, description=description)
+    return p.add_subparsers(dest=f"{name}_command", metavar="ACTION", required=True)
+
+
+def add_output_flags(
+    p: argparse.ArgumentParser,
+    *,
+    json_help: str = "machine-readable output",
+    progress: bool = False,
+) -> None:
+    """``--no-progress`` (when the command shows ``progress``) and ``--json``.
+
+    Read ``--no-progress`` with :func:`progress_option`.
+    """
+    if progress:
+        p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help=json_help)
+
+
+def progress_option(args: argparse.Namespace) -> bool | None:
+    """The library's ``progress=``: False with ``--no-progress``, else None.
+
+    None is automatic: a bar when stderr is a terminal.
+    """
+    return False if args.no_progress else None
+
+
+def add_vector_argument(
+    p: argparse._ActionsContainer, flag: str, *, metavar: tuple[str, ...], help: str
+) -> None:
+    """``FLAG X Y Z``: one finite float per name in ``metavar`` (a vector option)."""
+    p.add_argument(flag, type=finite_float, nargs=len(metavar), metavar=metavar, help=help)
+
+
+def add_centroid_method(p: argparse.ArgumentParser, flag: str, *, help: str | None) -> None:
+    """``--method`` / ``--centroid-method``: one of :data:`CENTROID_METHODS`, default iwcog."""
+    p.add_argument(flag, choices=CENTROID_METHODS, default="iwcog", help=help)
+
+
+def args_for(args: argparse.Namespace, names: Iterable[str]) -> dict[str, Any]:
+    """``{name: args.name}``: the flags of ``names`` as keywords of the call they configure."""
+    return {name: getattr(args, name) for name in names}
+
+
 def add_observer_arguments(parser: argparse.ArgumentParser, *, what: str) -> None:
     """``--time``, ``--observer-velocity-km-s``, ``--observer-position-km`` (apparent sky).
 
@@ -121,20 +184,16 @@ def add_observer_arguments(parser: argparse.ArgumentParser, *, what: str) -> Non
             "the spacecraft's)"
         ),
     )
-    parser.add_argument(
-        "--observer-velocity-km-s",
-        type=finite_float,
-        nargs=3,
-        metavar=("VX", "VY", "VZ"),
-        help="spacecraft velocity relative to Earth's centre, GCRS axes, km/s (needs --time)",
-    )
-    parser.add_argument(
-        "--observer-position-km",
-        type=finite_float,
-        nargs=3,
-        metavar=("X", "Y", "Z"),
-        help="spacecraft position relative to Earth's centre, GCRS axes, km (needs --time)",
-    )
+    for flag, metavar, what, unit in (
+        ("--observer-velocity-km-s", ("VX", "VY", "VZ"), "velocity", "km/s"),
+        ("--observer-position-km", ("X", "Y", "Z"), "position", "km"),
+    ):
+        add_vector_argument(
+            parser,
+            flag,
+            metavar=metavar,
+            help=f"spacecraft {what} relative to Earth's centre, GCRS axes, {unit} (needs --time)",
+        )
 
 
 def observer_from_args(args: argparse.Namespace):

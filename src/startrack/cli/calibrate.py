@@ -12,6 +12,8 @@ import argparse
 import math
 
 from startrack.cli._common import (
+    add_actions,
+    add_output_flags,
     load_camera,
     non_negative_float,
     positive_int,
@@ -39,8 +41,7 @@ def estimator_name(text: str) -> str:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("calibrate", help="calibrate the camera (on orbit, ground)")
-    csub = p.add_subparsers(dest="calibrate_command", metavar="ACTION", required=True)
+    csub = add_actions(sub, "calibrate", help="calibrate the camera (on orbit, ground)")
 
     on = csub.add_parser(
         "onorbit",
@@ -90,8 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(robust chi-square per dof) before calibrating",
     )
     on.add_argument("--truth", metavar="F.toml", help="true camera: also report the errors")
-    on.add_argument("--no-progress", action="store_true", help="no progress bar")
-    on.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(on, progress=True)
     on.set_defaults(func=_onorbit)
 
     rep = csub.add_parser(
@@ -119,8 +119,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="comma-separated estimators (default: all of them, lse,paper-ekf,ekf,batch)",
     )
-    rep.add_argument("--no-progress", action="store_true", help="no progress bar")
-    rep.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(rep, progress=True)
     rep.set_defaults(func=_reproduce)
 
     try:

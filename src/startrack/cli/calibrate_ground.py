@@ -11,7 +11,14 @@ import math
 from pathlib import Path
 from typing import Any
 
-from startrack.cli._common import finite_float, non_negative_float, positive_int, print_json
+from startrack.cli._common import (
+    add_output_flags,
+    args_for,
+    finite_float,
+    non_negative_float,
+    positive_int,
+    print_json,
+)
 
 __all__ = ["register_ground"]
 
@@ -124,9 +131,8 @@ def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argpars
         help="render and centroid frames instead of point-level centroid noise",
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--out", metavar="DIR", help="write camera.toml, report.md, steps.json, PNGs")
-    p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(p, progress=True)
     p.set_defaults(func=_ground)
     return p
 
@@ -143,6 +149,19 @@ def _truth_camera(path: str | None):
         "distortion, tilt)",
         spec=path,
     )
+
+
+# Flags that are GroundConfig fields of the same name.
+_SAME_NAMES = (
+    "image_level",
+    "order",
+    "surface",
+    "mag_limit",
+    "angle_error_arcsec",
+    "clock_jitter_s",
+    "clock_offset_s",
+    "seed",
+)
 
 
 def _ground(args: argparse.Namespace) -> int:
@@ -162,20 +181,13 @@ def _ground(args: argparse.Namespace) -> int:
     cfg = GroundConfig(
         truth=truth,
         sigma_px=args.noise_px,
-        image_level=args.image_level,
         n_positions=args.positions,
         n_frames=args.frames,
         cone_angles_deg=tuple(args.cone_angle_deg) if args.cone_angle_deg else (5.0,),
         n_grid=args.grid,
-        order=args.order,
-        surface=args.surface,
         n_pointings=args.pointings,
-        mag_limit=args.mag_limit,
-        angle_error_arcsec=args.angle_error_arcsec,
-        clock_jitter_s=args.clock_jitter_s,
-        clock_offset_s=args.clock_offset_s,
-        seed=args.seed,
         progress=not args.no_progress,
+        **args_for(args, _SAME_NAMES),
     )
     steps, model = run_method(cfg, args.method)
     keys = model.toml_keys() if model is not None else {}

@@ -10,7 +10,15 @@ import argparse
 import math
 from pathlib import Path
 
-from startrack.cli._common import finite_float, non_negative_float, positive_int, print_json
+from startrack.cli._common import (
+    add_centroid_method,
+    add_output_flags,
+    args_for,
+    finite_float,
+    non_negative_float,
+    positive_int,
+    print_json,
+)
 
 __all__ = ["register_sky"]
 
@@ -88,10 +96,9 @@ def register_sky(calibrate_subparsers: argparse._SubParsersAction) -> argparse.A
         action="store_true",
         help="do not fit the centroider's pixel-phase bias (undersampled stars)",
     )
-    p.add_argument(
+    add_centroid_method(
+        p,
         "--centroid-method",
-        choices=("cog", "wcog", "iwcog", "gauss"),
-        default="iwcog",
         help="centroid method (default iwcog; gauss is slower, better on undersampled stars)",
     )
     p.add_argument("--passes", type=positive_int, default=1, help="fit -> re-match passes (1)")
@@ -100,8 +107,7 @@ def register_sky(calibrate_subparsers: argparse._SubParsersAction) -> argparse.A
     p.add_argument(
         "--stars-out", metavar="stars.ecsv", help="write every fitted star and its residual"
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(p, progress=True)
     p.set_defaults(func=_sky)
     return p
 
@@ -124,9 +130,7 @@ def _site(args: argparse.Namespace):
         longitude_deg=lon,
         height_m=height,
         pressure_hpa=pressure,
-        temperature_c=args.temperature_c,
-        relative_humidity=args.relative_humidity,
-        wavelength_um=args.wavelength_um,
+        **args_for(args, ("temperature_c", "relative_humidity", "wavelength_um")),
     )
 
 

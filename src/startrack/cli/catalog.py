@@ -6,14 +6,13 @@ import argparse
 
 import numpy as np
 
-from startrack.cli._common import finite_float, print_json
+from startrack.cli._common import add_actions, add_output_flags, finite_float, print_json
 
 __all__ = ["register"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("catalog", help="query the Hipparcos-2 catalog")
-    csub = p.add_subparsers(dest="catalog_command", metavar="ACTION", required=True)
+    csub = add_actions(sub, "catalog", help="query the Hipparcos-2 catalog")
     cone = csub.add_parser("cone", help="stars within a radius of a direction, brightest first")
     cone.add_argument("--ra-deg", type=finite_float, required=True, help="cone centre RA, deg")
     cone.add_argument("--dec-deg", type=finite_float, required=True, help="cone centre Dec, deg")
@@ -23,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--epoch", type=finite_float, default=None, help="Julian year of positions (2026.0)"
     )
     cone.add_argument("--limit", type=int, default=None, help="print at most this many stars")
-    cone.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(cone)
     cone.set_defaults(func=_cone)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import finite_float, print_json
+from startrack.cli._common import add_centroid_method, add_output_flags, finite_float, print_json
 
 __all__ = ["register"]
 
@@ -19,12 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("frame", metavar="FRAME", help="image file")
-    p.add_argument(
-        "--method",
-        choices=("cog", "wcog", "iwcog", "gauss"),
-        default="iwcog",
-        help="centroid method (default: iwcog)",
-    )
+    add_centroid_method(p, "--method", help="centroid method (default: iwcog)")
     p.add_argument(
         "--threshold-sigma",
         type=finite_float,
@@ -38,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--out", metavar="stars.ecsv", help="write the star table (.ecsv, .csv or .fits)"
     )
-    p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(p)
     p.set_defaults(func=_run)
 
 

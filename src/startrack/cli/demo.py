@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import positive_int, print_json
+from startrack.cli._common import add_output_flags, positive_int, print_json, progress_option
 
 __all__ = ["register"]
 
@@ -25,8 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--workers", type=positive_int, default=None, help="worker processes (default 2)"
     )
     p.add_argument("--out", default="demo-output", metavar="DIR", help="default demo-output/")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--json", action="store_true", help="machine-readable summary")
+    add_output_flags(p, json_help="machine-readable summary", progress=True)
     p.set_defaults(func=_demo)
 
 
@@ -42,7 +41,7 @@ def _demo(args: argparse.Namespace) -> int:
             f"{config.resolved_workers()} worker(s)...",
             flush=True,
         )
-    result = run_demo(config, progress=False if args.no_progress else None)
+    result = run_demo(config, progress=progress_option(args))
     if args.json:
         print_json(
             {

@@ -9,10 +9,15 @@ real line) or an existing port; ``info`` asks a camera what it is;
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from startrack.cli._common import (
+    add_actions,
+    add_output_flags,
+    args_for,
     non_negative_float,
+    non_negative_int,
     positive_float,
     positive_int,
     print_json,
@@ -25,16 +30,6 @@ __all__ = ["register"]
 _DEFAULT_BAUD = 921600
 
 
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
-
-
 def _add_link_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", required=True, metavar="DEVICE", help="serial device or pyserial URL")
     p.add_argument(
@@ -45,13 +40,13 @@ def _add_link_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--retries",
-        type=_count,
+        type=non_negative_int,
         default=8,
         help="resends when nothing comes back (default 8)",
     )
     p.add_argument(
         "--damaged-retries",
-        type=_count,
+        type=non_negative_int,
         default=40,
         metavar="N",
         help="resends when answers come back damaged, counted for a command or an image "
@@ -60,17 +55,11 @@ def _add_link_options(p: argparse.ArgumentParser) -> None:
 
 
 def _link_kwargs(args: argparse.Namespace) -> dict:
-    return {
-        "baud": args.baud,
-        "timeout_s": args.timeout_s,
-        "retries": args.retries,
-        "damaged_retries": args.damaged_retries,
-    }
+    return args_for(args, ("baud", "timeout_s", "retries", "damaged_retries"))
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("hardware", help="serial cameras and the camera emulator")
-    hsub = p.add_subparsers(dest="hardware_command", metavar="ACTION", required=True)
+    hsub = add_actions(sub, "hardware", help="serial cameras and the camera emulator")
 
     emu = hsub.add_parser(
         "emulate",
@@ -152,7 +141,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     emu.add_argument(
         "--disconnect-after",
-        type=_count,
+        type=non_negative_int,
         default=None,
         metavar="N",
         help="hang up when asked for frame N+1 (then offer a fresh line)",
@@ -180,12 +169,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     info = hsub.add_parser("info", help="ask a serial camera what it is")
     _add_link_options(info)
-    info.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(info)
     info.set_defaults(func=_info)
 
     cap = hsub.add_parser("capture", help="capture N frames from a serial camera as FITS")
     _add_link_options(cap)
-    cap.add_argument("--count", type=_count, required=True, metavar="N", help="frames to capture")
+    cap.add_argument(
+        "--count", type=non_negative_int, required=True, metavar="N", help="frames to capture"
+    )
     cap.add_argument("--out", required=True, metavar="DIR", help="output directory")
     cap.add_argument(
         "--bits", type=int, choices=(8, 12, 16), default=None, help="pixel format on the wire"
@@ -215,8 +206,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="fail a frame not read after S seconds (default: only the retry budget limits it)",
     )
-    cap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    cap.add_argument("--json", action="store_true", help="machine-readable summary")
+    add_output_flags(cap, json_help="machine-readable summary", progress=True)
     cap.set_defaults(func=_capture)
 
 
@@ -227,14 +217,7 @@ def _emulate(args: argparse.Namespace) -> int:
     from startrack.hardware import open_source
     from startrack.hardware.serial import EmulatorConfig, FaultConfig, PtyEmulator
 
-    faults = FaultConfig(
-        drop_rate=args.drop_rate,
-        rx_drop_rate=args.rx_drop_rate,
-        corrupt_rate=args.corrupt_rate,
-        garbage_rate=args.garbage_rate,
-        delay_ms=args.delay_ms,
-        disconnect_after=args.disconnect_after,
-    )
+    faults = FaultConfig(**args_for(args, (f.name for f in dataclasses.fields(FaultConfig))))
     spec = args.source
     source = open_source(spec, rng=args.seed) if spec.startswith("sim") else open_source(spec)
     # Directory sources repeat so the camera never runs dry.
@@ -261,11 +244,9 @@ def _emulate(args: argparse.Namespace) -> int:
         config=config,
         faults=faults,
         rng=args.seed,
-        link=args.link,
         port=None if args.pty else args.port,
-        baud=args.baud,
-        latency_ms=args.latency_ms,
         on_port=announce,
+        **args_for(args, ("link", "baud", "latency_ms")),
     )
     stop = threading.Event()
 

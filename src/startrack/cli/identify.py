@@ -7,6 +7,8 @@ from pathlib import Path
 
 from startrack.cli._common import (
     add_observer_arguments,
+    add_output_flags,
+    add_vector_argument,
     finite_float,
     observer_from_args,
     print_json,
@@ -27,10 +29,9 @@ def _add_camera_flags(p: argparse.ArgumentParser) -> None:
         help="horizontal field of view, deg: square pixels, principal point at the image centre "
         "(about: the plate scale is searched within +-25 %%)",
     )
-    g.add_argument(
+    add_vector_argument(
+        g,
         "--fov-range-deg",
-        type=finite_float,
-        nargs=2,
         metavar=("LO", "HI"),
         help="blind solve: the horizontal field of view lies somewhere in [LO, HI] deg "
         "(square pixels, principal point at the centre; a pattern database over the range "
@@ -39,7 +40,7 @@ def _add_camera_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--mag-limit", type=finite_float, default=None, help="database magnitude limit (auto)"
     )
-    p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(p)
     add_observer_arguments(
         p,
         what="matches against the stars' apparent directions and reports the attitude in "

@@ -7,12 +7,15 @@ import dataclasses
 import sys
 
 from startrack.cli._common import (
+    add_centroid_method,
     add_cluster_arguments,
     add_observer_arguments,
+    add_output_flags,
     non_negative_int,
     observer_from_args,
     positive_int,
     print_json,
+    progress_option,
 )
 
 __all__ = ["register"]
@@ -60,9 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(startrack.calibrate.onorbit.ESTIMATORS)",
     )
     run.add_argument("--seed", type=non_negative_int, default=0, help="seed of simulated frames")
-    run.add_argument(
-        "--centroid-method", default="iwcog", choices=("cog", "wcog", "iwcog", "gauss")
-    )
+    add_centroid_method(run, "--centroid-method", help=None)
     run.add_argument(
         "--tracking",
         choices=("auto", "on", "off"),
@@ -79,8 +80,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     run.add_argument("--out", required=True, metavar="DIR", help="report directory")
     add_cluster_arguments(run, scheduler_note=_SEE_OUT)
-    run.add_argument("--no-progress", action="store_true", help="no progress bar")
-    run.add_argument("--json", action="store_true", help="print the report summary as JSON")
+    add_output_flags(run, json_help="print the report summary as JSON", progress=True)
     run.set_defaults(func=_run)
 
     # ------------------------------------------------------------------ dataset
@@ -124,13 +124,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     ds.add_argument("--camera", metavar="F.toml", help="camera (default: the seed sensor)")
     ds.add_argument("--seed", type=non_negative_int, default=0, help="master seed (default 0)")
-    ds.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ds.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(ds, progress=True)
     ds.set_defaults(func=_dataset)
     dsub = ds.add_subparsers(dest="dataset_command", metavar="ACTION")
     ver = dsub.add_parser("verify", help="check every file of a dataset against its manifest")
     ver.add_argument("dir", metavar="DIR")
-    ver.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(ver)
     ver.set_defaults(func=_verify)
 
     # ------------------------------------------------------------------ matches
@@ -176,7 +175,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         mt, what="one time (and observer) for every frame, overriding what the files record"
     )
     mt.add_argument("--out", required=True, metavar="matches.ecsv")
-    mt.add_argument("--json", action="store_true", help="machine-readable output")
+    add_output_flags(mt)
     mt.set_defaults(func=_matches)
 
 
@@ -217,7 +216,7 @@ def _run(args: argparse.Namespace) -> int:
         config,
         workers=args.workers,
         scheduler=args.scheduler,
-        progress=False if args.no_progress else None,
+        progress=progress_option(args),
     )
     report = write_report(result, out)
     summary = result.summary()
@@ -285,7 +284,7 @@ def _dataset(args: argparse.Namespace) -> int:
         args.out,
         workers=args.workers,
         scheduler=args.scheduler,
-        progress=False if args.no_progress else None,
+        progress=progress_option(args),
     )
     info = {
         "out": str(result.out_dir),

@@ -7,6 +7,8 @@ import time
 
 from startrack.cli._common import (
     add_observer_arguments,
+    add_output_flags,
+    add_vector_argument,
     finite_float,
     load_camera,
     observer_from_args,
@@ -35,10 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--camera", metavar="FILE.toml", help="camera TOML (default: the seed paper's sensor)"
     )
     p.add_argument("--exposure-s", type=finite_float, default=0.1, help="exposure, s (0.1)")
-    p.add_argument(
+    add_vector_argument(
+        p,
         "--rate-deg-per-s",
-        type=finite_float,
-        nargs=3,
         metavar=("WX", "WY", "WZ"),
         help="camera angular rate in the camera frame, deg/s (motion smear)",
     )
@@ -96,7 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="output image: .fits, .png, .tiff, .exr or .npz",
     )
     p.add_argument("--preview", metavar="PREVIEW.png", help="also write a labelled preview PNG")
-    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    add_output_flags(p, json_help="print a JSON summary")
     p.set_defaults(func=_run)
 
 

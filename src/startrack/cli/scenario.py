@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import add_cluster_arguments, positive_int, print_json
+from startrack.cli._common import (
+    add_actions,
+    add_cluster_arguments,
+    add_output_flags,
+    args_for,
+    positive_int,
+    print_json,
+    progress_option,
+)
 
 __all__ = ["register"]
 
@@ -22,12 +30,12 @@ def _common(p: argparse.ArgumentParser) -> None:
         "--frames", type=positive_int, metavar="N", help="only the first N frames (a quick look)"
     )
     add_cluster_arguments(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    add_output_flags(p, json_help="print the report as JSON", progress=True)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    sc = sub.add_parser(
+    ssub = add_actions(
+        sub,
         "scenario",
         help="mission scenarios: orbit, attitude law, sensor mount -> performance report",
         description=(
@@ -36,7 +44,6 @@ def register(sub: argparse._SubParsersAction) -> None:
             "low-frequency error and noise per axis) and availability."
         ),
     )
-    ssub = sc.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
     run = ssub.add_parser(
         "run",
         help="run a scenario and write report.md, report.json, attitude.ecsv and plots",
@@ -73,8 +80,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     sw.set_defaults(func=_sweep)
 
 
-def _progress(args: argparse.Namespace) -> bool | None:
-    return False if args.no_progress else None
+def _run_options(args: argparse.Namespace) -> dict:
+    """The keywords of run_scenario and run_sweep that the flags of :func:`_common` set."""
+    return {
+        **args_for(args, ("level", "workers", "scheduler")),
+        "n_frames": args.frames,
+        "progress": progress_option(args),
+    }
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -83,15 +95,7 @@ def _run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.file)
     out = check_writable_dir(args.out)
-    result = run_scenario(
-        scenario,
-        level=args.level,
-        calibrate=args.calibrate,
-        workers=args.workers,
-        scheduler=args.scheduler,
-        n_frames=args.frames,
-        progress=_progress(args),
-    )
+    result = run_scenario(scenario, calibrate=args.calibrate, **_run_options(args))
     report = write_report(result, out)
     if args.json:
         print_json(report.data)
@@ -105,16 +109,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.file)
     vary = parse_vary(args.vary)
-    data = run_sweep(
-        scenario,
-        vary,
-        args.out,
-        level=args.level,
-        workers=args.workers,
-        scheduler=args.scheduler,
-        n_frames=args.frames,
-        progress=_progress(args),
-    )
+    data = run_sweep(scenario, vary, args.out, **_run_options(args))
     if args.json:
         print_json(data)
     else:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from startrack.cli._common import print_json
+from startrack.cli._common import add_output_flags, print_json
 
 __all__ = ["register"]
 
@@ -20,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "run after an install pays the compilation; later runs take well under a second."
         ),
     )
-    p.add_argument("--json", action="store_true", help="seconds per stage on stdout, as JSON")
+    add_output_flags(p, json_help="seconds per stage on stdout, as JSON")
     p.set_defaults(func=_warmup)
 
 

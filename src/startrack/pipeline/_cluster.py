@@ -44,7 +44,9 @@ def _probe(address: str) -> None:
 
 
 @contextlib.contextmanager
-def dask_client(*, workers: int = 1, scheduler: str | None = None) -> Iterator[Any]:
+def dask_client(
+    *, workers: int = 1, scheduler: str | None = None, client: Any = None
+) -> Iterator[Any]:
     """Yield a ``distributed.Client`` (or ``None`` for in-process execution).
 
     Parameters
@@ -54,6 +56,9 @@ def dask_client(*, workers: int = 1, scheduler: str | None = None) -> Iterator[A
     scheduler : str, optional
         Address of an existing scheduler (``tcp://HOST:PORT``); overrides
         ``workers``.
+    client : distributed.Client, optional
+        A client the caller already holds: yielded as it is (and left open),
+        whatever ``workers`` and ``scheduler`` say.
 
     Raises
     ------
@@ -62,6 +67,9 @@ def dask_client(*, workers: int = 1, scheduler: str | None = None) -> Iterator[A
     ConfigError
         When ``workers`` is not a positive integer.
     """
+    if client is not None:
+        yield client
+        return
     if scheduler is None and (not isinstance(workers, int) or workers < 1):
         raise ConfigError(f"workers must be a positive integer, got {workers!r}")
     if scheduler is None and workers == 1:

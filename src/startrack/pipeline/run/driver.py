@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -388,11 +387,7 @@ def run_pipeline(
             on_frame(res)
 
     try:
-        with (
-            contextlib.nullcontext(client)
-            if client is not None
-            else dask_client(workers=workers, scheduler=scheduler)
-        ) as active:
+        with dask_client(workers=workers, scheduler=scheduler, client=client) as active:
             n_workers, t_loop = process_frames(
                 active, config, source, done, workers=workers, tracking=tracking
             )

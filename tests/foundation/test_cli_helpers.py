@@ -1,0 +1,82 @@
+"""The argparse helpers every command shares (``startrack.cli._common``)."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from startrack.centroid import METHODS
+from startrack.cli._common import (
+    CENTROID_METHODS,
+    add_actions,
+    add_centroid_method,
+    add_output_flags,
+    add_vector_argument,
+    args_for,
+    progress_option,
+)
+from startrack.cli.main import ArgumentParser, build_parser
+
+
+def _parser() -> ArgumentParser:
+    return ArgumentParser(prog="t")
+
+
+def test_output_flags_and_progress_option():
+    p = _parser()
+    add_output_flags(p, progress=True)
+    assert progress_option(p.parse_args([])) is None  # automatic: a bar on a terminal
+    assert progress_option(p.parse_args(["--no-progress"])) is False
+    assert p.parse_args(["--json"]).json is True
+    bare = _parser()
+    add_output_flags(bare)  # no progress bar to switch off: no --no-progress
+    with pytest.raises(SystemExit):
+        bare.parse_args(["--no-progress"])
+
+
+def test_vector_argument_takes_one_finite_float_per_name(capsys):
+    p = _parser()
+    add_vector_argument(p, "--v", metavar=("X", "Y", "Z"), help="a vector")
+    assert p.parse_args(["--v", "1", "-2.5", "3e3"]).v == [1.0, -2.5, 3000.0]
+    for bad in (["--v", "1", "2"], ["--v", "1", "nan", "2"]):
+        with pytest.raises(SystemExit) as info:
+            p.parse_args(bad)
+        assert info.value.code == 2
+    assert "must be finite: 'nan'" in capsys.readouterr().err
+
+
+def test_actions_are_required_and_land_in_name_command(capsys):
+    top = _parser()
+    actions = add_actions(top.add_subparsers(dest="command"), "thing", help="things")
+    actions.add_parser("show")
+    assert top.parse_args(["thing", "show"]).thing_command == "show"
+    with pytest.raises(SystemExit) as info:
+        top.parse_args(["thing"])
+    assert info.value.code == 2
+    assert "required: ACTION" in capsys.readouterr().err
+
+
+def test_centroid_method_choices_are_the_library_methods():
+    assert set(CENTROID_METHODS) == set(METHODS)
+    p = _parser()
+    add_centroid_method(p, "--method", help=None)
+    assert p.parse_args([]).method == "iwcog"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--method", "median"])
+
+
+def test_args_for_picks_the_named_flags():
+    ns = argparse.Namespace(a=1, b="x", c=None)
+    assert args_for(ns, ("a", "c")) == {"a": 1, "c": None}
+    with pytest.raises(AttributeError):
+        args_for(ns, ("d",))
+
+
+@pytest.mark.parametrize("command", ["camera", "catalog", "calibrate", "hardware", "scenario"])
+def test_every_action_command_needs_its_action(command, capsys):
+    with pytest.raises(SystemExit) as info:
+        build_parser().parse_args([command])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "ACTION" in err
