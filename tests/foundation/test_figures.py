@@ -7,7 +7,7 @@ import struct
 import pytest
 
 from startrack.errors import FrameIOError
-from startrack.figures import new_figure, save_figure
+from startrack.figures import new_figure, save_figure, write_plots
 
 
 def _png_size_px(path) -> tuple[int, int]:
@@ -62,3 +62,26 @@ def test_failed_save_keeps_the_old_file_and_leaves_no_temporary(tmp_path, monkey
 def test_figure_is_not_registered_with_pyplot():
     # A pyplot figure has a canvas manager (a window, even under Agg); ours has none.
     assert new_figure((1.0, 1.0)).canvas.manager is None
+
+
+def test_write_plots_lists_the_plots_written_in_order(tmp_path):
+    def draw(result, path):
+        fig = new_figure((1.0, 1.0))
+        fig.text(0.5, 0.5, result)
+        return save_figure(fig, path)
+
+    def nothing_to_show(result, path):
+        return None
+
+    written = write_plots(
+        "x",
+        tmp_path,
+        (
+            ("b plot", "b.png", draw),
+            ("empty", "e.png", nothing_to_show),
+            ("a plot", "a.png", draw),
+        ),
+    )
+    assert list(written.items()) == [("b plot", "b.png"), ("a plot", "a.png")]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.png"]
+    assert _png_size_px(tmp_path / "a.png") == (110, 110)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from startrack.figures import new_figure, save_figure
+from startrack.figures import new_figure, save_figure, write_plots
 from startrack.fileio import atomic_write_json, atomic_write_text
 
 __all__ = [
@@ -473,15 +473,20 @@ def write_report(
     from startrack.fileio import check_writable_dir
 
     out = check_writable_dir(out_dir)
-    plots: dict[str, str] = {}
-    for label, name, fn in (
-        ("identified stars", "frame_identified.png", plot_frame),
-        ("attitude error", "attitude_error_hist.png", plot_attitude_errors),
-        ("calibration convergence", "calibration_convergence.png", plot_convergence),
-        ("centroid error against magnitude", "centroid_error_vs_mag.png", plot_centroid_errors),
-    ):
-        if fn(result, out / name) is not None:
-            plots[label] = name
+    plots = write_plots(
+        result,
+        out,
+        (
+            ("identified stars", "frame_identified.png", plot_frame),
+            ("attitude error", "attitude_error_hist.png", plot_attitude_errors),
+            ("calibration convergence", "calibration_convergence.png", plot_convergence),
+            (
+                "centroid error against magnitude",
+                "centroid_error_vs_mag.png",
+                plot_centroid_errors,
+            ),
+        ),
+    )
     frames = result.frames
     mag = np.concatenate([f.centroid_mag for f in frames]) if frames else np.zeros(0)
     bins = magnitude_bins(

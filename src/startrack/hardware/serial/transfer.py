@@ -161,11 +161,12 @@ class _Transfer:
         self.sent: dict[int, _Request] = {}  # this transfer's READs by seq (late answers)
         self.min_failures: dict[int, int] = {}
         self.silent_rounds = 0
+        # Named as the TransferStats fields they fill.
         self.counts = dict.fromkeys(
             (
                 "requests",
                 "retries",
-                "resent",
+                "bytes_resent",
                 "lost",
                 "corrupt",
                 "truncated",
@@ -217,7 +218,7 @@ class _Transfer:
             self.counts["requests"] += 1
             if again:
                 self.counts["retries"] += 1
-                self.counts["resent"] += length
+                self.counts["bytes_resent"] += length
         if self.fence and self.inflight and not self.todo:
             last = next(reversed(self.inflight.values()))
             if last.length:  # the newest request is a READ: frame it with fences
@@ -441,7 +442,7 @@ class _Transfer:
         c = self.counts
         link_stats = self.link.stats
         link_stats.retries += c["retries"]
-        link_stats.bytes_resent += c["resent"]
+        link_stats.bytes_resent += c["bytes_resent"]
         link_stats.lost_answers += c["lost"]
         link_stats.corrupt_answers += c["corrupt"]
         link_stats.truncated_answers += c["truncated"]
@@ -452,16 +453,7 @@ class _Transfer:
             self.on_progress(self.n, self.n)
         stats = TransferStats(
             image_bytes=self.n,
-            requests=c["requests"],
-            retries=c["retries"],
-            bytes_resent=c["resent"],
-            lost=c["lost"],
-            corrupt=c["corrupt"],
-            truncated=c["truncated"],
-            naks=c["naks"],
-            stale=c["stale"],
-            gap_waits=c["gap_waits"],
-            timeouts=c["timeouts"],
+            **c,  # the counters are named as the fields they fill
             elapsed_s=elapsed,
             effective_bytes_per_s=self.n / elapsed if elapsed > 0 else math.inf,
             window=self.window,
