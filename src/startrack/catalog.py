@@ -43,6 +43,10 @@ _MAS_TO_RAD = np.pi / (180.0 * 3600.0 * 1000.0)
 # HIP, RArad, DErad, Plx, pmRA, pmDE, Hpmag, B-V, V-I.
 _HIP2_COLUMNS = (0, 4, 5, 6, 7, 8, 19, 23, 25)
 _CACHE_FORMAT = 1
+# The per-star columns of a Catalog (constructor keywords and cache keys); the
+# optional ones a user catalog may leave out.
+_OPTIONAL_COLUMNS = ("pm_ra_mas_per_yr", "pm_dec_mas_per_yr", "parallax_mas", "bv_mag")
+_COLUMNS = ("hip", "ra_rad", "dec_rad", "mag", *_OPTIONAL_COLUMNS)
 
 
 def cache_dir() -> Path:
@@ -201,18 +205,8 @@ class Catalog:
         if not path.is_file():
             raise CatalogError(f"catalog file not found: {path}")
         arrays = cls._load_hip2_arrays(path, use_cache=use_cache)
-        cat = cls(
-            hip=arrays["hip"],
-            ra_rad=arrays["ra_rad"],
-            dec_rad=arrays["dec_rad"],
-            mag=arrays["mag"],
-            pm_ra_mas_per_yr=arrays["pm_ra_mas_per_yr"],
-            pm_dec_mas_per_yr=arrays["pm_dec_mas_per_yr"],
-            parallax_mas=arrays["parallax_mas"],
-            bv_mag=arrays["bv_mag"],
-            epoch_jyear=CATALOG_EPOCH_JYEAR,
-            name="hipparcos-2",
-        )
+        columns = {k: arrays[k] for k in _COLUMNS}
+        cat = cls(**columns, epoch_jyear=CATALOG_EPOCH_JYEAR, name="hipparcos-2")
         if mag_limit is not None:
             cat = cat.brighter_than(mag_limit)
         target = _epoch_to_jyear(epoch_jyear)
@@ -264,16 +258,10 @@ class Catalog:
         ``pm_dec_mas_per_yr``, ``parallax_mas``, ``bv_mag``.  Positions are at
         ``epoch_jyear`` (default J1991.25).
         """
-        from astropy.table import Table
+        from startrack.fileio import read_table
 
         path = Path(path)
-        if not path.is_file():
-            raise CatalogError(f"catalog file not found: {path}")
-        fmt = "ascii.ecsv" if path.suffix.lower() == ".ecsv" else "ascii.csv"
-        try:
-            table = Table.read(path, format=fmt)
-        except Exception as exc:  # astropy raises many types for bad text
-            raise CatalogError(f"cannot read catalog {path} as {fmt}: {exc}") from None
+        table = read_table(path, what="catalog", error=CatalogError)
         names = set(table.colnames)
 
         def pick(*options: str) -> str | None:
@@ -293,11 +281,7 @@ class Catalog:
             ra = np.radians(ra)
         if dec_col.endswith("_deg"):
             dec = np.radians(dec)
-        optional = {
-            k: np.asarray(table[k], float)
-            for k in ("pm_ra_mas_per_yr", "pm_dec_mas_per_yr", "parallax_mas", "bv_mag")
-            if k in names
-        }
+        optional = {k: np.asarray(table[k], float) for k in _OPTIONAL_COLUMNS if k in names}
         return cls(
             hip=np.asarray(table[id_col]),
             ra_rad=ra,
@@ -318,18 +302,13 @@ class Catalog:
     def __getitem__(self, index: ArrayLike) -> Catalog:
         """A sub-catalog from an integer index array or boolean mask."""
         idx = np.asarray(index)
-        return Catalog(
-            hip=self.hip[idx],
-            ra_rad=self.ra_rad[idx],
-            dec_rad=self.dec_rad[idx],
-            mag=self.mag[idx],
-            pm_ra_mas_per_yr=self.pm_ra_mas_per_yr[idx],
-            pm_dec_mas_per_yr=self.pm_dec_mas_per_yr[idx],
-            parallax_mas=self.parallax_mas[idx],
-            bv_mag=self.bv_mag[idx],
-            epoch_jyear=self.epoch_jyear,
-            name=self.name,
-        )
+        return self._with({k: getattr(self, k)[idx] for k in _COLUMNS})
+
+    def _with(self, columns: dict[str, NDArray], *, epoch_jyear: float | None = None) -> Catalog:
+        """A catalog of the same name with ``columns`` replacing this one's."""
+        merged = {k: getattr(self, k) for k in _COLUMNS} | columns
+        epoch = self.epoch_jyear if epoch_jyear is None else epoch_jyear
+        return Catalog(**merged, epoch_jyear=epoch, name=self.name)
 
     def brighter_than(self, mag_limit: float) -> Catalog:
         """Stars with ``mag <= mag_limit``."""
@@ -376,19 +355,13 @@ class Catalog:
             -1,
         )
         mu_mas = mu / _MAS_TO_RAD
-        out = Catalog(
-            hip=self.hip,
-            ra_rad=new_ra,
-            dec_rad=new_dec,
-            mag=self.mag,
-            pm_ra_mas_per_yr=np.sum(mu_mas * p2, axis=1),
-            pm_dec_mas_per_yr=np.sum(mu_mas * q2, axis=1),
-            parallax_mas=self.parallax_mas,
-            bv_mag=self.bv_mag,
-            epoch_jyear=target,
-            name=self.name,
-        )
-        return out
+        moved = {
+            "ra_rad": new_ra,
+            "dec_rad": new_dec,
+            "pm_ra_mas_per_yr": np.sum(mu_mas * p2, axis=1),
+            "pm_dec_mas_per_yr": np.sum(mu_mas * q2, axis=1),
+        }
+        return self._with(moved, epoch_jyear=target)
 
     def vectors_at_epoch(
         self, epoch: Any, *, rows: ArrayLike | None = None

@@ -35,6 +35,7 @@ __all__ = [
     "atomic_write_text",
     "check_writable_dir",
     "dumps_json",
+    "read_table",
     "sha256_file",
     "to_jsonable",
 ]
@@ -210,3 +211,21 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def read_table(path: str | os.PathLike[str], *, what: str, error: type[Exception] = FrameIOError):
+    """An astropy ``Table`` from an ECSV (``.ecsv``) or CSV (any other suffix) file.
+
+    A missing or unreadable file raises ``error`` with one line naming ``what``
+    the file was for (e.g. ``"catalog"``), the path and astropy's reason.
+    """
+    from astropy.table import Table
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{what} file not found: {path}")
+    fmt = "ascii.ecsv" if path.suffix.lower() == ".ecsv" else "ascii.csv"
+    try:
+        return Table.read(path, format=fmt)
+    except Exception as exc:  # astropy raises many types for malformed text
+        raise error(f"cannot read {what} file {path} as {fmt}: {exc}") from None

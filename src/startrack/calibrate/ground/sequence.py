@@ -151,18 +151,9 @@ class GroundConfig:
     def initial_camera(self) -> Camera:
         if self.initial is not None:
             return self.initial
-        return self.truth.replace(
-            f_mm=41.0,
-            x0_mm=0.045,
-            y0_mm=0.015,
-            k1_per_mm2=0.0,
-            k2_per_mm4=0.0,
-            p1=0.0,
-            p2=0.0,
-            tilt_rad=0.0,
-            tilt_azimuth_rad=0.0,
-            rotation_rad=0.0,
-        )
+        # The paper's design values on the truth's detector.
+        geometry = ("width_px", "height_px", "pitch_mm")
+        return Camera.seed_initial_guess().replace(**{k: getattr(self.truth, k) for k in geometry})
 
     def rng(self, method: str) -> np.random.Generator:
         """The step's own generator (independent of the other steps)."""

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from startrack.errors import CalibrationError
-from startrack.fileio import atomic_path
+from startrack.fileio import atomic_path, read_table
 
 __all__ = ["APPARENT_COLUMNS", "MATCH_COLUMNS", "Matches"]
 
@@ -140,15 +140,11 @@ class Matches:
 
     def __getitem__(self, index: ArrayLike) -> Matches:
         idx = np.asarray(index)
-        return Matches(
-            frame=self.frame[idx],
-            hip=self.hip[idx],
-            x_px=self.x_px[idx],
-            y_px=self.y_px[idx],
-            sigma_px=self.sigma_px[idx],
-            u_icrs=self.u_icrs[idx],
-            u_app=None if self.u_app is None else self.u_app[idx],
-        )
+        return Matches(**{k: None if v is None else v[idx] for k, v in self._columns().items()})
+
+    def _columns(self) -> dict[str, NDArray | None]:
+        """Every per-star array, by field name (all of them are per star)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     def with_sigma_scale(self, scale: float) -> Matches:
         """A copy with every ``sigma_px`` multiplied by ``scale`` (> 0)."""
@@ -269,14 +265,12 @@ class Matches:
                 "some matches have apparent directions (ux_app...) and some do not: give every "
                 "frame's time and observer, or none"
             )
+        columns = [p._columns() for p in parts]
         return cls(
-            frame=np.concatenate([p.frame for p in parts]),
-            hip=np.concatenate([p.hip for p in parts]),
-            x_px=np.concatenate([p.x_px for p in parts]),
-            y_px=np.concatenate([p.y_px for p in parts]),
-            sigma_px=np.concatenate([p.sigma_px for p in parts]),
-            u_icrs=np.concatenate([p.u_icrs for p in parts]),
-            u_app=np.concatenate([p.u_app for p in parts]) if with_app == {True} else None,
+            **{
+                k: None if v is None else np.concatenate([c[k] for c in columns])
+                for k, v in columns[0].items()
+            }
         )
 
     # ------------------------------------------------------------------ files
@@ -284,18 +278,8 @@ class Matches:
         """An astropy Table with the contract columns (and the apparent ones when known)."""
         from astropy.table import Table
 
-        table = Table(
-            {
-                "frame": self.frame,
-                "hip": self.hip,
-                "x_px": self.x_px,
-                "y_px": self.y_px,
-                "sigma_px": self.sigma_px,
-                "ux_icrs": self.u_icrs[:, 0],
-                "uy_icrs": self.u_icrs[:, 1],
-                "uz_icrs": self.u_icrs[:, 2],
-            }
-        )
+        values = [self.frame, self.hip, self.x_px, self.y_px, self.sigma_px, *self.u_icrs.T]
+        table = Table(dict(zip(MATCH_COLUMNS, values, strict=True)))
         if self.u_app is not None:
             for k, name in enumerate(APPARENT_COLUMNS):
                 table[name] = self.u_app[:, k]
@@ -309,14 +293,4 @@ class Matches:
     @classmethod
     def read(cls, path: str | Path) -> Matches:
         """Read an ECSV (or CSV) matches file."""
-        from astropy.table import Table
-
-        path = Path(path)
-        if not path.is_file():
-            raise CalibrationError(f"matches file not found: {path}")
-        fmt = "ascii.ecsv" if path.suffix.lower() == ".ecsv" else "ascii.csv"
-        try:
-            table = Table.read(path, format=fmt)
-        except Exception as exc:  # astropy raises many types for malformed text
-            raise CalibrationError(f"cannot read matches file {path}: {exc}") from None
-        return cls.from_table(table)
+        return cls.from_table(read_table(path, what="matches", error=CalibrationError))

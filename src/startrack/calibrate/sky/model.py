@@ -28,6 +28,7 @@ it: the second is below a millipixel on the ESA frames, whose stars have a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -93,17 +94,9 @@ class SkyStars:
         return int(self.frame.size)
 
     def __getitem__(self, index) -> SkyStars:
-        return SkyStars(
-            frame=self.frame[index],
-            x_px=self.x_px[index],
-            y_px=self.y_px[index],
-            sigma_px=self.sigma_px[index],
-            world=self.world[index],
-            mag=self.mag[index],
-            hip=self.hip[index],
-            phase_x_px=None if self.phase_x_px is None else self.phase_x_px[index],
-            phase_y_px=None if self.phase_y_px is None else self.phase_y_px[index],
-        )
+        # Every field is a per-star array (or None).
+        rows = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return SkyStars(**{k: None if v is None else v[index] for k, v in rows.items()})
 
     def phase_bias(self, amplitude_px: Sequence[float]) -> tuple[NDArray, NDArray]:
         """The pixel-phase bias of every star for amplitudes ``(a_x, a_y)``, px."""
