@@ -29,14 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 from startrack.calibrate.ground.equipment import ARCSEC_PER_RAD
-from startrack.calibrate.ground.focal_length import (
-    pair_angle_residuals,
-    radius_from_principal_point,
-)
-from startrack.calibrate.ground.sky import SkyObservations, lsq_sigmas, star_pairs
+from startrack.calibrate.ground.focal_length import fit_pair_angles, radius_from_principal_point
+from startrack.calibrate.ground.sky import SkyObservations, star_pairs
 from startrack.camera import Camera
 from startrack.errors import CalibrationError
 
@@ -262,19 +258,8 @@ def fit_distortion(
         "f_mm": 0.01,
     }
     x_scale = np.array([scales[n] for n in names])
-    p0 = np.array([getattr(camera, n) for n in names])
-
-    def resid(p: NDArray) -> NDArray:
-        cam = camera.replace(**dict(zip(names, p, strict=True)))
-        return pair_angle_residuals(cam, obs, i, j) * ARCSEC_PER_RAD
-
-    sol = least_squares(resid, p0, x_scale=x_scale, method="lm", xtol=1e-14, ftol=1e-14)
-    res = sol.fun
-    sig = lsq_sigmas(sol, names)
-    best = camera.replace(**dict(zip(names, (float(v) for v in sol.x), strict=True)))
-    return _result(
-        best, sigma=sig, n_pairs=int(i.size), rms_arcsec=float(np.sqrt(np.mean(res * res)))
-    )
+    best, sig, rms = fit_pair_angles(obs, camera, i, j, names, x_scale=x_scale, tol=1e-14)
+    return _result(best, sigma=sig, n_pairs=int(i.size), rms_arcsec=rms)
 
 
 def distortion_map(

@@ -27,7 +27,7 @@ from startrack.calibrate.ground.sky import SkyObservations, lsq_sigmas, star_pai
 from startrack.camera import Camera
 from startrack.errors import CalibrationError
 
-__all__ = ["FocalLengthResult", "fit_focal_length", "pair_angle_residuals"]
+__all__ = ["FocalLengthResult", "fit_focal_length", "fit_pair_angles", "pair_angle_residuals"]
 
 
 @dataclass(frozen=True)
@@ -117,23 +117,8 @@ def fit_focal_length(
             f"focal length: only {i.size} star pairs within {max_radius_px:g} px of the "
             "principal point; use more pointings, a fainter mag limit or a larger radius"
         )
-    p0 = np.array([getattr(camera, n) for n in names])
-
-    def resid(p: NDArray) -> NDArray:
-        cam = camera.replace(**dict(zip(names, p, strict=True)))
-        return pair_angle_residuals(cam, obs, i, j) * ARCSEC_PER_RAD
-
-    sol = least_squares(
-        resid,
-        p0,
-        x_scale=np.array([1.0] + [0.01] * (len(names) - 1)),
-        method="lm",
-        xtol=1e-12,
-        ftol=1e-12,
-    )
-    res = sol.fun
-    sig = lsq_sigmas(sol, names)
-    best = camera.replace(**dict(zip(names, (float(v) for v in sol.x), strict=True)))
+    x_scale = np.array([1.0] + [0.01] * (len(names) - 1))
+    best, sig, rms = fit_pair_angles(obs, camera, i, j, names, x_scale=x_scale, tol=1e-12)
     return FocalLengthResult(
         camera=best,
         f_mm=best.f_mm,
@@ -141,5 +126,52 @@ def fit_focal_length(
         y0_mm=best.y0_mm,
         sigma=sig,
         n_pairs=int(i.size),
-        rms_arcsec=float(np.sqrt(np.mean(res * res))),
+        rms_arcsec=rms,
     )
+
+
+def fit_pair_angles(
+    obs: SkyObservations,
+    camera: Camera,
+    i: NDArray[np.int64],
+    j: NDArray[np.int64],
+    names: list[str],
+    *,
+    x_scale: NDArray,
+    tol: float,
+) -> tuple[Camera, dict[str, float], float]:
+    """The camera parameters ``names`` that minimise the pair angle residuals of eq. (6).
+
+    Parameters
+    ----------
+    obs : SkyObservations
+    camera : Camera
+        Start; the parameters not in ``names`` stay as given.
+    i, j : ndarray of int
+        Star pairs.
+    names : list of str
+        Fitted camera fields.
+    x_scale : ndarray
+        Typical change of each parameter (:func:`scipy.optimize.least_squares`).
+    tol : float
+        ``xtol`` and ``ftol``.
+
+    Returns
+    -------
+    camera : Camera
+        The fitted camera.
+    sigma : dict
+        1-sigma of each fitted parameter (:func:`lsq_sigmas`).
+    rms_arcsec : float
+        RMS angle residual after the fit.
+    """
+    p0 = np.array([getattr(camera, n) for n in names])
+
+    def resid(p: NDArray) -> NDArray:
+        cam = camera.replace(**dict(zip(names, p, strict=True)))
+        return pair_angle_residuals(cam, obs, i, j) * ARCSEC_PER_RAD
+
+    sol = least_squares(resid, p0, x_scale=x_scale, method="lm", xtol=tol, ftol=tol)
+    res = sol.fun
+    best = camera.replace(**dict(zip(names, (float(v) for v in sol.x), strict=True)))
+    return best, lsq_sigmas(sol, names), float(np.sqrt(np.mean(res * res)))

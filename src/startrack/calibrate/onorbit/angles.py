@@ -35,6 +35,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -53,6 +54,7 @@ __all__ = [
     "ParameterSpace",
     "inter_star_cosines",
     "linearize",
+    "prepare",
 ]
 
 #: Every parameter the on-orbit calibrators can estimate, in state order.
@@ -252,6 +254,20 @@ class FrameStack:
             if i1 > i0:
                 out.append(g.take(slice(i0, i1)))
         return out
+
+
+def prepare(
+    matches: Matches | Any, initial: Camera, *, names: Sequence[str], min_stars: int
+) -> tuple[Matches, ParameterSpace, FrameStack]:
+    """What every estimator starts from: the matches, the parameter space and the frame stack.
+
+    ``matches`` may be a :class:`Matches` or a table (:meth:`Matches.from_table`).
+    """
+    if not isinstance(matches, Matches):
+        matches = Matches.from_table(matches)
+    space = ParameterSpace(initial, tuple(names))
+    stack = FrameStack.build(matches, initial, min_stars=min_stars)
+    return matches, space, stack
 
 
 @dataclass

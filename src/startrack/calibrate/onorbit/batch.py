@@ -25,7 +25,7 @@ from scipy.optimize import least_squares
 from startrack.camera import Camera
 from startrack.errors import CalibrationError
 
-from .angles import DEFAULT_PARAMETERS, FrameStack, ParameterSpace, linearize
+from .angles import DEFAULT_PARAMETERS, FrameStack, ParameterSpace, linearize, prepare
 from .ekf import default_p0
 from .gating import gate_frames
 from .matches import Matches
@@ -108,10 +108,7 @@ def batch(
         ``covariance`` is the inverse normal matrix at the solution.
     """
     t0 = time.perf_counter()
-    if not isinstance(matches, Matches):
-        matches = Matches.from_table(matches)
-    space = ParameterSpace(initial, tuple(names))
-    stack = FrameStack.build(matches, initial, min_stars=min_stars)
+    matches, space, stack = prepare(matches, initial, names=names, min_stars=min_stars)
     # Gauss-Newton from the initial guess (quadratic convergence, a handful of
     # linearisations), so that gating and the robust fit start at the optimum.
     theta = space.vector()
@@ -193,10 +190,7 @@ def noise_scale(
     """
     from scipy.stats import chi2 as chi2_dist
 
-    if not isinstance(matches, Matches):
-        matches = Matches.from_table(matches)
-    space = ParameterSpace(initial, tuple(names))
-    stack = FrameStack.build(matches, initial, min_stars=min_stars)
+    matches, space, stack = prepare(matches, initial, names=names, min_stars=min_stars)
     theta = space.vector()
     use = None
     for _ in range(iterations + 2):

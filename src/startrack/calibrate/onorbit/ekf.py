@@ -45,7 +45,14 @@ from scipy.stats import chi2 as chi2_dist
 from startrack.camera import Camera
 from startrack.errors import CalibrationError
 
-from .angles import DEFAULT_PARAMETERS, FrameStack, Linearization, ParameterSpace, linearize
+from .angles import (
+    DEFAULT_PARAMETERS,
+    FrameStack,
+    Linearization,
+    ParameterSpace,
+    linearize,
+    prepare,
+)
 from .gating import gate_frames
 from .matches import Matches
 from .result import CalibrationResult
@@ -243,14 +250,6 @@ def _progress(total: int, enabled: bool):
     return tqdm(total=total, desc="calibrate", unit="chunk", disable=not sys.stderr.isatty())
 
 
-def _prepare(matches, initial, names, min_stars):
-    if not isinstance(matches, Matches):
-        matches = Matches.from_table(matches)
-    space = ParameterSpace(initial, tuple(names))
-    stack = FrameStack.build(matches, initial, min_stars=min_stars)
-    return matches, space, stack
-
-
 def _finish(method, space, stack, theta, pmat, hist, hsig, rows, pos, t0, info):
     phys_hist = space.to_physical(hist)
     s = space.scale[space.index]
@@ -302,7 +301,7 @@ def paper_ekf(
         Vectorised chunked linearisation (default) or exact per-frame EKF.
     """
     t0 = time.perf_counter()
-    _, space, stack = _prepare(matches, initial, names, min_stars)
+    _, space, stack = prepare(matches, initial, names=names, min_stars=min_stars)
     theta, pmat, hist, hsig, rows, pos = _run_filter(
         stack,
         space,
@@ -369,7 +368,7 @@ def ekf(
         and the first update is far from linear.
     """
     t0 = time.perf_counter()
-    _, space, stack = _prepare(matches, initial, names, min_stars)
+    _, space, stack = prepare(matches, initial, names=names, min_stars=min_stars)
     q_int = None
     if process_noise:
         unknown = set(process_noise) - set(space.names)

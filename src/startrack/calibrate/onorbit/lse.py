@@ -21,7 +21,7 @@ from scipy.optimize import least_squares
 from startrack.camera import Camera
 from startrack.errors import CalibrationError
 
-from .angles import DEFAULT_PARAMETERS, FrameStack, ParameterSpace, linearize
+from .angles import DEFAULT_PARAMETERS, linearize, prepare
 from .matches import Matches
 from .result import CalibrationResult
 
@@ -98,10 +98,7 @@ def lse(
         (MAD) scatter divided by the number of frames.
     """
     t0 = time.perf_counter()
-    if not isinstance(matches, Matches):
-        matches = Matches.from_table(matches)
-    space = ParameterSpace(initial, tuple(names))
-    stack = FrameStack.build(matches, initial, min_stars=min_stars)
+    matches, space, stack = prepare(matches, initial, names=names, min_stars=min_stars)
     n, p = stack.n_frames, space.size
     theta = np.tile(space.vector(), (n, 1))
     active = np.ones(n, bool)

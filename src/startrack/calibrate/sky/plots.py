@@ -28,10 +28,6 @@ def _figure(figsize: tuple[float, float]) -> Any:
     return fig
 
 
-def _save(fig: Any, path: Path) -> Path:
-    return save_figure(fig, path)
-
-
 def binned_rms(x: NDArray, r: NDArray, edges: NDArray) -> tuple[NDArray, NDArray, NDArray]:
     """Bin centres, RMS of ``r`` and counts in each bin of ``x`` (NaN where empty)."""
     idx = np.digitize(x, edges) - 1
@@ -187,12 +183,12 @@ def plot_residuals(cal: Any, directory: str | Path) -> list[Path]:
         title=f"residuals of {cal.n_stars} stars in {cal.n_frames} frames, "
         f"{rms['radial']:.3f} px RMS; refraction {cal.refraction}",
     )
-    paths.append(_save(fig, out / "residual_quiver.png"))
+    paths.append(save_figure(fig, out / "residual_quiver.png"))
 
     n = len(cal.fitted)
     fig = _figure((3.2 * min(4, n), 2.9 * math.ceil(n / 4)))
     quiver_frames(fig, cal)
-    paths.append(_save(fig, out / "residual_frames.png"))
+    paths.append(save_figure(fig, out / "residual_frames.png"))
 
     xp, yp = cal.camera.principal_point_px
     ux, uy = x - xp, y - yp
@@ -212,7 +208,7 @@ def plot_residuals(cal: Any, directory: str | Path) -> list[Path]:
     ax.set_ylabel("residual (px)")
     ax.set_title("residual against field radius", fontsize=9)
     ax.legend(fontsize=7)
-    paths.append(_save(fig, out / "residual_radius.png"))
+    paths.append(save_figure(fig, out / "residual_radius.png"))
 
     mag = s.mag[inl]
     fin = np.isfinite(mag)
@@ -232,5 +228,5 @@ def plot_residuals(cal: Any, directory: str | Path) -> list[Path]:
     ax.set_ylabel("residual (px)")
     ax.set_title("residual against magnitude", fontsize=9)
     ax.legend(fontsize=7)
-    paths.append(_save(fig, out / "residual_magnitude.png"))
+    paths.append(save_figure(fig, out / "residual_magnitude.png"))
     return paths
