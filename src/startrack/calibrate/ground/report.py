@@ -55,24 +55,14 @@ def plot_circle(result, path: str | Path, *, truth_px: tuple[float, float] | Non
     ax.set_ylabel("radial residual (px)")
     ax.set_title("circle fit residuals")
     ax.legend(fontsize=8)
-    for circ in result.circles:
-        ax2.errorbar(
-            circ.xc_px,
-            circ.yc_px,
-            xerr=circ.centre_sigma_px[0],
-            yerr=circ.centre_sigma_px[1],
-            fmt="s",
-            label=f"centre R={circ.radius_px:.0f}",
-        )
-    ax2.errorbar(
-        result.x_px,
-        result.y_px,
-        xerr=result.sigma_px[0],
-        yerr=result.sigma_px[1],
-        fmt="o",
-        color="C3",
-        label="estimate",
-    )
+    # Each circle's centre, then the adopted estimate: (x, y, sigma, marker, colour, label).
+    marks = [
+        (c.xc_px, c.yc_px, c.centre_sigma_px, "s", None, f"centre R={c.radius_px:.0f}")
+        for c in result.circles
+    ]
+    marks.append((result.x_px, result.y_px, result.sigma_px, "o", "C3", "estimate"))
+    for x, y, sigma, fmt, color, label in marks:
+        ax2.errorbar(x, y, xerr=sigma[0], yerr=sigma[1], fmt=fmt, color=color, label=label)
     if truth_px is not None:
         ax2.plot(*truth_px, "k+", ms=14, label="truth")
     ax2.set_xlabel("x (px)")

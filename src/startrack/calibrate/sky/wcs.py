@@ -10,8 +10,9 @@ refraction's curvature and aberration end in the SIP terms.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -24,6 +25,7 @@ from startrack.camera import Camera
 __all__ = ["FrameProjection", "write_frame_wcs"]
 
 
+@dataclass(frozen=True, eq=False)
 class FrameProjection:
     """One frame's measured pixel -> ICRS direction, in the frame's nearest camera axes.
 
@@ -46,26 +48,21 @@ class FrameProjection:
         Absorbed ``(e, phi_rad)``.
     """
 
-    model = "sky-frame"
+    model: ClassVar[str] = "sky-frame"
+    camera: Camera
+    attitude_world: Rotation
+    attitude: Rotation
+    sky: FrameSky
+    axes: str
+    compression: tuple[float, float] | None = None
+    # The detector geometry camera_wcs reads, the camera's.
+    width_px: int = field(init=False)
+    height_px: int = field(init=False)
+    pitch_mm: float = field(init=False)
 
-    def __init__(
-        self,
-        camera: Camera,
-        attitude_world: Rotation,
-        attitude: Rotation,
-        sky: FrameSky,
-        axes: str,
-        compression: tuple[float, float] | None = None,
-    ) -> None:
-        self.camera = camera
-        self.attitude_world = attitude_world
-        self.attitude = attitude
-        self.sky = sky
-        self.axes = axes
-        self.compression = compression
-        self.width_px = camera.width_px
-        self.height_px = camera.height_px
-        self.pitch_mm = camera.pitch_mm
+    def __post_init__(self) -> None:
+        for name in ("width_px", "height_px", "pitch_mm"):
+            object.__setattr__(self, name, getattr(self.camera, name))
 
     @property
     def principal_point_px(self) -> tuple[float, float]:
