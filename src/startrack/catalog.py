@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from startrack.checks import check_finite
 from startrack.errors import CatalogError
 
 __all__ = [
@@ -312,9 +313,7 @@ class Catalog:
 
     def brighter_than(self, mag_limit: float) -> Catalog:
         """Stars with ``mag <= mag_limit``."""
-        if not np.isfinite(mag_limit):
-            raise CatalogError(f"mag_limit must be finite, got {mag_limit!r}")
-        return self[self.mag <= mag_limit]
+        return self[self.mag <= check_finite("mag_limit", mag_limit, error=CatalogError)]
 
     @functools.cached_property
     def _hip_sorted(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:

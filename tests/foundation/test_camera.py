@@ -195,7 +195,10 @@ def test_toml_accepts_camera_table(tmp_path):
             "width_px = 1024\nheight_px = 1024\npitch_mm = 0.015\nf_mm = 43\nfocal = 3\n",
             "unknown camera key",
         ),
-        ("width_px = 1024\nheight_px = 1024\npitch_mm = 0.015\nf_mm = -4\n", "f_mm must be > 0"),
+        (
+            "width_px = 1024\nheight_px = 1024\npitch_mm = 0.015\nf_mm = -4\n",
+            "f_mm must be finite and > 0",
+        ),
         ("width_px = 1024\nheight_px = 1024\npitch_mm = 0.015\nf_mm = 'a'\n", "must be a number"),
         ("width_px = = 3\n", "malformed TOML"),
     ],

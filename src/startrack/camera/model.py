@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 from startrack.camera.toml import check_keys, model_name, read_toml
 from startrack.errors import CameraError
 
-__all__ = ["CameraModel", "DetectorGeometry", "as_vectors", "as_xy", "check_float", "check_int"]
+__all__ = ["CameraModel", "DetectorGeometry", "as_vectors", "as_xy", "check_int"]
 
 
 def as_xy(x: ArrayLike, y: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -67,17 +67,6 @@ def check_int(name: str, value: Any) -> int:
     if not ok:
         raise CameraError(f"{name} must be a positive integer, got {value!r}")
     return int(value)
-
-
-def check_float(name: str, value: Any) -> float:
-    """A finite float field, or a :class:`CameraError` naming it."""
-    try:
-        out = float(value)
-    except (TypeError, ValueError) as exc:
-        raise CameraError(f"{name} must be a number, got {value!r}") from exc
-    if not math.isfinite(out):
-        raise CameraError(f"{name} must be finite, got {value!r}")
-    return out
 
 
 class CameraModel(Protocol):

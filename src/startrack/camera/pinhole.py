@@ -29,8 +29,9 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from startrack.camera.model import DetectorGeometry, as_vectors, as_xy, check_float, check_int
+from startrack.camera.model import DetectorGeometry, as_vectors, as_xy, check_int
 from startrack.camera.toml import DEFAULT_MODEL, format_toml
+from startrack.checks import check_finite
 from startrack.errors import CameraError
 
 __all__ = ["Camera"]
@@ -40,6 +41,8 @@ __all__ = ["Camera"]
 _NEWTON_TOL_MM = 1e-12
 _NEWTON_MAX_ITER = 50
 
+# Fields that must be > 0 (the others: any finite number).
+_POSITIVE_FIELDS = ("pitch_mm", "f_mm")
 _FLOAT_FIELDS = (
     "pitch_mm",
     "f_mm",
@@ -111,11 +114,11 @@ class Camera(DetectorGeometry):
         for name in _INT_FIELDS:
             object.__setattr__(self, name, check_int(name, getattr(self, name)))
         for name in _FLOAT_FIELDS:
-            object.__setattr__(self, name, check_float(name, getattr(self, name)))
-        if self.pitch_mm <= 0:
-            raise CameraError(f"pitch_mm must be > 0, got {self.pitch_mm!r}")
-        if self.f_mm <= 0:
-            raise CameraError(f"f_mm must be > 0, got {self.f_mm!r}")
+            low = 0.0 if name in _POSITIVE_FIELDS else None
+            value = check_finite(
+                name, getattr(self, name), low=low, strict=True, error=CameraError
+            )
+            object.__setattr__(self, name, value)
         if abs(self.tilt_rad) >= math.radians(30.0):
             raise CameraError(f"tilt_rad must be within +-30 deg, got {self.tilt_rad!r} rad")
         if self.tilt_rad != 0.0:

@@ -24,8 +24,9 @@ import numpy as np
 from numpy.polynomial import polynomial as npoly
 from numpy.typing import ArrayLike, NDArray
 
-from startrack.camera.model import DetectorGeometry, as_vectors, as_xy, check_float, check_int
+from startrack.camera.model import DetectorGeometry, as_vectors, as_xy, check_int
 from startrack.camera.toml import format_toml
+from startrack.checks import check_finite
 from startrack.errors import CameraError
 
 __all__ = ["SURFACES", "PolynomialCamera", "polynomial_terms"]
@@ -131,9 +132,9 @@ class PolynomialCamera(DetectorGeometry):
         for name in ("width_px", "height_px"):
             object.__setattr__(self, name, check_int(name, getattr(self, name)))
         for name in ("pitch_mm", "scale_mm"):
-            value = check_float(name, getattr(self, name))
-            if value <= 0:
-                raise CameraError(f"{name} must be > 0, got {value!r}")
+            value = check_finite(
+                name, getattr(self, name), low=0.0, strict=True, error=CameraError
+            )
             object.__setattr__(self, name, value)
         object.__setattr__(self, "order", check_int("order", self.order))
         if self.surface not in SURFACES:
@@ -150,7 +151,9 @@ class PolynomialCamera(DetectorGeometry):
                     f"order {self.order} needs {n} coefficients per axis, "
                     f"got {len(self.kx)} and {len(self.ky)}"
                 )
-            coef = tuple(check_float(f"{name}[{k}]", v) for k, v in enumerate(values))
+            coef = tuple(
+                check_finite(f"{name}[{k}]", v, error=CameraError) for k, v in enumerate(values)
+            )
             object.__setattr__(self, name, coef)
         cx, cy = _matrix(self.kx, self.order), _matrix(self.ky, self.order)
         object.__setattr__(self, "_cx", cx)

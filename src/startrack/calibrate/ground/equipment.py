@@ -43,6 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from startrack.camera import Camera
+from startrack.checks import check_finite
 from startrack.errors import CalibrationError, ConfigError
 from startrack.sky import noisy_centroids
 
@@ -132,8 +133,7 @@ class PointMeasure(Measure):
     sigma_px: float = 0.1
 
     def __post_init__(self) -> None:
-        if not (self.sigma_px >= 0 and math.isfinite(self.sigma_px)):
-            raise ConfigError(f"sigma_px must be finite and >= 0, got {self.sigma_px!r}")
+        check_finite("sigma_px", self.sigma_px, low=0.0)
 
     def _centroids(self, s, n_frames, rng, together, magnitudes_mag):
         x, y, inside = self.camera.vector_to_pixel(s)

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from startrack.calibrate.ground.circle import CircleFit, fit_circle
 from startrack.calibrate.ground.equipment import LabObservation, LabSetup, require_points
+from startrack.checks import check_finite
 from startrack.errors import CalibrationError, ConfigError
 
 __all__ = [
@@ -245,8 +246,7 @@ def principal_point_shrinking(
     rng : Generator, int or None
     """
     rng = np.random.default_rng(rng)
-    if stop_radius_px <= 0:
-        raise ConfigError(f"stop_radius_px must be > 0, got {stop_radius_px!r}")
+    check_finite("stop_radius_px", stop_radius_px, low=0.0, strict=True)
     rolls = roll_positions(n_positions)
     az = math.radians(start_angle_deg)
     el = 0.0

@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 from scipy.stats import chi2 as chi2_dist
 
 from startrack.camera import Camera
+from startrack.checks import check_finite
 from startrack.errors import CalibrationError
 
 from .angles import (
@@ -376,9 +377,13 @@ def ekf(
             raise CalibrationError(
                 f"process_noise for parameter(s) not estimated: {', '.join(sorted(unknown))}"
             )
-        q_phys = np.array([float(process_noise.get(n, 0.0)) for n in space.names])
-        if np.any(q_phys < 0) or not np.all(np.isfinite(q_phys)):
-            raise CalibrationError("process_noise values must be finite and >= 0")
+        q_phys = check_finite(
+            "process_noise values",
+            [float(process_noise.get(n, 0.0)) for n in space.names],
+            low=0.0,
+            array=True,
+            error=CalibrationError,
+        )
         q_int = q_phys / space.scale[space.index]
     if gate_probability is not None and not 0.5 < gate_probability < 1.0:
         raise CalibrationError(f"gate_probability must be in (0.5, 1), got {gate_probability}")

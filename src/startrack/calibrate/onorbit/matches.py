@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from startrack.checks import check_finite
 from startrack.errors import CalibrationError
 from startrack.fileio import atomic_path, read_table
 
@@ -93,8 +94,9 @@ class Matches:
                 raise CalibrationError(f"matches column {name} has {len(arr)} rows, frame has {n}")
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
             raise CalibrationError("matches x_px, y_px must be finite (drop failed centroids)")
-        if not np.all(np.isfinite(s)) or np.any(s <= 0):
-            raise CalibrationError("matches sigma_px must be finite and > 0")
+        check_finite(
+            "matches sigma_px", s, low=0.0, strict=True, array=True, error=CalibrationError
+        )
         u = _unit_rows(u, "ux_icrs, uy_icrs, uz_icrs")
         order = np.argsort(frame, kind="stable")
         for name, arr in (("frame", frame), ("hip", hip), ("x_px", x), ("y_px", y)):
@@ -148,8 +150,7 @@ class Matches:
 
     def with_sigma_scale(self, scale: float) -> Matches:
         """A copy with every ``sigma_px`` multiplied by ``scale`` (> 0)."""
-        if not scale > 0:
-            raise CalibrationError(f"sigma scale must be > 0, got {scale}")
+        check_finite("sigma scale", scale, low=0.0, strict=True, error=CalibrationError)
         return dataclasses.replace(self, sigma_px=self.sigma_px * scale)
 
     def with_apparent(self, u_app: ArrayLike | None) -> Matches:

@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation
 from startrack.attitude import random_attitudes
 from startrack.camera import Camera
 from startrack.catalog import Catalog
+from startrack.checks import check_finite
 from startrack.errors import CalibrationError
 from startrack.sky import Observer, field_radius_rad, noisy_centroids, project_stars
 
@@ -135,8 +136,7 @@ def simulate_matches(
     """
     if n_frames < 1:
         raise CalibrationError(f"n_frames must be >= 1, got {n_frames}")
-    if not sigma_px >= 0:
-        raise CalibrationError(f"sigma_px must be >= 0, got {sigma_px}")
+    check_finite("sigma_px", sigma_px, low=0.0, error=CalibrationError)
     if not 0.0 <= misid_fraction < 1.0:
         raise CalibrationError(f"misid_fraction must be in [0, 1), got {misid_fraction}")
     rng = np.random.default_rng(rng)
