@@ -36,8 +36,11 @@ from startrack.errors import CalibrationError, ConfigError
 
 __all__ = [
     "CoefficientResult",
+    "angle_px",
     "coefficient_grid",
     "fit_coefficients",
+    "fit_eq2",
+    "radius_fraction",
     "residual_profile",
 ]
 
@@ -130,7 +133,8 @@ def coefficient_grid(
     return _nominal_to_commands(s)
 
 
-def _radius_fraction(camera: Camera, x: NDArray, y: NDArray) -> NDArray:
+def radius_fraction(camera: Camera, x: NDArray, y: NDArray) -> NDArray:
+    """Distance of pixels ``(x, y)`` from the detector centre over the half-diagonal."""
     cx, cy = camera.centre_px
     return np.hypot(x - cx, y - cy) / (0.5 * math.hypot(camera.width_px, camera.height_px))
 
@@ -150,10 +154,27 @@ def residual_profile(
     return out
 
 
-def _angle_px(camera: Camera, a: NDArray, b: NDArray) -> NDArray:
+def angle_px(camera: Camera, a: NDArray, b: NDArray) -> NDArray:
+    """Angle between directions ``a`` and ``b`` (..., 3) in pixels of ``camera``'s focal length."""
     cross = np.linalg.norm(np.cross(a, b), axis=-1)
     dot = np.sum(a * b, -1)
     return np.arctan2(cross, dot) * camera.f_mm / camera.pitch_mm
+
+
+def fit_eq2(
+    x_px: NDArray, y_px: NDArray, s_ref: NDArray, *, camera: Camera, order: int, surface: str
+) -> PolynomialCamera:
+    """The eq. (2) model of ``order`` fitted to (x, y) -> s_ref on ``camera``'s detector."""
+    return PolynomialCamera.fit(
+        x_px,
+        y_px,
+        s_ref,
+        order=order,
+        width_px=camera.width_px,
+        height_px=camera.height_px,
+        pitch_mm=camera.pitch_mm,
+        surface=surface,
+    )
 
 
 def _rms(v: NDArray) -> float:
@@ -210,25 +231,16 @@ def fit_coefficients(
             f"order {order} needs > {n_terms} measured positions, got {int(ok.sum())}"
         )
     x, y, s_ref = observation.x_px[ok], observation.y_px[ok], observation.s_nominal[ok]
-    model = PolynomialCamera.fit(
-        x,
-        y,
-        s_ref,
-        order=order,
-        width_px=truth.width_px,
-        height_px=truth.height_px,
-        pitch_mm=truth.pitch_mm,
-        surface=surface,
-    )
-    res = _angle_px(truth, model.pixel_to_vector(x, y), s_ref)
-    rf = _radius_fraction(truth, x, y)
+    model = fit_eq2(x, y, s_ref, camera=truth, order=order, surface=surface)
+    res = angle_px(truth, model.pixel_to_vector(x, y), s_ref)
+    rf = radius_fraction(truth, x, y)
     # Model error on a dense noise-free grid (mounting known to the simulation only).
     az_v, roll_v = coefficient_grid(nominal, n_grid=41, margin_px=2.0)
     s_nom_v = setup.directions(az_v, roll_v, rng=None)
     s_true_v = setup.mounting.rotation.apply(Mounting.nominal().inv().apply(s_nom_v))
     xv, yv, inside = truth.vector_to_pixel(s_true_v)
-    err_v = _angle_px(truth, model.pixel_to_vector(xv[inside], yv[inside]), s_nom_v[inside])
-    rf_v = _radius_fraction(truth, xv[inside], yv[inside])
+    err_v = angle_px(truth, model.pixel_to_vector(xv[inside], yv[inside]), s_nom_v[inside])
+    rf_v = radius_fraction(truth, xv[inside], yv[inside])
     return CoefficientResult(
         model=model,
         order=order,

@@ -29,9 +29,14 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from startrack.attitude import wahba_svd
-from startrack.calibrate.ground.coefficient import residual_profile
+from startrack.calibrate.ground.coefficient import (
+    angle_px,
+    fit_eq2,
+    radius_fraction,
+    residual_profile,
+)
 from startrack.calibrate.ground.equipment import ARCSEC_PER_RAD, Measure
-from startrack.camera import Camera, PolynomialCamera
+from startrack.camera import Camera
 from startrack.catalog import Catalog
 from startrack.errors import CalibrationError, ConfigError
 
@@ -440,11 +445,6 @@ class FieldResult:
         }
 
 
-def _angle_px(camera: Camera, a: NDArray, b: NDArray) -> NDArray:
-    cross = np.linalg.norm(np.cross(a, b), axis=-1)
-    return np.arctan2(cross, np.sum(a * b, -1)) * camera.f_mm / camera.pitch_mm
-
-
 def field_calibration(
     obs: FieldObservation,
     *,
@@ -472,17 +472,8 @@ def field_calibration(
     )
     if model_refraction:
         ref = apply_refraction(ref, obs.site)
-    model = PolynomialCamera.fit(
-        obs.x_px,
-        obs.y_px,
-        ref,
-        order=order,
-        width_px=truth.width_px,
-        height_px=truth.height_px,
-        pitch_mm=truth.pitch_mm,
-        surface=surface,
-    )
-    fit_res = _angle_px(truth, model.pixel_to_vector(obs.x_px, obs.y_px), ref)
+    model = fit_eq2(obs.x_px, obs.y_px, ref, camera=truth, order=order, surface=surface)
+    fit_res = angle_px(truth, model.pixel_to_vector(obs.x_px, obs.y_px), ref)
     # Accuracy: model vs truth directions on a dense grid, up to a rotation.
     g = np.linspace(2, truth.width_px - 3, 41)
     gx, gy = np.meshgrid(g, np.linspace(2, truth.height_px - 3, 41))
@@ -491,9 +482,8 @@ def field_calibration(
     s_true = truth.pixel_to_vector(gx, gy)
     ok = np.all(np.isfinite(s_model), axis=1)
     rot = wahba_svd(s_true[ok], s_model[ok])
-    err = _angle_px(truth, rot.apply(s_model[ok]), s_true[ok])
-    cx, cy = truth.centre_px
-    rf = np.hypot(gx[ok] - cx, gy[ok] - cy) / (0.5 * math.hypot(truth.width_px, truth.height_px))
+    err = angle_px(truth, rot.apply(s_model[ok]), s_true[ok])
+    rf = radius_fraction(truth, gx[ok], gy[ok])
     return FieldResult(
         model=model,
         model_refraction=model_refraction,
