@@ -221,11 +221,12 @@ def main(argv: list[str] | None = None) -> int:
         "How: every pixel (background and star) is one float32 normal, N(lam, lam + read^2), exact in "
         "mean and variance (skewness error <= 0.077 for the default 5 e- read noise; see "
         "docs/render.md); pixels that may saturate and cosmic-ray pixels are drawn exactly; "
-        "the frame is processed in 16 fixed row blocks (own SFC64 child generator each, so "
-        "the pixels do not depend on the core count) on up to 4 threads (at most the CPU "
-        "count), each block's "
-        "normals (Box-Muller on float32 uniforms, 2.5x cheaper than numpy's ziggurat) "
-        "scaled, shifted and digitised while in cache.",
+        "the frame is processed in 16 fixed row blocks (own SFC64 stream each, seeded from "
+        "a child SeedSequence, so the pixels do not depend on the core count) on up to 4 "
+        "threads (at most the CPU count); each block is one compiled pass (numba, GIL "
+        "released) that draws a row's normals (exact ziggurat, SFC64 in registers, ~1/4 "
+        "of numpy's float32 ziggurat) and turns signal into codes pixel by pixel (PRNU, "
+        "shot + background variance, offsets, ADC) with no full-frame temporaries.",
     ]
     text = "\n".join(lines) + "\n"
     print(text)

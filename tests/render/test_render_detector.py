@@ -187,25 +187,44 @@ def test_detector_rejects_bad_settings():
         Detector(sky_gradient=(1.0,))
 
 
-def test_box_muller_normals_are_standard_normal():
-    from startrack.render.detector import box_muller
+def test_sfc64_port_gives_numpys_stream():
+    """The compiled SFC64 equals numpy's C implementation word for word."""
+    from startrack.render.ziggurat import sfc64_next, sfc64_state
 
-    z = box_muller(np.random.Generator(np.random.SFC64(5)), (1000, 1001)).astype(np.float64)
-    assert z.dtype == np.float64 and z.shape == (1000, 1001)
-    n = z.size
+    for seed in (0, 5, 2**40 + 3):
+        state = sfc64_state(np.random.SeedSequence(seed))
+        words = np.array([sfc64_next(state) for _ in range(1000)], np.uint64)
+        ref = np.random.SFC64(np.random.SeedSequence(seed)).random_raw(1000)
+        np.testing.assert_array_equal(words, ref)
+
+
+def test_ziggurat_normals_are_standard_normal():
+    """Moments, KS, a binned chi-square over the layers and wedges, the exact
+    tail beyond the base layer, and independence of the two draws of a word."""
+    from startrack.render.ziggurat import sfc64_state, standard_normal_f32
+
+    n = 1 << 22
+    z = standard_normal_f32(sfc64_state(np.random.SeedSequence(11)), n).astype(np.float64)
     # Moments of N(0, 1) with their standard errors sqrt(k/n): 1, 2, 6, 24.
     assert abs(z.mean()) < 5 / np.sqrt(n)
     assert z.var() == pytest.approx(1.0, abs=5 * np.sqrt(2 / n))
-    assert abs(stats.skew(z.ravel())) < 5 * np.sqrt(6 / n)
-    assert abs(stats.kurtosis(z.ravel())) < 5 * np.sqrt(24 / n)
-    assert stats.kstest(z.ravel()[::7], "norm").pvalue > 1e-3
-    # Tails: P(|z| > 4) = 6.33e-5.
-    assert abs((np.abs(z) > 4).mean() - 6.334e-5) < 5 * np.sqrt(6.334e-5 / n)
-    # The two members of a Box-Muller pair (cos and sin halves) are uncorrelated.
-    flat = z.ravel()
-    half = (n + 1) // 2
-    assert abs(np.corrcoef(flat[: n - half], flat[half:])[0, 1]) < 5 / np.sqrt(n / 2)
-    assert abs(np.corrcoef(flat[: n - half] ** 2, flat[half:] ** 2)[0, 1]) < 5 / np.sqrt(n / 2)
+    assert abs(stats.skew(z)) < 5 * np.sqrt(6 / n)
+    assert abs(stats.kurtosis(z)) < 5 * np.sqrt(24 / n)
+    assert stats.kstest(z[::4], "norm").pvalue > 1e-3
+    # 200 bins over [-5, 5] (finer than the layers near the centre): chi-square.
+    edges = np.linspace(-5.0, 5.0, 201)
+    observed, _ = np.histogram(z, edges)
+    expected = n * np.diff(stats.norm.cdf(edges))
+    assert stats.chi2.sf(np.sum((observed - expected) ** 2 / expected), 199) > 1e-4
+    # Tails, drawn by the exact tail algorithm beyond r = 3.654 (no cut).
+    for k in (3.6541528853610088, 4.0, 4.5):
+        p = 2 * stats.norm.sf(k)
+        assert abs((np.abs(z) > k).mean() - p) < 5 * np.sqrt(p / n)
+    assert np.abs(z).max() > 4.8  # P(max < 4.8 in 4M draws) = 1e-3: no tail cut
+    # The low and high halves of a 64-bit word give consecutive variates.
+    a, b = z[0::2], z[1::2]
+    assert abs(np.corrcoef(a, b)[0, 1]) < 5 / np.sqrt(n / 2)
+    assert abs(np.corrcoef(a**2, b**2)[0, 1]) < 5 / np.sqrt(n / 2)
 
 
 def test_fast_and_numpy_normals_give_the_same_statistics(seed_camera, empty_catalog):

@@ -47,13 +47,12 @@ from startrack.render.fixed_pattern import FixedPattern, column_offsets_e, fixed
 from startrack.render.noise import (
     BackgroundModel,
     background_model,
-    box_muller,
     exact_charge,
     row_offsets_e,
 )
 from startrack.render.readout import block_read_out
 
-__all__ = ["Detector", "FixedPattern", "ReadoutResult", "box_muller"]
+__all__ = ["Detector", "FixedPattern", "ReadoutResult"]
 
 
 def _check(name: str, value: Any, *, low: float = 0.0, allow_none: bool = False) -> Any:
@@ -161,8 +160,9 @@ class Detector:
         Pixels where a star contributes more than this (e-) are drawn exactly
         (Poisson + normal) even when the background is Gaussian (default 0.5).
     fast_normals : bool
-        Draw the per-pixel normals by :func:`box_muller` on float32 uniforms
-        (default True, 2.5x faster); False uses ``Generator.standard_normal``.
+        Draw the per-pixel normals by the compiled ziggurat inside the fused
+        read-out (:mod:`~startrack.render.ziggurat`, default True, about 4x
+        faster); False draws them by numpy's ``Generator.standard_normal``.
     """
 
     full_well_e: float | None = 20000.0
@@ -338,21 +338,20 @@ class Detector:
 
     def readout_offsets_e(
         self, shape: tuple[int, int], rng: np.random.Generator
-    ) -> NDArray[np.float32] | None:
-        """This frame's row and column offsets, e- (H, W), or None when both are off.
+    ) -> tuple[NDArray[np.float32] | None, NDArray[np.float32] | None]:
+        """This frame's row offsets (H,) and the sensor's column offsets (W,), e-.
 
-        Drawn from ``rng`` only when row noise is on, so frames without it
-        keep their pixels.
+        Each is None when off.  The rows are drawn from ``rng`` only when row
+        noise is on, so frames without it keep their pixels.
         """
-        if self.row_noise_e == 0.0 and self.column_noise_e == 0.0:
-            return None
         h, w = shape
-        out = np.zeros(shape, np.float32)
-        if self.column_noise_e > 0:
-            out += column_offsets_e(int(w), self.column_noise_e, self.sensor_seed)[None, :]
-        if self.row_noise_e > 0:
-            out += row_offsets_e(self, int(h), rng)[:, None]
-        return out
+        cols = (
+            column_offsets_e(int(w), self.column_noise_e, self.sensor_seed)
+            if self.column_noise_e > 0
+            else None
+        )
+        rows = row_offsets_e(self, int(h), rng) if self.row_noise_e > 0 else None
+        return rows, cols
 
     def background_mean_e(self, shape: tuple[int, int], exposure_s: float):
         """Expected background charge per pixel (sky through PRNU + dark), e-."""
@@ -385,11 +384,16 @@ class Detector:
         shape = signal.shape
         bg = background_model(self, shape, float(exposure_s))
         cosmic = cosmic_rays(self, shape, exposure_s, rng)
-        offsets = self.readout_offsets_e(shape, rng)
+        rows_e, cols_e = self.readout_offsets_e(shape, rng)
         adc = AdcTransfer.of(self)
         noisy = self.shot_noise or self.dark_shot_noise or self.read_noise_e > 0
         mode = bg.mode if noisy else "noiseless"
         if mode == "exact":
+            offsets = None
+            if rows_e is not None or cols_e is not None:
+                r = np.zeros(shape[0], np.float32) if rows_e is None else rows_e
+                c = np.zeros(shape[1], np.float32) if cols_e is None else cols_e
+                offsets = c[None, :] + r[:, None]
             image = self._exact_read_out(signal, bg, rng, cosmic, adc, offsets)
         else:
             threshold = bg.exact_above_e
@@ -405,7 +409,8 @@ class Detector:
                 cosmic,
                 threshold=threshold,
                 noisy=mode != "noiseless",
-                offsets_e=offsets,
+                row_offsets_e=rows_e,
+                col_offsets_e=cols_e,
             )
         return ReadoutResult(
             image=image, units=adc.units, cosmic_rays=public_records(cosmic), noise_mode=mode

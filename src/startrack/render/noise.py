@@ -17,7 +17,8 @@ Pixels that may reach the full well and cosmic-ray pixels are always drawn
 exactly (:func:`exact_charge`: Poisson + normal), so saturation is exact.
 :func:`background_model` holds the per-pixel background mean and variance
 (in output units) and the mode, cached per detector, shape and exposure;
-:func:`box_muller` draws the normals.
+:mod:`~startrack.render.readout` and :mod:`~startrack.render.ziggurat` draw
+the normals.
 """
 
 from __future__ import annotations
@@ -36,36 +37,7 @@ from startrack.render.fixed_pattern import FixedPattern
 if TYPE_CHECKING:
     from startrack.render.detector import Detector
 
-__all__ = ["BackgroundModel", "background_model", "box_muller", "exact_charge", "row_offsets_e"]
-
-_TWO_PI_F32 = np.float32(2.0 * np.pi)
-
-
-def box_muller(gen: np.random.Generator, shape: tuple[int, ...]) -> NDArray[np.float32]:
-    """Standard normal float32 variates by the Box-Muller transform of float32 uniforms.
-
-    ``z0 = r cos(2 pi u2)``, ``z1 = r sin(2 pi u2)`` with ``r = sqrt(-2 ln(1 - u1))``
-    are exactly N(0, 1) and independent for exact uniforms (Box & Muller 1958).
-    With numpy's float32 uniforms (multiples of 2^-24) the only deviations are
-    float32 rounding and a tail cut at ``|z| <= sqrt(48 ln 2) = 5.77`` (probability
-    8e-9 per variate, a variance deficit < 1e-7).  numpy's SIMD log/sin/cos make
-    it ~2.5x faster than ``Generator.standard_normal(dtype=float32)`` (ziggurat).
-    """
-    n = int(np.prod(shape))
-    half = (n + 1) // 2
-    u = gen.random(2 * half, dtype=np.float32)
-    r, a = u[:half], u[half:]
-    np.negative(r, out=r)
-    np.log1p(r, out=r)  # ln(1 - u1) in [-16.6, 0]: never log(0)
-    r *= np.float32(-2.0)
-    np.sqrt(r, out=r)
-    a *= _TWO_PI_F32
-    out = np.empty(2 * half, np.float32)
-    np.cos(a, out=out[:half])
-    np.sin(a, out=out[half:])
-    out[:half] *= r
-    out[half:] *= r
-    return out[:n].reshape(shape)
+__all__ = ["BackgroundModel", "background_model", "exact_charge", "row_offsets_e"]
 
 
 @dataclass(frozen=True)
@@ -85,9 +57,11 @@ class BackgroundModel:
         Star signal (e-) above which a pixel may reach the full well.
     read_e : float or ndarray
         Read noise per pixel, e- rms (an array when it varies over the frame).
-    mean_out, var_out, std_out : float32 or ndarray
-        Background mean, variance and standard deviation in output units.
-    prnu_scaled : float32 or ndarray
+    mean_out, var_out : ndarray (H, W) of float32
+        Background mean (with the ADC's half-code offset) and variance per
+        pixel in output units (full maps even when uniform: the compiled
+        read-out reads them pixel by pixel).
+    prnu_scaled : ndarray (H, W) of float32
         PRNU times the output scale (star electrons to output units).
     """
 
@@ -100,16 +74,23 @@ class BackgroundModel:
     skew_all: float
     exact_above_e: float
     read_e: Any
-    mean_out: Any
-    var_out: Any
-    std_out: Any
-    prnu_scaled: Any
+    mean_out: NDArray[np.float32]
+    var_out: NDArray[np.float32]
+    prnu_scaled: NDArray[np.float32]
 
 
 def _frozen(a: Any) -> Any:
     arr = np.asarray(a, dtype=np.float32)
     if arr.ndim == 0:
         return np.float32(arr)
+    arr.flags.writeable = False
+    return arr
+
+
+def _frozen_map(a: Any, shape: tuple[int, int]) -> NDArray[np.float32]:
+    arr = np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float32), shape))
+    if arr.base is not None or not arr.flags.owndata:
+        arr = arr.copy()
     arr.flags.writeable = False
     return arr
 
@@ -180,10 +161,9 @@ def background_model(det: Detector, shape: tuple[int, int], exposure_s: float) -
         skew_all=skew_all,
         exact_above_e=exact_above_e,
         read_e=read_e if np.ndim(read_e) == 0 else _frozen(read_e),
-        mean_out=_frozen(mean_e * scale + offset),
-        var_out=_frozen(var_e * scale * scale),
-        std_out=_frozen(np.sqrt(var_e) * scale),
-        prnu_scaled=np.float32(scale) if fp.prnu is None else _frozen(fp.prnu * scale),
+        mean_out=_frozen_map(mean_e * scale + offset, shape),
+        var_out=_frozen_map(var_e * scale * scale, shape),
+        prnu_scaled=_frozen_map(scale if fp.prnu is None else fp.prnu * scale, shape),
     )
 
 

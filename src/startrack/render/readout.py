@@ -1,10 +1,11 @@
 """Gaussian-mode read-out in fixed row blocks, on parallel threads.
 
-A frame's normal variates come in :data:`NOISE_BLOCKS` row blocks (64 rows,
-256 KB of float32 for 1024 columns: a block's draw, arithmetic and ADC stay
-in the L2 cache), each from its own child generator, processed on parallel
-threads (numpy releases the GIL).  The block count is fixed, so the pixels do
-not depend on the number of cores or threads.
+A frame's normal variates come in :data:`NOISE_BLOCKS` row blocks (64 rows
+for 1024), each from its own SFC64 stream seeded by a child of the frame
+rng's SeedSequence, each read out by one compiled pass
+(:mod:`~startrack.render.readout_kernel`, GIL released) on parallel
+threads.  The block count is fixed, so the pixels do not depend on the
+number of cores or threads.
 
 Threads per read-out: ``STARTRACK_RENDER_THREADS`` (default 4, at most the
 CPU count), read at every read-out; ``1`` avoids oversubscription when many
@@ -13,7 +14,6 @@ processes render at once (the pixels do not change).
 
 from __future__ import annotations
 
-import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
@@ -23,7 +23,9 @@ from numpy.typing import NDArray
 
 from startrack.errors import ConfigError
 from startrack.render.adc import AdcTransfer
-from startrack.render.noise import BackgroundModel, box_muller, exact_charge
+from startrack.render.noise import BackgroundModel, exact_charge
+from startrack.render.readout_kernel import read_out_rows
+from startrack.render.ziggurat import sfc64_state
 
 if TYPE_CHECKING:
     from startrack.render.detector import Detector
@@ -48,14 +50,12 @@ def render_threads() -> int:
     return max(1, min(wanted, os.cpu_count() or 1))
 
 
-def _block_generators(rng: np.random.Generator) -> list[np.random.Generator]:
+def _block_seeds(rng: np.random.Generator) -> list[np.random.SeedSequence]:
     seed_seq = getattr(rng.bit_generator, "seed_seq", None)
     if isinstance(seed_seq, np.random.SeedSequence):
-        seeds = seed_seq.spawn(NOISE_BLOCKS)
-    else:  # a generator without a SeedSequence: seed the children from its stream
-        seeds = [np.random.SeedSequence(int(v)) for v in rng.integers(2**63, size=NOISE_BLOCKS)]
-    # SFC64 is the fastest of numpy's bit generators (~20% over PCG64).
-    return [np.random.Generator(np.random.SFC64(ss)) for ss in seeds]
+        return seed_seq.spawn(NOISE_BLOCKS)
+    # A generator without a SeedSequence: seed the children from its stream.
+    return [np.random.SeedSequence(int(v)) for v in rng.integers(2**63, size=NOISE_BLOCKS)]
 
 
 def _run_blocks(work: Any) -> None:
@@ -76,12 +76,6 @@ def _run_blocks(work: Any) -> None:
         future.result()
 
 
-def _normals(det: Detector, gen: np.random.Generator, shape: tuple[int, int]) -> NDArray:
-    if det.fast_normals:
-        return box_muller(gen, shape)
-    return gen.standard_normal(shape, dtype=np.float32)
-
-
 def block_read_out(
     det: Detector,
     signal: NDArray[np.float32],
@@ -91,55 +85,59 @@ def block_read_out(
     *,
     threshold: float,
     noisy: bool,
-    offsets_e: NDArray[np.float32] | None = None,
+    row_offsets_e: NDArray[np.float32] | None = None,
+    col_offsets_e: NDArray[np.float32] | None = None,
 ) -> NDArray:
     """Gaussian-mode (or noiseless) read-out in row blocks processed in parallel.
 
-    Per block, in cache: star signal through the PRNU, its shot variance
-    added to the background's, one normal per pixel scaled and shifted,
-    ADC.  Afterwards pixels above ``threshold`` e- of star signal (they may
-    reach the full well) and cosmic-ray pixels are redrawn exactly, each
-    with a fresh normal for its read noise.  ``offsets_e`` (row and column
-    offsets, e-) are added to every pixel before the ADC.
+    Per block, one compiled pass (:func:`~startrack.render.readout_kernel.read_out_rows`):
+    star signal through the PRNU, its shot variance added to the
+    background's, one normal per pixel (the block's own SFC64 stream through
+    the compiled ziggurat, or numpy's ``standard_normal`` with
+    ``fast_normals=False``) scaled and shifted, the row and column offsets
+    (e-, ``row_offsets_e`` (H,), ``col_offsets_e`` (W,)), ADC.  Afterwards pixels
+    above ``threshold`` e- of star signal (they may reach the full well) and
+    cosmic-ray pixels are redrawn exactly, each with a fresh normal for its
+    read noise.
     """
     h, w = signal.shape
     adc = AdcTransfer.of(det)
-    mean_out, var_out, prnu = bg.mean_out, bg.var_out, bg.prnu_scaled
     full = adc.level(det.full_well_e)
     image = np.empty((h, w), adc.dtype)
     bounds = np.linspace(0, h, NOISE_BLOCKS + 1).astype(int)
-    gens = _block_generators(rng) if noisy else None
-    finite = math.isfinite(threshold)
-    exact: list[NDArray] = [np.zeros(0, np.intp)] * NOISE_BLOCKS
+    seeds = _block_seeds(rng) if noisy else None
     f_scale = np.float32(adc.scale)
-
-    def rows(a: Any, r0: int, r1: int) -> Any:
-        return a[r0:r1] if np.ndim(a) else a
+    star_var = f_scale if det.shot_noise else np.float32(0.0)
+    no_normals = np.zeros((0, 0), np.float32)
+    col = np.zeros(w, np.float32) if col_offsets_e is None else col_offsets_e * f_scale
+    row = np.zeros(h, np.float32) if row_offsets_e is None else row_offsets_e * f_scale
+    col, row = col.astype(np.float32), row.astype(np.float32)
+    exact: list[NDArray] = [np.zeros(0, np.intp)] * NOISE_BLOCKS
+    limit = np.float32(min(threshold, np.finfo(np.float32).max))
+    inf = np.float32(np.inf)
+    top = inf if full is None or noisy else np.float32(full)
+    lo, hi = (np.float32(0), np.float32(adc.max_code)) if adc.digital else (-inf, inf)
 
     def work(i: int) -> None:
         r0, r1 = int(bounds[i]), int(bounds[i + 1])
+        if r1 <= r0:
+            return
         sig = signal[r0:r1]
-        if finite and sig.max() > threshold:
-            exact[i] = np.flatnonzero(sig > threshold) + r0 * w
-        star = sig * rows(prnu, r0, r1)  # output units
+        state = np.zeros(4, np.uint64)
+        given = no_normals
         if noisy:
-            n = _normals(det, gens[i], (r1 - r0, w))
-            if det.shot_noise:
-                sd = star * f_scale  # star shot variance, output units^2
-                sd += rows(var_out, r0, r1)
-                np.sqrt(sd, out=sd)
-                n *= sd
+            if det.fast_normals:
+                state = sfc64_state(seeds[i])
             else:
-                n *= rows(bg.std_out, r0, r1)
-            n += star
-        else:
-            n = star
-        n += rows(mean_out, r0, r1)
-        if offsets_e is not None:
-            n += offsets_e[r0:r1] * f_scale
-        if full is not None and not noisy:
-            np.minimum(n, full, out=n)
-        adc.digitise_into(n, image[r0:r1])
+                gen = np.random.Generator(np.random.SFC64(seeds[i]))
+                given = gen.standard_normal((r1 - r0, w), dtype=np.float32)
+        n_above = read_out_rows(
+            sig, bg.prnu_scaled[r0:r1], bg.mean_out[r0:r1], bg.var_out[r0:r1], row[r0:r1], col,
+            star_var, noisy, state, given, limit, top, lo, hi, np.empty(w, np.float32),
+            image[r0:r1],
+        )  # fmt: skip
+        if n_above:
+            exact[i] = np.flatnonzero(sig > threshold) + r0 * w
 
     _run_blocks(work)
     flat_sig = signal.ravel()
@@ -156,7 +154,10 @@ def block_read_out(
         ex_raw = rng.standard_normal(ex.size) if noisy else None
         ex_e = flat_sig[ex].astype(np.float64)
         charge = exact_charge(det, bg, ex, ex_e, ex_raw, rng, extra_e=extra)
-        if offsets_e is not None:
-            charge = charge + offsets_e.ravel()[ex]
+        rows_ex, cols_ex = np.divmod(ex, w)
+        if row_offsets_e is not None:
+            charge = charge + row_offsets_e[rows_ex]
+        if col_offsets_e is not None:
+            charge = charge + col_offsets_e[cols_ex]
         image.ravel()[ex] = adc.codes(charge * adc.scale + adc.offset).astype(image.dtype)
     return image
