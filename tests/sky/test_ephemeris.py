@@ -316,6 +316,27 @@ def test_vectorised_over_times_equals_one_call_per_time():
             assert both[name].distance_km[i] == pytest.approx(state.distance_km[0], rel=1e-13)
 
 
+def test_compiled_chebyshev_sums_equal_jplephem():
+    """Every DE421 segment the sky uses, at 300 random TDB times and at the segment ends:
+    position within 1 cm (the two-part time's rounding, 1e-12 day at ~60 km/s) and
+    velocity within 1e-12 km/s of jplephem's own evaluation."""
+    from startrack.sky.chebyshev import SegmentArrays, segment_posvel
+    from startrack.sky.ephemeris import _DE421_CHAINS
+
+    eph = Ephemeris("de421")
+    rng = np.random.default_rng(3)
+    for pair in sorted({p for chain in _DE421_CHAINS.values() for p in chain}):
+        seg = eph._kernel[pair]
+        jd = np.concatenate(
+            [rng.uniform(seg.start_jd, seg.end_jd, 300), [seg.start_jd, seg.end_jd]]
+        )
+        jd1 = np.floor(jd)
+        pos, vel = segment_posvel(SegmentArrays(seg), jd1, jd - jd1)
+        ref_p, ref_v = seg.compute_and_differentiate(jd1, jd - jd1)
+        np.testing.assert_allclose(pos, ref_p.T, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(vel, ref_v.T / 86400.0, rtol=0, atol=1e-12)
+
+
 def test_dates_past_the_iers_predictions_work_offline_with_one_warning(monkeypatch):
     """2030: no download is attempted (sockets are blocked) and one warning says why."""
     from astropy.utils import iers

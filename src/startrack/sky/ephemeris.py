@@ -3,7 +3,8 @@
 The ephemeris is JPL DE421 (Folkner et al. 2008, IPN Progress Report 42-178;
 1899-07-29 to 2053-10-09), the ``de421.bsp`` that the ``skyfield-data``
 package installs, read with ``jplephem`` (the reader astropy uses for
-``solar_system_ephemeris.set(path)``).  Its path is found with
+``solar_system_ephemeris.set(path)``) and evaluated by a compiled Chebyshev
+sum (:mod:`startrack.sky.chebyshev`).  Its path is found with
 ``importlib.resources`` inside ``skyfield_data`` (not
 ``skyfield_data.get_skyfield_data_path()``, which warns that the bundled
 IERS file has expired).  Nothing is downloaded at run time.
@@ -52,6 +53,7 @@ from startrack.sky.apparent_place import (
     angle_between_rad,
     light_deflection,
 )
+from startrack.sky.chebyshev import SegmentArrays, segment_posvel
 from startrack.sky.timescale import tdb_jd
 
 __all__ = [
@@ -68,7 +70,6 @@ __all__ = [
 BODY_NAMES = ("sun", "moon", "mercury", "venus", "mars", "jupiter", "saturn", "uranus", "neptune")
 #: Heliocentric gravitational constant, km^3/s^2 (IAU 2009 / DE421 value).
 GM_SUN_KM3_S2 = 1.32712440018e11
-_DAY_S = 86400.0
 # DE421 segment chains (centre, target) from the barycentre to each body.
 _DE421_CHAINS: dict[str, tuple[tuple[int, int], ...]] = {
     "sun": ((0, 10),),
@@ -107,6 +108,7 @@ class Ephemeris:
     def __init__(self, source: str | Path = "de421") -> None:
         self.name = str(source)
         self._kernel = None
+        self._segments: dict[tuple[int, int], SegmentArrays] = {}
         # Segment evaluations of the last few time arrays: observer_state and
         # solar_system for the same frame times share Earth's and the Sun's.
         self._recent: collections.OrderedDict = collections.OrderedDict()
@@ -186,11 +188,19 @@ class Ephemeris:
         vel = np.zeros((len(jd1), 3))
         for pair in _DE421_CHAINS[body]:
             if pair not in memo:
-                p, v = self._kernel[pair].compute_and_differentiate(jd1, jd2)
-                memo[pair] = (np.asarray(p).T, np.asarray(v).T / _DAY_S)
+                memo[pair] = segment_posvel(self._segment(pair), jd1, jd2)
             pos += memo[pair][0]
             vel += memo[pair][1]
         return pos, vel
+
+    def _segment(self, pair: tuple[int, int]) -> SegmentArrays:
+        """The coefficient table of segment ``pair`` (read once)."""
+        seg = self._segments.get(pair)
+        if seg is None:
+            seg = SegmentArrays(self._kernel[pair])
+            with self._lock:
+                self._segments[pair] = seg
+        return seg
 
 
 def _builtin_posvel_km(body: str, jd1: NDArray, jd2: NDArray) -> tuple[NDArray, NDArray]:
