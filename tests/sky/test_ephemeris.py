@@ -267,6 +267,33 @@ def test_tdb_from_tt_two_term_series_is_within_40_us_of_erfa():
     assert np.abs(diff_s).max() < 40e-6  # 35 us worst over 1900-2050
 
 
+def test_utc_to_tt_by_the_day_equals_astropy_across_leap_seconds():
+    """UTC -> TT through the cached TT - UTC of each day equals astropy's conversion
+    (to 1e-10 s), also for times inside and around the leap second of 2016-12-31
+    (that day is left to astropy) and for times one by one."""
+    from astropy.time import Time
+
+    from startrack.sky import timescale
+
+    rng = np.random.default_rng(5)
+    t = Time(rng.uniform(2458849.5, 2464000.0, 300), format="jd", scale="utc")  # 2020-2035
+    leap = Time(
+        ["2016-12-31T12:00:00", "2016-12-31T23:59:60.5", "2017-01-01T00:00:00.5"], scale="utc"
+    )
+    timescale._TT_MINUS_UTC.clear()
+    for times, leap_day in ((t, False), (leap, True), (t[7], False), (leap[1], True)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ours = timescale._utc_to_tt(times, [False]) or (None, None)
+            ref = times.tt
+        if leap_day:
+            assert ours[0] is None  # a leap-second day goes to astropy
+            continue
+        diff_s = ((ours[0] - ref.jd1) + (ours[1] - ref.jd2)) * 86400
+        assert np.abs(diff_s).max() < 1e-10
+    assert 57753 not in timescale._TT_MINUS_UTC and 57754 in timescale._TT_MINUS_UTC
+
+
 def test_moon_from_low_orbit_matches_astropy_and_shows_its_parallax():
     """From 400 km the Moon moves by up to ~1 deg; astropy's get_body (same DE421) agrees."""
     import astropy.units as u

@@ -305,10 +305,13 @@ def frame_environment(
         body_info={},
         colour=colour,
     )
+    # The Earth's limb nearest the boresight (stray light and truth share it).
+    pos = fb.observer_position_km
+    limb = None if pos is None else earth_limb(pos, boresight)
     if config.stray_light:
-        _stray_light(env, camera, mat, photometry)
+        _stray_light(env, camera, mat, photometry, limb)
     reach = field_radius + margin_px * camera.pitch_mm / camera.f_mm
-    _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm)
+    _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm, limb)
     return env
 
 
@@ -318,7 +321,7 @@ def _band_mag(photometry, v_mag: NDArray, bv: NDArray) -> NDArray:
     return np.asarray(v_mag, float) - 2.5 * np.log10(factor)
 
 
-def _stray_light(env: FrameEnvironment, camera, mat: NDArray, photometry) -> None:
+def _stray_light(env: FrameEnvironment, camera, mat: NDArray, photometry, limb) -> None:
     fb, cfg = env.bodies, env.config
     names = list(_POINT_STRAY)
     dirs = np.stack([fb.direction(n) for n in names])
@@ -346,10 +349,9 @@ def _stray_light(env: FrameEnvironment, camera, mat: NDArray, photometry) -> Non
             sun_distance_au=fb.states["sun"].distance_km[0] / 1.495978707e8,
             albedo=cfg.earth_albedo,
         )
-        limb = earth_limb(pos, boresight)[1]
         names.append("earth")
         rate = np.append(rate, rate_e)
-        cam_dirs = np.vstack([cam_dirs, limb @ mat.T])
+        cam_dirs = np.vstack([cam_dirs, limb[1] @ mat.T])
     grads = stray_light_gradient(cam_dirs, camera=camera, pst=cfg.pst)
     for k, name in enumerate(names):
         env.stray_e_per_px_s[name] = float(rate[k])
@@ -361,7 +363,7 @@ def _in_reach(direction: NDArray, boresight: NDArray, radius_rad: float, reach: 
     return off < reach + radius_rad
 
 
-def _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm) -> None:
+def _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm, limb) -> None:
     """Truth of the Moon, Sun and Earth (always); what is drawn (with ``config.bodies``)."""
     fb = env.bodies
     draw = env.config.bodies
@@ -441,7 +443,7 @@ def _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm) ->
     if fb.observer_position_km is None:
         return
     pos = fb.observer_position_km
-    rho, _, limb_angle = earth_limb(pos, boresight)
+    rho, _, limb_angle = limb
     info["earth"] = {
         "angular_radius_deg": math.degrees(float(rho)),
         "limb_angle_deg": math.degrees(float(limb_angle)),

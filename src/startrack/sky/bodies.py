@@ -103,7 +103,11 @@ def _latitude_deg(pole: NDArray, planet_to_x: NDArray) -> NDArray:
 
 
 def _poly(a: NDArray, coeffs: tuple[float, ...]) -> NDArray:
-    return np.polynomial.polynomial.polyval(a, coeffs)
+    """``sum_k coeffs[k] a^k`` by Horner's rule (numpy's polyval costs 10x on small arrays)."""
+    out = np.full(np.shape(a), coeffs[-1])
+    for c in coeffs[-2::-1]:
+        out = out * a + c
+    return out
 
 
 def planet_magnitude(

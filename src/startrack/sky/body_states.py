@@ -82,17 +82,15 @@ def _frame_arrays(observer: Observer) -> tuple[Any, NDArray | None, NDArray | No
     if observer is None or not observer.has_time:
         raise ConfigError("solar-system bodies need an observer with a time")
     n = observer.n_frames or 1
-    time = observer.time_tdb  # converted once per observer (one leap-second warning)
-    if time.isscalar:
-        time = time.reshape((1,))[np.zeros(n, dtype=np.intp)]
+    time = observer.frame_tdb_jd()  # converted once per observer (one leap-second warning)
     pos, vel = observer.gcrs_position_km, observer.gcrs_velocity_km_s
     pos = None if pos is None else np.broadcast_to(pos, (n, 3))
     vel = None if vel is None else np.broadcast_to(vel, (n, 3))
     return time, pos, vel, n
 
 
-def _keys(time: Any, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[tuple]:
-    jd = np.round(np.atleast_1d(time.jd1) + np.atleast_1d(time.jd2), 9)  # TDB; 86 us
+def _keys(time: tuple, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[tuple]:
+    jd = np.round(time[0] + time[1], 9)  # TDB
     p = None if pos is None else np.round(pos, 6)
     v = None if vel is None else np.round(vel, 9)
     return [
@@ -130,7 +128,7 @@ def prepare_frames(observer: Observer, *, ephemeris: Any = None) -> list[FrameBo
     if missing:
         idx = np.asarray(missing)
         computed = _compute(
-            time[idx],
+            (time[0][idx], time[1][idx]),
             None if pos is None else pos[idx],
             None if vel is None else vel[idx],
             ephemeris,
@@ -154,12 +152,14 @@ def frame_bodies(observer: Observer, *, ephemeris: Any = None) -> FrameBodies:
     return prepare_frames(observer, ephemeris=ephemeris)[0]
 
 
-def _compute(time: Any, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[FrameBodies]:
+def _compute(time: tuple, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[FrameBodies]:
+    """The bodies of frames at TDB dates ``time = (jd1, jd2)`` (1-D arrays)."""
     names = BODY_NAMES + (("earth",) if pos is not None else ())
     states = solar_system(
         time, bodies=names, gcrs_position_km=pos, gcrs_velocity_km_s=vel, ephemeris=eph
     )
-    year = np.atleast_1d(time.jyear)
+    # Julian year of the TDB dates (ERFA epj, as Time.jyear), without another Time.
+    year = 2000.0 + ((time[0] - 2451545.0) + time[1]) / 365.25
     mags = {k: body_magnitude(states[k], year=year) for k in BODY_NAMES}
     moon, sun = states["moon"], states["sun"]
     r_moon_au = moon.sun_distance_km / AU_KM
@@ -184,7 +184,8 @@ def _compute(time: Any, pos: NDArray | None, vel: NDArray | None, eph: Any) -> l
     for i in range(len(year)):
         out.append(
             FrameBodies(
-                states={k: s[i : i + 1] for k, s in states.items()},
+                # One frame: the states are already on a time axis of length 1.
+                states=states if len(year) == 1 else {k: s[i : i + 1] for k, s in states.items()},
                 v_mag={k: float(m[i]) for k, m in mags.items()},
                 observer_position_km=None if pos is None else np.array(pos[i], float),
                 moon_full_v_mag=float(full[i]),

@@ -176,14 +176,16 @@ class Ephemeris:
             raise ConfigError(f"unknown body {body!r}; known: {', '.join(_DE421_CHAINS)}")
         if self._kernel is None:
             return _builtin_posvel_km(body, jd1, jd2)
-        jd = jd1 + jd2
-        lo, hi = self.jd_range
-        if np.any(jd < lo) or np.any(jd > hi):
-            raise ConfigError(
-                f"time outside {self.name} (JD {lo}-{hi}, 1899-07-29 to 2053-10-09 for "
-                "DE421); use Ephemeris('builtin') for other dates"
-            )
         memo = self.memo(jd1, jd2) if _memo is None else _memo
+        if "in_range" not in memo:  # checked once per time array
+            jd = jd1 + jd2
+            lo, hi = self.jd_range
+            if np.any(jd < lo) or np.any(jd > hi):
+                raise ConfigError(
+                    f"time outside {self.name} (JD {lo}-{hi}, 1899-07-29 to 2053-10-09 for "
+                    "DE421); use Ephemeris('builtin') for other dates"
+                )
+            memo["in_range"] = True
         pos = np.zeros((len(jd1), 3))
         vel = np.zeros((len(jd1), 3))
         for pair in _DE421_CHAINS[body]:
@@ -264,7 +266,7 @@ def observer_state(
 
     Parameters
     ----------
-    time : astropy.time.Time, str or datetime
+    time : astropy.time.Time, str, datetime, or (jd1, jd2) TDB Julian dates
         Frame time (mid-exposure), scalar or array; strings are UTC.
     gcrs_position_km : array_like, shape (3,) or (T, 3), optional
         Spacecraft position relative to Earth's centre, GCRS axes, km
@@ -365,7 +367,7 @@ def solar_system(
 
     Parameters
     ----------
-    time : astropy.time.Time, str or datetime
+    time : astropy.time.Time, str, datetime, or (jd1, jd2) TDB Julian dates
         Frame time(s); strings are UTC.  Vectorised: T times cost one
         ephemeris evaluation per body.
     bodies : sequence of str

@@ -51,6 +51,7 @@ import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -398,7 +399,6 @@ def earth_stray_light_e_per_px_s(
     dist = np.linalg.norm(r, axis=-1)
     if np.any(dist <= EARTH_RADIUS_KM):
         raise ConfigError("observer must be above the Earth's surface")
-    rho = np.arcsin(EARTH_RADIUS_KM / dist)  # (F,)
     nadir = -r / dist[:, None]
     # An orthonormal frame (nadir, x, y) per frame.
     helper = np.where(np.abs(nadir[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
@@ -408,30 +408,63 @@ def earth_stray_light_e_per_px_s(
     # Grid in azimuth phi and w, with the angle from nadir t = rho (1 - w^2): the
     # surface point moves as sqrt(rho - t) near the limb, smooth in w.
     # dOmega = sin t dt dphi with dt = 2 rho w dw; midpoints in w and phi.
-    w = (np.arange(n_radial) + 0.5) / n_radial
-    phi = (np.arange(n_azimuth) + 0.5) / n_azimuth * 2 * np.pi
-    t = rho[:, None] * (1.0 - w[None, :] ** 2)  # (F, R)
-    dt = 2.0 * rho[:, None] * w[None, :] / n_radial
-    st, ct = np.sin(t)[:, :, None], np.cos(t)[:, :, None]
-    cp, sp = np.cos(phi)[None, None, :], np.sin(phi)[None, None, :]
-    dirs = (
-        ct[..., None] * nadir[:, None, None, :]
-        + (st * cp)[..., None] * x[:, None, None, :]
-        + (st * sp)[..., None] * y[:, None, None, :]
-    )  # (F, R, A, 3)
-    # Ray-sphere intersection: the near surface point along each direction.
-    rd = np.einsum("fi,frai->fra", r, dirs)
-    disc = rd**2 - (dist**2 - EARTH_RADIUS_KM**2)[:, None, None]
-    along = -rd - np.sqrt(np.maximum(disc, 0.0))
-    point = r[:, None, None, :] + along[..., None] * dirs
-    normal = point / EARTH_RADIUS_KM
-    cos_inc = np.maximum(np.einsum("frai,fi->fra", normal, s), 0.0)
+    table_deg = np.asarray(pst.off_axis_deg, dtype=np.float64)
+    table_log10 = np.log10(np.asarray(pst.pst, dtype=np.float64))
+    weighted = np.empty(n)
+    _earth_pst_integral(
+        np.ascontiguousarray(b), np.ascontiguousarray(r), np.ascontiguousarray(s),
+        np.ascontiguousarray(x), np.ascontiguousarray(y), table_deg, table_log10,
+        int(n_radial), int(n_azimuth), EARTH_RADIUS_KM, weighted,
+    )  # fmt: skip
     e_sun = photon_irradiance(SUN_V_MAG_AT_1AU) / np.asarray(sun_distance_au, float) ** 2
-    radiance = albedo / np.pi * e_sun * cos_inc  # photons s^-1 m^-2 sr^-1
-    theta = angle_between_rad(dirs, b[:, None, None, :])
-    d_omega = (np.sin(t) * dt)[:, :, None] * (2 * np.pi / n_azimuth)
-    e_det = np.sum(pst(theta) * radiance * d_omega, axis=(1, 2))
+    e_det = albedo / np.pi * e_sun * weighted  # photons s^-1 m^-2 at the detector
     return e_det * (pixel_pitch_mm * 1e-3) ** 2 * quantum_efficiency
+
+
+@numba.njit(cache=True, nogil=True)
+def _earth_pst_integral(b, r, s, x, y, table_deg, table_log10, n_radial, n_azimuth, radius, out):
+    """``sum PST(theta) max(n . s, 0) dOmega`` over the Earth's disk, per frame (module grid).
+
+    A direction at angle ``t`` from nadir and azimuth ``phi`` hits the
+    sphere at its near point ``r + along * dir``; ``n . s`` is the Sun's
+    incidence there (Lambert) and ``theta`` the direction's angle from the
+    boresight (``2 atan2(|d - b|, |d + b|)``, as ``angle_between_rad``).
+    """
+    for f in range(r.shape[0]):
+        r0, r1, r2 = r[f, 0], r[f, 1], r[f, 2]
+        dist2 = r0 * r0 + r1 * r1 + r2 * r2
+        dist = math.sqrt(dist2)
+        rho = math.asin(radius / dist)
+        n0, n1, n2 = -r0 / dist, -r1 / dist, -r2 / dist
+        total = 0.0
+        for i in range(n_radial):
+            w = (i + 0.5) / n_radial
+            t = rho * (1.0 - w * w)
+            st, ct = math.sin(t), math.cos(t)
+            d_omega = st * (2.0 * rho * w / n_radial) * (2.0 * math.pi / n_azimuth)
+            for j in range(n_azimuth):
+                phi = (j + 0.5) / n_azimuth * 2.0 * math.pi
+                a, c = st * math.cos(phi), st * math.sin(phi)
+                d0 = ct * n0 + a * x[f, 0] + c * y[f, 0]
+                d1 = ct * n1 + a * x[f, 1] + c * y[f, 1]
+                d2 = ct * n2 + a * x[f, 2] + c * y[f, 2]
+                rd = r0 * d0 + r1 * d1 + r2 * d2
+                along = -rd - math.sqrt(max(rd * rd - (dist2 - radius * radius), 0.0))
+                cos_inc = (
+                    (r0 + along * d0) * s[f, 0]
+                    + (r1 + along * d1) * s[f, 1]
+                    + (r2 + along * d2) * s[f, 2]
+                ) / radius
+                if cos_inc <= 0.0:
+                    continue
+                m0, m1, m2 = d0 - b[f, 0], d1 - b[f, 1], d2 - b[f, 2]
+                p0, p1, p2 = d0 + b[f, 0], d1 + b[f, 1], d2 + b[f, 2]
+                theta = 2.0 * math.atan2(
+                    math.sqrt(m0 * m0 + m1 * m1 + m2 * m2), math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+                )
+                pst = 10.0 ** np.interp(math.degrees(theta), table_deg, table_log10)
+                total += pst * cos_inc * d_omega
+        out[f] = total
 
 
 def stray_light_gradient(

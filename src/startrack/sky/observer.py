@@ -225,12 +225,13 @@ class Observer:
         )
 
     @functools.cached_property
-    def time_tdb(self):
-        """The observer's time(s) in the TDB scale (the one UTC conversion, cached).
+    def tdb_jd(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The observer's time(s) as two-part TDB Julian dates (the one UTC conversion, cached).
 
         Every ephemeris evaluation of this observer (its barycentric
         :attr:`state`, the solar-system bodies of its frames) starts from this,
-        so a date past the leap-second table warns once, not once per use.
+        so a date past the leap-second table warns once, not once per use;
+        arrays of the time's shape (0-d for one time).
 
         Raises
         ------
@@ -239,12 +240,25 @@ class Observer:
         """
         if self.time is None:
             raise ConfigError("an observer without a time has no TDB time")
-        from astropy.time import Time
-
         from startrack.sky.timescale import tdb_jd
 
-        jd1, jd2 = tdb_jd(self.time)
+        return tdb_jd(self.time)
+
+    @functools.cached_property
+    def time_tdb(self):
+        """The observer's time(s) as an astropy ``Time`` in the TDB scale (from :attr:`tdb_jd`)."""
+        from astropy.time import Time
+
+        jd1, jd2 = self.tdb_jd
         return Time(jd1, jd2, format="jd", scale="tdb")
+
+    def frame_tdb_jd(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:attr:`tdb_jd` as 1-D arrays of one date per frame (a single time repeated)."""
+        jd1, jd2 = (np.atleast_1d(a).ravel() for a in self.tdb_jd)
+        n = self.n_frames or 1
+        if len(jd1) == 1 and n > 1:
+            jd1, jd2 = np.repeat(jd1, n), np.repeat(jd2, n)
+        return jd1, jd2
 
     @functools.cached_property
     def state(self):
@@ -266,12 +280,11 @@ class Observer:
             raise ConfigError("an observer without a time has no barycentric state")
         from startrack.sky.ephemeris import observer_state
 
-        time = self.time_tdb
-        n = self.n_frames
-        if n is not None and time.isscalar:
-            time = time.reshape((1,))[np.zeros(n, dtype=np.intp)]
+        jd1, jd2 = self.tdb_jd
+        if self.n_frames is not None:
+            jd1, jd2 = self.frame_tdb_jd()
         return observer_state(
-            time,
+            (jd1, jd2),
             gcrs_position_km=self.gcrs_position_km,
             gcrs_velocity_km_s=self.gcrs_velocity_km_s,
         )

@@ -98,8 +98,9 @@ def tdb_jd(time: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
 
     Parameters
     ----------
-    time : astropy.time.Time, str or datetime
-        Frame time(s); see :func:`as_time`.
+    time : astropy.time.Time, str, datetime, or (jd1, jd2)
+        Frame time(s); see :func:`as_time`.  A pair of arrays is taken as
+        two-part TDB Julian dates already (returned as float arrays).
 
     Returns
     -------
@@ -107,30 +108,79 @@ def tdb_jd(time: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         TDB Julian date split in two parts (``jd1 + jd2``), days; the shape of
         ``time`` (0-d for a scalar time).
     """
-    with _leap_second_warning():
+    if isinstance(time, tuple) and len(time) == 2:
+        return np.asarray(time[0], dtype=np.float64), np.asarray(time[1], dtype=np.float64)
+    with _leap_second_warning() as dubious:
         t = _as_time(time)
         if t.scale == "tdb":
             return np.asarray(t.jd1, dtype=np.float64), np.asarray(t.jd2, dtype=np.float64)
-        # UTC, TAI, TCG and TCB reach TT without Earth-orientation data; only
-        # a UT1 input would consult the IERS tables.
-        with offline_iers() if t.scale == "ut1" else contextlib.nullcontext():
-            tt = t.tt
-        jd1 = np.asarray(tt.jd1, dtype=np.float64)
-        jd2 = np.asarray(tt.jd2, dtype=np.float64)
+        tt = _utc_to_tt(t, dubious) if t.scale == "utc" else None
+        if tt is None:
+            # UTC, TAI, TCG and TCB reach TT without Earth-orientation data; only
+            # a UT1 input would consult the IERS tables.
+            with offline_iers() if t.scale == "ut1" else contextlib.nullcontext():
+                t_tt = t.tt
+            tt = (np.asarray(t_tt.jd1, dtype=np.float64), np.asarray(t_tt.jd2, dtype=np.float64))
+        jd1, jd2 = tt
     g = np.radians(357.53 + 0.98560028 * ((jd1 - 2451545.0) + jd2))
     tdb_minus_tt_s = 0.001657 * np.sin(g) + 0.000014 * np.sin(2.0 * g)
     return jd1, jd2 + tdb_minus_tt_s / 86400.0
 
 
+# TT - UTC (days) of each UTC calendar day (MJD) without a leap second, and
+# whether ERFA called that date dubious.  Constant within such a day, so one
+# astropy conversion per day serves every frame time in it.
+_TT_MINUS_UTC: dict[int, tuple[float, bool]] = {}
+_MJD0 = 2400000.5
+
+
+def _utc_to_tt(t: Any, dubious: list[bool]) -> tuple[NDArray, NDArray] | None:
+    """TT two-part JD of UTC times through the cached TT - UTC of their days.
+
+    None when a day holds a leap second (ERFA stretches such a day's
+    fraction; astropy converts those times itself).
+    """
+    from astropy.time import Time
+
+    jd1 = np.asarray(t.jd1, dtype=np.float64)
+    jd2 = np.asarray(t.jd2, dtype=np.float64)
+    mjd = np.floor((jd1 - _MJD0) + jd2).astype(np.int64)
+    days = np.unique(mjd)
+    new = [int(d) for d in days if int(d) not in _TT_MINUS_UTC]
+    if new:
+        start = np.asarray(new, dtype=np.float64)
+        from erfa import ErfaWarning
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ErfaWarning)
+            edges = Time(np.concatenate([start, start + 1.0]) + _MJD0, format="jd", scale="utc")
+            tt = edges.tt
+        is_dubious = any("dubious year" in str(w.message) for w in caught)
+        offset = (tt.jd1 - edges.jd1) + (tt.jd2 - edges.jd2)
+        for k, d in enumerate(new):
+            if abs(offset[k] - offset[k + len(new)]) < 1e-12:  # no leap second that day
+                _TT_MINUS_UTC[d] = (float(offset[k]), is_dubious)
+    entries = [_TT_MINUS_UTC.get(int(d)) for d in days]
+    if any(e is None for e in entries):
+        return None
+    dubious[0] = dubious[0] or any(e[1] for e in entries)  # type: ignore[index]
+    table = np.array([e[0] for e in entries])  # type: ignore[index]
+    return jd1, jd2 + table[np.searchsorted(days, mjd)]
+
+
 @contextlib.contextmanager
-def _leap_second_warning() -> Iterator[None]:
-    """Replace ERFA's "dubious year" warnings inside the block by one of ours."""
+def _leap_second_warning() -> Iterator[list[bool]]:
+    """Replace ERFA's "dubious year" warnings inside the block by one of ours.
+
+    Yields a one-element list; setting it True also warns (a cached date).
+    """
     from erfa import ErfaWarning
 
+    flag = [False]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ErfaWarning)
-        yield
-    dubious = False
+        yield flag
+    dubious = flag[0]
     for w in caught:
         if issubclass(w.category, ErfaWarning) and "dubious year" in str(w.message):
             dubious = True
