@@ -38,6 +38,7 @@ does a whole sequence's frame times in one vectorised call).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -206,15 +207,15 @@ class FrameEnvironment:
 
     def truth(
         self,
-        table,
+        table: dict[str, NDArray],
         names: NDArray[np.str_],
         bv_mag: NDArray[np.float64],
         *,
         detector,
         exposure_s: float,
     ) -> None:
-        """Add the ``body`` and ``bv_mag`` columns; stars on a bright extended body
-        are flagged saturated."""
+        """Add the ``body`` and ``bv_mag`` columns to the truth columns (before the
+        table is built); stars on a bright extended body are flagged saturated."""
         table["body"] = names
         table["bv_mag"] = bv_mag
         saturation_e = detector.saturation_e
@@ -315,9 +316,17 @@ def frame_environment(
     return env
 
 
-def _band_mag(photometry, v_mag: NDArray, bv: NDArray) -> NDArray:
+@functools.lru_cache(maxsize=16)
+def _band_factors(photometry, bv_mag: tuple[float, ...]) -> NDArray:
+    """``photometry.band_factor`` of fixed B-V values (the bodies'), computed once."""
+    out = photometry.band_factor(np.array(bv_mag), real_sky=True)
+    out.flags.writeable = False
+    return out
+
+
+def _band_mag(photometry, v_mag: NDArray, bv: tuple[float, ...]) -> NDArray:
     """The magnitude that, with the photometry's scalar QE, gives a V source's electrons."""
-    factor = photometry.band_factor(bv, real_sky=True) / photometry.quantum_efficiency
+    factor = _band_factors(photometry, bv) / photometry.quantum_efficiency
     return np.asarray(v_mag, float) - 2.5 * np.log10(factor)
 
 
@@ -326,7 +335,7 @@ def _stray_light(env: FrameEnvironment, camera, mat: NDArray, photometry, limb) 
     names = list(_POINT_STRAY)
     dirs = np.stack([fb.direction(n) for n in names])
     v = np.array([fb.v_mag[n] for n in names])
-    bv = np.array([BODY_BV_MAG[n] for n in names])
+    bv = tuple(BODY_BV_MAG[n] for n in names)
     boresight = mat[2]
     off = np.arctan2(np.linalg.norm(np.cross(dirs, boresight), axis=1), dirs @ boresight)
     rate = stray_light_e_per_px_s(
@@ -344,7 +353,7 @@ def _stray_light(env: FrameEnvironment, camera, mat: NDArray, photometry, limb) 
             pos,
             fb.direction("sun"),
             pixel_pitch_mm=camera.pitch_mm,
-            quantum_efficiency=float(photometry.band_factor(BODY_BV_MAG["earth"])),
+            quantum_efficiency=float(_band_factors(photometry, (BODY_BV_MAG["earth"],))[0]),
             pst=cfg.pst,
             sun_distance_au=fb.states["sun"].distance_km[0] / 1.495978707e8,
             albedo=cfg.earth_albedo,

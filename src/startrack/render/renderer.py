@@ -336,9 +336,12 @@ class Renderer:
             env.draw(signal, cam, self.psf)  # the Moon, the Sun, the Earth
         readout = detector.read_out(signal, exposure_s=t_exp, rng=gen)
         saturated = self._saturated(stars, peak_e, detector, t_exp)
-        table = self._truth_table(stars, sel, electrons, saturated, peak_e, paths)
+        columns = self._truth_columns(stars, sel, electrons, saturated, peak_e, paths)
         if env is not None:
-            env.truth(table, body[sel], stars.bv_mag[sel], detector=detector, exposure_s=t_exp)
+            env.truth(columns, body[sel], stars.bv_mag[sel], detector=detector, exposure_s=t_exp)
+        from astropy.table import Table
+
+        table = Table(columns)  # one construction: astropy's column additions cost ~0.2 ms each
         meta = {
             "renderer": "startrack.render",
             "psf": repr(cfg.psf),
@@ -469,7 +472,7 @@ class Renderer:
             bg_at = float(bg_mean)
         return peak_e + bg_at >= detector.saturation_e
 
-    def _truth_table(
+    def _truth_columns(
         self,
         stars: SceneStars,
         sel: NDArray,
@@ -477,30 +480,27 @@ class Renderer:
         saturated: NDArray,
         peak_e: NDArray,
         paths: _Paths,
-    ):
-        from astropy.table import Table
-
+    ) -> dict[str, NDArray]:
+        """The truth table's columns, in order (``Frame.stars``)."""
         widths = np.broadcast_to(self.psf.width_px(stars.field_angle_deg), (len(stars),))
-        return Table(
-            {
-                "hip": stars.hip[sel],
-                "mag": stars.mag[sel],
-                "x_px": stars.x_px[sel],
-                "y_px": stars.y_px[sel],
-                "electrons": electrons[sel],
-                "in_frame": stars.in_frame[sel],
-                "saturated": saturated[sel],
-                "ra_deg": stars.ra_deg[sel],
-                "dec_deg": stars.dec_deg[sel],
-                "peak_e": peak_e[sel],
-                "psf_width_px": np.asarray(widths)[sel],
-                "field_angle_deg": stars.field_angle_deg[sel],
-                "x_start_px": paths.ends_x[sel, 0],
-                "y_start_px": paths.ends_y[sel, 0],
-                "x_end_px": paths.ends_x[sel, 1],
-                "y_end_px": paths.ends_y[sel, 1],
-            }
-        )
+        return {
+            "hip": stars.hip[sel],
+            "mag": stars.mag[sel],
+            "x_px": stars.x_px[sel],
+            "y_px": stars.y_px[sel],
+            "electrons": electrons[sel],
+            "in_frame": stars.in_frame[sel],
+            "saturated": saturated[sel],
+            "ra_deg": stars.ra_deg[sel],
+            "dec_deg": stars.dec_deg[sel],
+            "peak_e": peak_e[sel],
+            "psf_width_px": np.asarray(widths)[sel],
+            "field_angle_deg": stars.field_angle_deg[sel],
+            "x_start_px": paths.ends_x[sel, 0],
+            "y_start_px": paths.ends_y[sel, 0],
+            "x_end_px": paths.ends_x[sel, 1],
+            "y_end_px": paths.ends_y[sel, 1],
+        }
 
 
 # Renderers reused by render_frame, keyed by (camera, config, catalog identity);

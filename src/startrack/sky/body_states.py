@@ -152,6 +152,48 @@ def frame_bodies(observer: Observer, *, ephemeris: Any = None) -> FrameBodies:
     return prepare_frames(observer, ephemeris=ephemeris)[0]
 
 
+_MAG_CACHE: collections.OrderedDict[tuple, NDArray] = collections.OrderedDict()
+
+
+def _magnitude(state: BodyState, year: NDArray) -> NDArray:
+    """:func:`body_magnitude`, remembered for one frame's inputs rounded to 7 digits.
+
+    A magnitude depends on distances, the phase angle and (Saturn, Uranus)
+    directions that change by < 1e-7 relative per 0.1 s frame for the
+    planets; rounding them to 7 significant digits (directions to 1e-7)
+    changes the magnitude by < 1e-5 mag, so frames of a sequence share it.
+    """
+    if len(year) != 1:
+        return body_magnitude(state, year=year)
+
+    def sig(x: float) -> float:
+        return float(f"{x:.7g}")
+
+    key = (
+        state.name,
+        sig(float(state.distance_km[0])),
+        sig(
+            float(
+                np.sqrt(
+                    np.dot(state.heliocentric_position_km[0], state.heliocentric_position_km[0])
+                )
+            )
+        ),
+        round(float(state.phase_angle_rad[0]), 7),
+        tuple(np.round(state.direction[0], 7)) if state.name in ("saturn", "uranus") else (),
+        round(float(year[0]), 3) if state.name == "neptune" else 0.0,
+    )
+    with _lock:
+        found = _MAG_CACHE.get(key)
+    if found is None:
+        found = body_magnitude(state, year=year)
+        with _lock:
+            _MAG_CACHE[key] = found
+            while len(_MAG_CACHE) > _CACHE_SIZE:
+                _MAG_CACHE.popitem(last=False)
+    return found
+
+
 def _compute(time: tuple, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[FrameBodies]:
     """The bodies of frames at TDB dates ``time = (jd1, jd2)`` (1-D arrays)."""
     names = BODY_NAMES + (("earth",) if pos is not None else ())
@@ -160,7 +202,7 @@ def _compute(time: tuple, pos: NDArray | None, vel: NDArray | None, eph: Any) ->
     )
     # Julian year of the TDB dates (ERFA epj, as Time.jyear), without another Time.
     year = 2000.0 + ((time[0] - 2451545.0) + time[1]) / 365.25
-    mags = {k: body_magnitude(states[k], year=year) for k in BODY_NAMES}
+    mags = {k: _magnitude(states[k], year) for k in BODY_NAMES}
     moon, sun = states["moon"], states["sun"]
     r_moon_au = moon.sun_distance_km / AU_KM
     d_moon_au = moon.distance_km / AU_KM

@@ -313,12 +313,17 @@ class PointSourceTransmittance:
     def log_slope_per_rad(self, off_axis_rad: ArrayLike) -> NDArray[np.float64]:
         """d ln(PST) / d(theta) of the interpolated table, 1/rad."""
         deg = np.degrees(np.asarray(off_axis_rad, dtype=np.float64))
-        x = np.asarray(self.off_axis_deg)
-        y = np.log(self.pst)
-        slopes = np.diff(y) / np.radians(np.diff(x))
+        x, slopes = _pst_slopes(self)
         i = np.clip(np.searchsorted(x, deg, side="right") - 1, 0, len(slopes) - 1)
         inside = (deg >= x[0]) & (deg <= x[-1])
         return np.where(inside, slopes[i], 0.0)
+
+
+@functools.lru_cache(maxsize=16)
+def _pst_slopes(pst: PointSourceTransmittance) -> tuple[NDArray, NDArray]:
+    """The table's angles (deg) and the slope of ln(PST) per radian in each interval."""
+    x = np.asarray(pst.off_axis_deg, dtype=np.float64)
+    return x, np.diff(np.log(pst.pst)) / np.radians(np.diff(x))
 
 
 def photon_irradiance(mag: ArrayLike) -> NDArray[np.float64]:
