@@ -16,6 +16,7 @@ time one by one) and fills the cache for the per-frame calls that follow.
 from __future__ import annotations
 
 import collections
+import functools
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -49,13 +50,6 @@ class FrameBodies:
         V magnitude of each body but the Earth, mag.
     observer_position_km : ndarray, shape (3,), or None
         The spacecraft's GCRS position, km (None: at Earth's centre).
-    moon_full_v_mag : float
-        The Moon's V magnitude at zero phase for the same distances (the
-        scale of its earthshine), mag.
-    earthshine_mag : float
-        Earthshine relative to full sunlight on the Moon,
-        ``V(Earth seen from the Moon) - V(Sun seen from the Moon)``, mag
-        (~9.8 at new Moon, when the Earth is full).
     year : float
         Julian year of the frame time.
     """
@@ -63,13 +57,25 @@ class FrameBodies:
     states: dict[str, BodyState]
     v_mag: dict[str, float]
     observer_position_km: NDArray[np.float64] | None
-    moon_full_v_mag: float
-    earthshine_mag: float
     year: float
 
     def direction(self, name: str) -> NDArray[np.float64]:
         """Apparent unit vector of ``name``, shape (3,)."""
         return self.states[name].direction[0]
+
+    @functools.cached_property
+    def moon_full_v_mag(self) -> float:
+        """The Moon's V magnitude at zero phase for the same distances (the
+        scale of its earthshine), mag (computed when first asked: only a
+        Moon drawn in the field needs it)."""
+        return float(_earthshine(self.states, self.observer_position_km)[0][0])
+
+    @functools.cached_property
+    def earthshine_mag(self) -> float:
+        """Earthshine relative to full sunlight on the Moon,
+        ``V(Earth seen from the Moon) - V(Sun seen from the Moon)``, mag
+        (~9.8 at new Moon, when the Earth is full)."""
+        return float(_earthshine(self.states, self.observer_position_km)[1][0])
 
 
 def clear_cache() -> None:
@@ -152,6 +158,30 @@ def frame_bodies(observer: Observer, *, ephemeris: Any = None) -> FrameBodies:
     return prepare_frames(observer, ephemeris=ephemeris)[0]
 
 
+def _earthshine(states: dict[str, BodyState], pos: NDArray | None) -> tuple[NDArray, NDArray]:
+    """The full Moon's V magnitude and the earthshine ratio (mag) of these states."""
+    moon, sun = states["moon"], states["sun"]
+    r_moon_au = moon.sun_distance_km / AU_KM
+    d_moon_au = moon.distance_km / AU_KM
+    full = moon_magnitude(
+        sun_distance_au=r_moon_au, observer_distance_au=d_moon_au, phase_angle_deg=0.0
+    )
+    # Earthshine: the Earth seen from the Moon, lit by the Sun, against the Sun
+    # seen from the Moon.  Earth -> Moon and Earth -> Sun from the observer's vectors.
+    offset = np.zeros((len(r_moon_au), 3)) if pos is None else np.asarray(pos, float)
+    earth_moon = moon.position_km + offset
+    earth_sun = sun.position_km + offset
+    earth_phase_deg = np.degrees(angle_between_rad(earth_sun, earth_moon))
+    earth_from_moon = planet_magnitude(
+        "earth",
+        sun_distance_au=np.linalg.norm(earth_sun, axis=-1) / AU_KM,
+        observer_distance_au=np.linalg.norm(earth_moon, axis=-1) / AU_KM,
+        phase_angle_deg=earth_phase_deg,
+    )
+    sun_from_moon = SUN_V_MAG_AT_1AU + 5.0 * np.log10(r_moon_au)
+    return full, earth_from_moon - sun_from_moon
+
+
 _MAG_CACHE: collections.OrderedDict[tuple, NDArray] = collections.OrderedDict()
 
 
@@ -203,25 +233,6 @@ def _compute(time: tuple, pos: NDArray | None, vel: NDArray | None, eph: Any) ->
     # Julian year of the TDB dates (ERFA epj, as Time.jyear), without another Time.
     year = 2000.0 + ((time[0] - 2451545.0) + time[1]) / 365.25
     mags = {k: _magnitude(states[k], year) for k in BODY_NAMES}
-    moon, sun = states["moon"], states["sun"]
-    r_moon_au = moon.sun_distance_km / AU_KM
-    d_moon_au = moon.distance_km / AU_KM
-    full = moon_magnitude(
-        sun_distance_au=r_moon_au, observer_distance_au=d_moon_au, phase_angle_deg=0.0
-    )
-    # Earthshine: the Earth seen from the Moon, lit by the Sun, against the Sun
-    # seen from the Moon.  Earth -> Moon and Earth -> Sun from the observer's vectors.
-    offset = np.zeros((len(year), 3)) if pos is None else np.asarray(pos, float)
-    earth_moon = moon.position_km + offset
-    earth_sun = sun.position_km + offset
-    earth_phase_deg = np.degrees(angle_between_rad(earth_sun, earth_moon))
-    earth_from_moon = planet_magnitude(
-        "earth",
-        sun_distance_au=np.linalg.norm(earth_sun, axis=-1) / AU_KM,
-        observer_distance_au=np.linalg.norm(earth_moon, axis=-1) / AU_KM,
-        phase_angle_deg=earth_phase_deg,
-    )
-    sun_from_moon = SUN_V_MAG_AT_1AU + 5.0 * np.log10(r_moon_au)
     out = []
     for i in range(len(year)):
         out.append(
@@ -230,8 +241,6 @@ def _compute(time: tuple, pos: NDArray | None, vel: NDArray | None, eph: Any) ->
                 states=states if len(year) == 1 else {k: s[i : i + 1] for k, s in states.items()},
                 v_mag={k: float(m[i]) for k, m in mags.items()},
                 observer_position_km=None if pos is None else np.array(pos[i], float),
-                moon_full_v_mag=float(full[i]),
-                earthshine_mag=float(earth_from_moon[i] - sun_from_moon[i]),
                 year=float(year[i]),
             )
         )
