@@ -280,8 +280,13 @@ def test_utc_to_tt_by_the_day_equals_astropy_across_leap_seconds():
     leap = Time(
         ["2016-12-31T12:00:00", "2016-12-31T23:59:60.5", "2017-01-01T00:00:00.5"], scale="utc"
     )
+    # Ordinary days with TAI - UTC = 35, 36 and 37 s in one array.
+    steps = Time(
+        ["2014-01-01T12:00:00", "2016-01-01T12:00:00", "2018-01-01T12:00:00"], scale="utc"
+    )
     timescale._TT_MINUS_UTC.clear()
-    for times, leap_day in ((t, False), (leap, True), (t[7], False), (leap[1], True)):
+    cases = ((t, False), (leap, True), (t[7], False), (leap[1], True), (steps, False))
+    for times, leap_day in cases:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             ours = timescale._utc_to_tt(times, [False]) or (None, None)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import math
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -182,6 +183,7 @@ def _earthshine(states: dict[str, BodyState], pos: NDArray | None) -> tuple[NDAr
     return full, earth_from_moon - sun_from_moon
 
 
+_RINGED = ("saturn", "uranus")  # magnitudes that depend on the viewing direction
 _MAG_CACHE: collections.OrderedDict[tuple, NDArray] = collections.OrderedDict()
 
 
@@ -199,19 +201,15 @@ def _magnitude(state: BodyState, year: NDArray) -> NDArray:
     def sig(x: float) -> float:
         return float(f"{x:.7g}")
 
+    name = state.name
+    helio = state.heliocentric_position_km[0].tolist()
     key = (
-        state.name,
+        name,
         sig(float(state.distance_km[0])),
-        sig(
-            float(
-                np.sqrt(
-                    np.dot(state.heliocentric_position_km[0], state.heliocentric_position_km[0])
-                )
-            )
-        ),
+        sig(math.hypot(*helio)),
         round(float(state.phase_angle_rad[0]), 7),
-        tuple(np.round(state.direction[0], 7)) if state.name in ("saturn", "uranus") else (),
-        round(float(year[0]), 3) if state.name == "neptune" else 0.0,
+        tuple(round(v, 7) for v in state.direction[0].tolist()) if name in _RINGED else (),
+        round(float(year[0]), 3) if name == "neptune" else 0.0,
     )
     with _lock:
         found = _MAG_CACHE.get(key)
