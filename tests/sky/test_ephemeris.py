@@ -267,6 +267,38 @@ def test_tdb_from_tt_two_term_series_is_within_40_us_of_erfa():
     assert np.abs(diff_s).max() < 40e-6  # 35 us worst over 1900-2050
 
 
+def test_utc_to_tt_by_the_day_equals_astropy_across_leap_seconds():
+    """UTC -> TT through the cached TT - UTC of each day equals astropy's conversion
+    (to 1e-10 s), also for times inside and around the leap second of 2016-12-31
+    (that day is left to astropy) and for times one by one."""
+    from astropy.time import Time
+
+    from startrack.sky import timescale
+
+    rng = np.random.default_rng(5)
+    t = Time(rng.uniform(2458849.5, 2464000.0, 300), format="jd", scale="utc")  # 2020-2035
+    leap = Time(
+        ["2016-12-31T12:00:00", "2016-12-31T23:59:60.5", "2017-01-01T00:00:00.5"], scale="utc"
+    )
+    # Ordinary days with TAI - UTC = 35, 36 and 37 s in one array.
+    steps = Time(
+        ["2014-01-01T12:00:00", "2016-01-01T12:00:00", "2018-01-01T12:00:00"], scale="utc"
+    )
+    timescale._TT_MINUS_UTC.clear()
+    cases = ((t, False), (leap, True), (t[7], False), (leap[1], True), (steps, False))
+    for times, leap_day in cases:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ours = timescale._utc_to_tt(times, [False]) or (None, None)
+            ref = times.tt
+        if leap_day:
+            assert ours[0] is None  # a leap-second day goes to astropy
+            continue
+        diff_s = ((ours[0] - ref.jd1) + (ours[1] - ref.jd2)) * 86400
+        assert np.abs(diff_s).max() < 1e-10
+    assert 57753 not in timescale._TT_MINUS_UTC and 57754 in timescale._TT_MINUS_UTC
+
+
 def test_moon_from_low_orbit_matches_astropy_and_shows_its_parallax():
     """From 400 km the Moon moves by up to ~1 deg; astropy's get_body (same DE421) agrees."""
     import astropy.units as u
@@ -314,6 +346,27 @@ def test_vectorised_over_times_equals_one_call_per_time():
         for name, state in one.items():
             assert np.allclose(both[name].direction[i], state.direction[0], atol=1e-14)
             assert both[name].distance_km[i] == pytest.approx(state.distance_km[0], rel=1e-13)
+
+
+def test_compiled_chebyshev_sums_equal_jplephem():
+    """Every DE421 segment the sky uses, at 300 random TDB times and at the segment ends:
+    position within 1 cm (the two-part time's rounding, 1e-12 day at ~60 km/s) and
+    velocity within 1e-12 km/s of jplephem's own evaluation."""
+    from startrack.sky.chebyshev import SegmentArrays, segment_posvel
+    from startrack.sky.ephemeris import _DE421_CHAINS
+
+    eph = Ephemeris("de421")
+    rng = np.random.default_rng(3)
+    for pair in sorted({p for chain in _DE421_CHAINS.values() for p in chain}):
+        seg = eph._kernel[pair]
+        jd = np.concatenate(
+            [rng.uniform(seg.start_jd, seg.end_jd, 300), [seg.start_jd, seg.end_jd]]
+        )
+        jd1 = np.floor(jd)
+        pos, vel = segment_posvel(SegmentArrays(seg), jd1, jd - jd1)
+        ref_p, ref_v = seg.compute_and_differentiate(jd1, jd - jd1)
+        np.testing.assert_allclose(pos, ref_p.T, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(vel, ref_v.T / 86400.0, rtol=0, atol=1e-12)
 
 
 def test_dates_past_the_iers_predictions_work_offline_with_one_warning(monkeypatch):

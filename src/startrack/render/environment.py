@@ -38,6 +38,7 @@ does a whole sequence's frame times in one vectorised call).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -206,15 +207,15 @@ class FrameEnvironment:
 
     def truth(
         self,
-        table,
+        table: dict[str, NDArray],
         names: NDArray[np.str_],
         bv_mag: NDArray[np.float64],
         *,
         detector,
         exposure_s: float,
     ) -> None:
-        """Add the ``body`` and ``bv_mag`` columns; stars on a bright extended body
-        are flagged saturated."""
+        """Add the ``body`` and ``bv_mag`` columns to the truth columns (before the
+        table is built); stars on a bright extended body are flagged saturated."""
         table["body"] = names
         table["bv_mag"] = bv_mag
         saturation_e = detector.saturation_e
@@ -305,25 +306,36 @@ def frame_environment(
         body_info={},
         colour=colour,
     )
+    # The Earth's limb nearest the boresight (stray light and truth share it).
+    pos = fb.observer_position_km
+    limb = None if pos is None else earth_limb(pos, boresight)
     if config.stray_light:
-        _stray_light(env, camera, mat, photometry)
+        _stray_light(env, camera, mat, photometry, limb)
     reach = field_radius + margin_px * camera.pitch_mm / camera.f_mm
-    _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm)
+    _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm, limb)
     return env
 
 
-def _band_mag(photometry, v_mag: NDArray, bv: NDArray) -> NDArray:
+@functools.lru_cache(maxsize=16)
+def _band_factors(photometry, bv_mag: tuple[float, ...]) -> NDArray:
+    """``photometry.band_factor`` of fixed B-V values (the bodies'), computed once."""
+    out = photometry.band_factor(np.array(bv_mag), real_sky=True)
+    out.flags.writeable = False
+    return out
+
+
+def _band_mag(photometry, v_mag: NDArray, bv: tuple[float, ...]) -> NDArray:
     """The magnitude that, with the photometry's scalar QE, gives a V source's electrons."""
-    factor = photometry.band_factor(bv, real_sky=True) / photometry.quantum_efficiency
+    factor = _band_factors(photometry, bv) / photometry.quantum_efficiency
     return np.asarray(v_mag, float) - 2.5 * np.log10(factor)
 
 
-def _stray_light(env: FrameEnvironment, camera, mat: NDArray, photometry) -> None:
+def _stray_light(env: FrameEnvironment, camera, mat: NDArray, photometry, limb) -> None:
     fb, cfg = env.bodies, env.config
     names = list(_POINT_STRAY)
     dirs = np.stack([fb.direction(n) for n in names])
     v = np.array([fb.v_mag[n] for n in names])
-    bv = np.array([BODY_BV_MAG[n] for n in names])
+    bv = tuple(BODY_BV_MAG[n] for n in names)
     boresight = mat[2]
     off = np.arctan2(np.linalg.norm(np.cross(dirs, boresight), axis=1), dirs @ boresight)
     rate = stray_light_e_per_px_s(
@@ -341,15 +353,14 @@ def _stray_light(env: FrameEnvironment, camera, mat: NDArray, photometry) -> Non
             pos,
             fb.direction("sun"),
             pixel_pitch_mm=camera.pitch_mm,
-            quantum_efficiency=float(photometry.band_factor(BODY_BV_MAG["earth"])),
+            quantum_efficiency=float(_band_factors(photometry, (BODY_BV_MAG["earth"],))[0]),
             pst=cfg.pst,
             sun_distance_au=fb.states["sun"].distance_km[0] / 1.495978707e8,
             albedo=cfg.earth_albedo,
         )
-        limb = earth_limb(pos, boresight)[1]
         names.append("earth")
         rate = np.append(rate, rate_e)
-        cam_dirs = np.vstack([cam_dirs, limb @ mat.T])
+        cam_dirs = np.vstack([cam_dirs, limb[1] @ mat.T])
     grads = stray_light_gradient(cam_dirs, camera=camera, pst=cfg.pst)
     for k, name in enumerate(names):
         env.stray_e_per_px_s[name] = float(rate[k])
@@ -361,7 +372,7 @@ def _in_reach(direction: NDArray, boresight: NDArray, radius_rad: float, reach: 
     return off < reach + radius_rad
 
 
-def _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm) -> None:
+def _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm, limb) -> None:
     """Truth of the Moon, Sun and Earth (always); what is drawn (with ``config.bodies``)."""
     fb = env.bodies
     draw = env.config.bodies
@@ -441,7 +452,7 @@ def _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm) ->
     if fb.observer_position_km is None:
         return
     pos = fb.observer_position_km
-    rho, _, limb_angle = earth_limb(pos, boresight)
+    rho, _, limb_angle = limb
     info["earth"] = {
         "angular_radius_deg": math.degrees(float(rho)),
         "limb_angle_deg": math.degrees(float(limb_angle)),

@@ -16,6 +16,8 @@ time one by one) and fills the cache for the per-frame calls that follow.
 from __future__ import annotations
 
 import collections
+import functools
+import math
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -49,13 +51,6 @@ class FrameBodies:
         V magnitude of each body but the Earth, mag.
     observer_position_km : ndarray, shape (3,), or None
         The spacecraft's GCRS position, km (None: at Earth's centre).
-    moon_full_v_mag : float
-        The Moon's V magnitude at zero phase for the same distances (the
-        scale of its earthshine), mag.
-    earthshine_mag : float
-        Earthshine relative to full sunlight on the Moon,
-        ``V(Earth seen from the Moon) - V(Sun seen from the Moon)``, mag
-        (~9.8 at new Moon, when the Earth is full).
     year : float
         Julian year of the frame time.
     """
@@ -63,13 +58,25 @@ class FrameBodies:
     states: dict[str, BodyState]
     v_mag: dict[str, float]
     observer_position_km: NDArray[np.float64] | None
-    moon_full_v_mag: float
-    earthshine_mag: float
     year: float
 
     def direction(self, name: str) -> NDArray[np.float64]:
         """Apparent unit vector of ``name``, shape (3,)."""
         return self.states[name].direction[0]
+
+    @functools.cached_property
+    def moon_full_v_mag(self) -> float:
+        """The Moon's V magnitude at zero phase for the same distances (the
+        scale of its earthshine), mag (computed when first asked: only a
+        Moon drawn in the field needs it)."""
+        return float(_earthshine(self.states, self.observer_position_km)[0][0])
+
+    @functools.cached_property
+    def earthshine_mag(self) -> float:
+        """Earthshine relative to full sunlight on the Moon,
+        ``V(Earth seen from the Moon) - V(Sun seen from the Moon)``, mag
+        (~9.8 at new Moon, when the Earth is full)."""
+        return float(_earthshine(self.states, self.observer_position_km)[1][0])
 
 
 def clear_cache() -> None:
@@ -82,17 +89,15 @@ def _frame_arrays(observer: Observer) -> tuple[Any, NDArray | None, NDArray | No
     if observer is None or not observer.has_time:
         raise ConfigError("solar-system bodies need an observer with a time")
     n = observer.n_frames or 1
-    time = observer.time_tdb  # converted once per observer (one leap-second warning)
-    if time.isscalar:
-        time = time.reshape((1,))[np.zeros(n, dtype=np.intp)]
+    time = observer.frame_tdb_jd()  # converted once per observer (one leap-second warning)
     pos, vel = observer.gcrs_position_km, observer.gcrs_velocity_km_s
     pos = None if pos is None else np.broadcast_to(pos, (n, 3))
     vel = None if vel is None else np.broadcast_to(vel, (n, 3))
     return time, pos, vel, n
 
 
-def _keys(time: Any, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[tuple]:
-    jd = np.round(np.atleast_1d(time.jd1) + np.atleast_1d(time.jd2), 9)  # TDB; 86 us
+def _keys(time: tuple, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[tuple]:
+    jd = np.round(time[0] + time[1], 9)  # TDB
     p = None if pos is None else np.round(pos, 6)
     v = None if vel is None else np.round(vel, 9)
     return [
@@ -130,7 +135,7 @@ def prepare_frames(observer: Observer, *, ephemeris: Any = None) -> list[FrameBo
     if missing:
         idx = np.asarray(missing)
         computed = _compute(
-            time[idx],
+            (time[0][idx], time[1][idx]),
             None if pos is None else pos[idx],
             None if vel is None else vel[idx],
             ephemeris,
@@ -154,13 +159,8 @@ def frame_bodies(observer: Observer, *, ephemeris: Any = None) -> FrameBodies:
     return prepare_frames(observer, ephemeris=ephemeris)[0]
 
 
-def _compute(time: Any, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[FrameBodies]:
-    names = BODY_NAMES + (("earth",) if pos is not None else ())
-    states = solar_system(
-        time, bodies=names, gcrs_position_km=pos, gcrs_velocity_km_s=vel, ephemeris=eph
-    )
-    year = np.atleast_1d(time.jyear)
-    mags = {k: body_magnitude(states[k], year=year) for k in BODY_NAMES}
+def _earthshine(states: dict[str, BodyState], pos: NDArray | None) -> tuple[NDArray, NDArray]:
+    """The full Moon's V magnitude and the earthshine ratio (mag) of these states."""
     moon, sun = states["moon"], states["sun"]
     r_moon_au = moon.sun_distance_km / AU_KM
     d_moon_au = moon.distance_km / AU_KM
@@ -169,7 +169,7 @@ def _compute(time: Any, pos: NDArray | None, vel: NDArray | None, eph: Any) -> l
     )
     # Earthshine: the Earth seen from the Moon, lit by the Sun, against the Sun
     # seen from the Moon.  Earth -> Moon and Earth -> Sun from the observer's vectors.
-    offset = np.zeros((len(year), 3)) if pos is None else np.asarray(pos, float)
+    offset = np.zeros((len(r_moon_au), 3)) if pos is None else np.asarray(pos, float)
     earth_moon = moon.position_km + offset
     earth_sun = sun.position_km + offset
     earth_phase_deg = np.degrees(angle_between_rad(earth_sun, earth_moon))
@@ -180,15 +180,65 @@ def _compute(time: Any, pos: NDArray | None, vel: NDArray | None, eph: Any) -> l
         phase_angle_deg=earth_phase_deg,
     )
     sun_from_moon = SUN_V_MAG_AT_1AU + 5.0 * np.log10(r_moon_au)
+    return full, earth_from_moon - sun_from_moon
+
+
+_RINGED = ("saturn", "uranus")  # magnitudes that depend on the viewing direction
+_MAG_CACHE: collections.OrderedDict[tuple, NDArray] = collections.OrderedDict()
+
+
+def _magnitude(state: BodyState, year: NDArray) -> NDArray:
+    """:func:`body_magnitude`, remembered for one frame's inputs rounded to 7 digits.
+
+    A magnitude depends on distances, the phase angle and (Saturn, Uranus)
+    directions that change by < 1e-7 relative per 0.1 s frame for the
+    planets; rounding them to 7 significant digits (directions to 1e-7)
+    changes the magnitude by < 1e-5 mag, so frames of a sequence share it.
+    """
+    if len(year) != 1:
+        return body_magnitude(state, year=year)
+
+    def sig(x: float) -> float:
+        return float(f"{x:.7g}")
+
+    name = state.name
+    helio = state.heliocentric_position_km[0].tolist()
+    key = (
+        name,
+        sig(float(state.distance_km[0])),
+        sig(math.hypot(*helio)),
+        round(float(state.phase_angle_rad[0]), 7),
+        tuple(round(v, 7) for v in state.direction[0].tolist()) if name in _RINGED else (),
+        round(float(year[0]), 3) if name == "neptune" else 0.0,
+    )
+    with _lock:
+        found = _MAG_CACHE.get(key)
+    if found is None:
+        found = body_magnitude(state, year=year)
+        with _lock:
+            _MAG_CACHE[key] = found
+            while len(_MAG_CACHE) > _CACHE_SIZE:
+                _MAG_CACHE.popitem(last=False)
+    return found
+
+
+def _compute(time: tuple, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[FrameBodies]:
+    """The bodies of frames at TDB dates ``time = (jd1, jd2)`` (1-D arrays)."""
+    names = BODY_NAMES + (("earth",) if pos is not None else ())
+    states = solar_system(
+        time, bodies=names, gcrs_position_km=pos, gcrs_velocity_km_s=vel, ephemeris=eph
+    )
+    # Julian year of the TDB dates (ERFA epj, as Time.jyear), without another Time.
+    year = 2000.0 + ((time[0] - 2451545.0) + time[1]) / 365.25
+    mags = {k: _magnitude(states[k], year) for k in BODY_NAMES}
     out = []
     for i in range(len(year)):
         out.append(
             FrameBodies(
-                states={k: s[i : i + 1] for k, s in states.items()},
+                # One frame: the states are already on a time axis of length 1.
+                states=states if len(year) == 1 else {k: s[i : i + 1] for k, s in states.items()},
                 v_mag={k: float(m[i]) for k, m in mags.items()},
                 observer_position_km=None if pos is None else np.array(pos[i], float),
-                moon_full_v_mag=float(full[i]),
-                earthshine_mag=float(earth_from_moon[i] - sun_from_moon[i]),
                 year=float(year[i]),
             )
         )

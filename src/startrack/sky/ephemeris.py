@@ -3,7 +3,8 @@
 The ephemeris is JPL DE421 (Folkner et al. 2008, IPN Progress Report 42-178;
 1899-07-29 to 2053-10-09), the ``de421.bsp`` that the ``skyfield-data``
 package installs, read with ``jplephem`` (the reader astropy uses for
-``solar_system_ephemeris.set(path)``).  Its path is found with
+``solar_system_ephemeris.set(path)``) and evaluated by a compiled Chebyshev
+sum (:mod:`startrack.sky.chebyshev`).  Its path is found with
 ``importlib.resources`` inside ``skyfield_data`` (not
 ``skyfield_data.get_skyfield_data_path()``, which warns that the bundled
 IERS file has expired).  Nothing is downloaded at run time.
@@ -52,6 +53,7 @@ from startrack.sky.apparent_place import (
     angle_between_rad,
     light_deflection,
 )
+from startrack.sky.chebyshev import SegmentArrays, segment_posvel
 from startrack.sky.timescale import tdb_jd
 
 __all__ = [
@@ -68,7 +70,6 @@ __all__ = [
 BODY_NAMES = ("sun", "moon", "mercury", "venus", "mars", "jupiter", "saturn", "uranus", "neptune")
 #: Heliocentric gravitational constant, km^3/s^2 (IAU 2009 / DE421 value).
 GM_SUN_KM3_S2 = 1.32712440018e11
-_DAY_S = 86400.0
 # DE421 segment chains (centre, target) from the barycentre to each body.
 _DE421_CHAINS: dict[str, tuple[tuple[int, int], ...]] = {
     "sun": ((0, 10),),
@@ -107,6 +108,7 @@ class Ephemeris:
     def __init__(self, source: str | Path = "de421") -> None:
         self.name = str(source)
         self._kernel = None
+        self._segments: dict[tuple[int, int], SegmentArrays] = {}
         # Segment evaluations of the last few time arrays: observer_state and
         # solar_system for the same frame times share Earth's and the Sun's.
         self._recent: collections.OrderedDict = collections.OrderedDict()
@@ -174,23 +176,33 @@ class Ephemeris:
             raise ConfigError(f"unknown body {body!r}; known: {', '.join(_DE421_CHAINS)}")
         if self._kernel is None:
             return _builtin_posvel_km(body, jd1, jd2)
-        jd = jd1 + jd2
-        lo, hi = self.jd_range
-        if np.any(jd < lo) or np.any(jd > hi):
-            raise ConfigError(
-                f"time outside {self.name} (JD {lo}-{hi}, 1899-07-29 to 2053-10-09 for "
-                "DE421); use Ephemeris('builtin') for other dates"
-            )
         memo = self.memo(jd1, jd2) if _memo is None else _memo
+        if "in_range" not in memo:  # checked once per time array
+            jd = jd1 + jd2
+            lo, hi = self.jd_range
+            if np.any(jd < lo) or np.any(jd > hi):
+                raise ConfigError(
+                    f"time outside {self.name} (JD {lo}-{hi}, 1899-07-29 to 2053-10-09 for "
+                    "DE421); use Ephemeris('builtin') for other dates"
+                )
+            memo["in_range"] = True
         pos = np.zeros((len(jd1), 3))
         vel = np.zeros((len(jd1), 3))
         for pair in _DE421_CHAINS[body]:
             if pair not in memo:
-                p, v = self._kernel[pair].compute_and_differentiate(jd1, jd2)
-                memo[pair] = (np.asarray(p).T, np.asarray(v).T / _DAY_S)
+                memo[pair] = segment_posvel(self._segment(pair), jd1, jd2)
             pos += memo[pair][0]
             vel += memo[pair][1]
         return pos, vel
+
+    def _segment(self, pair: tuple[int, int]) -> SegmentArrays:
+        """The coefficient table of segment ``pair`` (read once)."""
+        seg = self._segments.get(pair)
+        if seg is None:
+            seg = SegmentArrays(self._kernel[pair])
+            with self._lock:
+                self._segments[pair] = seg
+        return seg
 
 
 def _builtin_posvel_km(body: str, jd1: NDArray, jd2: NDArray) -> tuple[NDArray, NDArray]:
@@ -254,7 +266,7 @@ def observer_state(
 
     Parameters
     ----------
-    time : astropy.time.Time, str or datetime
+    time : astropy.time.Time, str, datetime, or (jd1, jd2) TDB Julian dates
         Frame time (mid-exposure), scalar or array; strings are UTC.
     gcrs_position_km : array_like, shape (3,) or (T, 3), optional
         Spacecraft position relative to Earth's centre, GCRS axes, km
@@ -355,7 +367,7 @@ def solar_system(
 
     Parameters
     ----------
-    time : astropy.time.Time, str or datetime
+    time : astropy.time.Time, str, datetime, or (jd1, jd2) TDB Julian dates
         Frame time(s); strings are UTC.  Vectorised: T times cost one
         ephemeris evaluation per body.
     bodies : sequence of str
