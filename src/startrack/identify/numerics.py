@@ -23,7 +23,10 @@ from numba import njit
 __all__ = [
     "angle_between",
     "binomial_sf",
+    "matrix_quat",
+    "matrix_rotvec",
     "median_of",
+    "rotvec_matrix",
     "sort_small",
     "stable_argsort",
     "triad_matrix",
@@ -297,3 +300,85 @@ def sort_small(a: np.ndarray) -> None:
             a[j + 1] = a[j]
             j -= 1
         a[j + 1] = v
+
+
+@njit(cache=True, nogil=True)
+def rotvec_matrix(v: np.ndarray) -> np.ndarray:
+    """Matrix of the rotation by the rotation vector ``v`` (rad): scipy's ``from_rotvec``.
+
+    Rodrigues' formula, with the series of its coefficients below 1e-4 rad.
+    """
+    x, y, z = v[0], v[1], v[2]
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-8:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    m = np.empty((3, 3))
+    m[0, 0] = 1.0 - b * (y * y + z * z)
+    m[1, 1] = 1.0 - b * (x * x + z * z)
+    m[2, 2] = 1.0 - b * (x * x + y * y)
+    m[0, 1] = b * x * y - a * z
+    m[1, 0] = b * x * y + a * z
+    m[0, 2] = b * x * z + a * y
+    m[2, 0] = b * x * z - a * y
+    m[1, 2] = b * y * z - a * x
+    m[2, 1] = b * y * z + a * x
+    return m
+
+
+@njit(cache=True, nogil=True)
+def matrix_quat(m: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(x, y, z, w)`` of a rotation matrix (scipy's order), ``w >= 0``.
+
+    Shepperd's method: the largest of ``w, x, y, z`` is taken from the
+    diagonal, the others from the off-diagonal sums (no loss of precision).
+    """
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    q = np.empty(4)
+    if tr >= m[0, 0] and tr >= m[1, 1] and tr >= m[2, 2]:
+        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
+        q[3] = 0.25 * s
+        q[0] = (m[2, 1] - m[1, 2]) / s
+        q[1] = (m[0, 2] - m[2, 0]) / s
+        q[2] = (m[1, 0] - m[0, 1]) / s
+    elif m[0, 0] >= m[1, 1] and m[0, 0] >= m[2, 2]:
+        s = 2.0 * math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 0.0))
+        q[0] = 0.25 * s
+        q[3] = (m[2, 1] - m[1, 2]) / s
+        q[1] = (m[0, 1] + m[1, 0]) / s
+        q[2] = (m[0, 2] + m[2, 0]) / s
+    elif m[1, 1] >= m[2, 2]:
+        s = 2.0 * math.sqrt(max(1.0 - m[0, 0] + m[1, 1] - m[2, 2], 0.0))
+        q[1] = 0.25 * s
+        q[3] = (m[0, 2] - m[2, 0]) / s
+        q[0] = (m[0, 1] + m[1, 0]) / s
+        q[2] = (m[1, 2] + m[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(max(1.0 - m[0, 0] - m[1, 1] + m[2, 2], 0.0))
+        q[2] = 0.25 * s
+        q[3] = (m[1, 0] - m[0, 1]) / s
+        q[0] = (m[0, 2] + m[2, 0]) / s
+        q[1] = (m[1, 2] + m[2, 1]) / s
+    nn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sign = -1.0 if q[3] < 0.0 else 1.0
+    for d in range(4):
+        q[d] = sign * q[d] / nn
+    return q
+
+
+@njit(cache=True, nogil=True)
+def matrix_rotvec(m: np.ndarray) -> np.ndarray:
+    """Rotation vector (rad, angle <= pi) of a rotation matrix: scipy's ``as_rotvec``."""
+    q = matrix_quat(m)
+    s = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+    angle = 2.0 * math.atan2(s, q[3])
+    # angle / sin(angle / 2), its series near zero.
+    scale = 2.0 + angle * angle / 12.0 if s < 1e-6 else angle / s
+    out = np.empty(3)
+    for d in range(3):
+        out[d] = scale * q[d]
+    return out

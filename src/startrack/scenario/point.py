@@ -168,21 +168,33 @@ def point_chunk(scenario: Any, timeline: Timeline, *, collect_matches: bool = Fa
         identify_config=identify_config(collect_matches),
     )
     rates = timeline.rate(scenario.rate_source)
-    sigma0 = float(sensor.centroid_noise_px)
-    kept: list[tuple[int, Any]] = []
-    for k in np.flatnonzero(delivered):
+    frames = np.flatnonzero(delivered)
+    # Noise for every star of the chunk at once; the draws come from each
+    # frame's own stream (so they do not depend on the chunking).
+    draws = np.empty((2, stars.x_px.shape[0]))
+    for k in frames:
         lo, hi = bounds[k], bounds[k + 1]
-        x, y, sigma = _measure(
-            stars.x_px[lo:hi],
-            stars.y_px[lo:hi],
-            dx[lo:hi],
-            dy[lo:hi],
-            sigma0=sigma0,
-            sigma_psf_px=float(sensor.psf_sigma_px),
-            rng=frame_rng(scenario.seed, 2, int(timeline.index[k])),
-        )
-        flux = 10.0 ** (-0.4 * stars.mag[lo:hi])
-        centroids = {"x_px": x, "y_px": y, "sigma_px": sigma, "flux": flux}
+        rng = frame_rng(scenario.seed, 2, int(timeline.index[k]))
+        draws[:, lo:hi] = rng.standard_normal((2, hi - lo))
+    x_all, y_all, sigma_all = _measure(
+        stars.x_px,
+        stars.y_px,
+        dx,
+        dy,
+        draws,
+        sigma0=float(sensor.centroid_noise_px),
+        sigma_psf_px=float(sensor.psf_sigma_px),
+    )
+    flux_all = 10.0 ** (-0.4 * stars.mag)
+    kept: list[tuple[int, Any]] = []
+    for k in frames:
+        lo, hi = bounds[k], bounds[k + 1]
+        centroids = {
+            "x_px": x_all[lo:hi],
+            "y_px": y_all[lo:hi],
+            "sigma_px": sigma_all[lo:hi],
+            "flux": flux_all[lo:hi],
+        }
         step = tracker.step(
             centroids,
             index=int(timeline.index[k]),
@@ -208,18 +220,20 @@ def _measure(
     y: NDArray,
     dx: NDArray,
     dy: NDArray,
+    draws: NDArray,
     *,
     sigma0: float,
     sigma_psf_px: float,
-    rng: np.random.Generator,
 ) -> tuple[NDArray, NDArray, NDArray]:
-    """Noisy centroids: ``sigma0`` across the streak, widened along it; their per-axis sigma."""
+    """Noisy centroids: ``sigma0`` across the streak, widened along it; their per-axis sigma.
+
+    ``draws`` (2, N) are standard normal: along and across each star's streak.
+    """
     length = np.hypot(dx, dy)
     along = sigma0 * np.sqrt(1.0 + length**2 / (12.0 * sigma_psf_px**2))
     safe = np.where(length > 0, length, 1.0)
     ux = np.where(length > 0, dx / safe, 1.0)
     uy = np.where(length > 0, dy / safe, 0.0)
-    draws = rng.standard_normal((2, x.size))
     na, nc = draws[0] * along, draws[1] * sigma0
     sigma = np.sqrt(0.5 * (along**2 + sigma0**2))
     return x + na * ux - nc * uy, y + na * uy + nc * ux, np.maximum(sigma, 1e-3)

@@ -17,7 +17,10 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
+
+from startrack.identify.numerics import matrix_quat
 
 __all__ = ["CAUSES", "MODE_NAMES", "FrameRecords", "MatchArrays", "attitude_errors_rad"]
 
@@ -39,6 +42,25 @@ def attitude_errors_rad(q_est: NDArray, q_true: NDArray) -> NDArray[np.float64]:
         true = Rotation.from_quat(np.asarray(q_true, dtype=np.float64).reshape(-1, 4)[ok])
         out[ok] = (est * true.inv()).as_rotvec().reshape(-1, 3)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _rms_sigma_and_spread(x, y, sigma):
+    """RMS of ``sigma`` and RMS distance of the points from their mean (px)."""
+    n = x.shape[0]
+    mx = 0.0
+    my = 0.0
+    ss = 0.0
+    for t in range(n):
+        mx += x[t]
+        my += y[t]
+        ss += sigma[t] * sigma[t]
+    mx /= n
+    my /= n
+    d2 = 0.0
+    for t in range(n):
+        d2 += (x[t] - mx) ** 2 + (y[t] - my) ** 2
+    return math.sqrt(ss / n), math.sqrt(d2 / n)
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,12 +156,11 @@ class FrameRecords:
         self.n_matches[i] = ident.n_matches
         if truth_hip is not None:
             self.n_wrong[i] = int(np.count_nonzero(truth_hip[ident.centroid_index] != ident.hip))
-        self.q_est[i] = ident.attitude.as_quat()
+        self.q_est[i] = matrix_quat(ident.attitude_matrix)
         if ident.n_matches:
-            self.sigma_px[i] = math.sqrt(float(np.mean(ident.sigma_px**2)))
-            dx = ident.x_px - ident.x_px.mean()
-            dy = ident.y_px - ident.y_px.mean()
-            self.spread_px[i] = math.sqrt(float(np.mean(dx * dx + dy * dy)))
+            self.sigma_px[i], self.spread_px[i] = _rms_sigma_and_spread(
+                ident.x_px, ident.y_px, ident.sigma_px
+            )
 
     def finish_errors(self, q_true: NDArray) -> None:
         """Fill :attr:`error_rad` from :attr:`q_est` and the truth quaternions."""

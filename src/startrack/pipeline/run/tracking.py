@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from startrack.errors import ConfigError
+from startrack.identify.numerics import matrix_rotvec, rotvec_matrix
 
 __all__ = ["MODES", "TrackStep", "Tracker", "TrackingConfig", "chunk_bounds"]
 
@@ -38,6 +39,7 @@ __all__ = ["MODES", "TrackStep", "Tracker", "TrackingConfig", "chunk_bounds"]
 MODES = ("tracking", "lost_in_space")
 # The axis of an injected prior fault (any fixed direction off the boresight).
 _FAULT_AXIS = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
+_ZERO_RATE = np.zeros(3)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -103,16 +105,23 @@ class TrackStep:
         ``tracking`` or ``lost_in_space`` (the path that produced the answer).
     time_ms : float
         Wall time of the identification call, ms.
-    prior : Rotation or None
-        The prior it was given (None: lost-in-space from the start).
+    prior_matrix : ndarray (3, 3) or None
+        The prior ``R_cam_from_icrs`` it was given (None: lost-in-space from the start).
     prior_sigma_deg : float
     """
 
     identification: Any
     mode: str
     time_ms: float
-    prior: Rotation | None = None
+    prior_matrix: NDArray[np.float64] | None = None
     prior_sigma_deg: float = math.nan
+
+    @property
+    def prior(self) -> Rotation | None:
+        """:attr:`prior_matrix` as a scipy rotation (made on access)."""
+        if self.prior_matrix is None:
+            return None
+        return Rotation.from_matrix(self.prior_matrix)
 
 
 @dataclass
@@ -136,7 +145,9 @@ class Tracker:
     database: Any = None
     identify_config: Any = None
     identify_options: dict = field(default_factory=dict)
-    _last: Rotation | None = None
+    # The last attitude (R_cam_from_icrs matrix), its time and rate; small
+    # matrices, not scipy rotations: this is the per-frame path.
+    _last: NDArray | None = None
     _last_t: float = math.nan
     _last_rate: NDArray | None = None
     _estimated_rate: NDArray | None = None
@@ -150,25 +161,34 @@ class Tracker:
             None,
         )
 
-    def prior(
+    def prior_matrix(
         self, t_s: float, rate_rad_s: NDArray | None = None
-    ) -> tuple[Rotation | None, float]:
-        """The propagated prior for a frame at ``t_s`` and its 1-sigma (deg)."""
+    ) -> tuple[NDArray | None, float]:
+        """The propagated prior ``R_cam_from_icrs`` for a frame at ``t_s`` and its 1-sigma (deg)."""
         cfg = self.config
         if not cfg.enabled or self._last is None:
             return None, math.nan
         dt = float(t_s) - self._last_t
         if not math.isfinite(dt) or abs(dt) > cfg.max_gap_s:
             return None, math.nan
-        rates = [r for r in (self._last_rate, rate_rad_s) if r is not None]
-        if rates:
-            w = np.mean(np.asarray(rates, dtype=np.float64), axis=0)
+        if self._last_rate is not None and rate_rad_s is not None:
+            w = 0.5 * (self._last_rate + rate_rad_s)
+        elif self._last_rate is not None or rate_rad_s is not None:
+            w = self._last_rate if rate_rad_s is None else rate_rad_s
         elif self._estimated_rate is not None:
             w = self._estimated_rate
         else:
-            w = np.zeros(3)
-        prior = Rotation.from_rotvec(-w * dt) * self._last
+            w = _ZERO_RATE
+        prior = rotvec_matrix(-w * dt) @ self._last
         return prior, cfg.prior_sigma_deg + cfg.rate_sigma_deg_per_s * abs(dt)
+
+    def prior(
+        self, t_s: float, rate_rad_s: NDArray | None = None
+    ) -> tuple[Rotation | None, float]:
+        """The propagated prior for a frame at ``t_s`` (a rotation) and its 1-sigma (deg)."""
+        rate = None if rate_rad_s is None else np.asarray(rate_rad_s, dtype=np.float64)
+        m, sigma = self.prior_matrix(t_s, rate)
+        return (None if m is None else Rotation.from_matrix(m)), sigma
 
     def step(
         self,
@@ -198,10 +218,10 @@ class Tracker:
         from startrack.identify import identify
 
         rate = None if rate_rad_s is None else np.asarray(rate_rad_s, dtype=np.float64)
-        prior, sigma = self.prior(t_s, rate)
+        prior, sigma = self.prior_matrix(t_s, rate)
         if prior is not None and int(index) in self.config.fault_frames:
             error = math.radians(self.config.fault_prior_error_deg)
-            prior = Rotation.from_rotvec(error * _FAULT_AXIS) * prior
+            prior = rotvec_matrix(error * _FAULT_AXIS) @ prior
         t0 = time.perf_counter()
         ident = identify(
             centroids,
@@ -215,11 +235,16 @@ class Tracker:
         )
         time_ms = (time.perf_counter() - t0) * 1e3
         mode = "tracking" if ident.identified and ident.mode == "tracking" else "lost_in_space"
-        if ident.identified and ident.attitude is not None:
+        m = ident.attitude_matrix
+        if ident.identified and m is not None:
             if self._last is not None and math.isfinite(self._last_t) and t_s != self._last_t:
-                dq = ident.attitude * self._last.inv()
-                self._estimated_rate = -dq.as_rotvec() / (float(t_s) - self._last_t)
-            self._last, self._last_t, self._last_rate = ident.attitude, float(t_s), rate
+                dq = matrix_rotvec(m @ self._last.T)
+                self._estimated_rate = -dq / (float(t_s) - self._last_t)
+            self._last, self._last_t, self._last_rate = m, float(t_s), rate
         return TrackStep(
-            identification=ident, mode=mode, time_ms=time_ms, prior=prior, prior_sigma_deg=sigma
+            identification=ident,
+            mode=mode,
+            time_ms=time_ms,
+            prior_matrix=prior,
+            prior_sigma_deg=sigma,
         )
