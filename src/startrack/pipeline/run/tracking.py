@@ -164,7 +164,7 @@ class Tracker:
     def prior_matrix(
         self, t_s: float, rate_rad_s: NDArray | None = None
     ) -> tuple[NDArray | None, float]:
-        """The propagated prior ``R_cam_from_icrs`` for a frame at ``t_s`` and its 1-sigma (deg)."""
+        """The propagated prior ``R_cam_from_icrs`` at ``t_s`` and its 1-sigma (deg)."""
         cfg = self.config
         if not cfg.enabled or self._last is None:
             return None, math.nan
