@@ -33,12 +33,20 @@ def misaligned(make):
 
 
 def _truth_counts(sc, tl):
-    """Stars in each frame from the projector (independent of identification)."""
+    """Stars in each frame of the apparent sky from the projector (not identification)."""
     from startrack.scenario.point import catalog_for, epoch_jyear
+    from startrack.sky import Observer
 
     cat = catalog_for(float(sc.sensor.mag_limit), epoch_jyear(tl))
+    observer = Observer(
+        time=tl.times(), gcrs_position_km=tl.position_km, gcrs_velocity_km_s=tl.velocity_km_s
+    )
     stars = project_stars(
-        cat, sc.sensor.camera, tl.attitude_true, mag_limit_mag=sc.sensor.mag_limit
+        cat,
+        sc.sensor.camera,
+        tl.attitude_true,
+        observer=observer,
+        mag_limit_mag=sc.sensor.mag_limit,
     )
     return np.bincount(stars.frame[stars.in_frame], minlength=len(tl))
 

@@ -280,6 +280,7 @@ def identify(
     mag_limit: float | None = None,
     observer: Observer | None = None,
     catalog: Catalog | None = None,
+    observer_frame: int | None = None,
 ) -> Identification:
     """Identify the stars of one image and solve its attitude.
 
@@ -322,6 +323,10 @@ def identify(
     catalog : Catalog, optional
         The databases' source catalog, for the apparent directions (proper
         motion to the observer's epoch, parallax); default Hipparcos-2.
+    observer_frame : int, optional
+        The entry of ``observer`` this image was taken at, when the observer
+        holds one state per frame (a sequence's observer, made once: its
+        ephemeris is evaluated for all frames in one call).
 
     Returns
     -------
@@ -351,31 +356,39 @@ def identify(
         t_db = time.perf_counter()
         database = default_database(camera, mag_limit=mag_limit)
         t0 += time.perf_counter() - t_db
-    observer = check_observer(observer)
+    observer = check_observer(observer, frame=observer_frame)
     if observer is not None and catalog is None:
         t_cat = time.perf_counter()
         catalog = default_catalog()  # loaded once per process: not timed
         t0 += time.perf_counter() - t_cat
+    sky = None if observer is None else (observer, catalog, observer_frame)
     geo = camera_geometry(camera)
     search = _Search.start(field, camera, geo, cfg, t0)
     full_field, field = field, search.field
     _, cat = database.kernel_arrays
     tight, wide = _stages(cfg, geo.has_focal_length)
 
-    def done(fin, fmp, mode, stage, cut=np.inf) -> Identification:
+    def done(fin, fmp, mode, stage, found_on=None) -> Identification:
+        """The result; ``found_on = (apparent kernel catalog, its ICRS vectors)`` if so found."""
+        on, vectors, seen = cat, cat[0], None
+        if found_on is not None:
+            on, vectors, seen = found_on[0], found_on[1], observer
         result = to_identification(
-            fin, fmp=fmp, field=field, hip=database.hip, vectors=cat[0],
-            geo=geo, mode=mode, t0=search.t0, n_centroids=full_field.n,
+            fin, fmp=fmp, field=field, hip=database.hip, vectors=vectors, geo=geo, mode=mode,
+            t0=search.t0, n_centroids=full_field.n, apparent=None if seen is None else on[0],
+            observer=seen, observer_frame=None if seen is None else observer_frame,
         )  # fmt: skip
         matched = field
         if full_field.n > field.n:
-            full = _rematch(result, full_field, camera, geo, database, stage, cfg, search.t0)
-            matched, result = (full_field if full is not result else field), full
-        if observer is not None:
-            result = _rematch(
-                result, matched, camera, geo, database, stage, cfg, search.t0,
-                sky=(observer, catalog),
+            full = _rematch(
+                result, full_field, camera, geo, on, database.hip, stage, cfg, search.t0,
+                vectors=vectors,
             )  # fmt: skip
+            matched, result = (full_field if full is not result else field), full
+        if sky is not None and found_on is None:
+            result = _rematch(
+                result, matched, camera, geo, cat, database.hip, stage, cfg, search.t0, sky=sky
+            )
         return result
 
     if prior is not None:
@@ -385,14 +398,21 @@ def identify(
             raise IdentificationError(
                 f"prior must be a Rotation or a (3, 3) matrix, got shape {prior_m.shape}"
             )
+        sigma_rad = math.radians(sigma_deg)
+        on = None
+        if sky is not None:
+            # The prior says where the field is: track on the apparent
+            # directions of the stars around it (no second refinement).
+            reach = math.atan(geo.t_max) + cfg.tracking_gate_sigma * sigma_rad
+            on = apparent_catalog(cat, database.hip, prior_m, reach, *sky[:2], frame=sky[2])
         code, hyp = track_kernel(
-            cat, search.img, prior_m, math.radians(sigma_deg),
+            cat if on is None else on[0], search.img, prior_m, sigma_rad,
             tight.array(), search.cfg_arr, search.state, np.inf,
         )  # fmt: skip
         if code == 1:
-            fin = search.finalize(cat, hyp, tight)
+            fin = search.finalize(cat if on is None else on[0], hyp, tight)
             if fin[0]:
-                return done(fin, hyp[5], "tracking", tight)
+                return done(fin, hyp[5], "tracking", tight, found_on=on)
     # A calibrated camera is usually solved within the first few triangles; if
     # not, the plate-scale (pattern) stage runs before the rest of the
     # triangles, so a wrong focal length costs little.
@@ -424,28 +444,36 @@ def _rematch(
     full_field: CentroidField,
     camera,
     geo: CameraGeometry,
-    db: PairDatabase | PatternDatabase,
+    cat: tuple,
+    hip: NDArray[np.int64],
     stage: Stage,
     cfg: IdentifyConfig,
     t0: float,
     mag_cut: float = np.inf,
     *,
+    vectors: NDArray[np.float64] | None = None,
     sky: tuple | None = None,
 ) -> Identification:
     """Re-match and refine an attitude against every centroid of ``full_field``.
 
-    Without ``sky``: the attitude was found on the brightest centroids, and the
-    faint ones join (the search's answer is kept if they lose pairs).  With
-    ``sky = (observer, catalog)``: the same against the apparent directions of
-    the database stars (:func:`startrack.identify.apparent.apparent_catalog`).
+    ``cat`` is the kernel catalog the result was found on: catalog
+    directions, or apparent ones when ``result`` has an observer (then
+    ``vectors`` are the same stars' ICRS directions).  Without ``sky``: the attitude was
+    found on the brightest centroids, and the faint ones join (the search's
+    answer is kept if they lose pairs).  With ``sky = (observer, catalog,
+    frame)``: the same against the apparent directions of the database stars
+    (:func:`startrack.identify.apparent.apparent_catalog`).
     """
-    cat = db.kernel_arrays[1]
-    vectors = cat[0]
+    vectors = cat[0] if vectors is None else vectors
+    observer, frame = result.observer, result.observer_frame
+    apparent = None if observer is None else cat[0]
     if sky is not None:
+        observer, catalog, frame = sky
         cat, vectors = apparent_catalog(
-            cat, db.hip, result.attitude_matrix, math.atan(geo.t_max / result.focal_scale),
-            sky[0], sky[1],
+            cat, hip, result.attitude_matrix, math.atan(geo.t_max / result.focal_scale),
+            observer, catalog, frame=frame,
         )  # fmt: skip
+        apparent = cat[0]
     img = image_context(full_field, camera, geo)
     radius = cfg.n_sigma * math.hypot(float(img[4][4]), stage.model_error_px / cfg.n_sigma)
     settings = np.array(
@@ -465,10 +493,9 @@ def _rematch(
             "apparent directions (observer time or velocity wrong?)"
         )
     return to_identification(
-        final, fmp=result.false_match_probability, field=full_field, hip=db.hip,
-        vectors=vectors, geo=geo, mode=result.mode, t0=t0,
-        apparent=None if sky is None else cat[0], observer=None if sky is None else sky[0],
-        n_centroids=result.n_centroids,
+        final, fmp=result.false_match_probability, field=full_field, hip=hip,
+        vectors=vectors, geo=geo, mode=result.mode, t0=t0, apparent=apparent,
+        observer=observer, observer_frame=frame, n_centroids=result.n_centroids,
     )  # fmt: skip
 
 
@@ -552,11 +579,13 @@ def identify_blind(
     )  # fmt: skip
     matched = field
     if full_field.n > field.n:
-        full = _rematch(result, full_field, camera, geo, pdb, stage, cfg, search.t0, mag_cut)
+        full = _rematch(
+            result, full_field, camera, geo, cat, pdb.hip, stage, cfg, search.t0, mag_cut
+        )
         matched, result = (full_field if full is not result else field), full
     if observer is not None:
         result = _rematch(
-            result, matched, camera, geo, pdb, stage, cfg, search.t0, mag_cut,
-            sky=(observer, catalog),
+            result, matched, camera, geo, cat, pdb.hip, stage, cfg, search.t0, mag_cut,
+            sky=(observer, catalog, None),
         )  # fmt: skip
     return result

@@ -76,6 +76,9 @@ class Identification:
     observer : Observer or None
         The observer whose apparent directions were matched (None: catalog
         directions).
+    observer_frame : int or None
+        The entry of :attr:`observer` this image was taken at, when it holds
+        one state per frame (``identify(observer_frame=...)``); else None.
     """
 
     status: str
@@ -98,6 +101,7 @@ class Identification:
     message: str = ""
     apparent_vectors: NDArray[np.float64] = field(default_factory=lambda: _EMPTY_V)
     observer: Any = None
+    observer_frame: int | None = None
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -107,7 +111,7 @@ class Identification:
     def _fast(cls, **values: Any) -> Identification:
         """The constructor of the per-frame path: the same object as ``cls(**values)``.
 
-        A frozen dataclass sets each of its 18 fields through
+        A frozen dataclass sets each of its 21 fields through
         ``object.__setattr__``, which costs more than a tracking solve's
         kernels; filling the instance dictionary directly does not.
         """
@@ -248,7 +252,10 @@ class Identification:
 
         if self.observer is None:
             return {"timestamp": None, **dict.fromkeys(OBSERVER_KEYS), "aberration": False}
-        return {"timestamp": self.observer.iso_utc, **self.observer.sidecar_record()}
+        seen = self.observer
+        if self.observer_frame is not None:
+            seen = seen.frame(self.observer_frame)
+        return {"timestamp": seen.iso_utc, **seen.sidecar_record()}
 
     def to_json(self, *, indent: int | None = 2) -> str:
         """Strict JSON (NaN -> null) of :meth:`to_dict`."""

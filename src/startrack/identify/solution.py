@@ -211,16 +211,24 @@ def to_identification(
     t0: float,
     apparent: NDArray[np.float64] | None = None,
     observer=None,
+    observer_frame: int | None = None,
     n_centroids: int | None = None,
 ) -> Identification:
     """An identified result from a finalize tuple ``(ok, M, k, cen, star, res, n_pred, b)``.
 
     ``vectors`` are the catalog directions of the database stars; ``apparent``
-    (when matched against them) their apparent directions, seen by ``observer``.
+    (when matched against them) their apparent directions, seen by ``observer``
+    (at its entry ``observer_frame`` when it holds several).
     ``n_centroids`` is the number given (default ``field.n``).
     """
     _, m, k, cen, stars, res, n_pred, b = fin
-    extra = {} if apparent is None else {"apparent_vectors": apparent[stars], "observer": observer}
+    extra = {}
+    if apparent is not None:
+        extra = {
+            "apparent_vectors": apparent[stars],
+            "observer": observer,
+            "observer_frame": observer_frame,
+        }
     return Identification._fast(
         **extra,
         status="identified",

@@ -73,7 +73,7 @@ def auto_process_noise(
 
 
 def calibrate_scenario(
-    scenario: Any, match_arrays: Any, timeline: Any, *, method: str
+    scenario: Any, matches: Any, timeline: Any, *, method: str
 ) -> dict[str, Any]:
     """Calibrate on orbit from a run's matches and score it against the truth.
 
@@ -92,10 +92,9 @@ def calibrate_scenario(
         raise ConfigError(
             f"unknown calibration method {method!r}; allowed: {', '.join(ESTIMATORS)}"
         )
-    if match_arrays is None or len(match_arrays) == 0:
+    if matches is None or len(matches) == 0:
         raise CalibrationError("no frame was identified: nothing to calibrate")
     camera = initial_camera(scenario)
-    matches = match_arrays.to_matches()
     options: dict[str, Any] = {}
     noise = scenario.calibration.process_noise
     if "process_noise" in ESTIMATORS[method].options:

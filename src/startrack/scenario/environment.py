@@ -4,10 +4,14 @@
 sunlit Earth add through the baffle at each frame
 (:mod:`startrack.sky.exclusion`'s point-source transmittance), for the image level.
 
-Aberration is not simulated: identification (:func:`startrack.identify.identify`)
-matches catalog directions and takes no observer yet, so the frames are
-projected at catalog directions too, and the report is that of a tracker that
-corrects aberration exactly (``"aberration": false`` in ``report.json``).
+Aberration (``[environment] aberration``, default true): each frame sees the
+apparent sky of the spacecraft (:meth:`Timeline.observer
+<startrack.scenario.timeline.Timeline.observer>`: parallax, the Sun's light
+deflection and aberration for Earth's plus the orbital velocity, up to
+~25 arcsec), at point level through :func:`startrack.sky.project_stars` and at
+image level through the renderer; identification is given the same observer
+(:func:`startrack.identify.identify`'s ``observer``), so the attitude it
+reports is that of the ICRS axes.  ``"aberration": true`` in ``report.json``.
 """
 
 from __future__ import annotations

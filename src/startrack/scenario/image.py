@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from startrack.scenario.records import CAUSES, FrameRecords, MatchArrays
+from startrack.scenario.records import CAUSES, FrameRecords, concat_matches
 from startrack.scenario.timeline import Timeline
 
 __all__ = ["image_chunk", "records_from_results"]
@@ -24,7 +24,7 @@ _STATUS_CAUSE = {"identified": 0, "excluded": 1, "rate": 2, "too_few_stars": 3}
 
 def records_from_results(
     results: list[Any], timeline: Timeline, *, collect_matches: bool = False
-) -> tuple[FrameRecords, MatchArrays | None]:
+) -> tuple[FrameRecords, Any]:
     """Scenario records (and calibration matches) from the pipeline's ``FrameResult`` list."""
     by_index = {r.index: r for r in results}
     records = FrameRecords.empty(timeline.index, timeline.t_s)
@@ -54,20 +54,9 @@ def records_from_results(
     records.finish_errors(timeline.q_cam_nominal)
     matches = None
     if collect_matches:
-        parts = [
-            MatchArrays(
-                frame=np.asarray(t["frame"], np.int64),
-                hip=np.asarray(t["hip"], np.int64),
-                x_px=np.asarray(t["x_px"], float),
-                y_px=np.asarray(t["y_px"], float),
-                sigma_px=np.asarray(t["sigma_px"], float),
-                u_icrs=np.stack(
-                    [np.asarray(t[c], float) for c in ("ux_icrs", "uy_icrs", "uz_icrs")], -1
-                ),
-            )
-            for t in tables
-        ]
-        matches = MatchArrays.concat(parts)
+        from startrack.calibrate.onorbit import Matches
+
+        matches = concat_matches([Matches.from_table(t) for t in tables])
     return records, matches
 
 
@@ -77,7 +66,7 @@ def image_chunk(
     *,
     collect_matches: bool = False,
     centroid_options: dict | None = None,
-) -> tuple[FrameRecords, MatchArrays | None]:
+) -> tuple[FrameRecords, Any]:
     """Render, centroid and identify (with tracking) one chunk of frames.
 
     Parameters

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from startrack.scenario.records import FrameRecords, MatchArrays
+from startrack.scenario.records import FrameRecords, matches_of
 from startrack.scenario.timeline import Timeline, frame_rng
 
 __all__ = [
@@ -132,7 +132,7 @@ def point_chunk(scenario: Any, timeline: Timeline, *, collect_matches: bool = Fa
     Returns
     -------
     records : FrameRecords
-    matches : MatchArrays or None
+    matches : Matches or None
     """
     from startrack.pipeline.run.tracking import Tracker
     from startrack.sky import field_radius_rad, project_stars
@@ -150,10 +150,14 @@ def point_chunk(scenario: Any, timeline: Timeline, *, collect_matches: bool = Fa
     delivered = (timeline.excluded_bits == 0) & ~timeline.rate_exceeded
     records.cause[timeline.excluded_bits != 0] = 1
     records.cause[(timeline.excluded_bits == 0) & timeline.rate_exceeded] = 2
+    # The apparent sky of each frame, and identification given the same
+    # observer (one ephemeris evaluation for the chunk).
+    observer = timeline.observer() if scenario.environment.aberration else None
     stars = project_stars(
         catalog,
         cameras,
         timeline.attitude_true,
+        observer=observer,
         mag_limit_mag=float(sensor.mag_limit),
         radius_rad=field_radius_rad(widest),
     )
@@ -166,6 +170,7 @@ def point_chunk(scenario: Any, timeline: Timeline, *, collect_matches: bool = Fa
         config=scenario.tracking,
         database=database_for(nominal, float(sensor.mag_limit), epoch),
         identify_config=identify_config(collect_matches),
+        identify_options={} if observer is None else {"catalog": catalog},
     )
     rates = timeline.rate(scenario.rate_source)
     frames = np.flatnonzero(delivered)
@@ -200,6 +205,8 @@ def point_chunk(scenario: Any, timeline: Timeline, *, collect_matches: bool = Fa
             index=int(timeline.index[k]),
             t_s=float(timeline.t_s[k]),
             rate_rad_s=None if rates is None else rates[k],
+            observer=observer,
+            observer_frame=None if observer is None else int(k),
         )
         ident = step.identification
         records.n_stars[k] = hi - lo
@@ -212,7 +219,7 @@ def point_chunk(scenario: Any, timeline: Timeline, *, collect_matches: bool = Fa
         if collect_matches:
             kept.append((int(timeline.index[k]), ident))
     records.finish_errors(timeline.q_cam_nominal)
-    return records, (MatchArrays.collect(kept) if collect_matches else None)
+    return records, (matches_of(kept) if collect_matches else None)
 
 
 def _measure(

@@ -6,8 +6,9 @@ counts and the attitude error.  The error of a frame is the rotation vector
 of ``R_est R_true^T`` (``R_true``: the nominal-mount truth), in sensor axes:
 components x and y are the cross-boresight errors about the sensor's x and
 y axes, z the roll about the boresight (the sign of
-:func:`startrack.attitude.attitude_error`).  :class:`MatchArrays` carries the
-identified stars for on-orbit calibration.
+:func:`startrack.attitude.attitude_error`).  :func:`matches_of` gathers the
+identified stars for on-orbit calibration as the calibrators'
+:class:`~startrack.calibrate.onorbit.Matches`.
 """
 
 from __future__ import annotations
@@ -22,7 +23,14 @@ from numpy.typing import NDArray
 
 from startrack.identify.numerics import matrix_quat
 
-__all__ = ["CAUSES", "MODE_NAMES", "FrameRecords", "MatchArrays", "attitude_errors_rad"]
+__all__ = [
+    "CAUSES",
+    "MODE_NAMES",
+    "FrameRecords",
+    "attitude_errors_rad",
+    "concat_matches",
+    "matches_of",
+]
 
 #: ``cause`` codes: 0 a valid attitude; otherwise why none (the report's ``unavailable``).
 CAUSES = ("valid", "excluded", "rate", "too_few_stars", "failed")
@@ -167,52 +175,32 @@ class FrameRecords:
         self.error_rad[...] = attitude_errors_rad(self.q_est, q_true)
 
 
-@dataclass(frozen=True, eq=False)
-class MatchArrays:
-    """Identified stars of many frames for on-orbit calibration (flat arrays)."""
+def matches_of(rows: list[tuple[int, Any]]) -> Any:
+    """Calibration :class:`~startrack.calibrate.onorbit.Matches` of ``(frame, Identification)``.
 
-    frame: NDArray[np.int64]
-    hip: NDArray[np.int64]
-    x_px: NDArray[np.float64]
-    y_px: NDArray[np.float64]
-    sigma_px: NDArray[np.float64]
-    u_icrs: NDArray[np.float64]
+    With the apparent directions the identification matched, when it had an
+    observer (the calibrators then fit those).  None for no rows.
+    """
+    from startrack.calibrate.onorbit import Matches
 
-    @classmethod
-    def collect(cls, rows: list[tuple[int, Any]]) -> MatchArrays:
-        """From ``(frame, Identification)`` pairs."""
-        if not rows:
-            return cls.concat([])
-        return cls(
-            frame=np.concatenate([np.full(r.n_matches, i, np.int64) for i, r in rows]),
-            hip=np.concatenate([r.hip for _, r in rows]).astype(np.int64),
-            x_px=np.concatenate([r.x_px for _, r in rows]),
-            y_px=np.concatenate([r.y_px for _, r in rows]),
-            sigma_px=np.concatenate([r.sigma_px for _, r in rows]),
-            u_icrs=np.concatenate([r.icrs_vectors for _, r in rows]).reshape(-1, 3),
-        )
+    rows = [(i, r) for i, r in rows if r.n_matches]
+    if not rows:
+        return None
+    apparent = all(r.observer is not None for _, r in rows)
+    return Matches(
+        frame=np.concatenate([np.full(r.n_matches, i, np.int64) for i, r in rows]),
+        hip=np.concatenate([r.hip for _, r in rows]),
+        x_px=np.concatenate([r.x_px for _, r in rows]),
+        y_px=np.concatenate([r.y_px for _, r in rows]),
+        sigma_px=np.maximum(np.concatenate([r.sigma_px for _, r in rows]), 1e-6),
+        u_icrs=np.concatenate([r.icrs_vectors for _, r in rows]),
+        u_app=np.concatenate([r.apparent_vectors for _, r in rows]) if apparent else None,
+    )
 
-    @classmethod
-    def concat(cls, parts: list[MatchArrays]) -> MatchArrays:
-        if not parts:
-            z = np.zeros(0)
-            return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, z, np.zeros((0, 3)))
-        return cls(
-            **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)}
-        )
 
-    def __len__(self) -> int:
-        return int(self.frame.shape[0])
+def concat_matches(parts: list[Any]) -> Any:
+    """One :class:`~startrack.calibrate.onorbit.Matches` of the chunks' (None: none at all)."""
+    from startrack.calibrate.onorbit import Matches
 
-    def to_matches(self):
-        """The calibration :class:`~startrack.calibrate.onorbit.Matches`."""
-        from startrack.calibrate.onorbit import Matches
-
-        return Matches(
-            frame=self.frame,
-            hip=self.hip,
-            x_px=self.x_px,
-            y_px=self.y_px,
-            sigma_px=np.maximum(self.sigma_px, 1e-6),
-            u_icrs=self.u_icrs,
-        )
+    parts = [p for p in parts if p is not None and len(p)]
+    return Matches.concatenate(parts) if parts else None

@@ -31,7 +31,7 @@ import numpy as np
 
 from startrack.errors import ConfigError
 from startrack.scenario.config import LEVELS
-from startrack.scenario.records import CAUSES, FrameRecords, MatchArrays
+from startrack.scenario.records import CAUSES, FrameRecords, concat_matches
 from startrack.scenario.timeline import Timeline
 
 __all__ = ["TIMING_KEYS", "ScenarioResult", "run_scenario", "run_scenarios"]
@@ -154,7 +154,8 @@ class ScenarioResult:
             "modes": {
                 m: {"frames": v["frames"], "identified": v["identified"]} for m, v in modes.items()
             },
-            "aberration": False,  # catalog directions (startrack.scenario.environment)
+            # Apparent sky simulated and corrected (startrack.scenario.environment).
+            "aberration": bool(self.scenario.environment.aberration),
             "calibration_error": self.calibration_error or None,
             "tracking": {
                 "enabled": self.scenario.tracking.enabled,
@@ -279,9 +280,7 @@ def _finish(scenario, level, timeline, parts, calibrate, timeline_s, frames_s, w
     records = FrameRecords.concat([parts[lo][0] for lo in sorted(parts)])
     matches = None
     if calibrate is not None:
-        matches = MatchArrays.concat(
-            [parts[lo][1] for lo in sorted(parts) if parts[lo][1] is not None]
-        )
+        matches = concat_matches([parts[lo][1] for lo in sorted(parts)])
     calibration, cal_error, t_cal = None, "", time.perf_counter()
     if calibrate is not None:
         from startrack.errors import CalibrationError

@@ -3,7 +3,9 @@
 :class:`ScenarioSource` renders frame ``i`` of a scenario with
 :func:`startrack.render.render_frame`: the true (drifting) camera, the real
 sensor's attitude at mid-exposure, the smear of the frame's true body rate,
-the frame's epoch and UTC timestamp, a sky background raised by the stray
+the frame's epoch and UTC timestamp, the apparent sky seen from the
+spacecraft (``[environment] aberration``: the observer's keys in the
+sidecar, so the pipeline corrects it), a sky background raised by the stray
 light of the Sun, the Moon and the sunlit Earth (``[environment]
 stray_light``), and pixel noise from frame ``i``'s own stream
 (``SeedSequence(seed, spawn_key=(3, i))``), so a frame does not depend on
@@ -141,6 +143,9 @@ class ScenarioSource(BaseSource):
         time = Time(tl.jd_tt1[k], tl.jd_tt2[k], format="jd", scale="tt")
         excluded = tl.excluded_by(k)
         rate_true = np.degrees(tl.rate_true_rad_s[k])
+        # The apparent sky from the spacecraft; the sidecar records the
+        # observer, so the pipeline identifies against the same one.
+        observer = row.observer() if sc.environment.aberration else None
         frame = render_frame(
             camera,
             row.attitude_true[0],
@@ -149,7 +154,9 @@ class ScenarioSource(BaseSource):
             rate_deg_per_s=rate_true if np.any(rate_true) else None,
             noiseless=keywords["noiseless"],
             rng=frame_rng(sc.seed, 3, int(index)),
-            timestamp=iso_utc(float(time.utc.unix)),
+            # With an observer, the timestamp is its time.
+            timestamp=None if observer is not None else iso_utc(float(time.utc.unix)),
+            observer=observer,
         )
         meta = dict(frame.meta)
         meta.update(
@@ -165,7 +172,6 @@ class ScenarioSource(BaseSource):
                 "gcrs_velocity_km_s": tl.velocity_km_s[k].tolist(),
                 "q_cam_nominal_xyzw": tl.q_cam_nominal[k].tolist(),
                 "stray_light_e_per_px_s": stray,
-                "aberration": False,
             }
         )
         tracking_rate = tl.rate(sc.rate_source)

@@ -544,11 +544,18 @@ class CalibrationConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class EnvironmentConfig:
-    """``[environment]``: ``stray_light`` (default true; image level)."""
+    """``[environment]``: ``stray_light`` (default true; image level) and ``aberration``.
+
+    ``aberration`` (default true): the frames see the apparent sky of the
+    spacecraft (parallax, the Sun's light deflection, aberration for Earth's
+    plus the orbital velocity) and identification corrects it with the same
+    observer; false: both use catalog directions.
+    """
 
     stray_light: bool = True
+    aberration: bool = True
 
     @classmethod
     def read(cls, data: Any) -> EnvironmentConfig:
-        r = TableReader("[environment]", data, ("stray_light",))
-        return cls(stray_light=r.flag("stray_light", True))
+        r = TableReader("[environment]", data, ("stray_light", "aberration"))
+        return cls(stray_light=r.flag("stray_light", True), aberration=r.flag("aberration", True))

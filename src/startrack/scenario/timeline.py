@@ -127,6 +127,16 @@ class Timeline:
 
         return Time(self.jd_tt1, self.jd_tt2, format="jd", scale="tt")
 
+    def observer(self):
+        """The spacecraft as a :class:`startrack.sky.Observer`, one state per frame."""
+        from startrack.sky import Observer
+
+        return Observer(
+            time=self.times(),
+            gcrs_position_km=self.position_km,
+            gcrs_velocity_km_s=self.velocity_km_s,
+        )
+
     def excluded_by(self, i: int) -> list[str]:
         """Names of the bodies excluding frame ``i`` of this timeline."""
         bits = int(self.excluded_bits[i])

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from startrack.errors import ConfigError
+from startrack.identify import identify
 from startrack.identify.numerics import matrix_rotvec, rotvec_matrix
 
 __all__ = ["MODES", "TrackStep", "Tracker", "TrackingConfig", "chunk_bounds"]
@@ -198,6 +199,7 @@ class Tracker:
         t_s: float,
         rate_rad_s: NDArray | None = None,
         observer: Any = None,
+        observer_frame: int | None = None,
     ) -> TrackStep:
         """Identify one frame (tracking when a prior is known) and update the prior.
 
@@ -214,9 +216,10 @@ class Tracker:
         observer : startrack.sky.Observer, optional
             The frame's time and observer: match against apparent directions
             (:func:`startrack.identify.identify`); default catalog directions.
+        observer_frame : int, optional
+            This frame's entry of ``observer`` when it holds one state per
+            frame (a sequence's observer, made once).
         """
-        from startrack.identify import identify
-
         rate = None if rate_rad_s is None else np.asarray(rate_rad_s, dtype=np.float64)
         prior, sigma = self.prior_matrix(t_s, rate)
         if prior is not None and int(index) in self.config.fault_frames:
@@ -231,6 +234,7 @@ class Tracker:
             prior_sigma_deg=None if prior is None else sigma,
             config=self.identify_config,
             observer=observer,
+            observer_frame=observer_frame,
             **self.identify_options,
         )
         time_ms = (time.perf_counter() - t0) * 1e3
