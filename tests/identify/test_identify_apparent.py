@@ -163,3 +163,62 @@ def test_solve_reads_the_observer_from_the_frame(tmp_path, capsys):
 def _boresight(ra_deg: float, dec_deg: float) -> np.ndarray:
     ra, dec = math.radians(ra_deg), math.radians(dec_deg)
     return np.array([math.cos(dec) * math.cos(ra), math.cos(dec) * math.sin(ra), math.sin(dec)])
+
+
+def test_tracking_a_sequence_observer_corrects_each_frame(seed_camera, catalog):
+    """One observer for a sequence (``observer_frame=k``): each frame tracked on its apparent sky.
+
+    Fields are projected at the apparent directions of each frame's state
+    (the LEO velocity turns through the frames); the tracked attitude must
+    be the true one, and the same frames solved without the observer must
+    be off by the aberration (~20 arcsec, far above the 0.05 px noise).
+    """
+    from astropy.time import Time
+    from scipy.spatial.transform import Rotation
+
+    from startrack.sky import project_stars
+
+    n = 12
+    t = Time(TIME, scale="utc") + np.arange(n) * 300.0 / 86400.0
+    phase = 2 * np.pi * np.arange(n) * 300.0 / 5700.0
+    pos = 6878.0 * np.column_stack([np.cos(phase), np.sin(phase), np.zeros(n)])
+    vel = 7.6 * np.column_stack([-np.sin(phase), np.cos(phase), np.zeros(n)])
+    observer = Observer(time=t, gcrs_position_km=pos, gcrs_velocity_km_s=vel)
+    rots = random_attitudes(n, rng=77)
+    stars = project_stars(catalog, seed_camera, rots, observer=observer, mag_limit_mag=5.5)
+    stars = stars[stars.in_frame]
+    rng = np.random.default_rng(5)
+    for k in range(n):
+        sel = stars.frame == k
+        cents = {
+            "x_px": stars.x_px[sel] + rng.normal(0, 0.05, sel.sum()),
+            "y_px": stars.y_px[sel] + rng.normal(0, 0.05, sel.sum()),
+            "sigma_px": np.full(sel.sum(), 0.05),
+            "flux": 10 ** (-0.4 * stars.mag[sel]),
+        }
+        prior = Rotation.from_rotvec(np.radians([0.05, -0.03, 0.02])) * rots[k]
+        res = identify(
+            cents, seed_camera, prior=prior, prior_sigma_deg=0.1, observer=observer,
+            observer_frame=k, catalog=catalog,
+        )  # fmt: skip
+        plain = identify(cents, seed_camera, prior=prior, prior_sigma_deg=0.1)
+        assert res.identified and res.mode == "tracking" and res.observer_frame == k
+        truth = boresight_icrs(rots[k])
+        err = math.acos(min(1.0, float(boresight_icrs(res.attitude) @ truth))) / ARCSEC
+        off = math.acos(min(1.0, float(boresight_icrs(plain.attitude) @ truth))) / ARCSEC
+        assert err < 2.0, (k, err)
+        assert off > 10.0, (k, off)
+        assert res.to_dict()["timestamp"] == observer.frame(k).iso_utc
+        assert res.apparent_vectors.shape == res.icrs_vectors.shape
+
+
+def test_observer_frame_is_checked(seed_camera):
+    from astropy.time import Time
+
+    times = Time(["2027-03-21T00:00:00", "2027-03-21T00:00:01"], scale="utc")
+    observer = Observer(time=times, gcrs_position_km=np.zeros((2, 3)))
+    cents = np.array([[10.0, 10.0], [100.0, 300.0], [500.0, 700.0]])
+    with pytest.raises(Exception, match="observer_frame"):
+        identify(cents, seed_camera, observer=observer, observer_frame=5)
+    with pytest.raises(Exception, match="holds 2 frames"):
+        identify(cents, seed_camera, observer=observer)

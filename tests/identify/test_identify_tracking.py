@@ -52,3 +52,19 @@ def test_tracking_full_2000(catalog, seed_camera, seed_db, monte_carlo):
     n = 2000
     counts = monte_carlo(catalog, seed_camera, seed_db, CLEAN, n, seed=701, prior_error_deg=1.0)
     assert counts["correct"] >= 0.999 * n, counts
+
+
+def test_rotation_kernels_match_scipy():
+    """The tracker's compiled rotation helpers against scipy's Rotation (the reference)."""
+    from startrack.identify.numerics import matrix_quat, matrix_rotvec, rotvec_matrix
+
+    rng = np.random.default_rng(3)
+    vecs = [np.zeros(3), np.array([1e-9, 0, 0]), np.array([2e-5, -1e-5, 3e-6])]
+    vecs += [*rng.normal(size=(50, 3)), np.array([0.0, 0.0, np.pi - 1e-6])]
+    for v in vecs:
+        ref = Rotation.from_rotvec(v)
+        m = ref.as_matrix()
+        assert np.allclose(rotvec_matrix(v), m, atol=1e-14)
+        q = ref.as_quat()
+        assert np.allclose(matrix_quat(m), q if q[3] >= 0 else -q, atol=1e-12)
+        assert np.allclose(matrix_rotvec(m), ref.as_rotvec(), atol=1e-9)

@@ -129,15 +129,16 @@ def apparent_catalog(
     return (app, cat[1], cat[2]), icrs
 
 
-def _directions(catalog, hip: NDArray, observer, frame: NDArray | None):
+def _directions(catalog, hip: NDArray, observer, frame: NDArray | None, epoch=None):
     """:func:`startrack.sky.star_directions` at the observer's epoch, errors as ours."""
     from startrack.errors import CatalogError
     from startrack.sky import star_directions
 
     try:
         return star_directions(
-            catalog, hip, observer=observer, frame=frame, epoch_jyear=_epoch_jyear(observer)
-        )
+            catalog, hip, observer=observer, frame=frame,
+            epoch_jyear=_epoch_jyear(observer) if epoch is None else epoch,
+        )  # fmt: skip
     except CatalogError as exc:
         raise IdentificationError(
             f"apparent directions need the database's catalog (give catalog=): {exc}"
@@ -171,13 +172,21 @@ def _sequence_catalog(cat, hip, boresight, reach, observer, catalog, frame: int)
         and hit[2] <= frame < hit[3]
         and float(hit[4] @ boresight) >= hit[5]
     ):
+        from startrack.sky import apparent_directions
+
         extra = math.radians(_BATCH_REACH_DEG)
         near = np.flatnonzero(vectors @ boresight >= math.cos(min(math.pi, reach + extra)))
         lo, hi = frame, min(frame + _BATCH_FRAMES, _frames_of(observer))
-        rows = np.repeat(np.arange(lo, hi), near.shape[0])
-        u_icrs, u_app = _directions(catalog, np.tile(hip[near], hi - lo), observer, rows)
+        # One epoch for the observer: the ICRS directions once, then the
+        # apparent ones of every frame of the batch (its own state each).
+        u_icrs, _ = _directions(catalog, hip[near], None, None, _epoch_jyear(observer))
+        plx = catalog.parallax_mas[catalog.index_of(hip[near])]
+        u_app = apparent_directions(
+            np.tile(u_icrs, (hi - lo, 1)), observer=observer, parallax_mas=np.tile(plx, hi - lo),
+            frame=np.repeat(np.arange(lo, hi), near.shape[0]),
+        )  # fmt: skip
         icrs = vectors.copy()
-        icrs[near] = u_icrs[: near.shape[0]]
+        icrs[near] = u_icrs
         hit = (
             observer, key, lo, hi, boresight.copy(), math.cos(extra), near, icrs,
             u_app.reshape(hi - lo, near.shape[0], 3), vectors.copy(),

@@ -30,7 +30,7 @@ from startrack.identify.solution import (
     image_context,
     to_identification,
 )
-from startrack.identify.tracking import track_kernel
+from startrack.identify.tracking import track_solve
 from startrack.identify.triangle import triangle_order, triangle_search
 from startrack.identify.verify import finalize_kernel
 
@@ -98,6 +98,27 @@ def _ladder_range(geo: CameraGeometry, k_range: tuple[float, float]) -> tuple[fl
     return lo, hi
 
 
+def _last_call(fn):
+    """``fn`` memoised for its last arguments by identity (before its own ``lru_cache``).
+
+    A sequence passes the same configuration objects frame after frame;
+    hashing a frozen dataclass of twenty fields costs more than the call.
+    """
+    last: list = [(), None]
+
+    def call(*args):
+        prev = last[0]
+        if len(prev) == len(args) and all(a is b for a, b in zip(prev, args, strict=True)):
+            return last[1]
+        out = fn(*args)
+        last[0], last[1] = args, out
+        return out
+
+    call.__doc__ = fn.__doc__
+    return call
+
+
+@_last_call
 @lru_cache(maxsize=32)
 def _stages(cfg: IdentifyConfig, has_focal_length: bool) -> tuple[Stage, Stage]:
     """The calibrated (triangle) and plate-scale (pattern) stages of a configuration."""
@@ -110,6 +131,7 @@ def _stages(cfg: IdentifyConfig, has_focal_length: bool) -> tuple[Stage, Stage]:
     return tight, wide
 
 
+@_last_call
 @lru_cache(maxsize=32)
 def _cfg_array(cfg: IdentifyConfig) -> np.ndarray:
     """The kernels' settings array of a configuration (memoised: do not modify)."""
@@ -128,6 +150,15 @@ def _cfg_array(cfg: IdentifyConfig) -> np.ndarray:
         dtype=np.float64,
     )
     return arr
+
+
+@_last_call
+@lru_cache(maxsize=32)
+def _final_settings(stage: Stage, cfg: IdentifyConfig) -> np.ndarray:
+    """:func:`finalize_kernel`'s settings array (memoised: do not modify)."""
+    return np.array(
+        [stage.model_error_px, cfg.n_sigma, cfg.final_gate_sigma, cfg.mag_tolerance_mag]
+    )
 
 
 class _Search:
@@ -162,10 +193,7 @@ class _Search:
     def finalize(self, cat: tuple, hyp: tuple, stage: Stage, mag_cut: float = np.inf) -> tuple:
         """Refine a verified hypothesis ``(M, k, radius, pair stars, pair centroids, fmp)``."""
         m, k, radius, p_star, p_cen, _ = hyp
-        cfg = self.cfg
-        settings = np.array(
-            [stage.model_error_px, cfg.n_sigma, cfg.final_gate_sigma, cfg.mag_tolerance_mag]
-        )
+        settings = _final_settings(stage, self.cfg)
         return finalize_kernel(
             cat, self.img, m, k, radius, p_star, p_cen, stage.fit_focal, settings, mag_cut
         )
@@ -405,14 +433,12 @@ def identify(
             # directions of the stars around it (no second refinement).
             reach = math.atan(geo.t_max) + cfg.tracking_gate_sigma * sigma_rad
             on = apparent_catalog(cat, database.hip, prior_m, reach, *sky[:2], frame=sky[2])
-        code, hyp = track_kernel(
-            cat if on is None else on[0], search.img, prior_m, sigma_rad,
-            tight.array(), search.cfg_arr, search.state, np.inf,
+        ok, fmp, fin = track_solve(
+            cat if on is None else on[0], search.img, prior_m, sigma_rad, tight.array(),
+            search.cfg_arr, search.state, np.inf, _final_settings(tight, cfg), tight.fit_focal,
         )  # fmt: skip
-        if code == 1:
-            fin = search.finalize(cat if on is None else on[0], hyp, tight)
-            if fin[0]:
-                return done(fin, hyp[5], "tracking", tight, found_on=on)
+        if ok:
+            return done(fin, fmp, "tracking", tight, found_on=on)
     # A calibrated camera is usually solved within the first few triangles; if
     # not, the plate-scale (pattern) stage runs before the rest of the
     # triangles, so a wrong focal length costs little.
@@ -476,9 +502,7 @@ def _rematch(
         apparent = cat[0]
     img = image_context(full_field, camera, geo)
     radius = cfg.n_sigma * math.hypot(float(img[4][4]), stage.model_error_px / cfg.n_sigma)
-    settings = np.array(
-        [stage.model_error_px, cfg.n_sigma, cfg.final_gate_sigma, cfg.mag_tolerance_mag]
-    )
+    settings = _final_settings(stage, cfg)
     final = finalize_kernel(
         cat, img, result.attitude_matrix, 1.0 / result.focal_scale, max(radius, 1.0),
         _EMPTY_I, _EMPTY_I, stage.fit_focal, settings, mag_cut,

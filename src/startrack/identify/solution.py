@@ -105,6 +105,9 @@ class CameraGeometry:
 
 
 _GEOMETRY_CACHE: dict = {}
+# The camera of the last call and its geometry: a sequence asks for one camera
+# frame after frame (hashing a camera costs more than the lookup).
+_LAST_GEOMETRY: list = [None, None]
 
 
 def _ideal(camera, x_px, y_px, f_px: float) -> NDArray[np.float64]:
@@ -120,12 +123,15 @@ def _affine_fit(src: NDArray, dst: NDArray) -> tuple[NDArray, float]:
 
 def camera_geometry(camera) -> CameraGeometry:
     """The :class:`CameraGeometry` of a camera model (memoised per camera)."""
+    if _LAST_GEOMETRY[0] is camera:
+        return _LAST_GEOMETRY[1]
     try:
         key = hash(camera)
     except TypeError:
         key = id(camera)
     hit = _GEOMETRY_CACHE.get(key)
     if hit is not None and hit[0] == camera:
+        _LAST_GEOMETRY[:] = [camera, hit[1]]
         return hit[1]
     w, h = int(camera.width_px), int(camera.height_px)
     # Only the pinhole's focal length is a parameter a plate-scale search may
@@ -157,6 +163,7 @@ def camera_geometry(camera) -> CameraGeometry:
     if len(_GEOMETRY_CACHE) > 64:
         _GEOMETRY_CACHE.clear()
     _GEOMETRY_CACHE[key] = (camera, geo)
+    _LAST_GEOMETRY[:] = [camera, geo]
     return geo
 
 

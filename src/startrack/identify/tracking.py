@@ -24,6 +24,8 @@ from numba import njit
 from startrack.identify.numerics import median_of, stable_argsort, wahba_matrix
 from startrack.identify.verify import (
     cam_vectors,
+    empty_result,
+    finalize_kernel,
     match_kernel,
     no_hypothesis,
     project_kernel,
@@ -32,7 +34,7 @@ from startrack.identify.verify import (
     with_grid,
 )
 
-__all__ = ["track_kernel"]
+__all__ = ["track_kernel", "track_solve"]
 
 _N_BRIGHT = 20
 
@@ -156,3 +158,21 @@ def track_kernel(cat, image, prior, prior_sigma_rad, stage, cfg, state, mag_cut)
     if record_rejection(state, matched, fmp, min_verified, max_fmp):
         return 0, empty
     return 1, (m, 1.0, base, p_star, p_cen, fmp)
+
+
+@njit(cache=True, nogil=True)
+def track_solve(
+    cat, image, prior, prior_sigma_rad, stage, cfg, state, mag_cut, settings, fit_focal
+):
+    """Tracking and the refinement of its answer in one call: ``(ok, fmp, finalize tuple)``.
+
+    :func:`track_kernel` then :func:`~startrack.identify.verify.finalize_kernel`
+    (``settings`` and ``fit_focal`` as there); ``ok`` is True for a verified,
+    refined solution.
+    """
+    code, hyp = track_kernel(cat, image, prior, prior_sigma_rad, stage, cfg, state, mag_cut)
+    if code != 1:
+        return False, 1.0, empty_result()
+    m, k, radius, p_star, p_cen, fmp = hyp
+    fin = finalize_kernel(cat, image, m, k, radius, p_star, p_cen, fit_focal, settings, mag_cut)
+    return fin[0], fmp, fin

@@ -62,4 +62,8 @@ def warmup() -> float:
         pairs.kernel_arrays[1], img, np.eye(3), 1.0, 1.0, empty, empty, True, settings, np.inf
     )
     pairs.range_indices(0.1, 0.2)
+    # The small rotation kernels a tracked sequence calls per frame.
+    from startrack.identify.numerics import matrix_quat, matrix_rotvec, rotvec_matrix
+
+    matrix_quat(rotvec_matrix(matrix_rotvec(np.eye(3)) + 1e-3))
     return time.perf_counter() - t0

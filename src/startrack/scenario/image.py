@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from startrack.scenario.records import CAUSES, FrameRecords, concat_matches
+from startrack.scenario.matches import concat_matches
+from startrack.scenario.records import CAUSES, FrameRecords
 from startrack.scenario.timeline import Timeline
 
 __all__ = ["image_chunk", "records_from_results"]

@@ -33,7 +33,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from startrack.scenario.records import FrameRecords, matches_of
+from startrack.scenario.matches import matches_of
+from startrack.scenario.records import FrameRecords
 from startrack.scenario.timeline import Timeline, frame_rng
 
 __all__ = [

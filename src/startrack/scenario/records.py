@@ -6,9 +6,7 @@ counts and the attitude error.  The error of a frame is the rotation vector
 of ``R_est R_true^T`` (``R_true``: the nominal-mount truth), in sensor axes:
 components x and y are the cross-boresight errors about the sensor's x and
 y axes, z the roll about the boresight (the sign of
-:func:`startrack.attitude.attitude_error`).  :func:`matches_of` gathers the
-identified stars for on-orbit calibration as the calibrators'
-:class:`~startrack.calibrate.onorbit.Matches`.
+:func:`startrack.attitude.attitude_error`).
 """
 
 from __future__ import annotations
@@ -23,14 +21,7 @@ from numpy.typing import NDArray
 
 from startrack.identify.numerics import matrix_quat
 
-__all__ = [
-    "CAUSES",
-    "MODE_NAMES",
-    "FrameRecords",
-    "attitude_errors_rad",
-    "concat_matches",
-    "matches_of",
-]
+__all__ = ["CAUSES", "MODE_NAMES", "FrameRecords", "attitude_errors_rad"]
 
 #: ``cause`` codes: 0 a valid attitude; otherwise why none (the report's ``unavailable``).
 CAUSES = ("valid", "excluded", "rate", "too_few_stars", "failed")
@@ -173,34 +164,3 @@ class FrameRecords:
     def finish_errors(self, q_true: NDArray) -> None:
         """Fill :attr:`error_rad` from :attr:`q_est` and the truth quaternions."""
         self.error_rad[...] = attitude_errors_rad(self.q_est, q_true)
-
-
-def matches_of(rows: list[tuple[int, Any]]) -> Any:
-    """Calibration :class:`~startrack.calibrate.onorbit.Matches` of ``(frame, Identification)``.
-
-    With the apparent directions the identification matched, when it had an
-    observer (the calibrators then fit those).  None for no rows.
-    """
-    from startrack.calibrate.onorbit import Matches
-
-    rows = [(i, r) for i, r in rows if r.n_matches]
-    if not rows:
-        return None
-    apparent = all(r.observer is not None for _, r in rows)
-    return Matches(
-        frame=np.concatenate([np.full(r.n_matches, i, np.int64) for i, r in rows]),
-        hip=np.concatenate([r.hip for _, r in rows]),
-        x_px=np.concatenate([r.x_px for _, r in rows]),
-        y_px=np.concatenate([r.y_px for _, r in rows]),
-        sigma_px=np.maximum(np.concatenate([r.sigma_px for _, r in rows]), 1e-6),
-        u_icrs=np.concatenate([r.icrs_vectors for _, r in rows]),
-        u_app=np.concatenate([r.apparent_vectors for _, r in rows]) if apparent else None,
-    )
-
-
-def concat_matches(parts: list[Any]) -> Any:
-    """One :class:`~startrack.calibrate.onorbit.Matches` of the chunks' (None: none at all)."""
-    from startrack.calibrate.onorbit import Matches
-
-    parts = [p for p in parts if p is not None and len(p)]
-    return Matches.concatenate(parts) if parts else None

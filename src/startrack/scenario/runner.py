@@ -31,7 +31,8 @@ import numpy as np
 
 from startrack.errors import ConfigError
 from startrack.scenario.config import LEVELS
-from startrack.scenario.records import CAUSES, FrameRecords, concat_matches
+from startrack.scenario.matches import concat_matches
+from startrack.scenario.records import CAUSES, FrameRecords
 from startrack.scenario.timeline import Timeline
 
 __all__ = ["TIMING_KEYS", "ScenarioResult", "run_scenario", "run_scenarios"]
@@ -242,11 +243,10 @@ def run_scenarios(
                 yield (s, tl[lo:hi], levels[k], calibrate is not None, (k, lo)), {}
 
     try:
-        with (
-            contextlib.nullcontext(client)
-            if client is not None
-            else dask_client(workers=workers, scheduler=scheduler)
-        ) as active:
+        # An open client is used as given; else dask_client opens one (or
+        # none: this process) for the run.
+        opened = dask_client(workers=workers, scheduler=scheduler) if client is None else None
+        with opened if opened is not None else contextlib.nullcontext(client) as active:
             n_workers = worker_count(active, workers)
             t_loop = time.perf_counter()
 
