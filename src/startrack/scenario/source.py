@@ -118,6 +118,7 @@ class ScenarioSource(BaseSource):
         from startrack.hardware._frame import iso_utc
         from startrack.hardware.sim_options import render_config
         from startrack.render import render_frame
+        from startrack.render.environment import Environment
         from startrack.scenario.environment import stray_light_e_per_px_s
 
         sc = self.scenario
@@ -133,6 +134,9 @@ class ScenarioSource(BaseSource):
         settings = dict(sensor.render)
         settings.update(exposure_s=sensor.exposure_s, psf_sigma_px=sensor.psf_sigma_px)
         config, keywords = render_config(camera, settings, sensor_seed=int(sc.seed))
+        # The renderer's own environment (bodies, stray light) stays off: the
+        # scenario adds its stray light below, and the point level has no bodies.
+        config = config.replace(environment=Environment(bodies=False, stray_light=False))
         stray = float(stray_light_e_per_px_s(sc, row)[0])
         if stray > 0:
             det = config.detector
