@@ -171,7 +171,8 @@ def test_tracking_a_sequence_observer_corrects_each_frame(seed_camera, catalog):
     Fields are projected at the apparent directions of each frame's state
     (the LEO velocity turns through the frames); the tracked attitude must
     be the true one, and the same frames solved without the observer must
-    be off by the aberration (~20 arcsec, far above the 0.05 px noise).
+    be off by the aberration of the boresight for that frame's state
+    (astropy's), up to ~25 arcsec against 0.05 px of noise.
     """
     from astropy.time import Time
     from scipy.spatial.transform import Rotation
@@ -179,7 +180,9 @@ def test_tracking_a_sequence_observer_corrects_each_frame(seed_camera, catalog):
     from startrack.sky import project_stars
 
     n = 12
-    t = Time(TIME, scale="utc") + np.arange(n) * 300.0 / 86400.0
+    import astropy.units as un
+
+    t = Time(TIME, scale="utc") + np.arange(n) * 300.0 * un.s
     phase = 2 * np.pi * np.arange(n) * 300.0 / 5700.0
     pos = 6878.0 * np.column_stack([np.cos(phase), np.sin(phase), np.zeros(n)])
     vel = 7.6 * np.column_stack([-np.sin(phase), np.cos(phase), np.zeros(n)])
@@ -207,7 +210,20 @@ def test_tracking_a_sequence_observer_corrects_each_frame(seed_camera, catalog):
         err = math.acos(min(1.0, float(boresight_icrs(res.attitude) @ truth))) / ARCSEC
         off = math.acos(min(1.0, float(boresight_icrs(plain.attitude) @ truth))) / ARCSEC
         assert err < 2.0, (k, err)
-        assert off > 10.0, (k, off)
+        # Uncorrected, the boresight is off by the aberration of its own
+        # direction for this frame's state (astropy's GCRS, the reference).
+        from astropy.coordinates import GCRS, ICRS, CartesianRepresentation, SkyCoord
+
+        c = SkyCoord(CartesianRepresentation(*(truth * 1e9), unit=un.au), frame=ICRS())
+        g = c.transform_to(
+            GCRS(
+                obstime=t[k],
+                obsgeoloc=CartesianRepresentation(*pos[k], unit=un.km),
+                obsgeovel=CartesianRepresentation(*vel[k], unit=un.km / un.s),
+            )
+        ).cartesian.xyz.value
+        shift = math.acos(min(1.0, float(g @ truth / np.linalg.norm(g)))) / ARCSEC
+        assert off == pytest.approx(shift, abs=2.0), (k, off, shift)
         assert res.to_dict()["timestamp"] == observer.frame(k).iso_utc
         assert res.apparent_vectors.shape == res.icrs_vectors.shape
 
