@@ -30,7 +30,7 @@ from startrack.identify.solution import (
     image_context,
     to_identification,
 )
-from startrack.identify.tracking import track_kernel
+from startrack.identify.tracking import track_solve
 from startrack.identify.triangle import triangle_order, triangle_search
 from startrack.identify.verify import finalize_kernel
 
@@ -98,6 +98,27 @@ def _ladder_range(geo: CameraGeometry, k_range: tuple[float, float]) -> tuple[fl
     return lo, hi
 
 
+def _last_call(fn):
+    """``fn`` memoised for its last arguments by identity (before its own ``lru_cache``).
+
+    A sequence passes the same configuration objects frame after frame;
+    hashing a frozen dataclass of twenty fields costs more than the call.
+    """
+    last: list = [(), None]
+
+    def call(*args):
+        prev = last[0]
+        if len(prev) == len(args) and all(a is b for a, b in zip(prev, args, strict=True)):
+            return last[1]
+        out = fn(*args)
+        last[0], last[1] = args, out
+        return out
+
+    call.__doc__ = fn.__doc__
+    return call
+
+
+@_last_call
 @lru_cache(maxsize=32)
 def _stages(cfg: IdentifyConfig, has_focal_length: bool) -> tuple[Stage, Stage]:
     """The calibrated (triangle) and plate-scale (pattern) stages of a configuration."""
@@ -110,6 +131,7 @@ def _stages(cfg: IdentifyConfig, has_focal_length: bool) -> tuple[Stage, Stage]:
     return tight, wide
 
 
+@_last_call
 @lru_cache(maxsize=32)
 def _cfg_array(cfg: IdentifyConfig) -> np.ndarray:
     """The kernels' settings array of a configuration (memoised: do not modify)."""
@@ -128,6 +150,15 @@ def _cfg_array(cfg: IdentifyConfig) -> np.ndarray:
         dtype=np.float64,
     )
     return arr
+
+
+@_last_call
+@lru_cache(maxsize=32)
+def _final_settings(stage: Stage, cfg: IdentifyConfig) -> np.ndarray:
+    """:func:`finalize_kernel`'s settings array (memoised: do not modify)."""
+    return np.array(
+        [stage.model_error_px, cfg.n_sigma, cfg.final_gate_sigma, cfg.mag_tolerance_mag]
+    )
 
 
 class _Search:
@@ -162,10 +193,7 @@ class _Search:
     def finalize(self, cat: tuple, hyp: tuple, stage: Stage, mag_cut: float = np.inf) -> tuple:
         """Refine a verified hypothesis ``(M, k, radius, pair stars, pair centroids, fmp)``."""
         m, k, radius, p_star, p_cen, _ = hyp
-        cfg = self.cfg
-        settings = np.array(
-            [stage.model_error_px, cfg.n_sigma, cfg.final_gate_sigma, cfg.mag_tolerance_mag]
-        )
+        settings = _final_settings(stage, self.cfg)
         return finalize_kernel(
             cat, self.img, m, k, radius, p_star, p_cen, stage.fit_focal, settings, mag_cut
         )
@@ -280,6 +308,7 @@ def identify(
     mag_limit: float | None = None,
     observer: Observer | None = None,
     catalog: Catalog | None = None,
+    observer_frame: int | None = None,
 ) -> Identification:
     """Identify the stars of one image and solve its attitude.
 
@@ -322,6 +351,10 @@ def identify(
     catalog : Catalog, optional
         The databases' source catalog, for the apparent directions (proper
         motion to the observer's epoch, parallax); default Hipparcos-2.
+    observer_frame : int, optional
+        The entry of ``observer`` this image was taken at, when the observer
+        holds one state per frame (a sequence's observer, made once: its
+        ephemeris is evaluated for all frames in one call).
 
     Returns
     -------
@@ -351,31 +384,39 @@ def identify(
         t_db = time.perf_counter()
         database = default_database(camera, mag_limit=mag_limit)
         t0 += time.perf_counter() - t_db
-    observer = check_observer(observer)
+    observer = check_observer(observer, frame=observer_frame)
     if observer is not None and catalog is None:
         t_cat = time.perf_counter()
         catalog = default_catalog()  # loaded once per process: not timed
         t0 += time.perf_counter() - t_cat
+    sky = None if observer is None else (observer, catalog, observer_frame)
     geo = camera_geometry(camera)
     search = _Search.start(field, camera, geo, cfg, t0)
     full_field, field = field, search.field
     _, cat = database.kernel_arrays
     tight, wide = _stages(cfg, geo.has_focal_length)
 
-    def done(fin, fmp, mode, stage, cut=np.inf) -> Identification:
+    def done(fin, fmp, mode, stage, found_on=None) -> Identification:
+        """The result; ``found_on = (apparent kernel catalog, its ICRS vectors)`` if so found."""
+        on, vectors, seen = cat, cat[0], None
+        if found_on is not None:
+            on, vectors, seen = found_on[0], found_on[1], observer
         result = to_identification(
-            fin, fmp=fmp, field=field, hip=database.hip, vectors=cat[0],
-            geo=geo, mode=mode, t0=search.t0, n_centroids=full_field.n,
+            fin, fmp=fmp, field=field, hip=database.hip, vectors=vectors, geo=geo, mode=mode,
+            t0=search.t0, n_centroids=full_field.n, apparent=None if seen is None else on[0],
+            observer=seen, observer_frame=None if seen is None else observer_frame,
         )  # fmt: skip
         matched = field
         if full_field.n > field.n:
-            full = _rematch(result, full_field, camera, geo, database, stage, cfg, search.t0)
-            matched, result = (full_field if full is not result else field), full
-        if observer is not None:
-            result = _rematch(
-                result, matched, camera, geo, database, stage, cfg, search.t0,
-                sky=(observer, catalog),
+            full = _rematch(
+                result, full_field, camera, geo, on, database.hip, stage, cfg, search.t0,
+                vectors=vectors,
             )  # fmt: skip
+            matched, result = (full_field if full is not result else field), full
+        if sky is not None and found_on is None:
+            result = _rematch(
+                result, matched, camera, geo, cat, database.hip, stage, cfg, search.t0, sky=sky
+            )
         return result
 
     if prior is not None:
@@ -385,14 +426,19 @@ def identify(
             raise IdentificationError(
                 f"prior must be a Rotation or a (3, 3) matrix, got shape {prior_m.shape}"
             )
-        code, hyp = track_kernel(
-            cat, search.img, prior_m, math.radians(sigma_deg),
-            tight.array(), search.cfg_arr, search.state, np.inf,
+        sigma_rad = math.radians(sigma_deg)
+        on = None
+        if sky is not None:
+            # The prior says where the field is: track on the apparent
+            # directions of the stars around it (no second refinement).
+            reach = math.atan(geo.t_max) + cfg.tracking_gate_sigma * sigma_rad
+            on = apparent_catalog(cat, database.hip, prior_m, reach, *sky[:2], frame=sky[2])
+        ok, fmp, fin = track_solve(
+            cat if on is None else on[0], search.img, prior_m, sigma_rad, tight.array(),
+            search.cfg_arr, search.state, np.inf, _final_settings(tight, cfg), tight.fit_focal,
         )  # fmt: skip
-        if code == 1:
-            fin = search.finalize(cat, hyp, tight)
-            if fin[0]:
-                return done(fin, hyp[5], "tracking", tight)
+        if ok:
+            return done(fin, fmp, "tracking", tight, found_on=on)
     # A calibrated camera is usually solved within the first few triangles; if
     # not, the plate-scale (pattern) stage runs before the rest of the
     # triangles, so a wrong focal length costs little.
@@ -424,33 +470,39 @@ def _rematch(
     full_field: CentroidField,
     camera,
     geo: CameraGeometry,
-    db: PairDatabase | PatternDatabase,
+    cat: tuple,
+    hip: NDArray[np.int64],
     stage: Stage,
     cfg: IdentifyConfig,
     t0: float,
     mag_cut: float = np.inf,
     *,
+    vectors: NDArray[np.float64] | None = None,
     sky: tuple | None = None,
 ) -> Identification:
     """Re-match and refine an attitude against every centroid of ``full_field``.
 
-    Without ``sky``: the attitude was found on the brightest centroids, and the
-    faint ones join (the search's answer is kept if they lose pairs).  With
-    ``sky = (observer, catalog)``: the same against the apparent directions of
-    the database stars (:func:`startrack.identify.apparent.apparent_catalog`).
+    ``cat`` is the kernel catalog the result was found on: catalog
+    directions, or apparent ones when ``result`` has an observer (then
+    ``vectors`` are the same stars' ICRS directions).  Without ``sky``: the attitude was
+    found on the brightest centroids, and the faint ones join (the search's
+    answer is kept if they lose pairs).  With ``sky = (observer, catalog,
+    frame)``: the same against the apparent directions of the database stars
+    (:func:`startrack.identify.apparent.apparent_catalog`).
     """
-    cat = db.kernel_arrays[1]
-    vectors = cat[0]
+    vectors = cat[0] if vectors is None else vectors
+    observer, frame = result.observer, result.observer_frame
+    apparent = None if observer is None else cat[0]
     if sky is not None:
+        observer, catalog, frame = sky
         cat, vectors = apparent_catalog(
-            cat, db.hip, result.attitude_matrix, math.atan(geo.t_max / result.focal_scale),
-            sky[0], sky[1],
+            cat, hip, result.attitude_matrix, math.atan(geo.t_max / result.focal_scale),
+            observer, catalog, frame=frame,
         )  # fmt: skip
+        apparent = cat[0]
     img = image_context(full_field, camera, geo)
     radius = cfg.n_sigma * math.hypot(float(img[4][4]), stage.model_error_px / cfg.n_sigma)
-    settings = np.array(
-        [stage.model_error_px, cfg.n_sigma, cfg.final_gate_sigma, cfg.mag_tolerance_mag]
-    )
+    settings = _final_settings(stage, cfg)
     final = finalize_kernel(
         cat, img, result.attitude_matrix, 1.0 / result.focal_scale, max(radius, 1.0),
         _EMPTY_I, _EMPTY_I, stage.fit_focal, settings, mag_cut,
@@ -465,10 +517,9 @@ def _rematch(
             "apparent directions (observer time or velocity wrong?)"
         )
     return to_identification(
-        final, fmp=result.false_match_probability, field=full_field, hip=db.hip,
-        vectors=vectors, geo=geo, mode=result.mode, t0=t0,
-        apparent=None if sky is None else cat[0], observer=None if sky is None else sky[0],
-        n_centroids=result.n_centroids,
+        final, fmp=result.false_match_probability, field=full_field, hip=hip,
+        vectors=vectors, geo=geo, mode=result.mode, t0=t0, apparent=apparent,
+        observer=observer, observer_frame=frame, n_centroids=result.n_centroids,
     )  # fmt: skip
 
 
@@ -552,11 +603,13 @@ def identify_blind(
     )  # fmt: skip
     matched = field
     if full_field.n > field.n:
-        full = _rematch(result, full_field, camera, geo, pdb, stage, cfg, search.t0, mag_cut)
+        full = _rematch(
+            result, full_field, camera, geo, cat, pdb.hip, stage, cfg, search.t0, mag_cut
+        )
         matched, result = (full_field if full is not result else field), full
     if observer is not None:
         result = _rematch(
-            result, matched, camera, geo, pdb, stage, cfg, search.t0, mag_cut,
-            sky=(observer, catalog),
+            result, matched, camera, geo, cat, pdb.hip, stage, cfg, search.t0, mag_cut,
+            sky=(observer, catalog, None),
         )  # fmt: skip
     return result

@@ -6,8 +6,7 @@ counts and the attitude error.  The error of a frame is the rotation vector
 of ``R_est R_true^T`` (``R_true``: the nominal-mount truth), in sensor axes:
 components x and y are the cross-boresight errors about the sensor's x and
 y axes, z the roll about the boresight (the sign of
-:func:`startrack.attitude.attitude_error`).  :class:`MatchArrays` carries the
-identified stars for on-orbit calibration.
+:func:`startrack.attitude.attitude_error`).
 """
 
 from __future__ import annotations
@@ -17,9 +16,12 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-__all__ = ["CAUSES", "MODE_NAMES", "FrameRecords", "MatchArrays", "attitude_errors_rad"]
+from startrack.identify.numerics import matrix_quat
+
+__all__ = ["CAUSES", "MODE_NAMES", "FrameRecords", "attitude_errors_rad"]
 
 #: ``cause`` codes: 0 a valid attitude; otherwise why none (the report's ``unavailable``).
 CAUSES = ("valid", "excluded", "rate", "too_few_stars", "failed")
@@ -39,6 +41,25 @@ def attitude_errors_rad(q_est: NDArray, q_true: NDArray) -> NDArray[np.float64]:
         true = Rotation.from_quat(np.asarray(q_true, dtype=np.float64).reshape(-1, 4)[ok])
         out[ok] = (est * true.inv()).as_rotvec().reshape(-1, 3)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _rms_sigma_and_spread(x, y, sigma):
+    """RMS of ``sigma`` and RMS distance of the points from their mean (px)."""
+    n = x.shape[0]
+    mx = 0.0
+    my = 0.0
+    ss = 0.0
+    for t in range(n):
+        mx += x[t]
+        my += y[t]
+        ss += sigma[t] * sigma[t]
+    mx /= n
+    my /= n
+    d2 = 0.0
+    for t in range(n):
+        d2 += (x[t] - mx) ** 2 + (y[t] - my) ** 2
+    return math.sqrt(ss / n), math.sqrt(d2 / n)
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,64 +155,12 @@ class FrameRecords:
         self.n_matches[i] = ident.n_matches
         if truth_hip is not None:
             self.n_wrong[i] = int(np.count_nonzero(truth_hip[ident.centroid_index] != ident.hip))
-        self.q_est[i] = ident.attitude.as_quat()
+        self.q_est[i] = matrix_quat(ident.attitude_matrix)
         if ident.n_matches:
-            self.sigma_px[i] = math.sqrt(float(np.mean(ident.sigma_px**2)))
-            dx = ident.x_px - ident.x_px.mean()
-            dy = ident.y_px - ident.y_px.mean()
-            self.spread_px[i] = math.sqrt(float(np.mean(dx * dx + dy * dy)))
+            self.sigma_px[i], self.spread_px[i] = _rms_sigma_and_spread(
+                ident.x_px, ident.y_px, ident.sigma_px
+            )
 
     def finish_errors(self, q_true: NDArray) -> None:
         """Fill :attr:`error_rad` from :attr:`q_est` and the truth quaternions."""
         self.error_rad[...] = attitude_errors_rad(self.q_est, q_true)
-
-
-@dataclass(frozen=True, eq=False)
-class MatchArrays:
-    """Identified stars of many frames for on-orbit calibration (flat arrays)."""
-
-    frame: NDArray[np.int64]
-    hip: NDArray[np.int64]
-    x_px: NDArray[np.float64]
-    y_px: NDArray[np.float64]
-    sigma_px: NDArray[np.float64]
-    u_icrs: NDArray[np.float64]
-
-    @classmethod
-    def collect(cls, rows: list[tuple[int, Any]]) -> MatchArrays:
-        """From ``(frame, Identification)`` pairs."""
-        if not rows:
-            return cls.concat([])
-        return cls(
-            frame=np.concatenate([np.full(r.n_matches, i, np.int64) for i, r in rows]),
-            hip=np.concatenate([r.hip for _, r in rows]).astype(np.int64),
-            x_px=np.concatenate([r.x_px for _, r in rows]),
-            y_px=np.concatenate([r.y_px for _, r in rows]),
-            sigma_px=np.concatenate([r.sigma_px for _, r in rows]),
-            u_icrs=np.concatenate([r.icrs_vectors for _, r in rows]).reshape(-1, 3),
-        )
-
-    @classmethod
-    def concat(cls, parts: list[MatchArrays]) -> MatchArrays:
-        if not parts:
-            z = np.zeros(0)
-            return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, z, np.zeros((0, 3)))
-        return cls(
-            **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)}
-        )
-
-    def __len__(self) -> int:
-        return int(self.frame.shape[0])
-
-    def to_matches(self):
-        """The calibration :class:`~startrack.calibrate.onorbit.Matches`."""
-        from startrack.calibrate.onorbit import Matches
-
-        return Matches(
-            frame=self.frame,
-            hip=self.hip,
-            x_px=self.x_px,
-            y_px=self.y_px,
-            sigma_px=np.maximum(self.sigma_px, 1e-6),
-            u_icrs=self.u_icrs,
-        )

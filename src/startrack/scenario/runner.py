@@ -31,7 +31,8 @@ import numpy as np
 
 from startrack.errors import ConfigError
 from startrack.scenario.config import LEVELS
-from startrack.scenario.records import CAUSES, FrameRecords, MatchArrays
+from startrack.scenario.matches import concat_matches
+from startrack.scenario.records import CAUSES, FrameRecords
 from startrack.scenario.timeline import Timeline
 
 __all__ = ["TIMING_KEYS", "ScenarioResult", "run_scenario", "run_scenarios"]
@@ -154,7 +155,8 @@ class ScenarioResult:
             "modes": {
                 m: {"frames": v["frames"], "identified": v["identified"]} for m, v in modes.items()
             },
-            "aberration": False,  # catalog directions (startrack.scenario.environment)
+            # Apparent sky simulated and corrected (startrack.scenario.environment).
+            "aberration": bool(self.scenario.environment.aberration),
             "calibration_error": self.calibration_error or None,
             "tracking": {
                 "enabled": self.scenario.tracking.enabled,
@@ -241,11 +243,10 @@ def run_scenarios(
                 yield (s, tl[lo:hi], levels[k], calibrate is not None, (k, lo)), {}
 
     try:
-        with (
-            contextlib.nullcontext(client)
-            if client is not None
-            else dask_client(workers=workers, scheduler=scheduler)
-        ) as active:
+        # An open client is used as given; else dask_client opens one (or
+        # none: this process) for the run.
+        opened = dask_client(workers=workers, scheduler=scheduler) if client is None else None
+        with opened if opened is not None else contextlib.nullcontext(client) as active:
             n_workers = worker_count(active, workers)
             t_loop = time.perf_counter()
 
@@ -279,9 +280,7 @@ def _finish(scenario, level, timeline, parts, calibrate, timeline_s, frames_s, w
     records = FrameRecords.concat([parts[lo][0] for lo in sorted(parts)])
     matches = None
     if calibrate is not None:
-        matches = MatchArrays.concat(
-            [parts[lo][1] for lo in sorted(parts) if parts[lo][1] is not None]
-        )
+        matches = concat_matches([parts[lo][1] for lo in sorted(parts)])
     calibration, cal_error, t_cal = None, "", time.perf_counter()
     if calibrate is not None:
         from startrack.errors import CalibrationError
