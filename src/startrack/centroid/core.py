@@ -54,6 +54,7 @@ from startrack.centroid.table import (
     optimal_snr,
     star_table,
 )
+from startrack.centroid.uncertainty import SigmaModel, honest_sigma
 from startrack.errors import ConfigError
 
 __all__ = ["COLUMNS", "empty_table", "find_stars", "measure_stars", "to_luminance"]
@@ -300,19 +301,20 @@ def _add_residual_stars(
     res: MethodResult,
     threshold_sigma: float,
     pairs: NDArray[np.int64],
-) -> tuple[_Candidates, Stamps, MethodResult, int]:
+) -> tuple[_Candidates, Stamps, MethodResult, int, NDArray[np.int64]]:
     """Faint neighbours found in the residuals added, and everything measured again.
 
     A residual candidate is kept only if it stays a significant star on its
     own pixel once everything is deblended.  Returns the candidates, stamps
-    and results, and the number of residual stars kept.
+    and results, the number of residual stars kept and the close pairs
+    (:func:`~startrack.centroid.deblend.close_pairs`) of the stamps returned.
     """
     psf, gain = config.psf_sigma_px, config.gain_e_per_adu
     new_x, new_y, parents = residual_candidates(
         stamps, res, psf, gain, threshold_sigma, pairs=pairs
     )
     if new_x.size == 0:
-        return cand, stamps, res, 0
+        return cand, stamps, res, 0, pairs
     n_new = new_x.size
     extra = cand.extra_flags.copy()
     extra[parents] |= FLAG_BLENDED
@@ -324,8 +326,9 @@ def _add_residual_stars(
     )
     fresh_cand = cand.select(np.arange(len(cand)) >= n_old)
     stamps = stamps.concat(_cut_stamps(pix, bkg, fresh_cand, stamps.half_px))
-    res, fresh = _measure(config, stamps, prior=res)
-    res = deblend_neighbours(res, stamps, config, fresh=fresh)
+    pairs = close_pairs(stamps, psf)
+    first, fresh = _measure(config, stamps, prior=res)
+    res = deblend_neighbours(first, stamps, config, fresh=fresh, pairs=pairs)
     det = cand.det
     snr = optimal_snr(res.flux_adu, np.full(len(det), psf), stamps.noise_adu, gain)
     peak_excess = det.peak_adu - stamps.background_adu
@@ -337,9 +340,61 @@ def _add_residual_stars(
     )
     drop = fresh & (sharp | ~significant)
     if drop.any():
+        res, pairs = _undo_dropped(config, stamps, first, res, fresh, drop, pairs)
         keep = ~drop
         cand, stamps, res = cand.select(keep), stamps.select(keep), res.select(keep)
-    return cand, stamps, res, int(n_new - drop.sum())
+    return cand, stamps, res, int(n_new - drop.sum()), pairs
+
+
+def _undo_dropped(
+    config: MethodConfig,
+    stamps: Stamps,
+    first: MethodResult,
+    res: MethodResult,
+    fresh: NDArray[np.bool_],
+    drop: NDArray[np.bool_],
+    pairs: NDArray[np.int64],
+) -> tuple[MethodResult, NDArray[np.int64]]:
+    """The deblending without the dropped residual candidates.
+
+    The stars next to a dropped candidate were deblended against it (a
+    spurious candidate in a bright star's core takes its flux and moves it):
+    those without a kept new neighbour go back to their state before the
+    round (``first``); where a kept candidate is involved, the round is run
+    again without the dropped ones.  Returns the result (all stars) and the
+    pairs among the stars kept, re-indexed.
+    """
+    i, j = pairs[:, 0], pairs[:, 1]
+    n = len(stamps)
+    hit = np.zeros(n, dtype=bool)
+    hit[i[drop[j]]] = True
+    hit[j[drop[i]]] = True
+    kept_new = fresh & ~drop
+    near_new = np.zeros(n, dtype=bool)
+    near_new[i[kept_new[j]]] = True
+    near_new[j[kept_new[i]]] = True
+    hit &= ~drop
+    keep = ~drop
+    index = np.cumsum(keep) - 1
+    both = keep[i] & keep[j]
+    kept_pairs = np.column_stack([index[i[both]], index[j[both]]]).astype(np.int64)
+    if (hit & (near_new | fresh)).any():
+        again = deblend_neighbours(
+            first.select(keep), stamps.select(keep), config, fresh=fresh[keep], pairs=kept_pairs
+        )
+        return _replaced(res, np.flatnonzero(keep), again), kept_pairs
+    restore = np.flatnonzero(hit)
+    return _replaced(res, restore, first.select(restore)), kept_pairs
+
+
+def _replaced(res: MethodResult, index: NDArray[np.int64], new: MethodResult) -> MethodResult:
+    """A copy of ``res`` with the stars ``index`` taken from ``new``."""
+    fields = {}
+    for f in dataclasses.fields(MethodResult):
+        arr = getattr(res, f.name).copy()
+        arr[index] = getattr(new, f.name)
+        fields[f.name] = arr
+    return MethodResult(**fields)
 
 
 def find_stars(
@@ -361,6 +416,7 @@ def find_stars(
     deblend_residuals: bool = True,
     box_px: int = 64,
     cog_threshold_sigma: float = 3.0,
+    prnu_rms: float | None = None,
 ) -> Table:
     """Detect the stars of an image and measure their sub-pixel centroids.
 
@@ -401,6 +457,10 @@ def find_stars(
         Background mesh box size.
     cog_threshold_sigma : float
         Pixel threshold of the ``cog`` method (noise units above background).
+    prnu_rms : float, optional
+        Fractional photo-response non-uniformity left in the pixels, for the
+        uncertainties (:mod:`~startrack.centroid.uncertainty`); default the
+        Frame's detector ``prnu_rms`` unless a ``flat`` is given, else 0.
 
     Returns
     -------
@@ -419,6 +479,9 @@ def find_stars(
     if psf_sigma_px is not None:
         _positive("psf_sigma_px", psf_sigma_px)
     pixels, frame_info = frame_defaults(image)
+    if prnu_rms is None:
+        prnu_rms = 0.0 if flat is not None else frame_info.get("prnu_rms", 0.0)
+    sigma_model = SigmaModel(prnu_rms=prnu_rms)
     img = check_image(pixels)
     gain = gain_e_per_adu if gain_e_per_adu is not None else frame_info.get("gain_e_per_adu", 1.0)
     _positive("gain_e_per_adu", gain)
@@ -486,9 +549,11 @@ def find_stars(
     pairs = close_pairs(stamps, psf_sigma_px)
     res = deblend_neighbours(res, stamps, config, pairs=pairs)
     if deblend_residuals and max_stars is None:
-        cand, stamps, res, meta["n_residual_stars"] = _add_residual_stars(
+        cand, stamps, res, meta["n_residual_stars"], pairs = _add_residual_stars(
             pix, bkg, config, cand, stamps, res, threshold_sigma, pairs
         )
+    clean = (cand.extra_flags & FLAG_BLENDED) == 0
+    res = honest_sigma(stamps, res, config, sigma_model, pairs=pairs, reference=clean)
     flags, snr = final_flags_and_snr(res, stamps, cand.extra_flags, psf_sigma_px, gain)
     table = star_table(
         res,
@@ -514,6 +579,7 @@ def measure_stars(
     gain_e_per_adu: float = 1.0,
     saturation_adu: float | None = None,
     cog_threshold_sigma: float = 3.0,
+    prnu_rms: float = 0.0,
 ) -> Table:
     """Measure stars near given positions (no detection); table in input order.
 
@@ -529,6 +595,9 @@ def measure_stars(
         Default: :func:`estimate_background` of the image.
     gain_e_per_adu : float
     saturation_adu : float, optional
+    cog_threshold_sigma : float
+    prnu_rms : float
+        Fractional photo-response non-uniformity, for the uncertainties.
 
     Returns
     -------
@@ -565,6 +634,8 @@ def measure_stars(
         saturation_adu=saturation_adu,
     )
     res = config.run(stamps)
+    pairs = close_pairs(stamps, psf_sigma_px)
+    res = honest_sigma(stamps, res, config, SigmaModel(prnu_rms=prnu_rms), pairs=pairs)
     peak = np.where(stamps.valid, stamps.data + level[:, None, None], -np.inf).max(axis=(1, 2))
     flags, snr = final_flags_and_snr(res, stamps, 0, psf_sigma_px, gain_e_per_adu)
     return star_table(

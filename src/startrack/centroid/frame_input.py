@@ -2,7 +2,7 @@
 
 A 2-D integer or float array, an RGB(A) array (converted to luminance), or a
 :class:`startrack.frames.Frame` (duck-typed: the centroiders do not import
-the frame codecs), whose gain and saturation level become the defaults.
+the frame codecs), whose gain, saturation level and PRNU become the defaults.
 """
 
 from __future__ import annotations
@@ -34,6 +34,9 @@ def frame_defaults(image: Any) -> tuple[Any, dict[str, Any]]:
             sat = _detector_saturation_adu(det, getattr(image, "units", "adu"))
         if sat is not None:
             info["saturation_adu"] = float(sat)
+        prnu = det.get("prnu_rms") if isinstance(det, dict) else None
+        if prnu is not None and math.isfinite(float(prnu)) and float(prnu) >= 0:
+            info["prnu_rms"] = float(prnu)
         return image.image, info
     return image, {}
 
