@@ -4,6 +4,10 @@ Pairs are one-to-one: all centroid-truth pairs closer than ``radius_px`` are
 taken in order of increasing distance, each centroid and each truth star at
 most once.  A centroid matched to any truth star (even one too faint to count
 for completeness) is not a false detection.
+
+:func:`merge_unresolved` makes one truth star of stars too close to be told
+apart (their photocentre), and :func:`pull_bins` the pull statistics of
+matched centroids per magnitude bin.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from startrack.errors import ConfigError
 
-__all__ = ["TruthMatch", "match_to_truth", "truth_snr"]
+__all__ = ["TruthMatch", "match_to_truth", "merge_unresolved", "pull_bins", "truth_snr"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -174,3 +178,107 @@ def truth_snr(
     noise2 = np.asarray(background_e, dtype=float) + np.asarray(read_noise_e, dtype=float) ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
         return n / np.sqrt(np.maximum(n, 0.0) + 4.0 * math.pi * se2 * noise2)
+
+
+def merge_unresolved(truth_stars: Table, radius_px: float) -> Table:
+    """Truth stars closer than ``radius_px`` to each other as one star: their photocentre.
+
+    A pair much closer than the PSF is one star image whose only observable
+    position is the flux-weighted mean of its members.  Groups are the
+    connected components of the pairs closer than ``radius_px``; each keeps
+    the row of its brightest member with ``x_px, y_px`` the photocentre (of
+    ``electrons``), ``electrons`` the sum and ``mag`` the combined magnitude;
+    the other members are dropped.  Adds ``n_merged`` (members per row).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    t = Table(truth_stars, copy=True)
+    n = len(t)
+    t["n_merged"] = np.ones(n, dtype=np.int64)
+    if n < 2:
+        return t
+    x, y = np.asarray(t["x_px"], float), np.asarray(t["y_px"], float)
+    e = np.asarray(t["electrons"], float)
+    pairs = cKDTree(np.column_stack([x, y])).query_pairs(radius_px, output_type="ndarray")
+    if pairs.size == 0:
+        return t
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    order = np.lexsort((-e, label))  # by group, brightest first
+    first = np.ones(n, dtype=bool)
+    first[1:] = label[order][1:] != label[order][:-1]
+    head = order[first]  # brightest member of each group, in label order
+    grp = label[head]
+    count = np.bincount(label, minlength=label.max() + 1)
+    wsum = np.bincount(label, weights=e)
+    t["x_px"][head] = np.bincount(label, weights=e * x)[grp] / wsum[grp]
+    t["y_px"][head] = np.bincount(label, weights=e * y)[grp] / wsum[grp]
+    t["electrons"][head] = wsum[grp]
+    if "mag" in t.colnames:
+        lum = np.bincount(label, weights=10.0 ** (-0.4 * np.asarray(t["mag"], float)))
+        t["mag"][head] = -2.5 * np.log10(lum[grp])
+    t["n_merged"][head] = count[grp]
+    return t[np.sort(head)]
+
+
+def pull_bins(
+    mag: ArrayLike,
+    error_px: ArrayLike,
+    sigma_px: ArrayLike,
+    *,
+    excused: ArrayLike | None = None,
+    width_mag: float = 1.0,
+) -> list[dict[str, float]]:
+    """Pull (error / reported sigma) statistics of matched stars per magnitude bin.
+
+    Parameters
+    ----------
+    mag : array_like, shape (N,)
+    error_px, sigma_px : array_like, shape (N, 2)
+        Measured minus true position (x, y) and the reported 1-sigma per axis.
+    excused : array_like of bool, shape (N,), optional
+        Stars left out (counted in ``n_excused``).
+    width_mag : float
+
+    Returns
+    -------
+    list of dict
+        Per non-empty bin ``[mag_lo, mag_hi)``: ``n`` (stars counted),
+        ``n_excused``, ``pull_std`` (root mean square of the x and y pulls
+        together, about a zero mean), ``pull_std_x``, ``pull_std_y``,
+        ``rms_px`` and ``median_sigma_px``.
+    """
+    mag = np.asarray(mag, float)
+    err = np.asarray(error_px, float).reshape(-1, 2)
+    sig = np.asarray(sigma_px, float).reshape(-1, 2)
+    exc = np.zeros(mag.size, bool) if excused is None else np.asarray(excused, bool)
+    rows: list[dict[str, float]] = []
+    if mag.size == 0:
+        return rows
+    lo = math.floor(np.nanmin(mag) / width_mag) * width_mag
+    for a in np.arange(lo, np.nanmax(mag) + width_mag, width_mag):
+        inside = (mag >= a) & (mag < a + width_mag)
+        if not inside.any():
+            continue
+        k = inside & ~exc
+        pull = err[k] / sig[k]
+        rows.append(
+            {
+                "mag_lo": float(a),
+                "mag_hi": float(a + width_mag),
+                "n": int(k.sum()),
+                "n_excused": int((inside & exc).sum()),
+                "pull_std": _rms(pull),
+                "pull_std_x": _rms(pull[:, 0]),
+                "pull_std_y": _rms(pull[:, 1]),
+                "rms_px": _rms(err[k]),
+                "median_sigma_px": float(np.median(sig[k])) if k.any() else math.nan,
+            }
+        )
+    return rows
+
+
+def _rms(values: NDArray) -> float:
+    """Root mean square (NaN for no values)."""
+    return float(np.sqrt(np.mean(np.square(values)))) if values.size else math.nan
