@@ -163,18 +163,22 @@ def _one_star(
             s22 += pp * q2_ * q2_
             st += pp * qt
             stt += pp * qt * qt
-    ok = ixx > 0 and iyy > 0 and iff > 0 and a0x > 0 and a0y > 0 and n0 > 0 and k0 > 0
-    if not ok:
+    if not (ixx > 0 and iyy > 0 and iff > 0 and a0x > 0 and a0y > 0):
         out[:, k] = np.nan
         return
-    mxx, myy, mxy = nxx / n0, nyy / n0, nxy / n0
-    bxx, byy, bxy = kxx / k0, kyy / k0, kxy / k0
+    rx = r0x + rxx / ixx + rxy / iyy + rxf / iff
+    ry = r0y + ryx / ixx + ryy / iyy + ryf / iff
+    # The moments need a positive weighted flux (a faint star after its
+    # neighbours' subtraction may have none): NaN, the test is not made.
+    if n0 > 0 and k0 > 0:
+        mxx, myy, mxy = nxx / n0, nyy / n0, nxy / n0
+        bxx, byy, bxy = kxx / k0, kyy / k0, kxy / k0
+    else:
+        mxx = myy = mxy = bxx = byy = bxy = np.nan
     c1, c2, ct = mxx - myy, 2.0 * mxy, mxx + myy
     var1 = max(s11 - 2.0 * c1 * s1 + c1 * c1 * spp, 0.0)
     var2 = max(s22 - 2.0 * c2 * s2 + c2 * c2 * spp, 0.0)
     var_t = max(stt - 2.0 * ct * st + ct * ct * spp, 0.0)
-    rx = r0x + rxx / ixx + rxy / iyy + rxf / iff
-    ry = r0y + ryx / ixx + ryy / iyy + ryf / iff
     out[0, k] = aqx / a0x
     out[1, k] = aqy / a0y
     out[2, k] = rx / aqx
@@ -463,8 +467,8 @@ def honest_sigma(
     var_x = res.sigma_x_px**2
     var_y = res.sigma_y_px**2
     if "prnu" in terms:
-        var_x = var_x * t.prnu_x
-        var_y = var_y * t.prnu_y
+        var_x = var_x * np.where(np.isfinite(t.prnu_x), t.prnu_x, 1.0)
+        var_y = var_y * np.where(np.isfinite(t.prnu_y), t.prnu_y, 1.0)
     if "floor" in terms:
         var_x = np.fmax(var_x, t.crb_var_x)
         var_y = np.fmax(var_y, t.crb_var_y)
