@@ -142,6 +142,8 @@ def table_md(rows: list[dict]) -> list[str]:
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        if r["n"] == 0:
+            continue  # only excused stars in the bin
         mark = "" if r["n"] >= MIN_BIN_STARS else " (< 100)"
         lines.append(
             f"| {r['mag_lo']:.0f}-{r['mag_hi']:.0f}{mark} | {r['n']} | {r['n_excused']} "

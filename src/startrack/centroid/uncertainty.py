@@ -28,14 +28,17 @@ been subtracted, and added to its variance (see ``docs/centroid.md``,
    flux ratio ``r <= 1`` at separation ``d`` adds ``Delta = r d^2 / (1 + r)^2``
    to the second moment along the pair's axis and moves the light centroid
    by ``r d / (1 + r)`` from the brighter star: the squared error is
-   ``r Delta <= Delta``.  The excess second-moment tensor of the stamp over
-   that of its own fitted model (PSF-weighted moments, converted to the
-   intrinsic excess), less the local PSF anisotropy (median over the nearest
-   bright stars), has an anisotropic part ``Delta_a`` along an axis
-   ``theta``; when it is significant (chi-square of 2 degrees of freedom
-   beyond 11.83, p = 0.27 %), ``Delta_a cos^2 theta`` and
-   ``Delta_a sin^2 theta`` are added to the x and y variances (the bound
-   ``r = 1``: the flux ratio is not measurable from the moments).
+   ``r Delta <= Delta`` along that axis, i.e. the error's covariance is
+   bounded by the excess second-moment tensor.  That tensor is measured as
+   the PSF-weighted second moments of the stamp minus those of its own fitted
+   model, less their local reference (the median over the nearest bright
+   clean stars: the PSF's own width and anisotropy across the field), and
+   converted to the intrinsic excess (a Gaussian of covariance ``S`` weighted
+   by one of ``T`` has the moment ``S T (S + T)^-1``).  When its trace,
+   ``M_xx - M_yy`` and ``2 M_xy`` together are significant (chi-square of 3
+   degrees of freedom beyond 14.16, p = 0.27 %, with a positive trace), its
+   diagonal is added to the x and y variances (the bound ``r = 1``: the flux
+   ratio is not measurable from the second moments).
 
 The floor is the Cramer-Rao bound of the variance model, ``1 / I_xx`` with
 ``I_xx = sum (dm_i/dx)^2 / v_i``: no method reports less.
