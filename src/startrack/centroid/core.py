@@ -38,10 +38,12 @@ from startrack.centroid.deblend import (
     close_pairs,
     deblend_neighbours,
     residual_candidates,
+    undo_dropped,
 )
 from startrack.centroid.detect import Detections, detect_sources
 from startrack.centroid.flags import FLAG_BLENDED, FLAG_SHARP
 from startrack.centroid.frame_input import check_image, frame_defaults, to_luminance
+from startrack.centroid.measure import DEFAULT_PSF_SIGMA_PX, measure_stars
 from startrack.centroid.methods import MethodConfig, check_method
 from startrack.centroid.moments import adaptive_width
 from startrack.centroid.pattern import remove_pattern, row_column_pattern
@@ -59,8 +61,6 @@ from startrack.errors import ConfigError
 
 __all__ = ["COLUMNS", "empty_table", "find_stars", "measure_stars", "to_luminance"]
 
-#: PSF sigma used when a frame has no star bright enough to measure it (px).
-DEFAULT_PSF_SIGMA_PX = 1.0
 # Width (px) against which sharpness is judged when the PSF cannot be measured.
 _SHARP_FALLBACK_SIGMA_PX = 0.5
 _PSF_MIN_SNR = 30.0
@@ -340,61 +340,10 @@ def _add_residual_stars(
     )
     drop = fresh & (sharp | ~significant)
     if drop.any():
-        res, pairs = _undo_dropped(config, stamps, first, res, fresh, drop, pairs)
+        res, pairs = undo_dropped(config, stamps, first, res, fresh, drop, pairs)
         keep = ~drop
         cand, stamps, res = cand.select(keep), stamps.select(keep), res.select(keep)
     return cand, stamps, res, int(n_new - drop.sum()), pairs
-
-
-def _undo_dropped(
-    config: MethodConfig,
-    stamps: Stamps,
-    first: MethodResult,
-    res: MethodResult,
-    fresh: NDArray[np.bool_],
-    drop: NDArray[np.bool_],
-    pairs: NDArray[np.int64],
-) -> tuple[MethodResult, NDArray[np.int64]]:
-    """The deblending without the dropped residual candidates.
-
-    The stars next to a dropped candidate were deblended against it (a
-    spurious candidate in a bright star's core takes its flux and moves it):
-    those without a kept new neighbour go back to their state before the
-    round (``first``); where a kept candidate is involved, the round is run
-    again without the dropped ones.  Returns the result (all stars) and the
-    pairs among the stars kept, re-indexed.
-    """
-    i, j = pairs[:, 0], pairs[:, 1]
-    n = len(stamps)
-    hit = np.zeros(n, dtype=bool)
-    hit[i[drop[j]]] = True
-    hit[j[drop[i]]] = True
-    kept_new = fresh & ~drop
-    near_new = np.zeros(n, dtype=bool)
-    near_new[i[kept_new[j]]] = True
-    near_new[j[kept_new[i]]] = True
-    hit &= ~drop
-    keep = ~drop
-    index = np.cumsum(keep) - 1
-    both = keep[i] & keep[j]
-    kept_pairs = np.column_stack([index[i[both]], index[j[both]]]).astype(np.int64)
-    if (hit & (near_new | fresh)).any():
-        again = deblend_neighbours(
-            first.select(keep), stamps.select(keep), config, fresh=fresh[keep], pairs=kept_pairs
-        )
-        return _replaced(res, np.flatnonzero(keep), again), kept_pairs
-    restore = np.flatnonzero(hit)
-    return _replaced(res, restore, first.select(restore)), kept_pairs
-
-
-def _replaced(res: MethodResult, index: NDArray[np.int64], new: MethodResult) -> MethodResult:
-    """A copy of ``res`` with the stars ``index`` taken from ``new``."""
-    fields = {}
-    for f in dataclasses.fields(MethodResult):
-        arr = getattr(res, f.name).copy()
-        arr[index] = getattr(new, f.name)
-        fields[f.name] = arr
-    return MethodResult(**fields)
 
 
 def find_stars(
@@ -566,84 +515,3 @@ def find_stars(
     )
     table.meta["reason"] = ""
     return done(table)
-
-
-def measure_stars(
-    image: ArrayLike,
-    x_px: ArrayLike,
-    y_px: ArrayLike,
-    *,
-    method: str = "iwcog",
-    psf_sigma_px: float = DEFAULT_PSF_SIGMA_PX,
-    background: Background | None = None,
-    gain_e_per_adu: float = 1.0,
-    saturation_adu: float | None = None,
-    cog_threshold_sigma: float = 3.0,
-    prnu_rms: float = 0.0,
-) -> Table:
-    """Measure stars near given positions (no detection); table in input order.
-
-    Parameters
-    ----------
-    image : array_like, shape (H, W)
-    x_px, y_px : array_like
-        Approximate positions (the stamp is centred on the nearest pixel).
-    method : {"cog", "wcog", "iwcog", "gauss"}
-    psf_sigma_px : float
-        Gaussian PSF sigma before pixel integration.
-    background : Background, optional
-        Default: :func:`estimate_background` of the image.
-    gain_e_per_adu : float
-    saturation_adu : float, optional
-    cog_threshold_sigma : float
-    prnu_rms : float
-        Fractional photo-response non-uniformity, for the uncertainties.
-
-    Returns
-    -------
-    astropy.table.Table
-        The columns of :func:`find_stars` (``peak_adu`` is the stamp maximum,
-        ``area_px`` 0), in the order of the input positions.
-    """
-    config = MethodConfig(
-        method=method,
-        psf_sigma_px=psf_sigma_px,
-        gain_e_per_adu=gain_e_per_adu,
-        cog_threshold_sigma=cog_threshold_sigma,
-    )
-    img = check_image(image).astype(np.float32, copy=False)
-    xs = np.atleast_1d(np.asarray(x_px, dtype=float))
-    ys = np.atleast_1d(np.asarray(y_px, dtype=float))
-    if xs.shape != ys.shape:
-        raise ConfigError("x_px and y_px must have the same shape")
-    if background is None:
-        background = estimate_background(img)
-    ok = np.isfinite(xs) & np.isfinite(ys)
-    xi = np.where(ok, np.rint(np.nan_to_num(xs)), -(10**6)).astype(np.int64)
-    yi = np.where(ok, np.rint(np.nan_to_num(ys)), -(10**6)).astype(np.int64)
-    level, noise = background.at(
-        np.clip(xi, 0, img.shape[1] - 1), np.clip(yi, 0, img.shape[0] - 1)
-    )
-    stamps = extract_stamps(
-        img,
-        xi,
-        yi,
-        stamp_half_px(psf_sigma_px),
-        background_adu=level,
-        noise_adu=noise,
-        saturation_adu=saturation_adu,
-    )
-    res = config.run(stamps)
-    pairs = close_pairs(stamps, psf_sigma_px)
-    res = honest_sigma(stamps, res, config, SigmaModel(prnu_rms=prnu_rms), pairs=pairs)
-    peak = np.where(stamps.valid, stamps.data + level[:, None, None], -np.inf).max(axis=(1, 2))
-    flags, snr = final_flags_and_snr(res, stamps, 0, psf_sigma_px, gain_e_per_adu)
-    return star_table(
-        res,
-        stamps,
-        flags=flags,
-        snr=snr,
-        peak_adu=peak,
-        area_px=np.zeros(xs.size, dtype=np.int64),
-        sort_by_flux=False,
-    )

@@ -35,7 +35,13 @@ from startrack.centroid.methods import MethodConfig
 from startrack.centroid.sharpness import neighbour_ratios
 from startrack.centroid.stamps import PIXEL_VAR, MethodResult, Stamps
 
-__all__ = ["append_candidates", "close_pairs", "deblend_neighbours", "residual_candidates"]
+__all__ = [
+    "append_candidates",
+    "close_pairs",
+    "deblend_neighbours",
+    "residual_candidates",
+    "undo_dropped",
+]
 
 
 def close_pairs(stamps: Stamps, psf_sigma_px: float) -> NDArray[np.int64]:
@@ -308,3 +314,44 @@ def append_candidates(
     return Detections(
         **fields, filtered_background=det.filtered_background, n_regions=det.n_regions
     )
+
+
+def undo_dropped(
+    config: MethodConfig,
+    stamps: Stamps,
+    first: MethodResult,
+    res: MethodResult,
+    fresh: NDArray[np.bool_],
+    drop: NDArray[np.bool_],
+    pairs: NDArray[np.int64],
+) -> tuple[MethodResult, NDArray[np.int64]]:
+    """The deblending without the dropped residual candidates.
+
+    The stars next to a dropped candidate were deblended against it (a
+    spurious candidate in a bright star's core takes its flux and moves it):
+    those without a kept new neighbour go back to their state before the
+    round (``first``); where a kept candidate is involved, the round is run
+    again without the dropped ones.  Returns the result (all stars) and the
+    pairs among the stars kept, re-indexed.
+    """
+    i, j = pairs[:, 0], pairs[:, 1]
+    n = len(stamps)
+    hit = np.zeros(n, dtype=bool)
+    hit[i[drop[j]]] = True
+    hit[j[drop[i]]] = True
+    kept_new = fresh & ~drop
+    near_new = np.zeros(n, dtype=bool)
+    near_new[i[kept_new[j]]] = True
+    near_new[j[kept_new[i]]] = True
+    hit &= ~drop
+    keep = ~drop
+    index = np.cumsum(keep) - 1
+    both = keep[i] & keep[j]
+    kept_pairs = np.column_stack([index[i[both]], index[j[both]]]).astype(np.int64)
+    if (hit & (near_new | fresh)).any():
+        again = deblend_neighbours(
+            first.select(keep), stamps.select(keep), config, fresh=fresh[keep], pairs=kept_pairs
+        )
+        return _merge(res, np.flatnonzero(keep), again), kept_pairs
+    restore = np.flatnonzero(hit)
+    return _merge(res, restore, first.select(restore)), kept_pairs

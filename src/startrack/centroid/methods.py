@@ -19,7 +19,7 @@ model is ``n^2 + max(F P_i, 0) / g``.
 :class:`MethodConfig` holds the settings a measurement needs (method, PSF
 width, gain, CoG threshold) and runs the method with them: the one dispatch
 that :func:`~startrack.centroid.core.find_stars`, the deblending and
-:func:`~startrack.centroid.core.measure_stars` share.
+:func:`~startrack.centroid.measure.measure_stars` share.
 """
 
 from __future__ import annotations

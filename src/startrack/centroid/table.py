@@ -1,7 +1,7 @@
 """The centroid table: columns, final flags and SNR, and its assembly.
 
 Every centroid table (from :func:`~startrack.centroid.core.find_stars` and
-:func:`~startrack.centroid.core.measure_stars`) has the columns
+:func:`~startrack.centroid.measure.measure_stars`) has the columns
 :data:`COLUMNS` followed by ``sigma_x_px, sigma_y_px, n_iter``.
 """
 
