@@ -426,15 +426,35 @@ def _companion_excess(
     y = stamps.y_px + res.dy_px
     # Reference stars: bright (a Gaussian's position CRB is about s_e / SNR,
     # s_e ~ the model moment's root) and free of residual excess.
-    ref = np.isfinite(t.e1) & ~residual_excess
+    # (Residual excess does not disqualify: on real optics every bright star
+    # departs from the Gaussian model, and that shape is what the reference is
+    # for.  With too few bright stars, every star is a reference: companions
+    # are rare, the median is the PSF's.)
+    del residual_excess
+    finite = np.isfinite(t.e1) & np.isfinite(t.trace)
     with np.errstate(invalid="ignore"):
-        ref &= np.sqrt(t.crb_var_x) < np.sqrt(2.0 * t.model_moment) / _REFERENCE_SNR
+        ref = finite & (np.sqrt(t.crb_var_x) < np.sqrt(2.0 * t.model_moment) / _REFERENCE_SNR)
     if reference is not None:
         ref &= reference
+    if ref.sum() < _REFERENCE_MIN:
+        ref = finite
     values = np.vstack([t.trace, t.e1, t.e2])
-    tr, e1, e2 = values - _local_reference(x, y, values, ref)
+    tr, e1, e2 = dev = values - _local_reference(x, y, values, ref)
+    # The reference stars' own spread about their local median (robust: 1.4826
+    # MAD) is shape variation the model does not hold (real optics, JPEG
+    # compression): part of the test's noise, added in quadrature.
+    # Only the spread beyond the reference stars' own measurement noise.
+    spread = np.zeros(3)
+    if ref.sum() >= _REFERENCE_MIN:
+        noise = np.vstack([t.trace_sigma, t.e1_sigma, t.e2_sigma])[:, ref]
+        mad = 1.4826 * np.median(np.abs(dev[:, ref]), axis=1)
+        spread = np.sqrt(np.maximum(mad**2 - np.median(noise**2, axis=1), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
-        chi2 = (tr / t.trace_sigma) ** 2 + (e1 / t.e1_sigma) ** 2 + (e2 / t.e2_sigma) ** 2
+        chi2 = (
+            tr**2 / (t.trace_sigma**2 + spread[0] ** 2)
+            + e1**2 / (t.e1_sigma**2 + spread[1] ** 2)
+            + e2**2 / (t.e2_sigma**2 + spread[2] ** 2)
+        )
     found = (chi2 > COMPANION_CHI2) & (tr > 0)
     dxx, dyy = _intrinsic_excess(0.5 * (tr + e1), 0.5 * (tr - e1), 0.5 * e2, t.model_moment)
     return dxx, dyy, found
@@ -477,13 +497,17 @@ def honest_sigma(
         var_y = np.fmax(var_y, t.crb_var_y)
     crit_x = _chi2_quantile(t.dof_x, RESIDUAL_Z)
     crit_y = _chi2_quantile(t.dof_y, RESIDUAL_Z)
-    excess_x = t.rho_x > crit_x
-    excess_y = t.rho_y > crit_y
+    # A saturated star's clipped core is no residual or companion: it is
+    # flagged FLAG_SATURATED and keeps the method's sigma.
+    saturated = stamps.saturated.reshape(len(stamps), -1).any(axis=1)
+    excess_x = (t.rho_x > crit_x) & ~saturated
+    excess_y = (t.rho_y > crit_y) & ~saturated
     if "residual" in terms:
         var_x = np.where(excess_x, var_x * t.rho_x, var_x)
         var_y = np.where(excess_y, var_y * t.rho_y, var_y)
     if "companion" in terms:
         dxx, dyy, found = _companion_excess(stamps, res, t, excess_x | excess_y, reference)
+        found &= ~saturated
         var_x = np.where(found, var_x + np.maximum(dxx, 0.0), var_x)
         var_y = np.where(found, var_y + np.maximum(dyy, 0.0), var_y)
     sx, sy = np.sqrt(var_x), np.sqrt(var_y)
