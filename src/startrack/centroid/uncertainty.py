@@ -35,7 +35,8 @@ been subtracted, and added to its variance (see ``docs/centroid.md``,
    clean stars: the PSF's own width and anisotropy across the field), and
    converted to the intrinsic excess (a Gaussian of covariance ``S`` weighted
    by one of ``T`` has the moment ``S T (S + T)^-1``).  When its trace,
-   ``M_xx - M_yy`` and ``2 M_xy`` together are significant (chi-square of 3
+   ``M_xx - M_yy`` and ``2 M_xy`` together are significant against their
+   noise and the reference stars' spread beyond theirs (chi-square of 3
    degrees of freedom beyond 14.16, p = 0.27 %, with a positive trace), its
    diagonal is added to the x and y variances (the bound ``r = 1``: the flux
    ratio is not measurable from the second moments).
