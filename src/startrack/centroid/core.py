@@ -38,10 +38,12 @@ from startrack.centroid.deblend import (
     close_pairs,
     deblend_neighbours,
     residual_candidates,
+    undo_dropped,
 )
 from startrack.centroid.detect import Detections, detect_sources
 from startrack.centroid.flags import FLAG_BLENDED, FLAG_SHARP
 from startrack.centroid.frame_input import check_image, frame_defaults, to_luminance
+from startrack.centroid.measure import DEFAULT_PSF_SIGMA_PX, measure_stars
 from startrack.centroid.methods import MethodConfig, check_method
 from startrack.centroid.moments import adaptive_width
 from startrack.centroid.pattern import remove_pattern, row_column_pattern
@@ -54,12 +56,11 @@ from startrack.centroid.table import (
     optimal_snr,
     star_table,
 )
+from startrack.centroid.uncertainty import SigmaModel, honest_sigma
 from startrack.errors import ConfigError
 
 __all__ = ["COLUMNS", "empty_table", "find_stars", "measure_stars", "to_luminance"]
 
-#: PSF sigma used when a frame has no star bright enough to measure it (px).
-DEFAULT_PSF_SIGMA_PX = 1.0
 # Width (px) against which sharpness is judged when the PSF cannot be measured.
 _SHARP_FALLBACK_SIGMA_PX = 0.5
 _PSF_MIN_SNR = 30.0
@@ -300,19 +301,20 @@ def _add_residual_stars(
     res: MethodResult,
     threshold_sigma: float,
     pairs: NDArray[np.int64],
-) -> tuple[_Candidates, Stamps, MethodResult, int]:
+) -> tuple[_Candidates, Stamps, MethodResult, int, NDArray[np.int64]]:
     """Faint neighbours found in the residuals added, and everything measured again.
 
     A residual candidate is kept only if it stays a significant star on its
     own pixel once everything is deblended.  Returns the candidates, stamps
-    and results, and the number of residual stars kept.
+    and results, the number of residual stars kept and the close pairs
+    (:func:`~startrack.centroid.deblend.close_pairs`) of the stamps returned.
     """
     psf, gain = config.psf_sigma_px, config.gain_e_per_adu
     new_x, new_y, parents = residual_candidates(
         stamps, res, psf, gain, threshold_sigma, pairs=pairs
     )
     if new_x.size == 0:
-        return cand, stamps, res, 0
+        return cand, stamps, res, 0, pairs
     n_new = new_x.size
     extra = cand.extra_flags.copy()
     extra[parents] |= FLAG_BLENDED
@@ -324,8 +326,9 @@ def _add_residual_stars(
     )
     fresh_cand = cand.select(np.arange(len(cand)) >= n_old)
     stamps = stamps.concat(_cut_stamps(pix, bkg, fresh_cand, stamps.half_px))
-    res, fresh = _measure(config, stamps, prior=res)
-    res = deblend_neighbours(res, stamps, config, fresh=fresh)
+    pairs = close_pairs(stamps, psf)
+    first, fresh = _measure(config, stamps, prior=res)
+    res = deblend_neighbours(first, stamps, config, fresh=fresh, pairs=pairs)
     det = cand.det
     snr = optimal_snr(res.flux_adu, np.full(len(det), psf), stamps.noise_adu, gain)
     peak_excess = det.peak_adu - stamps.background_adu
@@ -337,9 +340,10 @@ def _add_residual_stars(
     )
     drop = fresh & (sharp | ~significant)
     if drop.any():
+        res, pairs = undo_dropped(config, stamps, first, res, fresh, drop, pairs)
         keep = ~drop
         cand, stamps, res = cand.select(keep), stamps.select(keep), res.select(keep)
-    return cand, stamps, res, int(n_new - drop.sum())
+    return cand, stamps, res, int(n_new - drop.sum()), pairs
 
 
 def find_stars(
@@ -361,6 +365,7 @@ def find_stars(
     deblend_residuals: bool = True,
     box_px: int = 64,
     cog_threshold_sigma: float = 3.0,
+    prnu_rms: float | None = None,
 ) -> Table:
     """Detect the stars of an image and measure their sub-pixel centroids.
 
@@ -401,6 +406,10 @@ def find_stars(
         Background mesh box size.
     cog_threshold_sigma : float
         Pixel threshold of the ``cog`` method (noise units above background).
+    prnu_rms : float, optional
+        Fractional photo-response non-uniformity left in the pixels, for the
+        uncertainties (:mod:`~startrack.centroid.uncertainty`); default the
+        Frame's detector ``prnu_rms`` unless a ``flat`` is given, else 0.
 
     Returns
     -------
@@ -419,6 +428,9 @@ def find_stars(
     if psf_sigma_px is not None:
         _positive("psf_sigma_px", psf_sigma_px)
     pixels, frame_info = frame_defaults(image)
+    if prnu_rms is None:
+        prnu_rms = 0.0 if flat is not None else frame_info.get("prnu_rms", 0.0)
+    sigma_model = SigmaModel(prnu_rms=prnu_rms)
     img = check_image(pixels)
     gain = gain_e_per_adu if gain_e_per_adu is not None else frame_info.get("gain_e_per_adu", 1.0)
     _positive("gain_e_per_adu", gain)
@@ -486,9 +498,11 @@ def find_stars(
     pairs = close_pairs(stamps, psf_sigma_px)
     res = deblend_neighbours(res, stamps, config, pairs=pairs)
     if deblend_residuals and max_stars is None:
-        cand, stamps, res, meta["n_residual_stars"] = _add_residual_stars(
+        cand, stamps, res, meta["n_residual_stars"], pairs = _add_residual_stars(
             pix, bkg, config, cand, stamps, res, threshold_sigma, pairs
         )
+    clean = (cand.extra_flags & FLAG_BLENDED) == 0
+    res = honest_sigma(stamps, res, config, sigma_model, pairs=pairs, reference=clean)
     flags, snr = final_flags_and_snr(res, stamps, cand.extra_flags, psf_sigma_px, gain)
     table = star_table(
         res,
@@ -501,78 +515,3 @@ def find_stars(
     )
     table.meta["reason"] = ""
     return done(table)
-
-
-def measure_stars(
-    image: ArrayLike,
-    x_px: ArrayLike,
-    y_px: ArrayLike,
-    *,
-    method: str = "iwcog",
-    psf_sigma_px: float = DEFAULT_PSF_SIGMA_PX,
-    background: Background | None = None,
-    gain_e_per_adu: float = 1.0,
-    saturation_adu: float | None = None,
-    cog_threshold_sigma: float = 3.0,
-) -> Table:
-    """Measure stars near given positions (no detection); table in input order.
-
-    Parameters
-    ----------
-    image : array_like, shape (H, W)
-    x_px, y_px : array_like
-        Approximate positions (the stamp is centred on the nearest pixel).
-    method : {"cog", "wcog", "iwcog", "gauss"}
-    psf_sigma_px : float
-        Gaussian PSF sigma before pixel integration.
-    background : Background, optional
-        Default: :func:`estimate_background` of the image.
-    gain_e_per_adu : float
-    saturation_adu : float, optional
-
-    Returns
-    -------
-    astropy.table.Table
-        The columns of :func:`find_stars` (``peak_adu`` is the stamp maximum,
-        ``area_px`` 0), in the order of the input positions.
-    """
-    config = MethodConfig(
-        method=method,
-        psf_sigma_px=psf_sigma_px,
-        gain_e_per_adu=gain_e_per_adu,
-        cog_threshold_sigma=cog_threshold_sigma,
-    )
-    img = check_image(image).astype(np.float32, copy=False)
-    xs = np.atleast_1d(np.asarray(x_px, dtype=float))
-    ys = np.atleast_1d(np.asarray(y_px, dtype=float))
-    if xs.shape != ys.shape:
-        raise ConfigError("x_px and y_px must have the same shape")
-    if background is None:
-        background = estimate_background(img)
-    ok = np.isfinite(xs) & np.isfinite(ys)
-    xi = np.where(ok, np.rint(np.nan_to_num(xs)), -(10**6)).astype(np.int64)
-    yi = np.where(ok, np.rint(np.nan_to_num(ys)), -(10**6)).astype(np.int64)
-    level, noise = background.at(
-        np.clip(xi, 0, img.shape[1] - 1), np.clip(yi, 0, img.shape[0] - 1)
-    )
-    stamps = extract_stamps(
-        img,
-        xi,
-        yi,
-        stamp_half_px(psf_sigma_px),
-        background_adu=level,
-        noise_adu=noise,
-        saturation_adu=saturation_adu,
-    )
-    res = config.run(stamps)
-    peak = np.where(stamps.valid, stamps.data + level[:, None, None], -np.inf).max(axis=(1, 2))
-    flags, snr = final_flags_and_snr(res, stamps, 0, psf_sigma_px, gain_e_per_adu)
-    return star_table(
-        res,
-        stamps,
-        flags=flags,
-        snr=snr,
-        peak_adu=peak,
-        area_px=np.zeros(xs.size, dtype=np.int64),
-        sort_by_flux=False,
-    )
