@@ -11,7 +11,7 @@ from startrack.attitude import random_attitudes
 from startrack.cli.main import main
 from startrack.errors import ConfigError
 from startrack.frames import write_frame
-from startrack.render import GaussianPSF, GridPSF, RenderConfig, Renderer
+from startrack.render import GaussianPSF, GridPSF, MoffatPSF, OpticalPSF, RenderConfig, Renderer
 from startrack.render.psf.empirical import fit_empirical_psf
 from startrack.render.psf.sampled import half_max_width_px
 
@@ -98,15 +98,60 @@ def test_fit_rejects_bad_options():
         fit_empirical_psf([img, np.zeros((32, 32))])
 
 
+def _pixel_effective(psf, camera, dx, dy):
+    """The rendering PSF's effective PSF at pixel offsets: exact for the analytic ones."""
+    bound = psf.for_camera(camera, f_number=2.0)
+    if hasattr(bound, "effective"):
+        return bound.effective(dx, dy)
+    n = dx.size
+    zero = np.zeros(n, int)
+    return bound.draw(-dx.ravel(), -dy.ravel(), x0_px=zero, y0_px=zero, nx=1, ny=1).reshape(
+        dx.shape
+    )
+
+
+RECOVERY_PSFS = {
+    "gaussian": GaussianPSF(sigma_px=SIGMA_PX),
+    "moffat": MoffatPSF(fwhm_px=3.0, beta=4.0),
+    # The default optical PSF without its field terms: one PSF over the frame,
+    # the defocused spot (sharp-edged, 3 px) of a star tracker.
+    "optical": OpticalPSF(coma_waves=0.0, astigmatism_waves=0.0, field_curvature_waves=0.0),
+}
+
+
 @pytest.mark.slow
-def test_empirical_psf_recovers_the_rendering_psf(seed_camera):
-    # 8 frames of the default detector (full noise, PRNU, hot pixels): ~600
+@pytest.mark.parametrize(
+    "name",
+    [
+        "gaussian",
+        # Measured 2.16 % (Moffat, 311 stars) and 4.15 % (optical, 664 stars):
+        # docs/render.md.  Strict: a fix that reaches 2 % must say so.
+        pytest.param("moffat", marks=pytest.mark.xfail(strict=True, reason="2.16 % > 2 %")),
+        pytest.param("optical", marks=pytest.mark.xfail(strict=True, reason="4.15 % > 2 %")),
+    ],
+)
+def test_empirical_psf_recovers_the_rendering_psf(seed_camera, name):
+    # 8 frames of the default detector (full noise, PRNU, hot pixels): 230-820
     # isolated stars of SNR >= 30.  The issue's bound: the fitted effective PSF
-    # within 2 % of the peak of the rendering one everywhere within 5 px.
-    result = fit_empirical_psf(_frames(seed_camera, 8, seed=11))
+    # within 2 % of the peak of the rendering one everywhere within 5 px.  An
+    # empirical PSF cannot hold the light beyond its cutout (the frame's
+    # background estimate and each star's local background take it), so both
+    # are normalised to unit flux within the cutout's inscribed circle, as
+    # photutils' EPSFBuilder normalises within its norm_radius.
+    psf = RECOVERY_PSFS[name]
+    renderer = Renderer(seed_camera, RenderConfig(psf=psf, exposure_s=0.2))
+    attitudes = random_attitudes(8, rng=11)
+    frames = [renderer.render(attitudes[i], rng=11 + i) for i in range(8)]
+    result = fit_empirical_psf(frames)
+    assert result.n_stars.sum() >= 200
+    radius = (result.size_px - 1) / 2.0
+    g = np.arange(-radius, radius + 0.01, 0.1)
+    gx, gy = np.meshgrid(g, g)
+    disc = np.hypot(gx, gy) <= radius
+    truth_flux = _pixel_effective(psf, seed_camera, gx, gy)[disc].sum()
+    fitted_flux = result.psf.effective(gx, gy)[disc].sum()
     d = np.linspace(-5.0, 5.0, 101)
     dx, dy = np.meshgrid(d, d)
-    truth = _truth_epsf(dx, dy)
-    fitted = result.psf.effective(dx, dy)
-    assert result.n_stars.sum() >= 400
+    truth = _pixel_effective(psf, seed_camera, dx, dy) / truth_flux
+    fitted = result.psf.effective(dx, dy) / fitted_flux
     assert np.max(np.abs(fitted - truth)) <= 0.02 * truth.max()
