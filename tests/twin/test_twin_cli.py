@@ -24,8 +24,8 @@ def flat_frame(tmp_path_factory):
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--psf", "psf.fits"], "PSF grid files are not supported"),
-        (["--psf", "airy"], "--psf must be one of gaussian, moffat"),
+        (["--psf", "psf.fits"], "--psf psf.fits: no such PSF grid file"),
+        (["--psf", "airy"], "--psf must be one of gaussian, moffat or a PSF grid .fits file"),
         (["--time", "yesterday"], "is not an ISO 8601 time"),
         ([], "the gain is unknown"),
         (["--photon-transfer", "missing.tiff"], "frame not found: missing.tiff"),

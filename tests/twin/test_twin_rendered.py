@@ -101,3 +101,64 @@ def test_twin_measures_like_the_frame(rendered):
     assert abs(c["fwhm_px"]["relative"]) < 0.03
     assert abs(c["background_adu"]["relative"]) < 0.005
     assert abs(c["noise_adu"]["relative"]) < 0.02
+
+
+def test_twin_cli_renders_with_a_fitted_psf_file(seed_camera, tmp_path, capsys):
+    """``startrack psf fit FRAME`` then ``startrack twin FRAME --psf psf.fits``.
+
+    The frame's stars are Moffats (beta 3): the centroider's flux of them is
+    13 % (0.13 mag) short of their total, so the frame's measured zero point is
+    0.13 mag below the truth.  A twin rendered with the frame's own PSF needs
+    no width tuning (none is done for a given PSF) and renders the true zero
+    point, to the fitted PSF's flux normalisation (measured +0.034 mag: the
+    31 px cutout's wing pedestal, docs/twin.md).
+    """
+    import json
+
+    from startrack.cli.main import main
+    from startrack.frames import write_frame
+    from startrack.render import MoffatPSF
+
+    det = Detector(
+        full_well_e=None,
+        dark_current_e_per_s=0.0,
+        read_noise_e=READ_E,
+        prnu_rms=0.0,
+        dsnu_rms=0.0,
+        hot_pixel_fraction=0.0,
+        bias_adu=BIAS,
+        gain_e_per_adu=GAIN,
+        adc_bits=16,
+        sky_e_per_px_per_s=SKY_E_PER_S,
+        pitch_mm=seed_camera.pitch_mm,
+    )
+    config = RenderConfig(
+        exposure_s=EXPOSURE_S,
+        mag_limit_mag=12.0,
+        psf=MoffatPSF(fwhm_px=2.8, beta=3.0),
+        detector=det,
+        photometry=Photometry(colour=False),
+    )
+    frame_path = write_frame(
+        Renderer(seed_camera, config).render(ATTITUDE, rng=5), tmp_path / "frame.fits"
+    )
+    psf_path = tmp_path / "psf.fits"
+    fit = ["psf", "fit", str(frame_path), "--out", str(psf_path), "--no-progress"]
+    assert main(fit) == 0
+    capsys.readouterr()
+    common = ["twin", str(frame_path), "--camera", "seed", "--bias-adu", str(BIAS)]
+    common += ["--no-faint-stars", "--json"]
+    code = main([*common, "--psf", str(psf_path), "--out", str(tmp_path / "out")])
+    assert code == 0
+    d = json.loads(capsys.readouterr().out)
+    assert str(psf_path) in d["psf"] and (tmp_path / "out" / "twin.fits").is_file()
+    e0 = float(
+        Photometry(colour=False).electrons(0.0, f_mm=seed_camera.f_mm, exposure_s=EXPOSURE_S)
+    )
+    zp_true = 2.5 * math.log10(e0 / GAIN)
+    # Widths agree to the ~1 % scatter of a median over ~100 stars (3 sigma).
+    assert abs(d["comparison"]["fwhm_px"]["relative"]) < 0.03
+    # The measured zero point is biased by the Moffat's wings; the rendered one
+    # is not, to the fitted PSF's normalisation (a few percent of its flux).
+    assert abs(d["photometry"]["zero_point_mag"] - zp_true) > 0.1
+    assert d["rendered_zero_point_mag"] == pytest.approx(zp_true, abs=0.05)

@@ -30,7 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--psf",
         default="gaussian",
-        help="PSF of the twin: gaussian (default) or moffat, fitted to the frame's stars",
+        metavar="gaussian|moffat|FILE.fits",
+        help="PSF of the twin: gaussian (default) or moffat, fitted to the frame's stars, or "
+        "a PSF grid file rendered as it is (e.g. from 'startrack psf fit FRAME')",
     )
     p.add_argument(
         "--moffat-beta", type=positive_float, default=3.0, help="Moffat wing exponent (3)"
@@ -78,14 +80,7 @@ def _twin(args: argparse.Namespace) -> int:
     from startrack.twin.build import PSF_MODELS
     from startrack.twin.plots import plot_twin
 
-    if args.psf not in PSF_MODELS:
-        suffix = Path(args.psf).suffix.lower()
-        if suffix in (".fits", ".fit", ".fts"):
-            raise ConfigError(
-                f"--psf {args.psf}: PSF grid files are not supported by this version's renderer "
-                f"(no GridPSF); use one of {', '.join(PSF_MODELS)}, fitted to the frame"
-            )
-        raise ConfigError(f"--psf must be one of {', '.join(PSF_MODELS)}, got {args.psf!r}")
+    psf_file = _psf_file(args.psf, PSF_MODELS)
     for path in [args.frame, *(args.photon_transfer or [])]:
         if not Path(path).is_file():
             raise FrameIOError(f"frame not found: {path}")
@@ -107,7 +102,8 @@ def _twin(args: argparse.Namespace) -> int:
         gain_e_per_adu=args.gain_e_per_adu,
         bias_adu=args.bias_adu,
         exposure_s=args.exposure_s,
-        psf_model=args.psf,
+        psf=psf_file,
+        psf_model="gaussian" if psf_file is not None else args.psf,
         moffat_beta=args.moffat_beta,
         iterations=args.iterations,
         faint_stars=not args.no_faint_stars,
@@ -134,6 +130,22 @@ def _twin(args: argparse.Namespace) -> int:
         return 0
     _print_summary(twin, record["written"])
     return 0
+
+
+def _psf_file(spec: str, models: tuple[str, ...]):
+    """The :class:`~startrack.render.GridPSF` of ``--psf FILE.fits``; None for a named model."""
+    from startrack.errors import ConfigError
+    from startrack.render.psf.spec import psf_from_spec
+
+    if spec in models:
+        return None
+    if Path(spec).suffix.lower() not in (".fits", ".fit", ".fts"):
+        raise ConfigError(
+            f"--psf must be one of {', '.join(models)} or a PSF grid .fits file, got {spec!r}"
+        )
+    if not Path(spec).is_file():
+        raise ConfigError(f"--psf {spec}: no such PSF grid file")
+    return psf_from_spec(spec)  # read now: a malformed file fails here, in one line
 
 
 def _is_iso(text: str) -> bool:

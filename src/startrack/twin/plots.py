@@ -76,7 +76,8 @@ def plot_twin(twin: Twin, path: str | Path, *, camera) -> Path:
         text = f"{label}: median {m.median_fwhm_px:.3f} px ({m.fwhm_px.size} stars)"
         ax.plot(theta, m.fwhm_px, ".", color=colour, ms=4, alpha=0.7, label=text)
     theta = np.linspace(0.0, 0.5 * camera.fov_diagonal_deg, 50)
-    ax.plot(theta, twin.psf.width_px(theta) * _fwhm_per_width(twin.psf), "k-", lw=0.8,
+    bound = twin.psf.for_camera(camera)  # a PSF file's widths over the field need the camera
+    ax.plot(theta, bound.width_px(theta) * _fwhm_per_width(bound), "k-", lw=0.8,
             label="rendered")  # fmt: skip
     ax.set_xlabel("field angle, deg")
     ax.set_ylabel("FWHM, px")
@@ -109,8 +110,8 @@ def plot_twin(twin: Twin, path: str | Path, *, camera) -> Path:
 
 
 def _fwhm_per_width(psf) -> float:
-    """FWHM over the PSF's width parameter (sigma for a Gaussian, FWHM for a Moffat)."""
-    from startrack.render import GaussianPSF
+    """FWHM over the PSF's width parameter (the FWHM for a Moffat, else a Gaussian sigma)."""
+    from startrack.render import MoffatPSF
     from startrack.twin.measure import FWHM_PER_SIGMA
 
-    return FWHM_PER_SIGMA if isinstance(psf, GaussianPSF) else 1.0
+    return 1.0 if isinstance(psf, MoffatPSF) else FWHM_PER_SIGMA
