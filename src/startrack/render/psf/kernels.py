@@ -38,6 +38,31 @@ __all__ = [
 
 
 @numba.njit(cache=True, nogil=True)
+def _add_one(canvas, stamp, e, x0, y0):
+    """Add ``stamp * e`` (ny, nx) at ``(y0, x0)``, off-canvas pixels skipped; its largest value.
+
+    The one inner loop of every kernel: each value is ``stamp[r, c] * e``,
+    formed in float64 and added as float32 in row order.
+    """
+    h, wd = canvas.shape
+    ny, nx = stamp.shape
+    best = 0.0
+    for r in range(ny):
+        yy = y0 + r
+        if yy < 0 or yy >= h:
+            continue
+        for c in range(nx):
+            xx = x0 + c
+            if xx < 0 or xx >= wd:
+                continue
+            v = stamp[r, c] * e
+            canvas[yy, xx] += np.float32(v)
+            if v > best:
+                best = v
+    return best
+
+
+@numba.njit(cache=True, nogil=True)
 def add_separable(canvas, cx, cy, w, electrons, x0, y0, peak):
     """Add ``electrons[i] * sum_k (cy[i, k, r] w[i, k]) cx[i, k, c]`` at ``(y0 + r, x0 + c)``.
 
@@ -45,54 +70,27 @@ def add_separable(canvas, cx, cy, w, electrons, x0, y0, peak):
     the sub-exposure weights; pixels off the canvas are skipped.  ``peak`` (N,)
     receives each star's largest on-canvas value.
     """
-    h, wd = canvas.shape
     n, k, nx = cx.shape
     ny = cy.shape[2]
+    stamp = np.empty((ny, nx))
     for i in range(n):
-        e = electrons[i]
-        best = 0.0
         for r in range(ny):
-            yy = y0[i] + r
-            if yy < 0 or yy >= h:
-                continue
             for c in range(nx):
-                xx = x0[i] + c
-                if xx < 0 or xx >= wd:
-                    continue
                 if k == 1:
                     v = (cy[i, 0, r] * w[i, 0]) * cx[i, 0, c]
                 else:
                     v = 0.0
                     for j in range(k):
                         v += (cy[i, j, r] * w[i, j]) * cx[i, j, c]
-                v *= e
-                canvas[yy, xx] += np.float32(v)
-                if v > best:
-                    best = v
-        peak[i] = best
+                stamp[r, c] = v
+        peak[i] = _add_one(canvas, stamp, electrons[i], x0[i], y0[i])
 
 
 @numba.njit(cache=True, nogil=True)
 def add_stamps(canvas, stamps, electrons, x0, y0, peak):
     """Add ``electrons[i] * stamps[i]`` (N, ny, nx) at ``(y0[i], x0[i])``; peaks into ``peak``."""
-    h, wd = canvas.shape
-    n, ny, nx = stamps.shape
-    for i in range(n):
-        e = electrons[i]
-        best = 0.0
-        for r in range(ny):
-            yy = y0[i] + r
-            if yy < 0 or yy >= h:
-                continue
-            for c in range(nx):
-                xx = x0[i] + c
-                if xx < 0 or xx >= wd:
-                    continue
-                v = stamps[i, r, c] * e
-                canvas[yy, xx] += np.float32(v)
-                if v > best:
-                    best = v
-        peak[i] = best
+    for i in range(stamps.shape[0]):
+        peak[i] = _add_one(canvas, stamps[i], electrons[i], x0[i], y0[i])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -117,20 +115,12 @@ def add_moffat(
     (N, K) sub-exposure weights, ``inv_a2`` and ``norm`` (N,) ``1/a^2`` and
     ``(beta - 1)/(pi a^2)``; ``nodes, qw`` the quadrature on [-1/2, 1/2].
     """
-    h, wd = canvas.shape
     n, k = x.shape
     q = nodes.size
+    stamp = np.empty((ny, nx))
     for i in range(n):
-        e = electrons[i]
-        best = 0.0
         for r in range(ny):
-            yy = y0[i] + r
-            if yy < 0 or yy >= h:
-                continue
             for c in range(nx):
-                xx = x0[i] + c
-                if xx < 0 or xx >= wd:
-                    continue
                 total = 0.0
                 for j in range(k):
                     acc = 0.0
@@ -143,11 +133,8 @@ def add_moffat(
                             row += qw[b] * _moffat(1.0 + dx * dx * inv_a2[i] + dy2, beta, ibeta)
                         acc += qw[a] * row
                     total += w[i, j] * acc
-                v = total * norm[i] * e
-                canvas[yy, xx] += np.float32(v)
-                if v > best:
-                    best = v
-        peak[i] = best
+                stamp[r, c] = total * norm[i]
+        peak[i] = _add_one(canvas, stamp, electrons[i], x0[i], y0[i])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -229,30 +216,24 @@ def add_sampled(
     ``d`` from the star holds the effective PSF at ``d`` (already the integral
     over the pixel); outside the coefficient array the PSF is zero.
     """
-    h, wd = canvas.shape
-    n, k = x.shape
+    k = x.shape[1]
     m_size = coef.shape[1]
-    ix = np.empty((k, nx), np.int64)
-    iy = np.empty((k, ny), np.int64)
-    wx = np.empty((k, nx, 4))
-    wy = np.empty((k, ny, 4))
-    for i in range(n):
+    ix, iy = np.empty((k, nx), np.int64), np.empty((k, ny), np.int64)
+    wx, wy = np.empty((k, nx, 4)), np.empty((k, ny, 4))
+    stamp = np.empty((ny, nx))
+    for i in range(x.shape[0]):
         _star_weights(x[i], y[i], oversampling, centre, m_size, ix, iy, wx, wy)
-        e = electrons[i]
-        best = 0.0
-        for r in range(ny):
-            yy = y0[i] + r
-            if yy < 0 or yy >= h:
-                continue
-            for c in range(nx):
-                xx = x0[i] + c
-                if xx < 0 or xx >= wd:
-                    continue
-                v = _sampled_pixel(coef, nodes[i], node_w[i], w[i], ix, iy, wx, wy, r, c) * e
-                canvas[yy, xx] += np.float32(v)
-                if v > best:
-                    best = v
-        peak[i] = best
+        _sampled_stamp(stamp, coef, nodes[i], node_w[i], w[i], ix, iy, wx, wy)
+        peak[i] = _add_one(canvas, stamp, electrons[i], x0[i], y0[i])
+
+
+@numba.njit(cache=True, nogil=True)
+def _sampled_stamp(stamp, coef, nodes_i, node_w_i, w_i, ix, iy, wx, wy):
+    """One star's unit-flux stamp (ny, nx) from its spline weights."""
+    ny, nx = stamp.shape
+    for r in range(ny):
+        for c in range(nx):
+            stamp[r, c] = _sampled_pixel(coef, nodes_i, node_w_i, w_i, ix, iy, wx, wy, r, c)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -267,8 +248,4 @@ def sampled_stamps(out, coef, centre, oversampling, nodes, node_w, x, y, w):
     wy = np.empty((k, ny, 4))
     for i in range(n):
         _star_weights(x[i], y[i], oversampling, centre, m_size, ix, iy, wx, wy)
-        for r in range(ny):
-            for c in range(nx):
-                out[i, r, c] = _sampled_pixel(
-                    coef, nodes[i], node_w[i], w[i], ix, iy, wx, wy, r, c
-                )
+        _sampled_stamp(out[i], coef, nodes[i], node_w[i], w[i], ix, iy, wx, wy)

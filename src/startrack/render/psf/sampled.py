@@ -262,41 +262,20 @@ class SampledPSF(PSF):
             "a SampledPSF holds the pixel-integrated (effective) PSF only: use effective()"
         )
 
-    def _draw(self, x, y, w, widths, nx, ny, field) -> NDArray:
+    def _kernel_args(self, x, y, w, field) -> tuple:
+        """The compiled kernels' common arguments: spline, nodes and weights, positions."""
         nodes, weights = self.node_weights(field, x.shape[0])
+        c = np.ascontiguousarray
+        return (self.coef, self.centre, self.oversampling, nodes, weights, c(x), c(y), c(w))
+
+    def _draw(self, x, y, w, widths, nx, ny, field) -> NDArray:
         out = np.empty((x.shape[0], ny, nx))
-        kernels.sampled_stamps(
-            out,
-            self.coef,
-            self.centre,
-            self.oversampling,
-            nodes,
-            weights,
-            np.ascontiguousarray(x),
-            np.ascontiguousarray(y),
-            np.ascontiguousarray(w),
-        )
+        kernels.sampled_stamps(out, *self._kernel_args(x, y, w, field))
         return out
 
     def _add(self, canvas, x, y, w, widths, nx, ny, field, electrons, x0, y0, peak) -> None:
-        nodes, weights = self.node_weights(field, x.shape[0])
-        kernels.add_sampled(
-            canvas,
-            self.coef,
-            self.centre,
-            self.oversampling,
-            nodes,
-            weights,
-            np.ascontiguousarray(x),
-            np.ascontiguousarray(y),
-            np.ascontiguousarray(w),
-            electrons,
-            x0,
-            y0,
-            nx,
-            ny,
-            peak,
-        )
+        args = self._kernel_args(x, y, w, field)
+        kernels.add_sampled(canvas, *args, electrons, x0, y0, nx, ny, peak)
 
 
 def _axis_cells(axis: NDArray, u: NDArray) -> tuple[NDArray, NDArray]:
