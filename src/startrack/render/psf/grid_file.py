@@ -293,23 +293,14 @@ def read_psf_fits(
         radius, azimuth = radial
         order = np.argsort(radius)
         half = float(extent) if extent is not None else float(radius.max())
-        axis = np.linspace(-half, half, _RADIAL_NODES)
-        grid = _expand_radial(stamps[order], radius[order], azimuth, axis)
-        if loaded.optical:
-            shape = grid.shape
-            grid = _integrate_over_pixel(grid.reshape(-1, *shape[2:]), over).reshape(shape)
-        return SampledPSF(
-            grid,
-            oversampling=over,
-            node_x=axis,
-            node_y=axis,
-            coordinates=loaded.coordinates,
-            source=loaded.source,
-        )
+        ux = uy = np.linspace(-half, half, _RADIAL_NODES)
+        cube = _expand_radial(stamps[order], radius[order], azimuth, ux)
+    else:
+        ux, uy, order = _rectilinear(x, y, p)
+        cube = stamps[order].reshape(uy.size, ux.size, *stamps.shape[1:])
     if loaded.optical:
-        stamps = _integrate_over_pixel(stamps, over)
-    ux, uy, order = _rectilinear(x, y, p)
-    cube = stamps[order].reshape(uy.size, ux.size, *stamps.shape[1:])
+        shape = cube.shape
+        cube = _integrate_over_pixel(cube.reshape(-1, *shape[2:]), over).reshape(shape)
     return SampledPSF(
         cube,
         oversampling=over,
