@@ -40,11 +40,10 @@ from scipy.spatial.transform import Rotation
 from startrack.camera import Camera
 from startrack.centroid import Background
 from startrack.errors import IdentificationError
+from startrack.render.psf.analytic import FWHM_PER_SIGMA  # re-exported: 2 sqrt(2 ln 2)
 
 __all__ = ["FWHM_PER_SIGMA", "FrameMeasurement", "ZeroPoint", "fit_zero_point", "measure_frame"]
 
-#: FWHM of a Gaussian over its sigma, 2 sqrt(2 ln 2).
-FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 #: Stars used for the zero point and for the PSF width: SNR at least these.
 ZERO_POINT_MIN_SNR = 10.0
 PSF_MIN_SNR = 20.0
