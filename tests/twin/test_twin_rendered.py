@@ -23,9 +23,9 @@ EXPOSURE_S = 0.2
 ATTITUDE = (83.8, -5.4, 20.0)  # Orion: bright and faint stars
 
 
-@pytest.fixture(scope="module")
-def rendered(seed_camera):
-    det = Detector(
+def _detector(camera, *, vignetting=()):
+    """The "real" frames' detector: known gain, bias, read noise and sky; no fixed pattern."""
+    return Detector(
         full_well_e=None,
         dark_current_e_per_s=0.0,
         read_noise_e=READ_E,
@@ -36,9 +36,14 @@ def rendered(seed_camera):
         gain_e_per_adu=GAIN,
         adc_bits=16,
         sky_e_per_px_per_s=SKY_E_PER_S,
-        vignetting=VIGNETTING,
-        pitch_mm=seed_camera.pitch_mm,
+        vignetting=vignetting,
+        pitch_mm=camera.pitch_mm,
     )
+
+
+@pytest.fixture(scope="module")
+def rendered(seed_camera):
+    det = _detector(seed_camera, vignetting=VIGNETTING)
     config = RenderConfig(
         exposure_s=EXPOSURE_S,
         mag_limit_mag=12.0,
@@ -119,19 +124,7 @@ def test_twin_cli_renders_with_a_fitted_psf_file(seed_camera, tmp_path, capsys):
     from startrack.frames import write_frame
     from startrack.render import MoffatPSF
 
-    det = Detector(
-        full_well_e=None,
-        dark_current_e_per_s=0.0,
-        read_noise_e=READ_E,
-        prnu_rms=0.0,
-        dsnu_rms=0.0,
-        hot_pixel_fraction=0.0,
-        bias_adu=BIAS,
-        gain_e_per_adu=GAIN,
-        adc_bits=16,
-        sky_e_per_px_per_s=SKY_E_PER_S,
-        pitch_mm=seed_camera.pitch_mm,
-    )
+    det = _detector(seed_camera)
     config = RenderConfig(
         exposure_s=EXPOSURE_S,
         mag_limit_mag=12.0,
