@@ -64,7 +64,10 @@ def _truth_snr(det: Detector, stars) -> np.ndarray:
 def test_star_fields_on_sensor_noise(kind):
     det = Detector(**KINDS[kind])
     cam = Camera.seed_default()
-    atts = random_attitudes(3, rng=11)
+    # 8 frames (~2,200 counted stars): a completeness near 0.988 is then known
+    # to +-0.0023, so the 0.98 target sits 3.5 sigma below it (3 frames put it
+    # at 2 sigma, and a new noise realisation failed it).
+    atts = random_attitudes(8, rng=11)
     matched = counted = 0
     for i, att in enumerate(atts):
         fr = render_frame(cam, att, detector=det, rng=100 + i)
@@ -73,8 +76,7 @@ def test_star_fields_on_sensor_noise(kind):
         matched += int((mt.truth_matched & mt.counted).sum())
         counted += int(mt.counted.sum())
         assert mt.n_false <= MAX_FALSE, (kind, i, mt.n_false)
-    assert counted > 300
-    # ~600 counted stars: a completeness of 0.99 is known to about +-0.004.
+    assert counted > 1500
     assert matched / counted >= 0.98, (kind, matched, counted)
 
 
