@@ -28,22 +28,12 @@ detector pixels.  Two builders (Anderson & King 2000's effective PSF):
   stars' residuals, each deposited at the nearest oversampled sample, with
   a smoothing kernel); slower, and no better here.
 
-Pixels off the model by more than 5 sigma are clipped only once the
-penalty is weak (against a strongly smoothed model a sharp core is all
-"outliers", and once dropped it can never sharpen again: 40 % of a
-defocused spot's peak off, noiseless); the last solve, at the converged
-star positions, uses the curvature weight two-fold cross-validation over the
-stars chooses; the reference point is the PSF's Gaussian-weighted centroid
-(IWCoG's fixed point: the far wings' noise moved the plain centroid of a
-Moffat by 0.015 px); the cutout reaches to where the stars' median profile
-falls to 3e-5 of its peak (a Moffat's wings).
-
-Measured on 8 rendered frames of the default detector (largest difference
-from the rendering effective PSF within 5 px, both normalised within the
-cutout's circle, in units of its peak; ``docs/render.md``, the slow test):
-a Gaussian of sigma 1.2 px 0.64 %; a Moffat (FWHM 3 px, beta 4) 2.16 %;
-the defocused optical PSF 4.15 % (its sharp-edged spot: the cross-validation
-prefers a penalty that rounds the edge).
+Measured on rendered frames of the default detector (largest difference
+from the rendering effective PSF, in units of its peak; ``docs/render.md``):
+a Gaussian of sigma 1.2 px 0.8-1.1 % from 4-8 frames; a Moffat (FWHM 3 px,
+beta 4) 2-6 %; the default defocused optical PSF 3.7-4.1 % (EPSFBuilder
+4.6 %): a sharp-edged spot needs more samples per pixel than the stars
+constrain.
 
 The result is a :class:`~startrack.render.psf.sampled.SampledPSF` (written by
 :func:`~startrack.render.psf.grid_file.write_psf_fits`, read back like any
@@ -74,11 +64,6 @@ __all__ = ["BUILDERS", "EmpiricalPSF", "fit_empirical_psf", "select_psf_stars"]
 BUILDERS = ("lsq", "epsfbuilder")
 _PASSES = 8
 _CLIP_SIGMA = 5.0
-_CLIP_MAX_SMOOTHING = 0.1
-# Cutouts reach to where the stars' profile falls to this fraction of its peak.
-_WING_LEVEL = 3e-5
-# Final curvature weights the cross-validation chooses from (relative to the data's).
-_FINAL_SMOOTHING = (1e-3, 1e-2, 1e-1, 1.0)
 # Curvature-penalty weight of each pass, relative to the data's (annealed: docstring).
 _SMOOTHING = tuple(np.logspace(2.0, -2.0, _PASSES))
 
@@ -162,41 +147,6 @@ def _cutouts(prepared, size_px: int, min_snr: float, shape, n_zones: int) -> lis
     return zones
 
 
-def _wing_radius_px(prepared, width_px: float, min_snr: float) -> int:
-    """Radius (px) where the stars' median flux-normalised profile falls to 3e-5 of its peak.
-
-    A cutout must hold the wings: the PSF is pinned to zero at its edge and
-    each star's local background absorbs what light is left there, so a
-    pedestal of 1e-3 of the peak over the cutout takes ~1 % of the flux from
-    the core (a Moffat of beta 4 in the 17 px cutout its Gaussian width gives:
-    1.2 % of the peak).  Measured on a generous cutout (``12 w``, at most 25 px).
-    """
-    reach = int(min(max(math.ceil(12.0 * width_px), 6), 25))
-    edges = np.arange(0.0, reach + 0.5, 0.5)
-    profiles = []
-    for data, _noise2, _gain, table in prepared:
-        h, w = data.shape
-        x = np.asarray(table["x_px"], float)
-        y = np.asarray(table["y_px"], float)
-        ok = (np.asarray(table["flags"]) == 0) & (np.asarray(table["snr"], float) >= min_snr)
-        ok &= (x >= reach) & (x < w - reach - 1) & (y >= reach) & (y < h - reach - 1)
-        flux = np.asarray(table["flux"], float)
-        for i in np.flatnonzero(ok & (flux > 0)):
-            x0, y0 = round(x[i]) - reach, round(y[i]) - reach
-            cut = data[y0 : y0 + 2 * reach + 1, x0 : x0 + 2 * reach + 1]
-            yy, xx = np.mgrid[y0 : y0 + 2 * reach + 1, x0 : x0 + 2 * reach + 1]
-            r = np.hypot(xx - x[i], yy - y[i]).ravel()
-            total = np.bincount(np.digitize(r, edges), cut.ravel(), edges.size + 1)
-            count = np.bincount(np.digitize(r, edges), minlength=edges.size + 1)
-            profiles.append(total[1 : edges.size] / np.maximum(count[1 : edges.size], 1) / flux[i])
-    if len(profiles) < 5:
-        return 0
-    # The median over stars ignores a neighbour's light in a few of them.
-    median = np.median(np.array(profiles), axis=0)
-    low = np.flatnonzero(median < _WING_LEVEL * median[0])
-    return math.ceil(float(edges[low[0]])) if low.size else reach
-
-
 def _spline_rows(x, y, size_px, oversampling, centre, m):
     """Sparse design rows: every cutout pixel of every star as 16 B-spline taps.
 
@@ -243,131 +193,55 @@ def _fit_zone(st: _Stars, size_px: int, oversampling: int) -> tuple[NDArray, NDA
     gg = (np.arange(m) - centre) / oversampling
     radius = (size_px - 1) / 2.0
     free = (np.hypot(gg[:, None], gg[None, :]) <= radius).ravel()
+    free_idx = np.flatnonzero(free)
+    remap = np.full(m * m, -1, np.int64)
+    remap[free_idx] = np.arange(free_idx.size)
+    smooth = _smoothness(m, free)
     keep = np.ones(st.x.size, bool)
     pix_ok = np.ones(st.data.shape, bool)
-    solve = _Solver(m, free, size_px, oversampling, centre)
+    coef = np.zeros(m * m)
     chi2 = math.nan
     for smoothing in _SMOOTHING:
-        grid = solve(st, pix_ok & keep[:, None, None], smoothing)
-        # Reference point at the centroid (pins the shift degeneracy).
-        sx, sy = _reference_point(_samples(grid), gg, oversampling)
+        col, wt, valid = _spline_rows(st.x, st.y, size_px, oversampling, centre, m)
+        use = valid & pix_ok & keep[:, None, None]
+        sig = np.sqrt(st.var)
+        rhs = ((st.data - st.bkg[:, None, None]) / sig)[use]
+        c = remap[col[use]]  # (R, 16); -1 outside the free disc
+        v = wt[use] * (st.flux[:, None, None, None] / sig[..., None])[use]
+        v[c < 0] = 0.0
+        rows = np.repeat(np.arange(rhs.size), 16)
+        a = scipy.sparse.csr_matrix(
+            (v.ravel(), (rows, np.maximum(c, 0).ravel())), shape=(rhs.size, free_idx.size)
+        )
+        # Normal equations (sparse, banded: a coefficient meets its 7x7
+        # neighbours) with a weak curvature penalty that fills samples no star
+        # constrains well; its scale is ~1e-4 of the data's.
+        ata = (a.T @ a).tocsc()
+        reg = smooth.T @ smooth
+        lam2 = smoothing * ata.diagonal().mean() / max(reg.diagonal().mean(), 1e-300)
+        sol = scipy.sparse.linalg.spsolve(ata + lam2 * reg, a.T @ rhs)
+        coef = np.zeros(m * m)
+        coef[free_idx] = sol
+        grid = coef.reshape(m, m)
+        samples = _samples(grid)
+        # Unit flux, reference point at the centroid (pins the shift degeneracy).
+        total = samples.sum() / oversampling**2
+        grid /= total
+        samples /= total
+        w_s = samples / samples.sum()
+        sx, sy = float((w_s * gg[None, :]).sum()), float((w_s * gg[:, None]).sum())
         grid = _shift(grid, sx * oversampling, sy * oversampling)
         st.x += sx
         st.y += sy
         _fit_stars(st, grid, size_px, oversampling, centre, pix_ok & keep[:, None, None])
         model = _model(st, grid, size_px, oversampling, centre)
         z2 = (st.data - model) ** 2 / st.var
-        # Outliers only against a sharp model: against the strongly smoothed
-        # one of the first passes a sharp core's pixels are "outliers", and
-        # once dropped no later pass can sharpen it (a defocused spot: 40 %
-        # of its peak off, noiseless).
-        if smoothing <= _CLIP_MAX_SMOOTHING:
-            pix_ok = z2 <= _CLIP_SIGMA**2
-            per_star = np.array([z2[i][pix_ok[i]].mean() for i in range(st.x.size)])
-            med = float(np.median(per_star[keep]))
-            keep &= per_star <= 3.0 * med + 1.0
+        pix_ok = z2 <= _CLIP_SIGMA**2
+        per_star = np.array([z2[i][pix_ok[i]].mean() for i in range(st.x.size)])
+        med = float(np.median(per_star[keep]))
+        keep &= per_star <= 3.0 * med + 1.0
         chi2 = float(z2[pix_ok & keep[:, None, None]].mean())
-    # The last solve at the converged star positions, not re-sampled by a shift
-    # (a sub-sample spline shift blurs a sharp-edged spot by ~1 % of its peak),
-    # with the smoothing the stars choose by cross-validation.
-    use = pix_ok & keep[:, None, None]
-    smoothing = _cross_validated_smoothing(st, use, solve)
-    grid = solve(st, use, smoothing)
     return _samples(grid), keep, chi2
-
-
-def _cross_validated_smoothing(st: _Stars, use: NDArray, solve: _Solver) -> float:
-    """The final curvature weight: the candidate whose PSF best predicts held-out stars.
-
-    Two-fold over the stars: the PSF of one half (each candidate weight)
-    predicts the other half's pixels, each star's flux and background
-    re-fitted linearly; the weight of the least held-out chi-square wins.
-    A sharp spot needs a weak penalty (its edge is real), a smooth PSF from
-    few or faint stars a strong one (the samples' noise is not).
-    """
-    n = st.x.size
-    folds = np.arange(n) % 2
-    best, best_chi2 = _FINAL_SMOOTHING[0], math.inf
-    for smoothing in _FINAL_SMOOTHING:
-        chi2 = 0.0
-        for k in (0, 1):
-            train = use & (folds != k)[:, None, None]
-            grid = solve(st, train, smoothing)
-            held = folds == k
-            e = _evaluate(grid, st, solve.size_px, solve.oversampling, solve.centre)[held]
-            d, w = st.data[held], use[held] / st.var[held]
-            # Weighted linear fit of flux and background per held-out star.
-            s_ee, s_e1, s_11 = ((w * e * e).sum((1, 2)), (w * e).sum((1, 2)), w.sum((1, 2)))
-            s_de, s_d1 = (w * d * e).sum((1, 2)), (w * d).sum((1, 2))
-            det = s_ee * s_11 - s_e1**2
-            flux = (s_de * s_11 - s_d1 * s_e1) / np.where(det > 0, det, 1.0)
-            bkg = (s_d1 - flux * s_e1) / np.where(s_11 > 0, s_11, 1.0)
-            chi2 += float((w * (d - flux[:, None, None] * e - bkg[:, None, None]) ** 2).sum())
-        if chi2 < best_chi2:
-            best, best_chi2 = smoothing, chi2
-    return best
-
-
-class _Solver:
-    """The weighted linear least-squares B-spline coefficients of one zone's stars."""
-
-    def __init__(self, m: int, free: NDArray, size_px: int, oversampling: int, centre: float):
-        self.m, self.size_px, self.oversampling, self.centre = m, size_px, oversampling, centre
-        self.free_idx = np.flatnonzero(free)
-        self.remap = np.full(m * m, -1, np.int64)
-        self.remap[self.free_idx] = np.arange(self.free_idx.size)
-        smooth = _smoothness(m, free)
-        self.reg = smooth.T @ smooth
-
-    def __call__(self, st: _Stars, use: NDArray, smoothing: float) -> NDArray:
-        """Unit-flux coefficient grid (M, M) from the stars' pixels ``use``."""
-        m, o = self.m, self.oversampling
-        col, wt, valid = _spline_rows(st.x, st.y, self.size_px, o, self.centre, m)
-        use = valid & use
-        sig = np.sqrt(st.var)
-        rhs = ((st.data - st.bkg[:, None, None]) / sig)[use]
-        c = self.remap[col[use]]  # (R, 16); -1 outside the free disc
-        v = wt[use] * (st.flux[:, None, None, None] / sig[..., None])[use]
-        v[c < 0] = 0.0
-        rows = np.repeat(np.arange(rhs.size), 16)
-        a = scipy.sparse.csr_matrix(
-            (v.ravel(), (rows, np.maximum(c, 0).ravel())), shape=(rhs.size, self.free_idx.size)
-        )
-        # Normal equations (sparse, banded: a coefficient meets its 7x7
-        # neighbours) with a curvature penalty relative to the data's weight.
-        ata = (a.T @ a).tocsc()
-        lam2 = smoothing * ata.diagonal().mean() / max(self.reg.diagonal().mean(), 1e-300)
-        sol = scipy.sparse.linalg.spsolve(ata + lam2 * self.reg, a.T @ rhs)
-        coef = np.zeros(m * m)
-        coef[self.free_idx] = sol
-        grid = coef.reshape(m, m)
-        return grid / (_samples(grid).sum() / o**2)  # unit flux
-
-
-def _reference_point(samples: NDArray, gg: NDArray, oversampling: int) -> tuple[float, float]:
-    """The PSF's Gaussian-weighted centroid (IWCoG's fixed point), px from the grid's centre.
-
-    The weight (sigma: the PSF's half-max-equivalent width) keeps the noisy
-    far wings, whose lever arm is long, out of the reference point: with the
-    plain centroid a Moffat's came 0.015 px off (1.5 % of the peak).  For a
-    symmetric PSF it is the centre; for an asymmetric one, the point IWCoG
-    converges to.
-    """
-    from startrack.render.psf.sampled import half_max_width_px
-
-    s2 = 2.0 * half_max_width_px(samples, oversampling) ** 2
-    cx = cy = 0.0
-    for _ in range(20):
-        w = samples * np.exp(-((gg[None, :] - cx) ** 2 + (gg[:, None] - cy) ** 2) / s2)
-        w /= w.sum()
-        nx, ny = float((w * gg[None, :]).sum()), float((w * gg[:, None]).sum())
-        # A Gaussian window under-reports the offset by half for a Gaussian of its width.
-        nx, ny = cx + 2.0 * (nx - cx), cy + 2.0 * (ny - cy)
-        done = abs(nx - cx) + abs(ny - cy) < 1e-6
-        cx, cy = nx, ny
-        if done:
-            break
-    return cx, cy
 
 
 def _samples(coef: NDArray) -> NDArray:
@@ -527,7 +401,7 @@ def fit_empirical_psf(
         widths = np.concatenate([np.asarray(t["width_px"], float) for *_, t in prepared])
         widths = widths[np.isfinite(widths)]
         w = float(np.median(widths)) if widths.size else 1.0
-        size_px = 2 * max(math.ceil(4.0 * w + 2.0), _wing_radius_px(prepared, w, min_snr)) + 1
+        size_px = 2 * math.ceil(4.0 * w + 2.0) + 1
     size_px = int(size_px) | 1  # odd
     zones = _cutouts(prepared, size_px, float(min_snr), shape, n_zones)
     counts = np.array([len(z) for z in zones], np.int64)
