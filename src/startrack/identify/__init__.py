@@ -8,13 +8,9 @@ tracking from a prior attitude.  The search and verification are compiled
 (numba).  See ``docs/identify.md``.
 """
 
+from startrack.identify.blind import identify_blind
 from startrack.identify.config import IdentifyConfig
-from startrack.identify.core import (
-    default_database,
-    default_pattern_database,
-    identify,
-    identify_blind,
-)
+from startrack.identify.core import default_database, default_pattern_database, identify
 from startrack.identify.database import PairDatabase, default_mag_limit, default_max_separation_deg
 from startrack.identify.patterns import PatternDatabase
 from startrack.identify.result import STATUSES, Identification

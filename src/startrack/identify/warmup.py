@@ -23,8 +23,9 @@ def warmup() -> float:
     """
     from startrack.camera import Camera
     from startrack.catalog import Catalog
+    from startrack.identify.blind import identify_blind
     from startrack.identify.config import IdentifyConfig
-    from startrack.identify.core import identify, identify_blind
+    from startrack.identify.core import identify
     from startrack.identify.database import PairDatabase
     from startrack.identify.patterns import PatternDatabase
 
