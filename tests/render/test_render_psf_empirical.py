@@ -124,10 +124,16 @@ RECOVERY_PSFS = {
     "name",
     [
         "gaussian",
-        # Measured 2.16 % (Moffat, 311 stars) and 4.15 % (optical, 664 stars):
+        # Measured 2.2-5.9 % (Moffat) and 3.7-4.1 % (optical), in
         # docs/render.md.  Strict: a fix that reaches 2 % must say so.
-        pytest.param("moffat", marks=pytest.mark.xfail(strict=True, reason="2.16 % > 2 %")),
-        pytest.param("optical", marks=pytest.mark.xfail(strict=True, reason="4.15 % > 2 %")),
+        pytest.param(
+            "moffat",
+            marks=pytest.mark.xfail(strict=True, reason="2.2-5.9 % > 2 % (docs/render.md)"),
+        ),
+        pytest.param(
+            "optical",
+            marks=pytest.mark.xfail(strict=True, reason="3.7-4.1 % > 2 % (docs/render.md)"),
+        ),
     ],
 )
 def test_empirical_psf_recovers_the_rendering_psf(seed_camera, name):
