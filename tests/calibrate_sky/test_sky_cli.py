@@ -31,141 +31,62 @@ def setup(tmp_path):
     return tmp_path, paths
 
 
-def _run(args, capsys):
-    code = main(["calibrate", "sky", *args])
+def _run(tmp, frames, extra, capsys, *, camera="nominal.toml"):
+    """``calibrate sky FRAMES --camera CAMERA --out c.toml EXTRA``: (exit code, stderr)."""
+    argv = [*frames, "--camera", str(tmp / camera), "--out", str(tmp / "c.toml"), *extra]
+    code = main(["calibrate", "sky", *argv])
     return code, capsys.readouterr().err
 
 
 def test_missing_frame(setup, capsys):
     tmp, _ = setup
-    code, err = _run(
-        [
-            str(tmp / "nope.tiff"),
-            "--camera",
-            str(tmp / "nominal.toml"),
-            "--out",
-            str(tmp / "c.toml"),
-        ],
-        capsys,
-    )
+    code, err = _run(tmp, [str(tmp / "nope.tiff")], [], capsys)
     assert code == 2 and "frame not found" in err and "Traceback" not in err
 
 
 def test_time_count(setup, capsys):
     tmp, paths = setup
-    code, err = _run(
-        [
-            *paths,
-            "--camera",
-            str(tmp / "nominal.toml"),
-            "--out",
-            str(tmp / "c.toml"),
-            "--time",
-            "2024-01-01T00:00:00",
-            "2024-01-01T00:01:00",
-            "2024-01-01T00:02:00",
-        ],
-        capsys,
-    )
+    times = ["2024-01-01T00:00:00", "2024-01-01T00:01:00", "2024-01-01T00:02:00"]
+    code, err = _run(tmp, paths, ["--time", *times], capsys)
     assert code == 2 and "one time for all frames or one per frame" in err
 
 
 def test_bad_time(setup, capsys):
     tmp, paths = setup
-    code, err = _run(
-        [
-            *paths,
-            "--camera",
-            str(tmp / "nominal.toml"),
-            "--out",
-            str(tmp / "c.toml"),
-            "--time",
-            "yesterday",
-        ],
-        capsys,
-    )
+    code, err = _run(tmp, paths, ["--time", "yesterday"], capsys)
     assert code == 2 and "ISO 8601" in err
 
 
 def test_model_refraction_needs_site(setup, capsys):
     tmp, paths = setup
-    code, err = _run(
-        [
-            *paths,
-            "--camera",
-            str(tmp / "nominal.toml"),
-            "--out",
-            str(tmp / "c.toml"),
-            "--refraction",
-            "model",
-        ],
-        capsys,
-    )
+    code, err = _run(tmp, paths, ["--refraction", "model"], capsys)
     # The frames are read first (the check needs their times), then the mode fails.
     assert code == 2 and ("--refraction model needs" in err or "identified" in err)
 
 
 def test_pressure_needs_site(setup, capsys):
     tmp, paths = setup
-    code, err = _run(
-        [
-            *paths,
-            "--camera",
-            str(tmp / "nominal.toml"),
-            "--out",
-            str(tmp / "c.toml"),
-            "--pressure-hpa",
-            "900",
-        ],
-        capsys,
-    )
+    code, err = _run(tmp, paths, ["--pressure-hpa", "900"], capsys)
     assert code == 2 and "--pressure-hpa needs --site" in err
 
 
 def test_bad_site(setup, capsys):
     tmp, paths = setup
-    code, err = _run(
-        [
-            *paths,
-            "--camera",
-            str(tmp / "nominal.toml"),
-            "--out",
-            str(tmp / "c.toml"),
-            "--site",
-            "95",
-            "0",
-            "0",
-        ],
-        capsys,
-    )
+    code, err = _run(tmp, paths, ["--site", "95", "0", "0"], capsys)
     assert code == 2 and "latitude_deg must be within [-90, 90]" in err
 
 
 def test_size_mismatch(setup, capsys):
     tmp, paths = setup
     (tmp / "big.toml").write_text(NOMINAL.replace("256", "1024"))
-    code, err = _run(
-        [*paths, "--camera", str(tmp / "big.toml"), "--out", str(tmp / "c.toml")], capsys
-    )
+    code, err = _run(tmp, paths, [], capsys, camera="big.toml")
     assert code == 2 and "image is 256x192 px, the camera 1024x192 px" in err
 
 
 def test_unknown_model(setup, capsys):
     tmp, paths = setup
     with pytest.raises(SystemExit) as exc:
-        main(
-            [
-                "calibrate",
-                "sky",
-                *paths,
-                "--camera",
-                str(tmp / "nominal.toml"),
-                "--out",
-                str(tmp / "c.toml"),
-                "--model",
-                "nope",
-            ]
-        )
+        _run(tmp, paths, ["--model", "nope"], capsys)
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "invalid choice: 'nope'" in err and len(err.strip().splitlines()) == 1
@@ -174,33 +95,12 @@ def test_unknown_model(setup, capsys):
 def test_unwritable_plot_dir(setup, capsys):
     tmp, paths = setup
     (tmp / "file").write_text("x")
-    code, err = _run(
-        [
-            *paths,
-            "--camera",
-            str(tmp / "nominal.toml"),
-            "--out",
-            str(tmp / "c.toml"),
-            "--plot",
-            str(tmp / "file"),
-        ],
-        capsys,
-    )
+    code, err = _run(tmp, paths, ["--plot", str(tmp / "file")], capsys)
     assert code == 2 and "not a directory" in err
 
 
 def test_nothing_identified(setup, capsys):
     tmp, paths = setup
-    code, err = _run(
-        [
-            *paths,
-            "--camera",
-            str(tmp / "nominal.toml"),
-            "--out",
-            str(tmp / "c.toml"),
-            "--no-progress",
-        ],
-        capsys,
-    )
+    code, err = _run(tmp, paths, ["--no-progress"], capsys)
     assert code == 2 and "no frame was identified" in err
     assert not (tmp / "c.toml").exists()
