@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import math
 import sys
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from startrack.fileio import dumps_json
@@ -15,6 +16,7 @@ __all__ = [
     "add_actions",
     "add_centroid_method",
     "add_cluster_arguments",
+    "add_command",
     "add_observer_arguments",
     "add_output_flags",
     "add_vector_argument",
@@ -115,6 +117,24 @@ def require_pinhole(camera, *, what: str, spec: str | None = None):
     from startrack.camera import require_model
 
     return require_model(camera, what=what, source=spec)
+
+
+def add_command(
+    sub: argparse._SubParsersAction,
+    name: str,
+    run: Callable[[argparse.Namespace], int],
+    *,
+    help: str,
+) -> argparse.ArgumentParser:
+    """``startrack [COMMAND] NAME``: a parser whose ``args.func`` is ``run``.
+
+    ``help`` is the one line of the parent's listing; the docstring of ``run``
+    (what the command does) is the ``--help`` description, so that the text
+    lives once, beside the code it describes.
+    """
+    p = sub.add_parser(name, help=help, description=inspect.getdoc(run))
+    p.set_defaults(func=run)
+    return p
 
 
 def add_actions(

@@ -13,6 +13,7 @@ import math
 
 from startrack.cli._common import (
     add_actions,
+    add_command,
     add_output_flags,
     load_camera,
     non_negative_float,
@@ -20,6 +21,8 @@ from startrack.cli._common import (
     print_json,
     require_pinhole,
 )
+from startrack.cli.calibrate_ground import register_ground
+from startrack.cli.calibrate_sky import register_sky
 
 __all__ = ["estimator_name", "register"]
 
@@ -43,14 +46,11 @@ def estimator_name(text: str) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     csub = add_actions(sub, "calibrate", help="calibrate the camera (on orbit, ground)")
 
-    on = csub.add_parser(
+    on = add_command(
+        csub,
         "onorbit",
+        _onorbit,
         help="estimate principal point and focal length from identified stars",
-        description=(
-            "Estimate x0, y0, f (optionally k1, k2) from the inter-star angles of identified "
-            "stars in many frames (seed paper eqs. 5-10). MATCHES is an ECSV/CSV table with "
-            "columns frame, hip, x_px, y_px, sigma_px, ux_icrs, uy_icrs, uz_icrs."
-        ),
     )
     on.add_argument("matches", metavar="MATCHES", help="matches file (.ecsv or .csv)")
     on.add_argument(
@@ -92,17 +92,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     on.add_argument("--truth", metavar="F.toml", help="true camera: also report the errors")
     add_output_flags(on, progress=True)
-    on.set_defaults(func=_onorbit)
 
-    rep = csub.add_parser(
+    rep = add_command(
+        csub,
         "reproduce-paper",
+        _reproduce,
         help="reproduce the seed paper's on-orbit simulation (Monte Carlo + CRB)",
-        description=(
-            "Seed paper section 5: 20x20 deg, 1024^2 px of 15 um, Hp <= 5 stars, truth "
-            "x0 75 um, y0 45 um, f 43.3 mm, initial 45 um, 15 um, 41 mm, 0.1 px noise. "
-            "Runs LSE, the paper's EKF, the improved EKF and batch least squares over "
-            "independent runs and compares with the paper and the Cramer-Rao bound."
-        ),
     )
     rep.add_argument("--frames", type=positive_int, default=5000, help="frames per run (5000)")
     rep.add_argument("--runs", type=positive_int, default=50, help="independent runs (50)")
@@ -120,16 +115,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="comma-separated estimators (default: all of them, lse,paper-ekf,ekf,batch)",
     )
     add_output_flags(rep, progress=True)
-    rep.set_defaults(func=_reproduce)
 
-    try:
-        from startrack.cli.calibrate_ground import register_ground
-
-        register_ground(csub)
-    except ModuleNotFoundError:
-        pass
-    from startrack.cli.calibrate_sky import register_sky
-
+    register_ground(csub)
     register_sky(csub)
 
 
@@ -161,6 +148,10 @@ def _estimator_options(args: argparse.Namespace) -> dict:
 
 
 def _onorbit(args: argparse.Namespace) -> int:
+    """Estimate x0, y0, f (optionally k1, k2) from the inter-star angles of identified stars in
+    many frames (seed paper eqs. 5-10). MATCHES is an ECSV/CSV table with columns frame, hip,
+    x_px, y_px, sigma_px, ux_icrs, uy_icrs, uz_icrs.
+    """
     from startrack.calibrate.onorbit import Matches, run_method
 
     options = _estimator_options(args)  # flag misuse fails before any file is read
@@ -225,6 +216,11 @@ def _onorbit(args: argparse.Namespace) -> int:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
+    """Seed paper section 5: 20x20 deg, 1024^2 px of 15 um, Hp <= 5 stars, truth x0 75 um,
+    y0 45 um, f 43.3 mm, initial 45 um, 15 um, 41 mm, 0.1 px noise. Runs LSE, the paper's EKF,
+    the improved EKF and batch least squares over independent runs and compares with the paper
+    and the Cramer-Rao bound.
+    """
     from startrack.calibrate.onorbit import METHODS
     from startrack.calibrate.onorbit.reproduce import format_markdown, reproduce_paper
 

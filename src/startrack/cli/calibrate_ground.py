@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from startrack.cli._common import (
+    add_command,
     add_output_flags,
     args_for,
     finite_float,
@@ -27,14 +28,11 @@ _METHODS = ("coefficient", "principal-point", "focal-length", "tilt", "distortio
 
 def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``ground METHOD [options] [--out DIR] [--json]`` to ``startrack calibrate``."""
-    p = calibrate_subparsers.add_parser(
+    p = add_command(
+        calibrate_subparsers,
         "ground",
+        _ground,
         help="simulate ground calibration (turntable, star simulator, night sky)",
-        description=(
-            "Simulate the seed paper's ground calibration of a star sensor and print the "
-            "estimate beside the truth. METHOD 'all' runs principal point, focal length, tilt "
-            "and distortion in the paper's order."
-        ),
     )
     p.add_argument(
         "method", metavar="METHOD", choices=_METHODS, help="one of: " + ", ".join(_METHODS)
@@ -133,7 +131,6 @@ def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argpars
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="write camera.toml, report.md, steps.json, PNGs")
     add_output_flags(p, progress=True)
-    p.set_defaults(func=_ground)
     return p
 
 
@@ -165,6 +162,10 @@ _SAME_NAMES = (
 
 
 def _ground(args: argparse.Namespace) -> int:
+    """Simulate the seed paper's ground calibration of a star sensor and print the estimate beside
+    the truth. METHOD 'all' runs principal point, focal length, tilt and distortion in the
+    paper's order.
+    """
     from startrack.calibrate.ground.sequence import GroundConfig, run_method
 
     truth = _truth_camera(args.truth_camera)

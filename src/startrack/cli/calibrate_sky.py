@@ -12,6 +12,7 @@ from pathlib import Path
 
 from startrack.cli._common import (
     add_centroid_method,
+    add_command,
     add_output_flags,
     args_for,
     finite_float,
@@ -25,16 +26,11 @@ __all__ = ["register_sky"]
 
 def register_sky(calibrate_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``sky FRAME... --camera F.toml --out CALIBRATED.toml`` to ``startrack calibrate``."""
-    p = calibrate_subparsers.add_parser(
+    p = add_command(
+        calibrate_subparsers,
         "sky",
+        _sky,
         help="calibrate a real camera from night-sky frames (bundle adjustment)",
-        description=(
-            "Identify every frame with the nominal camera (focal length searched), match "
-            "every catalog star the frames show, and fit one camera (f, principal point, "
-            "distortion) with every frame's attitude by a robust bundle adjustment. "
-            "Refraction is modelled from the site and times when both are known, else its "
-            "first-order effect is absorbed per frame. See docs/calibrate-sky.md."
-        ),
     )
     p.add_argument("frames", metavar="FRAME", nargs="+", help="image files (FITS, TIFF, PNG...)")
     p.add_argument(
@@ -108,7 +104,6 @@ def register_sky(calibrate_subparsers: argparse._SubParsersAction) -> argparse.A
         "--stars-out", metavar="stars.ecsv", help="write every fitted star and its residual"
     )
     add_output_flags(p, progress=True)
-    p.set_defaults(func=_sky)
     return p
 
 
@@ -135,6 +130,12 @@ def _site(args: argparse.Namespace):
 
 
 def _sky(args: argparse.Namespace) -> int:
+    """Identify every frame with the nominal camera (focal length searched), match every catalog
+    star the frames show, and fit one camera (f, principal point, distortion) with every frame's
+    attitude by a robust bundle adjustment. Refraction is modelled from the site and times when
+    both are known, else its first-order effect is absorbed per frame. See
+    docs/calibrate-sky.md.
+    """
     from startrack.calibrate.sky import SkyCalibrationConfig, calibrate_sky, load_sky_frames
     from startrack.calibrate.sky.frames import DEFAULT_MIN_SNR
     from startrack.cli._common import load_camera, require_pinhole

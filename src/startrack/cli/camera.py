@@ -4,21 +4,26 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import add_actions, add_output_flags, load_camera, print_json
+from startrack.cli._common import (
+    add_actions,
+    add_command,
+    add_output_flags,
+    load_camera,
+    print_json,
+)
 
 __all__ = ["register"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     csub = add_actions(sub, "camera", help="camera models")
-    show = csub.add_parser("show", help="print a camera model and its derived quantities")
+    show = add_command(csub, "show", _show, help="print a camera model and its derived quantities")
     show.add_argument(
         "--camera",
         metavar="FILE.toml",
         help="camera TOML (default: the seed paper's sensor; 'seed-initial': its initial guess)",
     )
     add_output_flags(show)
-    show.set_defaults(func=_show)
 
 
 def _show(args: argparse.Namespace) -> int:

@@ -6,14 +6,22 @@ import argparse
 
 import numpy as np
 
-from startrack.cli._common import add_actions, add_output_flags, finite_float, print_json
+from startrack.cli._common import (
+    add_actions,
+    add_command,
+    add_output_flags,
+    finite_float,
+    print_json,
+)
 
 __all__ = ["register"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     csub = add_actions(sub, "catalog", help="query the Hipparcos-2 catalog")
-    cone = csub.add_parser("cone", help="stars within a radius of a direction, brightest first")
+    cone = add_command(
+        csub, "cone", _cone, help="stars within a radius of a direction, brightest first"
+    )
     cone.add_argument("--ra-deg", type=finite_float, required=True, help="cone centre RA, deg")
     cone.add_argument("--dec-deg", type=finite_float, required=True, help="cone centre Dec, deg")
     cone.add_argument("--radius-deg", type=finite_float, required=True, help="cone radius, deg")
@@ -23,7 +31,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     cone.add_argument("--limit", type=int, default=None, help="print at most this many stars")
     add_output_flags(cone)
-    cone.set_defaults(func=_cone)
 
 
 def _cone(args: argparse.Namespace) -> int:

@@ -4,19 +4,20 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import add_centroid_method, add_output_flags, finite_float, print_json
+from startrack.cli._common import (
+    add_centroid_method,
+    add_command,
+    add_output_flags,
+    finite_float,
+    print_json,
+)
 
 __all__ = ["register"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "centroid",
-        help="detect stars in a frame and measure sub-pixel centroids",
-        description=(
-            "Detect the stars of FRAME (FITS/PNG/TIFF/JPEG/EXR/NPZ; RGB is converted "
-            "to luminance) and measure their centroids."
-        ),
+    p = add_command(
+        sub, "centroid", _run, help="detect stars in a frame and measure sub-pixel centroids"
     )
     p.add_argument("frame", metavar="FRAME", help="image file")
     add_centroid_method(p, "--method", help="centroid method (default: iwcog)")
@@ -34,7 +35,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--out", metavar="stars.ecsv", help="write the star table (.ecsv, .csv or .fits)"
     )
     add_output_flags(p)
-    p.set_defaults(func=_run)
 
 
 def _pixels(path: str):
@@ -45,6 +45,9 @@ def _pixels(path: str):
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Detect the stars of FRAME (FITS/PNG/TIFF/JPEG/EXR/NPZ; RGB is converted to luminance) and
+    measure their centroids.
+    """
     import time
 
     from startrack.centroid import find_stars, flag_names, read_image, write_stars

@@ -4,20 +4,23 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import add_output_flags, positive_int, print_json, progress_option
+from startrack.cli._common import (
+    add_command,
+    add_output_flags,
+    positive_int,
+    print_json,
+    progress_option,
+)
 
 __all__ = ["register"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "demo",
+        _demo,
         help="the seed paper's on-orbit calibration end to end (what 'make demo' runs)",
-        description=(
-            "Render frames of the seed sensor with the true camera, identify them with the "
-            "seed's initial (uncalibrated) camera, calibrate f, x0, y0 on orbit (EKF and "
-            "batch), and write a report with plots. Takes about 1-3 minutes on 2 cores."
-        ),
     )
     p.add_argument("--frames", type=positive_int, default=300, help="frames (default 300)")
     p.add_argument("--seed", type=int, default=2026, help="seed (default 2026)")
@@ -26,10 +29,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="demo-output", metavar="DIR", help="default demo-output/")
     add_output_flags(p, json_help="machine-readable summary", progress=True)
-    p.set_defaults(func=_demo)
 
 
 def _demo(args: argparse.Namespace) -> int:
+    """Render frames of the seed sensor with the true camera, identify them with the seed's initial
+    (uncalibrated) camera, calibrate f, x0, y0 on orbit (EKF and batch), and write a report with
+    plots. Takes about 1-3 minutes on 2 cores.
+    """
     from startrack.pipeline.demo import DemoConfig, format_demo, run_demo
 
     config = DemoConfig(

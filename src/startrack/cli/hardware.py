@@ -14,6 +14,7 @@ import sys
 
 from startrack.cli._common import (
     add_actions,
+    add_command,
     add_output_flags,
     args_for,
     non_negative_float,
@@ -61,11 +62,11 @@ def _link_kwargs(args: argparse.Namespace) -> dict:
 def register(sub: argparse._SubParsersAction) -> None:
     hsub = add_actions(sub, "hardware", help="serial cameras and the camera emulator")
 
-    emu = hsub.add_parser(
+    emu = add_command(
+        hsub,
         "emulate",
+        _emulate,
         help="serve frames through the serial protocol (prints the pty path)",
-        description="Emulate a serial star camera. With --pty, opens a pseudo-terminal and "
-        "prints its path on stdout; hosts open that path with pyserial. Runs until Ctrl-C.",
     )
     where = emu.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="open a new pseudo-terminal")
@@ -165,14 +166,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--link", metavar="PATH", help="keep a symlink at PATH pointing at the current pty"
     )
     emu.add_argument("--seed", type=int, default=None, help="seed of the faults and sim source")
-    emu.set_defaults(func=_emulate)
 
-    info = hsub.add_parser("info", help="ask a serial camera what it is")
+    info = add_command(hsub, "info", _info, help="ask a serial camera what it is")
     _add_link_options(info)
     add_output_flags(info)
-    info.set_defaults(func=_info)
 
-    cap = hsub.add_parser("capture", help="capture N frames from a serial camera as FITS")
+    cap = add_command(
+        hsub, "capture", _capture, help="capture N frames from a serial camera as FITS"
+    )
     _add_link_options(cap)
     cap.add_argument(
         "--count", type=non_negative_int, required=True, metavar="N", help="frames to capture"
@@ -207,10 +208,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="fail a frame not read after S seconds (default: only the retry budget limits it)",
     )
     add_output_flags(cap, json_help="machine-readable summary", progress=True)
-    cap.set_defaults(func=_capture)
 
 
 def _emulate(args: argparse.Namespace) -> int:
+    """Emulate a serial star camera. With --pty, opens a pseudo-terminal and prints its path on
+    stdout; hosts open that path with pyserial. Runs until Ctrl-C.
+    """
     import signal
     import threading
 

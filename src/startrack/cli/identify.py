@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from startrack.cli._common import (
+    add_command,
     add_observer_arguments,
     add_output_flags,
     add_vector_argument,
@@ -49,8 +50,11 @@ def _add_camera_flags(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "identify", help="identify catalog stars in a centroid list and solve the attitude"
+    p = add_command(
+        sub,
+        "identify",
+        _identify,
+        help="identify catalog stars in a centroid list and solve the attitude",
     )
     p.add_argument("stars", metavar="STARS.ecsv", help="centroid table (x_px, y_px[, flux, ...])")
     _add_camera_flags(p)
@@ -63,9 +67,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--prior-sigma-deg", type=finite_float, default=1.0, help="prior uncertainty, deg (1)"
     )
     p.add_argument("--out", metavar="id.json", help="write the result as JSON here")
-    p.set_defaults(func=_identify)
 
-    s = sub.add_parser("solve", help="centroid and identify images (plate solve)")
+    s = add_command(sub, "solve", _solve, help="centroid and identify images (plate solve)")
     s.add_argument(
         "frame",
         metavar="FRAME",
@@ -76,7 +79,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_camera_flags(s)
     s.add_argument("--threshold-sigma", type=finite_float, default=5.0, help="detection (5)")
     s.add_argument("--out", metavar="id.json", help="write the result as JSON here")
-    s.set_defaults(func=_solve)
 
 
 def _camera_for(args: argparse.Namespace, width_px: int | None, height_px: int | None, fallback):

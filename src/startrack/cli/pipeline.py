@@ -9,6 +9,7 @@ import sys
 from startrack.cli._common import (
     add_centroid_method,
     add_cluster_arguments,
+    add_command,
     add_observer_arguments,
     add_output_flags,
     non_negative_int,
@@ -25,13 +26,11 @@ _SEE_OUT = "its workers must see --out at the same path"
 
 def register(sub: argparse._SubParsersAction) -> None:
     # ------------------------------------------------------------------ run
-    run = sub.add_parser(
+    run = add_command(
+        sub,
         "run",
+        _run,
         help="end-to-end run: source -> centroid -> identify -> (calibrate) -> report",
-        description=(
-            "Process frames from a source through centroid and identify (and optionally "
-            "on-orbit calibration) and write report.md, report.json and PNG plots to --out."
-        ),
     )
     run.add_argument(
         "--source",
@@ -81,17 +80,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--out", required=True, metavar="DIR", help="report directory")
     add_cluster_arguments(run, scheduler_note=_SEE_OUT)
     add_output_flags(run, json_help="print the report summary as JSON", progress=True)
-    run.set_defaults(func=_run)
 
     # ------------------------------------------------------------------ dataset
-    ds = sub.add_parser(
+    ds = add_command(
+        sub,
         "dataset",
+        _dataset,
         help="labelled image datasets (deterministic, resumable, Dask-distributed)",
-        description=(
-            "Render N frames with JSON truth sidecars and a dataset.json manifest "
-            "('startrack dataset --frames N --out DIR'), or check one "
-            "('startrack dataset verify DIR')."
-        ),
     )
     ds.add_argument("--frames", type=positive_int, metavar="N")
     ds.add_argument("--out", metavar="DIR")
@@ -125,26 +120,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     ds.add_argument("--camera", metavar="F.toml", help="camera (default: the seed sensor)")
     ds.add_argument("--seed", type=non_negative_int, default=0, help="master seed (default 0)")
     add_output_flags(ds, progress=True)
-    ds.set_defaults(func=_dataset)
     dsub = ds.add_subparsers(dest="dataset_command", metavar="ACTION")
-    ver = dsub.add_parser("verify", help="check every file of a dataset against its manifest")
+    ver = add_command(
+        dsub, "verify", _verify, help="check every file of a dataset against its manifest"
+    )
     ver.add_argument("dir", metavar="DIR")
     add_output_flags(ver)
-    ver.set_defaults(func=_verify)
 
     # ------------------------------------------------------------------ matches
-    mt = sub.add_parser(
+    mt = add_command(
+        sub,
         "matches",
+        _matches,
         help="identification JSON files -> the calibration matches table (ECSV)",
-        description=(
-            "Join per-frame identifications (startrack identify --out id.json) into the "
-            "matches table that 'startrack calibrate onorbit' reads: frame, hip, x_px, y_px, "
-            "sigma_px, ux_icrs, uy_icrs, uz_icrs. ICRS vectors come from the catalog by HIP "
-            "(at the identification epoch, J2026.0, or the frames' time), sigma_px from the "
-            "stars files. When the frame times are known (--sidecars, the identification "
-            "files, or --time), it adds ux_app, uy_app, uz_app: the apparent directions "
-            "(aberration), which on-orbit calibration then fits."
-        ),
     )
     mt.add_argument("ids", nargs="+", metavar="ID.json", help="identification files, frame order")
     mt.add_argument(
@@ -176,11 +164,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     mt.add_argument("--out", required=True, metavar="matches.ecsv")
     add_output_flags(mt)
-    mt.set_defaults(func=_matches)
 
 
 # ---------------------------------------------------------------------- handlers
 def _run(args: argparse.Namespace) -> int:
+    """Process frames from a source through centroid and identify (and optionally on-orbit
+    calibration) and write report.md, report.json and PNG plots to --out.
+    """
     from startrack.cli._common import load_camera, require_pinhole
     from startrack.pipeline.report import write_report
     from startrack.pipeline.run import RunConfig, run_pipeline
@@ -241,6 +231,9 @@ def _parse_set(items: list[str]) -> dict:
 
 
 def _dataset(args: argparse.Namespace) -> int:
+    """Render N frames with JSON truth sidecars and a dataset.json manifest ('startrack dataset
+    --frames N --out DIR'), or check one ('startrack dataset verify DIR').
+    """
     from startrack.camera import Camera
     from startrack.cli._common import load_camera, require_pinhole
     from startrack.errors import ConfigError
@@ -330,6 +323,13 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def _matches(args: argparse.Namespace) -> int:
+    """Join per-frame identifications (startrack identify --out id.json) into the matches table
+    that 'startrack calibrate onorbit' reads: frame, hip, x_px, y_px, sigma_px, ux_icrs,
+    uy_icrs, uz_icrs. ICRS vectors come from the catalog by HIP (at the identification epoch,
+    J2026.0, or the frames' time), sigma_px from the stars files. When the frame times are known
+    (--sidecars, the identification files, or --time), it adds ux_app, uy_app, uz_app: the
+    apparent directions (aberration), which on-orbit calibration then fits.
+    """
     from startrack.pipeline.stage_calls import matches_from_files
 
     m = matches_from_files(

@@ -6,6 +6,7 @@ import argparse
 import time
 
 from startrack.cli._common import (
+    add_command,
     add_observer_arguments,
     add_output_flags,
     add_vector_argument,
@@ -19,14 +20,8 @@ __all__ = ["register"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "render",
-        help="render a simulated star-tracker frame with exact truth",
-        description=(
-            "Render a frame of the sky at a boresight attitude through a camera model: "
-            "Hipparcos stars, PSF, smear, detector noise.  Writes the image, a JSON "
-            "sidecar with the truth (same stem, .json) and optionally a PNG preview."
-        ),
+    p = add_command(
+        sub, "render", _run, help="render a simulated star-tracker frame with exact truth"
     )
     p.add_argument("--ra-deg", type=finite_float, required=True, help="boresight RA, deg")
     p.add_argument("--dec-deg", type=finite_float, required=True, help="boresight Dec, deg")
@@ -98,7 +93,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--preview", metavar="PREVIEW.png", help="also write a labelled preview PNG")
     add_output_flags(p, json_help="print a JSON summary")
-    p.set_defaults(func=_run)
 
 
 def _sensor_tables(args: argparse.Namespace) -> dict:
@@ -124,6 +118,10 @@ def _sensor_tables(args: argparse.Namespace) -> dict:
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Render a frame of the sky at a boresight attitude through a camera model: Hipparcos stars,
+    PSF, smear, detector noise.  Writes the image, a JSON sidecar with the truth (same stem,
+    .json) and optionally a PNG preview.
+    """
     from pathlib import Path
 
     from startrack.frames import resolve_frame_format, sidecar_path, write_frame

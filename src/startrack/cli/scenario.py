@@ -7,6 +7,7 @@ import argparse
 from startrack.cli._common import (
     add_actions,
     add_cluster_arguments,
+    add_command,
     add_output_flags,
     args_for,
     positive_int,
@@ -44,10 +45,11 @@ def register(sub: argparse._SubParsersAction) -> None:
             "low-frequency error and noise per axis) and availability."
         ),
     )
-    run = ssub.add_parser(
+    run = add_command(
+        ssub,
         "run",
+        _run,
         help="run a scenario and write report.md, report.json, attitude.ecsv and plots",
-        description="Run a scenario and write its performance report to --out.",
     )
     _common(run)
     from startrack.cli.calibrate import estimator_name
@@ -59,14 +61,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="on-orbit calibration after the frames, scored against the drifting truth: "
         "ekf, batch, paper-ekf or lse",
     )
-    run.set_defaults(func=_run)
-    sw = ssub.add_parser(
+    sw = add_command(
+        ssub,
         "sweep",
+        _sweep,
         help="run a scenario per value of one or more keys; plot availability and NEA",
-        description=(
-            "Run the scenario once per value of --vary TABLE.KEY=V1,V2,... (or LO:HI:N); "
-            "several --vary make a grid. Each run gets its own report in --out."
-        ),
     )
     _common(sw)
     sw.add_argument(
@@ -77,7 +76,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="a scalar key of the scenario file and its values, e.g. "
         "attitude.rate_deg_per_s=0,0.5,1,2 or sensor.centroid_noise_px=0.05:0.2:4",
     )
-    sw.set_defaults(func=_sweep)
 
 
 def _run_options(args: argparse.Namespace) -> dict:
@@ -90,6 +88,7 @@ def _run_options(args: argparse.Namespace) -> dict:
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Run a scenario and write its performance report to --out."""
     from startrack.fileio import check_writable_dir
     from startrack.scenario import load_scenario, run_scenario, write_report
 
@@ -105,6 +104,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    """Run the scenario once per value of --vary TABLE.KEY=V1,V2,... (or LO:HI:N); several --vary
+    make a grid. Each run gets its own report in --out.
+    """
     from startrack.scenario import load_scenario, parse_vary, run_sweep
 
     scenario = load_scenario(args.file)

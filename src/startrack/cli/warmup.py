@@ -5,26 +5,26 @@ from __future__ import annotations
 import argparse
 import sys
 
-from startrack.cli._common import add_output_flags, print_json
+from startrack.cli._common import add_command, add_output_flags, print_json
 
 __all__ = ["register"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "warmup",
+        _warmup,
         help="compile the compiled kernels once (cached on disk) and report the time",
-        description=(
-            "Compile every numba kernel on small synthetic frames, or load it from numba's "
-            "on-disk cache when it was compiled before; the time goes to stderr. The first "
-            "run after an install pays the compilation; later runs take well under a second."
-        ),
     )
     add_output_flags(p, json_help="seconds per stage on stdout, as JSON")
-    p.set_defaults(func=_warmup)
 
 
 def _warmup(args: argparse.Namespace) -> int:
+    """Compile every numba kernel on small synthetic frames, or load it from numba's on-disk cache
+    when it was compiled before; the time goes to stderr. The first run after an install pays
+    the compilation; later runs take well under a second.
+    """
     from startrack.warmup import warm_up
 
     seconds = warm_up()
