@@ -18,7 +18,6 @@ backend that refuses, or a video file (recorded pixels cannot change), is a
 from __future__ import annotations
 
 import contextlib
-import math
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from startrack.checks import check_finite
 from startrack.errors import CameraDisconnected, ConfigError
 from startrack.frames.gray import to_gray
 from startrack.hardware._frame import iso_utc, jyear_from_unix, make_frame, unix_from_iso
@@ -187,8 +187,7 @@ class OpenCVSource(BaseSource):
             )
 
     def _set_exposure(self, cv2: Any, exposure_s: float) -> None:
-        if not (exposure_s > 0 and math.isfinite(exposure_s)):
-            raise ConfigError(f"{self.name}: exposure_s must be > 0, got {exposure_s}")
+        check_finite(f"{self.name}: exposure_s", exposure_s, low=0.0, strict=True)
         if self.backend != "V4L2":
             raise ConfigError(
                 f"{self.name}: exposure in seconds is known for the V4L2 backend only "

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from startrack.checks import check_finite
 from startrack.errors import ConfigError
 from startrack.hardware.sim_options import (
     OBSERVER_OPTIONS,
@@ -234,9 +235,7 @@ class SimulatedSource(BaseSource):
 
         self.camera = Camera.seed_default() if camera is None else camera
         self.profile = AttitudeProfile() if profile is None else profile
-        if not (np.isfinite(interval_s) and interval_s >= 0):
-            raise ConfigError(f"interval_s must be finite and >= 0, got {interval_s}")
-        self.interval_s = float(interval_s)
+        self.interval_s = check_finite("interval_s", interval_s, low=0.0)
         merged = dict(settings or {})
         for key, value in (
             ("exposure_s", exposure_s),

@@ -155,8 +155,10 @@ class GroundConfig:
         geometry = ("width_px", "height_px", "pitch_mm")
         return Camera.seed_initial_guess().replace(**{k: getattr(self.truth, k) for k in geometry})
 
-    def rng(self, method: str) -> np.random.Generator:
-        """The step's own generator (independent of the other steps)."""
+    def rng(self, method: str, given: np.random.Generator | None = None) -> np.random.Generator:
+        """``given`` if not None, else the step's own generator (independent of the others)."""
+        if given is not None:
+            return given
         child = np.random.SeedSequence(self.seed).spawn(len(METHODS))[_STEP_KEYS[method]]
         return np.random.default_rng(child)
 
@@ -203,7 +205,7 @@ def _truth_pp(cam: Camera) -> dict[str, float]:
 
 def run_principal_point(cfg: GroundConfig, *, rng=None) -> Step:
     """Methods 1 (shrinking circle) and 2 (circle fit) on the turntable; method 2 is adopted."""
-    rng = cfg.rng("principal-point") if rng is None else rng
+    rng = cfg.rng("principal-point", rng)
     setup = cfg.lab(rng)
     circle = principal_point_circle(
         setup,
@@ -242,7 +244,7 @@ def run_focal_length(
     cfg: GroundConfig, *, camera: Camera | None = None, rng=None, fit_principal_point: bool = False
 ) -> Step:
     """Night-sky pairs near the principal point, eq. (6)."""
-    rng = cfg.rng("focal-length") if rng is None else rng
+    rng = cfg.rng("focal-length", rng)
     start = camera or cfg.initial_camera.replace(x0_mm=cfg.truth.x0_mm, y0_mm=cfg.truth.y0_mm)
     obs = _observe_sky(cfg, rng)
     res = fit_focal_length(
@@ -265,7 +267,7 @@ def run_focal_length(
 
 def run_tilt(cfg: GroundConfig, *, camera: Camera | None = None, rng=None) -> Step:
     """Method i (circle residuals about the principal point) and method ii (star pair)."""
-    rng = cfg.rng("tilt") if rng is None else rng
+    rng = cfg.rng("tilt", rng)
     cam = camera or cfg.truth.replace(tilt_rad=0.0, tilt_azimuth_rad=0.0)
     setup = cfg.lab(rng)
     # Principal point unaffected by tilt: the small-circle limit (method 1).
@@ -304,7 +306,7 @@ def run_distortion(
     cfg: GroundConfig, *, camera: Camera | None = None, rng=None, refine_focal_length: bool = True
 ) -> Step:
     """Night-sky pairs with one star near the principal point, eq. (7) (+ refined f)."""
-    rng = cfg.rng("distortion") if rng is None else rng
+    rng = cfg.rng("distortion", rng)
     start = camera or cfg.truth.replace(k1_per_mm2=0.0, k2_per_mm4=0.0)
     obs = _observe_sky(cfg, rng)
     res = fit_distortion(
@@ -333,7 +335,7 @@ def run_distortion(
 
 def run_coefficient(cfg: GroundConfig, *, rng=None, orders: tuple[int, ...] | None = None) -> Step:
     """Eq. (2) fitted on a turntable grid; residual RMS by radius (and for other orders)."""
-    rng = cfg.rng("coefficient") if rng is None else rng
+    rng = cfg.rng("coefficient", rng)
     setup = cfg.lab(rng)
     main = fit_coefficients(
         setup,
@@ -369,7 +371,7 @@ def run_coefficient(cfg: GroundConfig, *, rng=None, orders: tuple[int, ...] | No
 
 def run_field(cfg: GroundConfig, *, rng=None, order: int = 3) -> Step:
     """Zenith field observation at Beijing: refraction ignored vs modelled."""
-    rng = cfg.rng("field") if rng is None else rng
+    rng = cfg.rng("field", rng)
     mag_limit = min(cfg.mag_limit, 6.5)
     cat = _catalog(mag_limit)
 

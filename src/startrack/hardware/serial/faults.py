@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from startrack.checks import check_finite
 from startrack.errors import ConfigError
 
 __all__ = ["FaultConfig", "FaultInjector"]
@@ -52,8 +53,7 @@ class FaultConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ConfigError(f"{name} must be a probability in [0, 1], got {value}")
-        if not (self.delay_ms >= 0.0 and np.isfinite(self.delay_ms)):
-            raise ConfigError(f"delay_ms must be finite and >= 0, got {self.delay_ms}")
+        check_finite("delay_ms", self.delay_ms, low=0.0)
         if self.disconnect_after is not None and self.disconnect_after < 0:
             raise ConfigError(f"disconnect_after must be >= 0, got {self.disconnect_after}")
 

@@ -25,8 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
+from startrack.checks import check_finite
 from startrack.errors import ConfigError, HardwareError
 from startrack.hardware.serial.emulator import (
     CameraEmulator,
@@ -167,11 +166,9 @@ class PacedWriter:
     ) -> None:
         if rate_bytes_per_s is not None and not rate_bytes_per_s > 0:
             raise ConfigError(f"rate_bytes_per_s must be > 0, got {rate_bytes_per_s}")
-        if not (latency_s >= 0 and np.isfinite(latency_s)):
-            raise ConfigError(f"latency_s must be finite and >= 0, got {latency_s}")
         self.sink = sink
         self.rate = rate_bytes_per_s
-        self.latency_s = float(latency_s)
+        self.latency_s = check_finite("latency_s", latency_s, low=0.0)
         self.queue_bytes = int(queue_bytes)
         self._items: collections.deque[tuple[float, bytes]] = collections.deque()
         self._queued = 0
@@ -413,8 +410,7 @@ class PtyEmulator:
     ) -> None:
         if baud is not None and baud <= 0:
             raise ConfigError(f"baud must be > 0, got {baud}")
-        if not (latency_ms >= 0 and np.isfinite(latency_ms)):
-            raise ConfigError(f"latency_ms must be finite and >= 0, got {latency_ms}")
+        check_finite("latency_ms", latency_ms, low=0.0)
         self.emulator = CameraEmulator(source, **emulator)
         self.link = None if link is None else os.fspath(link)
         self.device = port
