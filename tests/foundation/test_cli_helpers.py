@@ -9,7 +9,6 @@ import pytest
 from startrack.centroid import METHODS
 from startrack.cli._common import (
     CENTROID_METHODS,
-    add_actions,
     add_centroid_method,
     add_output_flags,
     add_vector_argument,
@@ -48,7 +47,7 @@ def test_vector_argument_takes_one_finite_float_per_name(capsys):
 
 def test_actions_are_required_and_land_in_name_command(capsys):
     top = _parser()
-    actions = add_actions(top.add_subparsers(dest="command"), "thing", help="things")
+    actions = top.add_subparsers(dest="command").add_actions("thing", help="things")
     actions.add_parser("show")
     assert top.parse_args(["thing", "show"]).thing_command == "show"
     with pytest.raises(SystemExit) as info:

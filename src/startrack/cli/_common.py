@@ -1,4 +1,4 @@
-"""Helpers shared by the CLI modules: JSON output, camera loading, value checks."""
+"""Helpers shared by the CLI modules: parser and sub-commands, JSON output, camera, checks."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ from startrack.fileio import dumps_json
 
 __all__ = [
     "CENTROID_METHODS",
-    "add_actions",
+    "ArgumentParser",
+    "Commands",
     "add_centroid_method",
     "add_cluster_arguments",
-    "add_command",
     "add_observer_arguments",
     "add_output_flags",
     "add_vector_argument",
@@ -119,34 +119,44 @@ def require_pinhole(camera, *, what: str, spec: str | None = None):
     return require_model(camera, what=what, source=spec)
 
 
-def add_command(
-    sub: argparse._SubParsersAction,
-    name: str,
-    run: Callable[[argparse.Namespace], int],
-    *,
-    help: str,
-) -> argparse.ArgumentParser:
-    """``startrack [COMMAND] NAME``: a parser whose ``args.func`` is ``run``.
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse`` with a one-line error and exit code 2 (no usage dump).
 
-    ``help`` is the one line of the parent's listing; the docstring of ``run``
-    (what the command does) is the ``--help`` description, so that the text
-    lives once, beside the code it describes.
+    Its ``add_subparsers`` returns :class:`Commands`.
     """
-    p = sub.add_parser(name, help=help, description=inspect.getdoc(run))
-    p.set_defaults(func=run)
-    return p
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.register("action", "parsers", Commands)
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
-def add_actions(
-    sub: argparse._SubParsersAction, name: str, *, help: str, description: str | None = None
-) -> argparse._SubParsersAction:
-    """``startrack NAME ACTION ...``: a command made of actions, one of which is required.
+class Commands(argparse._SubParsersAction):
+    """The sub-commands of an :class:`ArgumentParser`: what ``register(sub)`` adds to."""
 
-    Returns the subparsers to add the actions to; the action's name lands in
-    ``args.<name>_command``.
-    """
-    p = sub.add_parser(name, help=help, description=description)
-    return p.add_subparsers(dest=f"{name}_command", metavar="ACTION", required=True)
+    def add_command(
+        self, name: str, run: Callable[[argparse.Namespace], int], *, help: str
+    ) -> ArgumentParser:
+        """``... NAME``: a parser whose ``args.func`` is ``run``.
+
+        ``help`` is the one line of the parent's listing; the docstring of
+        ``run`` (what the command does) is the ``--help`` description, so that
+        the text lives once, beside the code it describes.
+        """
+        p = self.add_parser(name, help=help, description=inspect.getdoc(run))
+        p.set_defaults(func=run)
+        return p
+
+    def add_actions(self, name: str, *, help: str, description: str | None = None) -> Commands:
+        """``... NAME ACTION ...``: a command made of actions, one of which is required.
+
+        Returns the sub-commands to add the actions to; the action's name
+        lands in ``args.<name>_command``.
+        """
+        p = self.add_parser(name, help=help, description=description)
+        return p.add_subparsers(dest=f"{name}_command", metavar="ACTION", required=True)
 
 
 def add_output_flags(

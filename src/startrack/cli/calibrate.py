@@ -12,8 +12,7 @@ import argparse
 import math
 
 from startrack.cli._common import (
-    add_actions,
-    add_command,
+    Commands,
     add_output_flags,
     load_camera,
     non_negative_float,
@@ -43,11 +42,10 @@ def estimator_name(text: str) -> str:
     return text
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    csub = add_actions(sub, "calibrate", help="calibrate the camera (on orbit, ground)")
+def register(sub: Commands) -> None:
+    csub = sub.add_actions("calibrate", help="calibrate the camera (on orbit, ground)")
 
-    on = add_command(
-        csub,
+    on = csub.add_command(
         "onorbit",
         _onorbit,
         help="estimate principal point and focal length from identified stars",
@@ -93,8 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     on.add_argument("--truth", metavar="F.toml", help="true camera: also report the errors")
     add_output_flags(on, progress=True)
 
-    rep = add_command(
-        csub,
+    rep = csub.add_command(
         "reproduce-paper",
         _reproduce,
         help="reproduce the seed paper's on-orbit simulation (Monte Carlo + CRB)",

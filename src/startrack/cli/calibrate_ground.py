@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from startrack.cli._common import (
-    add_command,
+    Commands,
     add_output_flags,
     args_for,
     finite_float,
@@ -26,10 +26,9 @@ __all__ = ["register_ground"]
 _METHODS = ("coefficient", "principal-point", "focal-length", "tilt", "distortion", "field", "all")
 
 
-def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
     """Add ``ground METHOD [options] [--out DIR] [--json]`` to ``startrack calibrate``."""
-    p = add_command(
-        calibrate_subparsers,
+    p = calibrate_subparsers.add_command(
         "ground",
         _ground,
         help="simulate ground calibration (turntable, star simulator, night sky)",

@@ -11,8 +11,8 @@ import math
 from pathlib import Path
 
 from startrack.cli._common import (
+    Commands,
     add_centroid_method,
-    add_command,
     add_output_flags,
     args_for,
     finite_float,
@@ -24,10 +24,9 @@ from startrack.cli._common import (
 __all__ = ["register_sky"]
 
 
-def register_sky(calibrate_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+def register_sky(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
     """Add ``sky FRAME... --camera F.toml --out CALIBRATED.toml`` to ``startrack calibrate``."""
-    p = add_command(
-        calibrate_subparsers,
+    p = calibrate_subparsers.add_command(
         "sky",
         _sky,
         help="calibrate a real camera from night-sky frames (bundle adjustment)",

@@ -4,20 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import (
-    add_actions,
-    add_command,
-    add_output_flags,
-    load_camera,
-    print_json,
-)
+from startrack.cli._common import Commands, add_output_flags, load_camera, print_json
 
 __all__ = ["register"]
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    csub = add_actions(sub, "camera", help="camera models")
-    show = add_command(csub, "show", _show, help="print a camera model and its derived quantities")
+def register(sub: Commands) -> None:
+    csub = sub.add_actions("camera", help="camera models")
+    show = csub.add_command("show", _show, help="print a camera model and its derived quantities")
     show.add_argument(
         "--camera",
         metavar="FILE.toml",

@@ -6,21 +6,15 @@ import argparse
 
 import numpy as np
 
-from startrack.cli._common import (
-    add_actions,
-    add_command,
-    add_output_flags,
-    finite_float,
-    print_json,
-)
+from startrack.cli._common import Commands, add_output_flags, finite_float, print_json
 
 __all__ = ["register"]
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    csub = add_actions(sub, "catalog", help="query the Hipparcos-2 catalog")
-    cone = add_command(
-        csub, "cone", _cone, help="stars within a radius of a direction, brightest first"
+def register(sub: Commands) -> None:
+    csub = sub.add_actions("catalog", help="query the Hipparcos-2 catalog")
+    cone = csub.add_command(
+        "cone", _cone, help="stars within a radius of a direction, brightest first"
     )
     cone.add_argument("--ra-deg", type=finite_float, required=True, help="cone centre RA, deg")
     cone.add_argument("--dec-deg", type=finite_float, required=True, help="cone centre Dec, deg")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 
 from startrack.cli._common import (
+    Commands,
     add_centroid_method,
-    add_command,
     add_output_flags,
     finite_float,
     print_json,
@@ -15,9 +15,9 @@ from startrack.cli._common import (
 __all__ = ["register"]
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub, "centroid", _run, help="detect stars in a frame and measure sub-pixel centroids"
+def register(sub: Commands) -> None:
+    p = sub.add_command(
+        "centroid", _run, help="detect stars in a frame and measure sub-pixel centroids"
     )
     p.add_argument("frame", metavar="FRAME", help="image file")
     add_centroid_method(p, "--method", help="centroid method (default: iwcog)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from startrack.cli._common import (
-    add_command,
+    Commands,
     add_output_flags,
     positive_int,
     print_json,
@@ -15,9 +15,8 @@ from startrack.cli._common import (
 __all__ = ["register"]
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
+def register(sub: Commands) -> None:
+    p = sub.add_command(
         "demo",
         _demo,
         help="the seed paper's on-orbit calibration end to end (what 'make demo' runs)",

@@ -13,8 +13,7 @@ import dataclasses
 import sys
 
 from startrack.cli._common import (
-    add_actions,
-    add_command,
+    Commands,
     add_output_flags,
     args_for,
     non_negative_float,
@@ -59,11 +58,10 @@ def _link_kwargs(args: argparse.Namespace) -> dict:
     return args_for(args, ("baud", "timeout_s", "retries", "damaged_retries"))
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    hsub = add_actions(sub, "hardware", help="serial cameras and the camera emulator")
+def register(sub: Commands) -> None:
+    hsub = sub.add_actions("hardware", help="serial cameras and the camera emulator")
 
-    emu = add_command(
-        hsub,
+    emu = hsub.add_command(
         "emulate",
         _emulate,
         help="serve frames through the serial protocol (prints the pty path)",
@@ -167,12 +165,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     emu.add_argument("--seed", type=int, default=None, help="seed of the faults and sim source")
 
-    info = add_command(hsub, "info", _info, help="ask a serial camera what it is")
+    info = hsub.add_command("info", _info, help="ask a serial camera what it is")
     _add_link_options(info)
     add_output_flags(info)
 
-    cap = add_command(
-        hsub, "capture", _capture, help="capture N frames from a serial camera as FITS"
+    cap = hsub.add_command(
+        "capture", _capture, help="capture N frames from a serial camera as FITS"
     )
     _add_link_options(cap)
     cap.add_argument(

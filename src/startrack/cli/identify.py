@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from startrack.cli._common import (
-    add_command,
+    Commands,
     add_observer_arguments,
     add_output_flags,
     add_vector_argument,
@@ -49,9 +49,8 @@ def _add_camera_flags(p: argparse.ArgumentParser) -> None:
     )
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
+def register(sub: Commands) -> None:
+    p = sub.add_command(
         "identify",
         _identify,
         help="identify catalog stars in a centroid list and solve the attitude",
@@ -68,7 +67,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", metavar="id.json", help="write the result as JSON here")
 
-    s = add_command(sub, "solve", _solve, help="centroid and identify images (plate solve)")
+    s = sub.add_command("solve", _solve, help="centroid and identify images (plate solve)")
     s.add_argument(
         "frame",
         metavar="FRAME",

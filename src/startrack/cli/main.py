@@ -1,7 +1,9 @@
 """Entry point of the ``startrack`` command.
 
-Each stage module in this package exposes ``register(subparsers)``, which adds
-its subcommand(s) and sets ``func`` (``args -> int`` exit code).  Heavy imports
+Each stage module in this package exposes ``register(sub)``, which adds its
+subcommand(s) to ``sub`` (:class:`startrack.cli._common.Commands`) with
+``sub.add_command(name, func, help=...)``: ``func`` is ``args -> int`` (the
+exit code) and its docstring the command's description.  Heavy imports
 happen inside the handlers so that ``startrack --help`` stays fast.
 
 Errors a user can cause (bad flags, files, values) end the process with exit
@@ -10,7 +12,6 @@ code 2 and one line on stderr, never a traceback.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from collections.abc import Sequence
@@ -31,6 +32,7 @@ from startrack.cli import (
     twin,
     warmup,
 )
+from startrack.cli._common import ArgumentParser
 from startrack.errors import StartrackError
 
 __all__ = ["ArgumentParser", "build_parser", "main"]
@@ -51,13 +53,6 @@ _COMMAND_MODULES = (
     twin,
     warmup,
 )
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """``argparse`` with a one-line error and exit code 2 (no usage dump)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
 def build_parser() -> ArgumentParser:

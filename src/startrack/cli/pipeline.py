@@ -7,9 +7,9 @@ import dataclasses
 import sys
 
 from startrack.cli._common import (
+    Commands,
     add_centroid_method,
     add_cluster_arguments,
-    add_command,
     add_observer_arguments,
     add_output_flags,
     non_negative_int,
@@ -24,10 +24,9 @@ __all__ = ["register"]
 _SEE_OUT = "its workers must see --out at the same path"
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: Commands) -> None:
     # ------------------------------------------------------------------ run
-    run = add_command(
-        sub,
+    run = sub.add_command(
         "run",
         _run,
         help="end-to-end run: source -> centroid -> identify -> (calibrate) -> report",
@@ -82,8 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_output_flags(run, json_help="print the report summary as JSON", progress=True)
 
     # ------------------------------------------------------------------ dataset
-    ds = add_command(
-        sub,
+    ds = sub.add_command(
         "dataset",
         _dataset,
         help="labelled image datasets (deterministic, resumable, Dask-distributed)",
@@ -121,15 +119,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     ds.add_argument("--seed", type=non_negative_int, default=0, help="master seed (default 0)")
     add_output_flags(ds, progress=True)
     dsub = ds.add_subparsers(dest="dataset_command", metavar="ACTION")
-    ver = add_command(
-        dsub, "verify", _verify, help="check every file of a dataset against its manifest"
+    ver = dsub.add_command(
+        "verify", _verify, help="check every file of a dataset against its manifest"
     )
     ver.add_argument("dir", metavar="DIR")
     add_output_flags(ver)
 
     # ------------------------------------------------------------------ matches
-    mt = add_command(
-        sub,
+    mt = sub.add_command(
         "matches",
         _matches,
         help="identification JSON files -> the calibration matches table (ECSV)",

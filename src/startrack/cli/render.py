@@ -6,7 +6,7 @@ import argparse
 import time
 
 from startrack.cli._common import (
-    add_command,
+    Commands,
     add_observer_arguments,
     add_output_flags,
     add_vector_argument,
@@ -19,9 +19,9 @@ from startrack.cli._common import (
 __all__ = ["register"]
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub, "render", _run, help="render a simulated star-tracker frame with exact truth"
+def register(sub: Commands) -> None:
+    p = sub.add_command(
+        "render", _run, help="render a simulated star-tracker frame with exact truth"
     )
     p.add_argument("--ra-deg", type=finite_float, required=True, help="boresight RA, deg")
     p.add_argument("--dec-deg", type=finite_float, required=True, help="boresight Dec, deg")

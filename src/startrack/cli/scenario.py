@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 
 from startrack.cli._common import (
-    add_actions,
+    Commands,
     add_cluster_arguments,
-    add_command,
     add_output_flags,
     args_for,
     positive_int,
@@ -34,9 +33,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     add_output_flags(p, json_help="print the report as JSON", progress=True)
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    ssub = add_actions(
-        sub,
+def register(sub: Commands) -> None:
+    ssub = sub.add_actions(
         "scenario",
         help="mission scenarios: orbit, attitude law, sensor mount -> performance report",
         description=(
@@ -45,8 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "low-frequency error and noise per axis) and availability."
         ),
     )
-    run = add_command(
-        ssub,
+    run = ssub.add_command(
         "run",
         _run,
         help="run a scenario and write report.md, report.json, attitude.ecsv and plots",
@@ -61,8 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="on-orbit calibration after the frames, scored against the drifting truth: "
         "ekf, batch, paper-ekf or lse",
     )
-    sw = add_command(
-        ssub,
+    sw = ssub.add_command(
         "sweep",
         _sweep,
         help="run a scenario per value of one or more keys; plot availability and NEA",

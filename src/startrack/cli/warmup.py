@@ -5,14 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from startrack.cli._common import add_command, add_output_flags, print_json
+from startrack.cli._common import Commands, add_output_flags, print_json
 
 __all__ = ["register"]
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub,
+def register(sub: Commands) -> None:
+    p = sub.add_command(
         "warmup",
         _warmup,
         help="compile the compiled kernels once (cached on disk) and report the time",
