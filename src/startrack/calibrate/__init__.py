@@ -19,23 +19,16 @@ __all__ = list(_onorbit_all)
 
 
 def _ground_module():
-    try:
-        return importlib.import_module("startrack.calibrate.ground")
-    except ModuleNotFoundError as exc:
-        if exc.name and exc.name.startswith("startrack.calibrate.ground"):
-            return None
-        raise
+    return importlib.import_module("startrack.calibrate.ground")
 
 
 def __getattr__(name: str) -> Any:
     if not name.startswith("_"):
         ground = _ground_module()
-        if ground is not None and name in getattr(ground, "__all__", ()):
+        if name in ground.__all__:
             return getattr(ground, name)
     raise AttributeError(f"module 'startrack.calibrate' has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:
-    ground = _ground_module()
-    extra = list(getattr(ground, "__all__", ())) if ground is not None else []
-    return sorted(set(__all__) | set(extra) | set(globals()))
+    return sorted(set(__all__) | set(_ground_module().__all__) | set(globals()))
