@@ -56,6 +56,24 @@ def test_actions_are_required_and_land_in_name_command(capsys):
     assert "required: ACTION" in capsys.readouterr().err
 
 
+def test_a_command_runs_its_handler_and_shows_the_handler_docstring_as_description():
+    def _handler(args: argparse.Namespace) -> int:
+        """Do the thing to FILE.
+
+        In two paragraphs.
+        """
+        return 7
+
+    top = _parser()
+    cmd = top.add_subparsers(dest="command").add_command("thing", _handler, help="one line")
+    cmd.add_argument("file")
+    args = top.parse_args(["thing", "f.txt"])
+    assert args.func is _handler
+    assert args.func(args) == 7
+    assert cmd.description == "Do the thing to FILE.\n\nIn two paragraphs."
+    assert "one line" in top.format_help()
+
+
 def test_centroid_method_choices_are_the_library_methods():
     assert set(CENTROID_METHODS) == set(METHODS)
     p = _parser()
