@@ -9,7 +9,6 @@ import pytest
 from startrack.centroid import METHODS
 from startrack.cli._common import (
     CENTROID_METHODS,
-    add_actions,
     add_centroid_method,
     add_output_flags,
     add_vector_argument,
@@ -48,13 +47,31 @@ def test_vector_argument_takes_one_finite_float_per_name(capsys):
 
 def test_actions_are_required_and_land_in_name_command(capsys):
     top = _parser()
-    actions = add_actions(top.add_subparsers(dest="command"), "thing", help="things")
+    actions = top.add_subparsers(dest="command").add_actions("thing", help="things")
     actions.add_parser("show")
     assert top.parse_args(["thing", "show"]).thing_command == "show"
     with pytest.raises(SystemExit) as info:
         top.parse_args(["thing"])
     assert info.value.code == 2
     assert "required: ACTION" in capsys.readouterr().err
+
+
+def test_a_command_runs_its_handler_and_shows_the_handler_docstring_as_description():
+    def _handler(args: argparse.Namespace) -> int:
+        """Do the thing to FILE.
+
+        In two paragraphs.
+        """
+        return 7
+
+    top = _parser()
+    cmd = top.add_subparsers(dest="command").add_command("thing", _handler, help="one line")
+    cmd.add_argument("file")
+    args = top.parse_args(["thing", "f.txt"])
+    assert args.func is _handler
+    assert args.func(args) == 7
+    assert cmd.description == "Do the thing to FILE.\n\nIn two paragraphs."
+    assert "one line" in top.format_help()
 
 
 def test_centroid_method_choices_are_the_library_methods():

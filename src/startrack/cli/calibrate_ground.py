@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from startrack.cli._common import (
+    Commands,
     add_output_flags,
     args_for,
     finite_float,
@@ -25,16 +26,12 @@ __all__ = ["register_ground"]
 _METHODS = ("coefficient", "principal-point", "focal-length", "tilt", "distortion", "field", "all")
 
 
-def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
     """Add ``ground METHOD [options] [--out DIR] [--json]`` to ``startrack calibrate``."""
-    p = calibrate_subparsers.add_parser(
+    p = calibrate_subparsers.add_command(
         "ground",
+        _ground,
         help="simulate ground calibration (turntable, star simulator, night sky)",
-        description=(
-            "Simulate the seed paper's ground calibration of a star sensor and print the "
-            "estimate beside the truth. METHOD 'all' runs principal point, focal length, tilt "
-            "and distortion in the paper's order."
-        ),
     )
     p.add_argument(
         "method", metavar="METHOD", choices=_METHODS, help="one of: " + ", ".join(_METHODS)
@@ -133,7 +130,6 @@ def register_ground(calibrate_subparsers: argparse._SubParsersAction) -> argpars
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="write camera.toml, report.md, steps.json, PNGs")
     add_output_flags(p, progress=True)
-    p.set_defaults(func=_ground)
     return p
 
 
@@ -165,6 +161,10 @@ _SAME_NAMES = (
 
 
 def _ground(args: argparse.Namespace) -> int:
+    """Simulate the seed paper's ground calibration of a star sensor and print the estimate beside
+    the truth. METHOD 'all' runs principal point, focal length, tilt and distortion in the
+    paper's order.
+    """
     from startrack.calibrate.ground.sequence import GroundConfig, run_method
 
     truth = _truth_camera(args.truth_camera)

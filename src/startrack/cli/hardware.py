@@ -13,7 +13,7 @@ import dataclasses
 import sys
 
 from startrack.cli._common import (
-    add_actions,
+    Commands,
     add_output_flags,
     args_for,
     non_negative_float,
@@ -58,14 +58,13 @@ def _link_kwargs(args: argparse.Namespace) -> dict:
     return args_for(args, ("baud", "timeout_s", "retries", "damaged_retries"))
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    hsub = add_actions(sub, "hardware", help="serial cameras and the camera emulator")
+def register(sub: Commands) -> None:
+    hsub = sub.add_actions("hardware", help="serial cameras and the camera emulator")
 
-    emu = hsub.add_parser(
+    emu = hsub.add_command(
         "emulate",
+        _emulate,
         help="serve frames through the serial protocol (prints the pty path)",
-        description="Emulate a serial star camera. With --pty, opens a pseudo-terminal and "
-        "prints its path on stdout; hosts open that path with pyserial. Runs until Ctrl-C.",
     )
     where = emu.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="open a new pseudo-terminal")
@@ -165,14 +164,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--link", metavar="PATH", help="keep a symlink at PATH pointing at the current pty"
     )
     emu.add_argument("--seed", type=int, default=None, help="seed of the faults and sim source")
-    emu.set_defaults(func=_emulate)
 
-    info = hsub.add_parser("info", help="ask a serial camera what it is")
+    info = hsub.add_command("info", _info, help="ask a serial camera what it is")
     _add_link_options(info)
     add_output_flags(info)
-    info.set_defaults(func=_info)
 
-    cap = hsub.add_parser("capture", help="capture N frames from a serial camera as FITS")
+    cap = hsub.add_command(
+        "capture", _capture, help="capture N frames from a serial camera as FITS"
+    )
     _add_link_options(cap)
     cap.add_argument(
         "--count", type=non_negative_int, required=True, metavar="N", help="frames to capture"
@@ -207,10 +206,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="fail a frame not read after S seconds (default: only the retry budget limits it)",
     )
     add_output_flags(cap, json_help="machine-readable summary", progress=True)
-    cap.set_defaults(func=_capture)
 
 
 def _emulate(args: argparse.Namespace) -> int:
+    """Emulate a serial star camera. With --pty, opens a pseudo-terminal and prints its path on
+    stdout; hosts open that path with pyserial. Runs until Ctrl-C.
+    """
     import signal
     import threading
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from startrack.cli._common import (
-    add_actions,
+    Commands,
     add_cluster_arguments,
     add_output_flags,
     args_for,
@@ -33,9 +33,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     add_output_flags(p, json_help="print the report as JSON", progress=True)
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    ssub = add_actions(
-        sub,
+def register(sub: Commands) -> None:
+    ssub = sub.add_actions(
         "scenario",
         help="mission scenarios: orbit, attitude law, sensor mount -> performance report",
         description=(
@@ -44,10 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:
             "low-frequency error and noise per axis) and availability."
         ),
     )
-    run = ssub.add_parser(
+    run = ssub.add_command(
         "run",
+        _run,
         help="run a scenario and write report.md, report.json, attitude.ecsv and plots",
-        description="Run a scenario and write its performance report to --out.",
     )
     _common(run)
     from startrack.cli.calibrate import estimator_name
@@ -59,14 +58,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="on-orbit calibration after the frames, scored against the drifting truth: "
         "ekf, batch, paper-ekf or lse",
     )
-    run.set_defaults(func=_run)
-    sw = ssub.add_parser(
+    sw = ssub.add_command(
         "sweep",
+        _sweep,
         help="run a scenario per value of one or more keys; plot availability and NEA",
-        description=(
-            "Run the scenario once per value of --vary TABLE.KEY=V1,V2,... (or LO:HI:N); "
-            "several --vary make a grid. Each run gets its own report in --out."
-        ),
     )
     _common(sw)
     sw.add_argument(
@@ -77,7 +72,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="a scalar key of the scenario file and its values, e.g. "
         "attitude.rate_deg_per_s=0,0.5,1,2 or sensor.centroid_noise_px=0.05:0.2:4",
     )
-    sw.set_defaults(func=_sweep)
 
 
 def _run_options(args: argparse.Namespace) -> dict:
@@ -90,6 +84,7 @@ def _run_options(args: argparse.Namespace) -> dict:
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Run a scenario and write its performance report to --out."""
     from startrack.fileio import check_writable_dir
     from startrack.scenario import load_scenario, run_scenario, write_report
 
@@ -105,6 +100,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    """Run the scenario once per value of --vary TABLE.KEY=V1,V2,... (or LO:HI:N); several --vary
+    make a grid. Each run gets its own report in --out.
+    """
     from startrack.scenario import load_scenario, parse_vary, run_sweep
 
     scenario = load_scenario(args.file)
