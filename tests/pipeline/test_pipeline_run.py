@@ -176,3 +176,25 @@ def test_report_leaves_the_callers_matplotlib_backend_alone(tmp_path):
     assert int(res.stdout.split()[-1]) >= 3
     with Image.open(tmp_path / "frame_identified.png") as im:
         assert im.format == "PNG"
+
+
+def test_magnitude_bins_pull_is_one_for_honest_sigmas():
+    # Errors drawn with the sigma they report: the pull's RMS over 2n values
+    # has a standard error of about 1 / sqrt(4 n), and per-axis RMS is sigma.
+    rng = np.random.default_rng(7)
+    n = 4000
+    mag = rng.uniform(3.0, 7.0, n)
+    sigma = 0.01 * 10 ** (0.2 * (mag - 3.0))
+    dx, dy = rng.normal(0.0, sigma), rng.normal(0.0, sigma)
+    sigma_with_failure = sigma.copy()
+    sigma_with_failure[0] = np.nan
+    bins = magnitude_bins(mag, dx, dy, sigma_with_failure)
+    assert [b["mag_lo"] for b in bins] == [3.0, 4.0, 5.0, 6.0]
+    assert sum(b["n"] for b in bins) == n - 1
+    for b in bins:
+        assert abs(b["pull_std"] - 1.0) < 4.0 / np.sqrt(4 * b["n"])
+        sel = (mag >= b["mag_lo"]) & (mag < b["mag_hi"])
+        expected = np.sqrt(np.mean(sigma[sel] ** 2))
+        assert abs(b["rms_x_px"] / expected - 1.0) < 4.0 / np.sqrt(2 * b["n"])
+    # A sigma three times too small shows as a pull of three.
+    assert abs(magnitude_bins(mag, dx, dy, sigma / 3)[0]["pull_std"] - 3.0) < 0.2

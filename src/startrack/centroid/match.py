@@ -247,7 +247,7 @@ def pull_bins(
         Per non-empty bin ``[mag_lo, mag_hi)``: ``n`` (stars counted),
         ``n_excused``, ``pull_std`` (root mean square of the x and y pulls
         together, about a zero mean), ``pull_std_x``, ``pull_std_y``,
-        ``rms_px`` and ``median_sigma_px``.
+        ``rms_px`` (both axes), ``rms_px_x``, ``rms_px_y`` and ``median_sigma_px``.
     """
     mag = np.asarray(mag, float)
     err = np.asarray(error_px, float).reshape(-1, 2)
@@ -273,6 +273,8 @@ def pull_bins(
                 "pull_std_x": _rms(pull[:, 0]),
                 "pull_std_y": _rms(pull[:, 1]),
                 "rms_px": _rms(err[k]),
+                "rms_px_x": _rms(err[k, 0]),
+                "rms_px_y": _rms(err[k, 1]),
                 "median_sigma_px": float(np.median(sig[k])) if k.any() else math.nan,
             }
         )

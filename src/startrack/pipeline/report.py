@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from startrack.centroid.match import pull_bins
 from startrack.figures import new_figure, save_figure, write_plots
 from startrack.fileio import atomic_write_json, atomic_write_text
 
@@ -66,36 +67,43 @@ class Report:
 def magnitude_bins(
     mag: np.ndarray, dx_px: np.ndarray, dy_px: np.ndarray, sigma_px: np.ndarray, *, width_mag=1.0
 ) -> list[dict[str, float]]:
-    """Centroid RMS error per axis in magnitude bins.
+    """Centroid RMS error per axis and pull in magnitude bins.
+
+    Parameters
+    ----------
+    mag : ndarray, shape (N,)
+        Truth magnitude of each matched centroid [mag].
+    dx_px, dy_px : ndarray, shape (N,)
+        Measured minus true position [px].
+    sigma_px : ndarray, shape (N,)
+        Reported 1-sigma per axis [px].
+    width_mag : float
+        Bin width [mag].
 
     Returns
     -------
     list of dict
-        ``mag_lo, mag_hi, n, rms_x_px, rms_y_px, median_sigma_px`` per non-empty bin.
+        ``mag_lo, mag_hi, n, rms_x_px, rms_y_px, median_sigma_px`` and
+        ``pull_std`` (RMS of error / reported sigma over both axes, the figure
+        that is 1 when the sigmas are honest) per non-empty bin.
     """
-    mag = np.asarray(mag, float)
-    if mag.size == 0:
-        return []
-    lo = math.floor(np.nanmin(mag) / width_mag) * width_mag
-    hi = math.ceil(np.nanmax(mag) / width_mag + 1e-9) * width_mag
-    rows = []
-    for a in np.arange(lo, hi, width_mag):
-        sel = (mag >= a) & (mag < a + width_mag)
-        if not np.any(sel):
-            continue
-        rows.append(
-            {
-                "mag_lo": float(a),
-                "mag_hi": float(a + width_mag),
-                "n": int(np.count_nonzero(sel)),
-                "rms_x_px": float(np.sqrt(np.mean(dx_px[sel] ** 2))),
-                "rms_y_px": float(np.sqrt(np.mean(dy_px[sel] ** 2))),
-                "median_sigma_px": float(np.nanmedian(sigma_px[sel]))
-                if np.any(np.isfinite(sigma_px[sel]))
-                else math.nan,
-            }
-        )
-    return rows
+    err = np.column_stack([np.asarray(dx_px, float), np.asarray(dy_px, float)])
+    sig = np.asarray(sigma_px, float)
+    # A star without a finite sigma (a failed measurement) is left out of its bin.
+    failed = ~(np.isfinite(sig) & np.isfinite(err).all(axis=1))
+    rows = pull_bins(mag, err, np.column_stack([sig, sig]), excused=failed, width_mag=width_mag)
+    return [
+        {
+            "mag_lo": r["mag_lo"],
+            "mag_hi": r["mag_hi"],
+            "n": r["n"],
+            "rms_x_px": r["rms_px_x"],
+            "rms_y_px": r["rms_px_y"],
+            "median_sigma_px": r["median_sigma_px"],
+            "pull_std": r["pull_std"],
+        }
+        for r in rows
+    ]
 
 
 # ---------------------------------------------------------------------- plots
@@ -410,12 +418,17 @@ def _markdown(data: dict[str, Any], plots: dict[str, str], result: Any, title: s
         lines.append("")
     if data["centroid_bins"]:
         lines.append("## Centroid error by magnitude\n")
-        lines.append("| Hp mag | n | RMS x px | RMS y px | median sigma px |")
-        lines.append("|---|---|---|---|---|")
+        lines.append(
+            "The pull is the RMS of error / reported sigma over both axes: 1 when the "
+            "reported sigmas are honest.\n"
+        )
+        lines.append("| Hp mag | n | RMS x px | RMS y px | median sigma px | pull std |")
+        lines.append("|---|---|---|---|---|---|")
         for r in data["centroid_bins"]:
             lines.append(
                 f"| {r['mag_lo']:g} to {r['mag_hi']:g} | {r['n']} | {r['rms_x_px']:.4f} "
-                f"| {r['rms_y_px']:.4f} | {_fmt(r['median_sigma_px'], '.4f')} |"
+                f"| {r['rms_y_px']:.4f} | {_fmt(r['median_sigma_px'], '.4f')} "
+                f"| {_fmt(r['pull_std'], '.2f')} |"
             )
         lines.append("")
     if result.calibration:
