@@ -51,6 +51,7 @@ from startrack.errors import ConfigError
 from startrack.render.bodies import BODY_BV_MAG, PLANETS, append_rows, planet_rows
 from startrack.render.extended import Disk, EarthView, add_disk, add_earth, occulted
 from startrack.sky import Observer, ProjectedStars, field_radius_rad
+from startrack.sky.apparent_place import angle_between_rad
 from startrack.sky.bodies import (
     EARTH_RADIUS_KM,
     MOON_RADIUS_KM,
@@ -66,7 +67,7 @@ from startrack.sky.exclusion import (
     ExclusionAngles,
     PointSourceTransmittance,
     earth_stray_light_e_per_px_s,
-    exclusion,
+    excluded_bodies,
     stray_light_e_per_px_s,
     stray_light_gradient,
 )
@@ -172,9 +173,7 @@ class FrameEnvironment:
         # 4 significant digits (0.1 %, far below the zodiacal light's own uncertainty):
         # frames of a sequence then share the detector's cached background model.
         total = round(total, 3 - math.floor(math.log10(total)))
-        return detector.replace(
-            sky_e_per_px_per_s=float(total), sky_gradient=(float(grad[0]), float(grad[1]))
-        )
+        return _with_sky(detector, float(total), (float(grad[0]), float(grad[1])))
 
     def scene(self, stars: ProjectedStars) -> tuple[ProjectedStars, NDArray[np.str_]]:
         """Stars not hidden by the Moon/Sun/Earth, then the planets; and each row's body name."""
@@ -250,6 +249,20 @@ class FrameEnvironment:
         return {"excluded": list(self.excluded), "environment": info}
 
 
+def _with_sky(detector, sky_e_per_px_per_s: float, sky_gradient: tuple[float, float]):
+    """``detector`` with this sky and gradient (remembered: the frames of a sequence share
+    the rounded values, and a detector's construction validates every field)."""
+    try:
+        return _with_sky_cached(detector, sky_e_per_px_per_s, sky_gradient)
+    except TypeError:  # a detector holding an unhashable field
+        return detector.replace(sky_e_per_px_per_s=sky_e_per_px_per_s, sky_gradient=sky_gradient)
+
+
+@functools.lru_cache(maxsize=64)
+def _with_sky_cached(detector, sky_e_per_px_per_s: float, sky_gradient: tuple[float, float]):
+    return detector.replace(sky_e_per_px_per_s=sky_e_per_px_per_s, sky_gradient=sky_gradient)
+
+
 def frame_environment(
     camera, attitude: Rotation, observer: Observer | None, render_config, *, margin_px: float
 ) -> FrameEnvironment | None:
@@ -278,24 +291,38 @@ def frame_environment(
     mat = attitude.as_matrix()
     boresight = mat[2]
     ang = config.exclusion
-    ex = exclusion(
-        boresight,
-        sun_direction=fb.direction("sun"),
-        moon_direction=fb.direction("moon"),
-        observer_gcrs_position_km=fb.observer_position_km,
-        angles=ang,
-    )
+    # Every point body's off-axis angle in one evaluation (exclusion, stray
+    # light and what is in the field share them).
+    dirs = np.stack([fb.direction(n) for n in _POINT_STRAY])
+    off = angle_between_rad(dirs, boresight)
+    off_rad = dict(zip(_POINT_STRAY, off.tolist(), strict=True))
+    # The Earth's limb nearest the boresight (stray light and truth share it);
+    # the exclusion's limb is ``earth_limb_altitude_km`` higher: same nadir
+    # angle, a larger disk.
+    pos = fb.observer_position_km
+    limb = None if pos is None else earth_limb(pos, boresight)
+    earth_rad = math.nan
+    if limb is not None:
+        dist = math.sqrt(float(pos @ pos))
+        radius = EARTH_RADIUS_KM + ang.earth_limb_altitude_km
+        if dist <= radius:
+            raise ConfigError(
+                f"observer must be above the Earth's limb sphere ({radius:.1f} km), "
+                f"got |r| = {dist:.1f} km"
+            )
+        earth_rad = float(limb[2]) + float(limb[0]) - math.asin(radius / dist)
+    excluded = excluded_bodies(off_rad["sun"], earth_rad, off_rad["moon"], angles=ang)[0]
     angles_deg = {
-        "sun": float(np.degrees(ex.sun_angle_rad[0])),
-        "moon": float(np.degrees(ex.moon_angle_rad[0])),
-        "earth_limb": float(np.degrees(ex.earth_limb_angle_rad[0])),
+        "sun": math.degrees(off_rad["sun"]),
+        "moon": math.degrees(off_rad["moon"]),
+        "earth_limb": math.degrees(earth_rad),
     }
     colour = photometry.uses_colour(real_sky=True)
     f_mm = camera.f_mm
     env = FrameEnvironment(
         config=config,
         bodies=fb,
-        excluded=ex.excluded[0],
+        excluded=excluded,
         angles_deg=angles_deg,
         stray_e_per_px_s={},
         stray_gradients={},
@@ -306,13 +333,10 @@ def frame_environment(
         body_info={},
         colour=colour,
     )
-    # The Earth's limb nearest the boresight (stray light and truth share it).
-    pos = fb.observer_position_km
-    limb = None if pos is None else earth_limb(pos, boresight)
     if config.stray_light:
-        _stray_light(env, camera, mat, photometry, limb)
+        _stray_light(env, camera, mat, photometry, limb, dirs, off)
     reach = field_radius + margin_px * camera.pitch_mm / camera.f_mm
-    _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm, limb)
+    _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm, limb, off_rad)
     return env
 
 
@@ -330,14 +354,16 @@ def _band_mag(photometry, v_mag: NDArray, bv: tuple[float, ...]) -> NDArray:
     return np.asarray(v_mag, float) - 2.5 * np.log10(factor)
 
 
-def _stray_light(env: FrameEnvironment, camera, mat: NDArray, photometry, limb) -> None:
+def _stray_light(
+    env: FrameEnvironment, camera, mat: NDArray, photometry, limb, dirs: NDArray, off: NDArray
+) -> None:
+    """Stray light of the bodies ``_POINT_STRAY`` (directions ``dirs``, off-axis ``off`` rad)
+    and, with an observer position, the Earth."""
     fb, cfg = env.bodies, env.config
     names = list(_POINT_STRAY)
-    dirs = np.stack([fb.direction(n) for n in names])
     v = np.array([fb.v_mag[n] for n in names])
     bv = tuple(BODY_BV_MAG[n] for n in names)
     boresight = mat[2]
-    off = np.arctan2(np.linalg.norm(np.cross(dirs, boresight), axis=1), dirs @ boresight)
     rate = stray_light_e_per_px_s(
         off,
         _band_mag(photometry, v, bv),
@@ -367,16 +393,14 @@ def _stray_light(env: FrameEnvironment, camera, mat: NDArray, photometry, limb) 
         env.stray_gradients[name] = (float(grads[k, 0]), float(grads[k, 1]))
 
 
-def _in_reach(direction: NDArray, boresight: NDArray, radius_rad: float, reach: float) -> bool:
-    off = math.atan2(float(np.linalg.norm(np.cross(direction, boresight))), direction @ boresight)
-    return off < reach + radius_rad
+def _bodies(
+    env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm, limb, off_rad
+) -> None:
+    """Truth of the Moon, Sun and Earth (always); what is drawn (with ``config.bodies``).
 
-
-def _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm, limb) -> None:
-    """Truth of the Moon, Sun and Earth (always); what is drawn (with ``config.bodies``)."""
+    ``off_rad``: each body's angle from the boresight, rad."""
     fb = env.bodies
     draw = env.config.bodies
-    boresight = mat[2]
     info = env.body_info
     epoch = fb.year
     # Planets: point sources.
@@ -400,16 +424,17 @@ def _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm, li
 
     sun_dir = fb.direction("sun")
     pix = camera.pitch_mm / camera.f_mm
-    for name, radius_km in (("moon", MOON_RADIUS_KM), ("sun", SUN_RADIUS_KM)):
+    extended = (("moon", MOON_RADIUS_KM), ("sun", SUN_RADIUS_KM))
+    xs, ys, _ = camera.vector_to_pixel(np.stack([mat @ fb.direction(n) for n, _ in extended]))
+    for j, (name, radius_km) in enumerate(extended):
         st = fb.states[name]
         d = fb.direction(name)
         radius = float(angular_radius_rad(radius_km, st.distance_km[0]))
         phase = float(st.phase_angle_rad[0])
         k = float(illuminated_fraction(phase))
-        x, y, _ = camera.vector_to_pixel((mat @ d)[None, :])
         entry = {
-            "x_px": float(x[0]),
-            "y_px": float(y[0]),
+            "x_px": float(xs[j]),
+            "y_px": float(ys[j]),
             "radius_px": radius / pix,
             "v_mag": fb.v_mag[name],
             "distance_km": float(st.distance_km[0]),
@@ -424,7 +449,7 @@ def _bodies(env, camera, mat, photometry, exposure_s, margin_px, reach, f_mm, li
                 ),
             )
         info[name] = entry
-        if not _in_reach(d, boresight, radius, reach):
+        if off_rad[name] >= reach + radius:
             continue
         entry["in_view"] = True
         if not draw:

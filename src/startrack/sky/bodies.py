@@ -268,6 +268,14 @@ def angular_radius_rad(radius_km: ArrayLike, distance_km: ArrayLike) -> NDArray[
     return np.arcsin(np.clip(ratio, 0.0, 1.0))
 
 
+def _cross(a: NDArray, b: NDArray) -> NDArray[np.float64]:
+    """``np.cross`` of vectors on the last axis, without its axis-moving overhead
+    (a few microseconds instead of tens for one frame's vectors; the same products)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def bright_limb_position_angle_rad(body: ArrayLike, sun: ArrayLike) -> NDArray[np.float64]:
     """Position angle of the bright limb's midpoint, rad in [0, 2 pi), north through east.
 
@@ -283,9 +291,9 @@ def bright_limb_position_angle_rad(body: ArrayLike, sun: ArrayLike) -> NDArray[n
     b = np.asarray(body, dtype=np.float64)
     s = np.asarray(sun, dtype=np.float64)
     b = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    east = np.cross([0.0, 0.0, 1.0], b)
+    east = _cross(np.array([0.0, 0.0, 1.0]), b)
     east /= np.linalg.norm(east, axis=-1, keepdims=True)
-    north = np.cross(b, east)
+    north = _cross(b, east)
     return np.arctan2(np.sum(s * east, -1), np.sum(s * north, -1)) % (2 * np.pi)
 
 
@@ -337,9 +345,11 @@ def earth_limb(
     cos_nb = np.clip(np.sum(nadir * b, -1), -1.0, 1.0)
     perp = b - cos_nb[..., None] * nadir
     norm = np.linalg.norm(perp, axis=-1, keepdims=True)
-    # Boresight along nadir (or anti-nadir): any perpendicular will do.
-    fallback = np.cross(nadir, np.where(np.abs(nadir[..., :1]) < 0.9, [1.0, 0, 0], [0, 1.0, 0]))
-    perp = np.where(norm > 1e-12, perp / np.maximum(norm, 1e-300), fallback)
+    perp = perp / np.maximum(norm, 1e-300)
+    along = norm[..., 0] <= 1e-12
+    if np.any(along):  # boresight along nadir (or anti-nadir): any perpendicular will do
+        axis = np.where(np.abs(nadir[..., :1]) < 0.9, [1.0, 0, 0], [0, 1.0, 0])
+        perp = np.where(along[..., None], _cross(nadir, axis), perp)
     perp /= np.linalg.norm(perp, axis=-1, keepdims=True)
     limb = np.cos(rho)[..., None] * nadir + np.sin(rho)[..., None] * perp
     return rho, limb, angle_between_rad(nadir, b) - rho

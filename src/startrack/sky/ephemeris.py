@@ -32,7 +32,6 @@ vectors are in ICRS axes (equal to GCRS axes), km and km/s.
 
 from __future__ import annotations
 
-import collections
 import functools
 import importlib.resources
 import threading
@@ -53,7 +52,7 @@ from startrack.sky.apparent_place import (
     angle_between_rad,
     light_deflection,
 )
-from startrack.sky.chebyshev import SegmentArrays, segment_posvel
+from startrack.sky.chebyshev import SegmentArrays, SegmentTable, chain_posvel
 from startrack.sky.timescale import tdb_jd
 
 __all__ = [
@@ -109,9 +108,7 @@ class Ephemeris:
         self.name = str(source)
         self._kernel = None
         self._segments: dict[tuple[int, int], SegmentArrays] = {}
-        # Segment evaluations of the last few time arrays: observer_state and
-        # solar_system for the same frame times share Earth's and the Sun's.
-        self._recent: collections.OrderedDict = collections.OrderedDict()
+        self._packed: tuple[SegmentTable, dict[tuple[int, int], int]] | None = None
         self._lock = threading.Lock()
         if self.name == "builtin":
             return
@@ -156,44 +153,45 @@ class Ephemeris:
         )
         return Ephemeris("builtin")
 
-    def memo(self, jd1: NDArray, jd2: NDArray) -> dict:
-        """The segment-evaluation memo of these times (kept for the last 4 time arrays)."""
-        key = (jd1.tobytes(), jd2.tobytes())
-        with self._lock:
-            memo = self._recent.pop(key, None)
-            if memo is None:
-                memo = {}
-            self._recent[key] = memo
-            while len(self._recent) > 4:
-                self._recent.popitem(last=False)
-        return memo
-
-    def posvel_km(
-        self, body: str, jd1: NDArray, jd2: NDArray, *, _memo: dict | None = None
-    ) -> tuple[NDArray, NDArray]:
+    def posvel_km(self, body: str, jd1: NDArray, jd2: NDArray) -> tuple[NDArray, NDArray]:
         """Barycentric position (km) and velocity (km/s) of ``body``, shape (T, 3) each."""
-        if body not in _DE421_CHAINS:
-            raise ConfigError(f"unknown body {body!r}; known: {', '.join(_DE421_CHAINS)}")
+        pos, vel = self.posvel_bodies_km((body,), jd1, jd2)
+        return pos[0], vel[0]
+
+    def posvel_bodies_km(
+        self, bodies: tuple[str, ...], jd1: NDArray, jd2: NDArray
+    ) -> tuple[NDArray, NDArray]:
+        """:meth:`posvel_km` of several bodies in one compiled call, shape (B, T, 3) each."""
+        for body in bodies:
+            if body not in _DE421_CHAINS:
+                raise ConfigError(f"unknown body {body!r}; known: {', '.join(_DE421_CHAINS)}")
         if self._kernel is None:
-            return _builtin_posvel_km(body, jd1, jd2)
-        memo = self.memo(jd1, jd2) if _memo is None else _memo
-        if "in_range" not in memo:  # checked once per time array
-            jd = jd1 + jd2
-            lo, hi = self.jd_range
-            if np.any(jd < lo) or np.any(jd > hi):
-                raise ConfigError(
-                    f"time outside {self.name} (JD {lo}-{hi}, 1899-07-29 to 2053-10-09 for "
-                    "DE421); use Ephemeris('builtin') for other dates"
-                )
-            memo["in_range"] = True
-        pos = np.zeros((len(jd1), 3))
-        vel = np.zeros((len(jd1), 3))
-        for pair in _DE421_CHAINS[body]:
-            if pair not in memo:
-                memo[pair] = segment_posvel(self._segment(pair), jd1, jd2)
-            pos += memo[pair][0]
-            vel += memo[pair][1]
-        return pos, vel
+            pv = [_builtin_posvel_km(body, jd1, jd2) for body in bodies]
+            return np.stack([x[0] for x in pv]), np.stack([x[1] for x in pv])
+        self._check_range(jd1, jd2)
+        table, index = self._table()
+        chains = np.full((len(bodies), 2), -1, dtype=np.int64)
+        for b, body in enumerate(bodies):
+            for m, pair in enumerate(_DE421_CHAINS[body]):
+                chains[b, m] = index[pair]
+        return chain_posvel(table, chains, jd1, jd2)
+
+    def _check_range(self, jd1: NDArray, jd2: NDArray) -> None:
+        jd = jd1 + jd2
+        lo, hi = self.jd_range
+        if np.any(jd < lo) or np.any(jd > hi):
+            raise ConfigError(
+                f"time outside {self.name} (JD {lo}-{hi}, 1899-07-29 to 2053-10-09 for "
+                "DE421); use Ephemeris('builtin') for other dates"
+            )
+
+    def _table(self) -> tuple[SegmentTable, dict[tuple[int, int], int]]:
+        """Every segment of the chains packed for :func:`chain_posvel` (built once)."""
+        if self._packed is None:
+            pairs = sorted({pair for chain in _DE421_CHAINS.values() for pair in chain})
+            table = SegmentTable([self._segment(pair) for pair in pairs])
+            self._packed = (table, {pair: k for k, pair in enumerate(pairs)})
+        return self._packed
 
     def _segment(self, pair: tuple[int, int]) -> SegmentArrays:
         """The coefficient table of segment ``pair`` (read once)."""
@@ -245,14 +243,6 @@ def _times(time: Any) -> tuple[NDArray, NDArray, bool]:
     return jd1.ravel(), jd2.ravel(), jd1.ndim == 0
 
 
-def _observer(
-    eph: Ephemeris, jd1: NDArray, jd2: NDArray, pos_km: NDArray, vel_km_s: NDArray, memo: dict
-) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-    earth_p, earth_v = eph.posvel_km("earth", jd1, jd2, _memo=memo)
-    sun_p, sun_v = eph.posvel_km("sun", jd1, jd2, _memo=memo)
-    return earth_p + pos_km, earth_v + vel_km_s, sun_p, sun_v
-
-
 def observer_state(
     time: Any,
     *,
@@ -287,7 +277,8 @@ def observer_state(
     n = len(jd1)
     pos = _offsets(gcrs_position_km, n, "gcrs_position_km")
     vel = _offsets(gcrs_velocity_km_s, n, "gcrs_velocity_km_s")
-    obs_p, obs_v, sun_p, _ = _observer(eph, jd1, jd2, pos, vel, eph.memo(jd1, jd2))
+    p_all, v_all = eph.posvel_bodies_km(("earth", "sun"), jd1, jd2)  # one compiled call
+    obs_p, obs_v, sun_p = p_all[0] + pos, v_all[0] + vel, p_all[1]
     state = ObserverState(
         position_bcrs_au=obs_p / AU_KM,
         velocity_bcrs_km_s=obs_v,
@@ -393,18 +384,18 @@ def solar_system(
     vel = _offsets(gcrs_velocity_km_s, n, "gcrs_velocity_km_s")
     if "earth" in bodies and gcrs_position_km is None:
         raise ConfigError("body 'earth' needs gcrs_position_km (the observer is at its centre)")
-    memo = eph.memo(jd1, jd2)
-    obs_p, obs_v, sun_p, sun_v = _observer(eph, jd1, jd2, pos, vel, memo)
+    names = [name for name in bodies if name != "earth"]
+    # Earth, the Sun and every body in one compiled evaluation (B, T, 3).
+    p_all, v_all = eph.posvel_bodies_km(("earth", "sun", *names), jd1, jd2)
+    obs_p, obs_v = p_all[0] + pos, v_all[0] + vel
+    sun_p, sun_v = p_all[1], v_all[1]
     helio_obs = obs_p - sun_p
     em_au = _norm(helio_obs)[:, None] / AU_KM
     e = _unit(helio_obs)
     out: dict[str, BodyState] = {}
-    names = [name for name in bodies if name != "earth"]
     if names:
         # All bodies at once, on a leading body axis (B, T, 3): one pass of numpy.
-        pv = [eph.posvel_km(name, jd1, jd2, _memo=memo) for name in names]
-        p = np.stack([x[0] for x in pv])
-        v = np.stack([x[1] for x in pv])
+        p, v = p_all[2:], v_all[2:]
         # The Sun's pull for the planets; none for the Sun (r = 0) and the Moon
         # (tau = 1.3 s: |a| tau^2 / 2 < 1 m).
         point_like = np.array([name in ("sun", "moon") for name in names])
@@ -437,14 +428,11 @@ def solar_system(
                 phase_angle_rad=phase[k],
             )
     if "earth" in bodies:
-        out["earth"] = _earth_state(eph, jd1, jd2, pos, sun_p, memo)
+        out["earth"] = _earth_state(p_all[0], pos, sun_p)
     return {name: out[name] for name in bodies}
 
 
-def _earth_state(
-    eph: Ephemeris, jd1: NDArray, jd2: NDArray, pos: NDArray, sun_p: NDArray, memo: dict
-) -> BodyState:
-    earth_p, _ = eph.posvel_km("earth", jd1, jd2, _memo=memo)
+def _earth_state(earth_p: NDArray, pos: NDArray, sun_p: NDArray) -> BodyState:
     rel = -pos  # light time from Earth's centre (< 0.2 s) is irrelevant for the limb
     helio = earth_p - sun_p
     d = _norm(rel)

@@ -72,6 +72,7 @@ __all__ = [
     "ExclusionAngles",
     "PointSourceTransmittance",
     "earth_stray_light_e_per_px_s",
+    "excluded_bodies",
     "excluded_by",
     "exclusion",
     "off_axis_angle_rad",
@@ -198,17 +199,49 @@ def exclusion(
     if observer_gcrs_position_km is not None:
         pos = np.broadcast_to(np.asarray(observer_gcrs_position_km, dtype=np.float64), (n, 3))
         earth = earth_limb(pos, b, limb_altitude_km=angles.earth_limb_altitude_km)[2]
-    limits = (
-        ("sun", sun, math.radians(angles.sun_deg)),
-        ("earth", earth, math.radians(angles.earth_limb_deg)),
-        ("moon", moon, math.radians(angles.moon_deg)),
-    )
-    excluded = tuple(tuple(name for name, ang, lim in limits if ang[i] < lim) for i in range(n))
     return Exclusion(
         sun_angle_rad=np.array(sun),
         moon_angle_rad=np.array(moon),
         earth_limb_angle_rad=np.array(earth),
-        excluded=excluded,
+        excluded=excluded_bodies(sun, earth, moon, angles=angles),
+    )
+
+
+def excluded_bodies(
+    sun_angle_rad: ArrayLike,
+    earth_limb_angle_rad: ArrayLike,
+    moon_angle_rad: ArrayLike,
+    *,
+    angles: ExclusionAngles,
+) -> tuple[tuple[str, ...], ...]:
+    """The bodies whose half-angle each frame violates (the test :func:`exclusion` applies).
+
+    Parameters
+    ----------
+    sun_angle_rad, earth_limb_angle_rad, moon_angle_rad : array_like, shape (F,)
+        Boresight to the Sun's centre, to the nearest Earth limb point (with
+        ``angles.earth_limb_altitude_km``) and to the Moon's centre, rad (NaN:
+        not judged).
+    angles : ExclusionAngles
+        The sensor's half-angles.
+
+    Returns
+    -------
+    tuple of tuple of str
+        Per frame, ``"sun"``, ``"earth"``, ``"moon"`` in that order, those violated.
+    """
+    limits = [
+        (name, np.atleast_1d(np.asarray(value, dtype=np.float64)).tolist(), math.radians(deg))
+        for name, value, deg in (
+            ("sun", sun_angle_rad, angles.sun_deg),
+            ("earth", earth_limb_angle_rad, angles.earth_limb_deg),
+            ("moon", moon_angle_rad, angles.moon_deg),
+        )
+    ]
+    n = max(len(ang) for _, ang, _ in limits)
+    return tuple(
+        tuple(name for name, ang, lim in limits if ang[i if len(ang) > 1 else 0] < lim)
+        for i in range(n)
     )
 
 
@@ -404,12 +437,6 @@ def earth_stray_light_e_per_px_s(
     dist = np.linalg.norm(r, axis=-1)
     if np.any(dist <= EARTH_RADIUS_KM):
         raise ConfigError("observer must be above the Earth's surface")
-    nadir = -r / dist[:, None]
-    # An orthonormal frame (nadir, x, y) per frame.
-    helper = np.where(np.abs(nadir[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
-    x = np.cross(nadir, helper)
-    x /= np.linalg.norm(x, axis=-1, keepdims=True)
-    y = np.cross(nadir, x)
     # Grid in azimuth phi and w, with the angle from nadir t = rho (1 - w^2): the
     # surface point moves as sqrt(rho - t) near the limb, smooth in w.
     # dOmega = sin t dt dphi with dt = 2 rho w dw; midpoints in w and phi.
@@ -418,8 +445,7 @@ def earth_stray_light_e_per_px_s(
     weighted = np.empty(n)
     _earth_pst_integral(
         np.ascontiguousarray(b), np.ascontiguousarray(r), np.ascontiguousarray(s),
-        np.ascontiguousarray(x), np.ascontiguousarray(y), table_deg, table_log10,
-        int(n_radial), int(n_azimuth), EARTH_RADIUS_KM, weighted,
+        table_deg, table_log10, int(n_radial), int(n_azimuth), EARTH_RADIUS_KM, weighted,
     )  # fmt: skip
     e_sun = photon_irradiance(SUN_V_MAG_AT_1AU) / np.asarray(sun_distance_au, float) ** 2
     e_det = albedo / np.pi * e_sun * weighted  # photons s^-1 m^-2 at the detector
@@ -427,20 +453,33 @@ def earth_stray_light_e_per_px_s(
 
 
 @numba.njit(cache=True, nogil=True)
-def _earth_pst_integral(b, r, s, x, y, table_deg, table_log10, n_radial, n_azimuth, radius, out):
+def _earth_pst_integral(b, r, s, table_deg, table_log10, n_radial, n_azimuth, radius, out):
     """``sum PST(theta) max(n . s, 0) dOmega`` over the Earth's disk, per frame (module grid).
 
-    A direction at angle ``t`` from nadir and azimuth ``phi`` hits the
+    A direction at angle ``t`` from nadir and azimuth ``phi`` (in the
+    orthonormal frame nadir, ``x = nadir x h / |.|``, ``y = nadir x x`` with
+    ``h`` the x axis, or the y axis for a nadir within 26 deg of x) hits the
     sphere at its near point ``r + along * dir``; ``n . s`` is the Sun's
     incidence there (Lambert) and ``theta`` the direction's angle from the
     boresight (``2 atan2(|d - b|, |d + b|)``, as ``angle_between_rad``).
     """
+    x = np.empty(3)
+    y = np.empty(3)
     for f in range(r.shape[0]):
         r0, r1, r2 = r[f, 0], r[f, 1], r[f, 2]
         dist2 = r0 * r0 + r1 * r1 + r2 * r2
         dist = math.sqrt(dist2)
         rho = math.asin(radius / dist)
         n0, n1, n2 = -r0 / dist, -r1 / dist, -r2 / dist
+        if abs(n0) < 0.9:  # x = nadir x (1, 0, 0)
+            x0, x1, x2 = 0.0, n2, -n1
+        else:  # x = nadir x (0, 1, 0)
+            x0, x1, x2 = -n2, 0.0, n0
+        xn = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        x[0], x[1], x[2] = x0 / xn, x1 / xn, x2 / xn
+        y[0] = n1 * x[2] - n2 * x[1]
+        y[1] = n2 * x[0] - n0 * x[2]
+        y[2] = n0 * x[1] - n1 * x[0]
         total = 0.0
         for i in range(n_radial):
             w = (i + 0.5) / n_radial
@@ -450,9 +489,9 @@ def _earth_pst_integral(b, r, s, x, y, table_deg, table_log10, n_radial, n_azimu
             for j in range(n_azimuth):
                 phi = (j + 0.5) / n_azimuth * 2.0 * math.pi
                 a, c = st * math.cos(phi), st * math.sin(phi)
-                d0 = ct * n0 + a * x[f, 0] + c * y[f, 0]
-                d1 = ct * n1 + a * x[f, 1] + c * y[f, 1]
-                d2 = ct * n2 + a * x[f, 2] + c * y[f, 2]
+                d0 = ct * n0 + a * x[0] + c * y[0]
+                d1 = ct * n1 + a * x[1] + c * y[1]
+                d2 = ct * n2 + a * x[2] + c * y[2]
                 rd = r0 * d0 + r1 * d1 + r2 * d2
                 along = -rd - math.sqrt(max(rd * rd - (dist2 - radius * radius), 0.0))
                 cos_inc = (
