@@ -319,6 +319,30 @@ def test_earth_limb_in_the_field_hides_the_stars_and_saturates_on_the_day_side(s
     assert len(regions) == 1 and regions.saturated_area_px[0] > 10_000
 
 
+def test_truth_exclusion_angles_follow_the_geometry(seed_camera):
+    """The frame's boresight angles: to the Earth's limb raised by the exclusion's
+    ``earth_limb_altitude_km`` (the nadir angle minus the raised disk's radius,
+    computed here from the spacecraft position), and the Earth listed as excluded
+    exactly when that angle is inside the half-angle; for two limb altitudes."""
+    observer, bore, _ = _limb_observer(MOON_DATE)
+    pos = np.asarray(observer.gcrs_position_km, float)
+    nadir = -_unit(pos)
+    nadir_angle = math.degrees(math.acos(float(np.clip(nadir @ bore, -1, 1))))
+    ra, dec = np.degrees(vectors_to_radec(bore))
+    for altitude_km, half_angle_deg in ((100.0, 25.0), (0.0, 0.5)):
+        angles = ExclusionAngles(earth_limb_altitude_km=altitude_km, earth_limb_deg=half_angle_deg)
+        cfg = RenderConfig(
+            environment=Environment(bodies=False, stray_light=False, exclusion=angles)
+        )
+        frame = Renderer(seed_camera, cfg).render(
+            (float(ra), float(dec), 0.0), rng=1, observer=observer
+        )
+        raised = math.degrees(math.asin((EARTH_RADIUS_KM + altitude_km) / np.linalg.norm(pos)))
+        got = frame.meta["environment"]["boresight_angles_deg"]["earth_limb"]
+        assert got == pytest.approx(nadir_angle - raised, abs=1e-6)  # acos: 1e-8 rad
+        assert ("earth" in frame.meta["excluded"]) == (got < half_angle_deg)
+
+
 def test_earth_far_away_is_a_lambert_sphere(seed_camera):
     """From 90,000 km the whole Earth is in the field: its electrons are the Lambert sphere's
     (2/3) A (R/d)^2 E_sun [sin a + (pi - a) cos a] / pi, through the same photometry."""

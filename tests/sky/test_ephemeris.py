@@ -369,6 +369,29 @@ def test_compiled_chebyshev_sums_equal_jplephem():
         np.testing.assert_allclose(vel, ref_v.T / 86400.0, rtol=0, atol=1e-12)
 
 
+def test_all_body_chains_in_one_call_equal_jplephem_segment_sums():
+    """``posvel_bodies_km`` (every body's barycentre -> body chain in one compiled
+    call): each body's state equals the sum of jplephem's own evaluations of its
+    segments (Earth and Moon through the Earth-Moon barycentre), 1 cm and 1e-12 km/s,
+    at 200 random times of the kernel's range."""
+    from startrack.sky.ephemeris import _DE421_CHAINS
+
+    eph = Ephemeris("de421")
+    lo, hi = eph.jd_range
+    jd = np.random.default_rng(5).uniform(lo, hi, 200)
+    jd1 = np.floor(jd)
+    names = tuple(_DE421_CHAINS)
+    pos, vel = eph.posvel_bodies_km(names, jd1, jd - jd1)
+    assert pos.shape == vel.shape == (len(names), jd.size, 3)
+    for b, name in enumerate(names):
+        ref_p, ref_v = np.zeros((3, jd.size)), np.zeros((3, jd.size))
+        for pair in _DE421_CHAINS[name]:
+            p, v = eph._kernel[pair].compute_and_differentiate(jd1, jd - jd1)
+            ref_p, ref_v = ref_p + p, ref_v + v
+        np.testing.assert_allclose(pos[b], ref_p.T, rtol=0, atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(vel[b], ref_v.T / 86400.0, rtol=0, atol=1e-12, err_msg=name)
+
+
 def test_dates_past_the_iers_predictions_work_offline_with_one_warning(monkeypatch):
     """2030: no download is attempted (sockets are blocked) and one warning says why."""
     from astropy.utils import iers

@@ -109,6 +109,7 @@ class Ephemeris:
         self._kernel = None
         self._segments: dict[tuple[int, int], SegmentArrays] = {}
         self._packed: tuple[SegmentTable, dict[tuple[int, int], int]] | None = None
+        self._chains: dict[tuple[str, ...], NDArray[np.int64]] = {}
         self._lock = threading.Lock()
         if self.name == "builtin":
             return
@@ -170,10 +171,14 @@ class Ephemeris:
             return np.stack([x[0] for x in pv]), np.stack([x[1] for x in pv])
         self._check_range(jd1, jd2)
         table, index = self._table()
-        chains = np.full((len(bodies), 2), -1, dtype=np.int64)
-        for b, body in enumerate(bodies):
-            for m, pair in enumerate(_DE421_CHAINS[body]):
-                chains[b, m] = index[pair]
+        key = tuple(bodies)
+        chains = self._chains.get(key)
+        if chains is None:  # the segment indices of each body's chain, -1 padded
+            chains = np.full((len(bodies), 2), -1, dtype=np.int64)
+            for b, body in enumerate(bodies):
+                for m, pair in enumerate(_DE421_CHAINS[body]):
+                    chains[b, m] = index[pair]
+            self._chains[key] = chains
         return chain_posvel(table, chains, jd1, jd2)
 
     def _check_range(self, jd1: NDArray, jd2: NDArray) -> None:
