@@ -14,7 +14,20 @@ workers (which inherit this environment; ``startrack.pipeline`` starts its
 workers single-threaded too).  The 1-worker row reports CPU time / wall time
 of the loop, which must stay near 1.0 if the pinning holds.
 
-Targets (issue 9): >= 25 frames/s end to end with 2 workers, >= 80 % scaling.
+Targets: issue 16, >= 60 frames/s end to end with 2 workers and >= 85 %
+scaling, with a budget per frame per core of about render 13 ms, centroid 11
+ms, identify 1 ms, everything else 3 ms (issue 9 asked >= 25 frames/s and >=
+80 %).  The per-stage table times each stage's CPU (``time.process_time``,
+one thread) in this process, on the run's own frames, so it holds on a loaded
+machine where the wall-clock rates do not; "everything else" is
+``process_frame`` minus its centroid and identify calls (truth comparison,
+result tables) plus the driver's work per frame.  The 2-worker row reports
+this process's CPU per frame during the loop (the client and the scheduler
+share the workers' cores: Dask's cost per frame).
+
+Workers process simulated frames in batches (``process_simulated_frames``,
+up to ``MAX_BATCH_FRAMES`` per task): ``--batch 1`` measures one task per
+frame, the previous path.
 
 Usage::
 
@@ -57,6 +70,41 @@ from startrack.pipeline.run import RunConfig, run_pipeline  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results" / "pipeline.md"
 
 
+def _batch() -> int:
+    import startrack.pipeline.run.workers as run_workers
+
+    return run_workers.MAX_BATCH_FRAMES
+
+
+def bench_stages(n_frames: int, seed: int) -> dict:
+    """Median CPU ms per frame of each stage, in this process (one core), on a run's frames."""
+    import statistics
+
+    from startrack.pipeline import stage_calls
+    from startrack.pipeline.run.driver import simulated_source
+    from startrack.pipeline.run.frame import process_frame
+
+    cfg = RunConfig(n_frames=n_frames, seed=seed, sim_camera=Camera.seed_default())
+    source = simulated_source(cfg)
+    process_frame(source.frame(0), None, index=0, name="warm")
+    cpu: dict[str, list[float]] = {"render": [], "centroid": [], "identify": [], "frame": []}
+    for i in range(1, n_frames + 1):
+        c0 = time.process_time()
+        frame = source.frame(i)
+        c1 = time.process_time()
+        stars = stage_calls.find_stars(frame)
+        c2 = time.process_time()
+        stage_calls.identify(stars, frame.camera)
+        c3 = time.process_time()
+        process_frame(frame, None, index=i, name=f"sim:{i}")
+        c4 = time.process_time()
+        for key, dt in zip(cpu, (c1 - c0, c2 - c1, c3 - c2, c4 - c3), strict=True):
+            cpu[key].append(1e3 * dt)
+    out = {k: statistics.median(v) for k, v in cpu.items()}
+    out["else"] = out.pop("frame") - out["centroid"] - out["identify"]
+    return out
+
+
 def bench_run(n_frames: int, workers: int, seed: int) -> dict:
     cfg = RunConfig(n_frames=n_frames, seed=seed, sim_camera=Camera.seed_default())
     loop: dict[str, float] = {}
@@ -74,6 +122,7 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
     span = loop["t1"] - loop["t0"]
     return {
         "cpu_per_wall": (loop["cpu1"] - loop["cpu0"]) / span if span > 0 else float("nan"),
+        "cpu_ms_per_frame": 1e3 * (loop["cpu1"] - loop["cpu0"]) / max(1, s["frames"] - 1),
         "fps": res.frames_per_s,
         "wall_s": res.wall_s,
         "startup_s": res.warmup_s,
@@ -130,7 +179,14 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=None, help="frames per configuration")
     parser.add_argument("--solo", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=300, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--batch", type=int, default=None, help="most frames per worker task (default: 8)"
+    )
     args = parser.parse_args()
+    if args.batch is not None:
+        import startrack.pipeline.run.workers as run_workers
+
+        run_workers.MAX_BATCH_FRAMES = max(1, args.batch)
     if args.solo:
         import json
 
@@ -145,6 +201,7 @@ def main() -> None:
         f"threads pinned to 1: {', '.join(PINNED_THREADS)}"
     )
 
+    stages = bench_stages(max(12, n // 4), seed=100)
     runs = {w: bench_run(n, w, seed=100) for w in (1, 2)}
     two_solo = bench_two_processes(max(16, n // 2))
     datasets = {w: bench_dataset(n_ds, w, seed=200, fmt="fits") for w in (1, 2)}
@@ -172,12 +229,35 @@ def main() -> None:
     ]
     for w, r in runs.items():
         st = r["stage_ms"]
-        cpu = f"{r['cpu_per_wall']:.2f}" if w == 1 else "- (workers are other processes)"
+        cpu = (
+            f"{r['cpu_per_wall']:.2f}"
+            if w == 1
+            else f"- (workers are other processes; this process {r['cpu_ms_per_frame']:.1f} "
+            "ms CPU per frame)"
+        )
         lines.append(
             f"| {w} | {r['fps']:.1f} | {r['fps'] / runs[1]['fps']:.2f} | {r['wall_s']:.2f} | "
             f"{r['startup_s']:.2f} | {r['identified']}/{r['frames']} | {st['source']:.1f} | "
             f"{st['centroid']:.1f} | {st['identify']:.1f} | {cpu} |"
         )
+    budget = {"render": 13.0, "centroid": 11.0, "identify": 1.0, "else": 3.0}
+    total = sum(stages.values())
+    lines += [
+        "",
+        f"### CPU per frame and stage (one core, this process, median of "
+        f"{max(12, n // 4)} frames)",
+        "",
+        "| stage | CPU ms | budget ms (issue 16) | ratio |",
+        "|---|---|---|---|",
+        *(
+            f"| {k} | {stages[k]:.1f} | {budget[k]:.0f} | {stages[k] / budget[k]:.2f} |"
+            for k in budget
+        ),
+        f"| total | {total:.1f} | {sum(budget.values()):.0f} | {total / sum(budget.values()):.2f} |",
+        "",
+        f"One core at this CPU cost: {1e3 / total:.1f} frames/s; two cores at 100 % scaling: "
+        f"{2e3 / total:.1f} frames/s (target >= 60).",
+    ]
     lines += [
         "",
         f"Reference: two independent 1-process runs at the same time (no Dask) give "
@@ -186,9 +266,11 @@ def main() -> None:
         f"2-worker run reaches {100 * runs[2]['fps'] / two_solo:.0f} % of that ceiling.",
         "",
         f"Scaling 1 -> 2 workers against the pinned 1-core baseline: {100 * scale_run:.0f} % "
-        "(target >= 80 %); "
-        f"2-worker throughput {runs[2]['fps']:.1f} frames/s (target >= 25). "
-        "Stage times are medians per frame measured inside the workers.",
+        f"(target >= 85 %: {'PASS' if scale_run >= 0.85 else 'FAIL'}); "
+        f"2-worker throughput {runs[2]['fps']:.1f} frames/s (target >= 60: "
+        f"{'PASS' if runs[2]['fps'] >= 60 else 'FAIL'}). "
+        "Stage times are medians per frame measured inside the workers (wall clock). "
+        f"Worker tasks: batches of up to {_batch()} frames (`--batch`).",
         "",
         "## Dataset generation (render + write + JSON sidecar + hashes)",
         "",

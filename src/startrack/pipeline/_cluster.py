@@ -43,6 +43,18 @@ def _probe(address: str) -> None:
         ) from None
 
 
+# The workers share the cores they compute on with the scheduler and the
+# client (this process): no statistical profiler sampling each task's stack
+# every 10 ms, and the event loops' latency tick and system monitor at 1 s and
+# 5 s instead of 20 ms and 0.5 s (measured: this process idles at 1.5 % of a
+# core instead of 6 %).  Neither feeds anything startrack reads.
+_QUIET_CLUSTER = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+}
+
+
 @contextlib.contextmanager
 def dask_client(
     *, workers: int = 1, scheduler: str | None = None, client: Any = None
@@ -116,7 +128,7 @@ def dask_client(
     # One worker is one core: Dask pins OpenMP/MKL/OpenBLAS to one thread;
     # the renderer's noise threads and numba's pool get the same.
     environ.update({"STARTRACK_RENDER_THREADS": "1", "NUMBA_NUM_THREADS": "1"})
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **_QUIET_CLUSTER}):
         cluster = LocalCluster(
             n_workers=workers,
             threads_per_worker=1,

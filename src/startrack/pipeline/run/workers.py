@@ -10,7 +10,10 @@ identification database) so the frame loop measures the steady state.
 With tracking (:mod:`.tracking`) a task is a chunk of consecutive frames,
 identified in order by one :class:`~startrack.pipeline.run.tracking.Tracker`
 (:func:`process_chunk`); the chunks are fixed by the tracking configuration,
-so the results do not depend on the worker count.
+so the results do not depend on the worker count.  Without tracking, a
+simulated run's task is a batch of frames (:func:`process_simulated_frames`,
+:func:`batch_frames`), each frame independent of the others: the same
+results as one task per frame.
 """
 
 from __future__ import annotations
@@ -24,7 +27,15 @@ from startrack.pipeline._cluster import map_tasks, worker_count
 from startrack.pipeline.run.frame import FrameResult, process_frame, process_simulated_frame
 from startrack.pipeline.run.tracking import TrackingConfig, chunk_bounds
 
-__all__ = ["UNAVAILABLE_STATUSES", "process_chunk", "process_frames", "warm_worker"]
+__all__ = [
+    "MAX_BATCH_FRAMES",
+    "UNAVAILABLE_STATUSES",
+    "batch_frames",
+    "process_chunk",
+    "process_frames",
+    "process_simulated_frames",
+    "warm_worker",
+]
 
 #: Statuses of frames a source marks as giving no attitude (``meta["unavailable"]``):
 #: inside an exclusion angle, or above the sensor's rate limit.
@@ -197,15 +208,56 @@ def process_frames(
         )
         map_tasks(client, process_chunk, chunks, done_chunk)
         return n_workers, t_loop
-    calls = (
-        (
-            (source, i, config.camera),
-            {"centroid_options": centroid, "keep_image": i == config.keep_frame},
+    if client is None:  # here: one frame at a time (the progress bar moves per frame)
+        calls = (
+            (
+                (source, i, config.camera),
+                {"centroid_options": centroid, "keep_image": i == config.keep_frame},
+            )
+            for i in range(first, first + n)
         )
-        for i in range(first, first + n)
+        map_tasks(client, process_simulated_frame, calls, done)
+        return n_workers, t_loop
+    # On workers: batches of frames per task, so the scheduler's and the
+    # client's cost per task (~ms of CPU on the cores the workers share) is
+    # paid once per batch; each batch's results travel back together.
+    batches = (
+        (
+            (source, range(lo, hi), config.camera),
+            {"centroid_options": centroid, "keep_frame": config.keep_frame},
+        )
+        for lo, hi in chunk_bounds(first, n, batch_frames(n, n_workers))
     )
-    map_tasks(client, process_simulated_frame, calls, done)
+    map_tasks(client, process_simulated_frames, batches, done_chunk)
     return n_workers, t_loop
+
+
+#: Most frames in one worker task of an untracked simulated run.
+MAX_BATCH_FRAMES = 8
+
+
+def batch_frames(n_frames: int, n_workers: int) -> int:
+    """Frames per task: up to :data:`MAX_BATCH_FRAMES`, with >= 4 tasks per worker
+    (so that the last tasks still balance the workers)."""
+    return max(1, min(MAX_BATCH_FRAMES, n_frames // (4 * max(1, n_workers))))
+
+
+def process_simulated_frames(
+    source: Any,
+    indices: range,
+    camera: Camera | None,
+    *,
+    centroid_options: dict | None = None,
+    keep_frame: int = -1,
+) -> list[FrameResult]:
+    """:func:`~startrack.pipeline.run.frame.process_simulated_frame` of each frame of
+    ``indices`` (one worker task; ``keep_frame``: the index whose pixels are kept)."""
+    return [
+        process_simulated_frame(
+            source, i, camera, centroid_options=centroid_options, keep_image=i == keep_frame
+        )
+        for i in indices
+    ]
 
 
 def _chunk_source(source: Any, lo: int, hi: int) -> Any:
