@@ -176,3 +176,38 @@ def test_report_leaves_the_callers_matplotlib_backend_alone(tmp_path):
     assert int(res.stdout.split()[-1]) >= 3
     with Image.open(tmp_path / "frame_identified.png") as im:
         assert im.format == "PNG"
+
+
+def test_a_batch_task_gives_each_frames_own_result():
+    """A worker task of several simulated frames (``process_simulated_frames``) gives,
+    frame by frame, the result of rendering and processing that frame alone: the
+    same stars, matches and attitude errors (frames are independent by their
+    seeds), the kept frame's pixels only for ``keep_frame``; batches stay small
+    enough to balance the workers."""
+    from startrack.pipeline.run.driver import simulated_source
+    from startrack.pipeline.run.frame import process_simulated_frame
+    from startrack.pipeline.run.workers import (
+        MAX_BATCH_FRAMES,
+        batch_frames,
+        process_simulated_frames,
+    )
+
+    cfg = RunConfig(n_frames=6, seed=41, sim_camera=Camera.seed_default())
+    source = simulated_source(cfg)
+    batch = process_simulated_frames(source, range(3, 6), None, keep_frame=4)
+    assert [r.index for r in batch] == [3, 4, 5]
+    for res in batch:
+        alone = process_simulated_frame(source, res.index, None, keep_image=res.index == 4)
+        assert (res.status, res.n_stars, res.n_matches, res.n_wrong) == (
+            alone.status,
+            alone.n_stars,
+            alone.n_matches,
+            alone.n_wrong,
+        )
+        assert res.cross_err_arcsec == alone.cross_err_arcsec
+        np.testing.assert_array_equal(res.centroid_dx_px, alone.centroid_dx_px)
+        assert (res.image is not None) == (res.index == 4)
+    np.testing.assert_array_equal(batch[1].image, source.frame(4).image)
+    assert batch_frames(120, 2) == MAX_BATCH_FRAMES
+    assert batch_frames(20, 2) == 2  # >= 4 tasks per worker
+    assert batch_frames(3, 2) == 1
