@@ -117,13 +117,15 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
 
     Exact order statistics without a sort: one pass for the box minimum, one
     to count the levels above it (the last bin collects everything beyond
-    :data:`_HIST_LEVELS`), then the occupied levels.  A box whose 84.13 %
-    point or clip range reaches the overflow bin is sorted instead.
+    :data:`_HIST_LEVELS`), then the levels up to the clip range only.  The
+    histogram is cleared level by level, or sample by sample when the
+    sample spans more levels than it has values (a star in a filtered
+    image).  A box whose 84.13 % point or clip range reaches the overflow
+    bin is sorted instead.
     """
     n = sy * sx
     k16, k50, k84 = _ranks(n)
     top = _HIST_LEVELS
-    cnt = np.zeros(top + 1, np.int64)
     buf = np.empty(n, np.float64)
     sample = np.empty(n, np.int64)
     sub = np.zeros((4, top + 1), np.int64)
@@ -148,13 +150,10 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
                 v = min(sample[k] - lo, top)
                 sub[0, v] += 1
                 hi = max(hi, v)
-            for v in range(hi + 1):
-                cnt[v] = sub[0, v] + sub[1, v] + sub[2, v] + sub[3, v]
-            sub[:, : hi + 1] = 0
             c = 0
             p16 = p50 = p84 = -1
             for v in range(top + 1):
-                c += cnt[v]
+                c += sub[0, v] + sub[1, v] + sub[2, v] + sub[3, v]
                 if p16 < 0 and c > k16:
                     p16 = v
                 if p50 < 0 and c > k50:
@@ -167,8 +166,21 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
             reach = math.floor(3.0 * sigma0)
             first = max(0, p50 - reach)
             last = p50 + reach
+            m0 = m1 = m2 = 0.0
+            if last < top:
+                for v in range(first, last + 1):
+                    d = float(v - p50)
+                    cv = sub[0, v] + sub[1, v] + sub[2, v] + sub[3, v]
+                    m0 += cv
+                    m1 += cv * d
+                    m2 += cv * d * d
+            if hi < n:
+                sub[:, : hi + 1] = 0
+            else:
+                for k in range(n):
+                    v = min(sample[k] - lo, top)
+                    sub[0, v] = sub[1, v] = sub[2, v] = sub[3, v] = 0
             if last >= top:
-                cnt[: hi + 1] = 0
                 k = 0
                 for a in range(sy):
                     for b in range(sx):
@@ -176,13 +188,6 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
                         k += 1
                 mean[j, i], std[j, i] = _sorted_stats(np.sort(buf))
                 continue
-            m0 = m1 = m2 = 0.0
-            for v in range(first, last + 1):
-                d = float(v - p50)
-                m0 += cnt[v]
-                m1 += cnt[v] * d
-                m2 += cnt[v] * d * d
-            cnt[: hi + 1] = 0
             mean[j, i], std[j, i] = _clipped_stats(m0, m1, m2, float(p50 + lo))
 
 

@@ -357,6 +357,67 @@ def _chi2_quantile(dof: NDArray, z: float) -> NDArray:
         return (1.0 - c + z * np.sqrt(c)) ** 3
 
 
+@numba.njit(cache=True, nogil=True)
+def _insert(best_d, best_i, n_best, d2, r):  # pragma: no cover - compiled
+    """Insert ``(d2, r)`` into the ascending k-best lists; returns their new length."""
+    k = best_d.size
+    if n_best == k and d2 >= best_d[k - 1]:
+        return n_best
+    q = n_best if n_best < k else k - 1
+    while q > 0 and best_d[q - 1] > d2:
+        best_d[q], best_i[q] = best_d[q - 1], best_i[q - 1]
+        q -= 1
+    best_d[q], best_i[q] = d2, r
+    return min(n_best + 1, k)
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - compiled
+    """``out[:, g]``: per row of ``values``, the median over the ``k`` stars of
+    ``idx`` nearest to each star ``g`` of ``good``.
+
+    ``idx`` sorted by x (positionless ones last, at infinite distance): each
+    star scans outwards from its own x until the column distance alone
+    exceeds its k-th nearest.
+    """
+    m = idx.size
+    xs = x[idx]
+    best_d = np.empty(k)
+    best_i = np.empty(k, np.int64)
+    vals = np.empty(k)
+    n_pos = 0
+    while n_pos < m and xs[n_pos] < math.inf:
+        n_pos += 1
+    for g in good:
+        n_best = 0
+        hi = np.searchsorted(xs[:n_pos], x[g])
+        lo = hi - 1
+        while lo >= 0 or hi < n_pos:
+            if hi < n_pos and (lo < 0 or xs[hi] - x[g] <= x[g] - xs[lo]):
+                q = hi
+                hi += 1
+            else:
+                q = lo
+                lo -= 1
+            dx2 = (x[g] - xs[q]) ** 2
+            if n_best == k and dx2 > best_d[k - 1]:
+                break  # every farther column is farther still
+            r = idx[q]
+            d2 = dx2 + (y[g] - y[r]) ** 2
+            n_best = _insert(best_d, best_i, n_best, d2 if d2 < math.inf else math.inf, r)
+        for q in range(n_pos, m):
+            n_best = _insert(best_d, best_i, n_best, math.inf, idx[q])
+        for row in range(values.shape[0]):
+            for q in range(k):  # insertion sort: k is a handful
+                val = values[row, best_i[q]]
+                p = q
+                while p > 0 and vals[p - 1] > val:
+                    vals[p] = vals[p - 1]
+                    p -= 1
+                vals[p] = val
+            out[row, g] = 0.5 * (vals[(k - 1) // 2] + vals[k // 2])
+
+
 def _local_reference(x: NDArray, y: NDArray, values: NDArray, ref: NDArray[np.bool_]) -> NDArray:
     """Per star, the median of ``values`` (rows: quantities) over its nearest
     reference stars (0 where there are too few), shape of ``values``."""
@@ -367,15 +428,14 @@ def _local_reference(x: NDArray, y: NDArray, values: NDArray, ref: NDArray[np.bo
     k = min(_REFERENCE_K, idx.size)
     good = np.flatnonzero(np.isfinite(x) & np.isfinite(y))
     if good.size * idx.size <= _BRUTE_FORCE_PAIRS:
-        # A few hundred stars: the distance matrix is faster than a tree.
-        d2 = (x[good, None] - x[None, idx]) ** 2 + (y[good, None] - y[None, idx]) ** 2
-        nn = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < idx.size else None
-        nn = idx[nn] if nn is not None else np.broadcast_to(idx, (good.size, k))
-    else:
-        _, nn = cKDTree(np.column_stack([x[idx], y[idx]])).query(
-            np.column_stack([x[good], y[good]]), k=k
-        )
-        nn = idx[np.asarray(nn).reshape(good.size, k)]
+        # A few hundred stars: a compiled sweep along x beats a tree.
+        by_x = idx[np.argsort(np.where(np.isfinite(y[idx]), x[idx], np.nan), kind="stable")]
+        _nearest_medians(x, y, values, by_x, good, k, out)
+        return out
+    _, nn = cKDTree(np.column_stack([x[idx], y[idx]])).query(
+        np.column_stack([x[good], y[good]]), k=k
+    )
+    nn = idx[np.asarray(nn).reshape(good.size, k)]
     srt = np.sort(values[:, nn], axis=2)  # a sort of 9 beats np.median's overhead
     out[:, good] = 0.5 * (srt[..., (k - 1) // 2] + srt[..., k // 2])
     return out
