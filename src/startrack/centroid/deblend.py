@@ -19,13 +19,13 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from startrack.centroid.background import Background
 from startrack.centroid.deblend_kernels import (
     CONVERGED_PX,
     bare_passes,
     distinct_candidates,
+    pairs_within,
     quantile_linear,
     residual_peaks,
     subtract_models,
@@ -46,10 +46,18 @@ __all__ = [
 
 def close_pairs(stamps: Stamps, psf_sigma_px: float) -> NDArray[np.int64]:
     """Pairs ``(i, j)``, shape (K, 2), of stamps whose centres are close enough for
-    one star's model to reach into the other's stamp (``half + 3 s_e``)."""
+    one star's model to reach into the other's stamp (``half + 3 s_e``), sorted."""
     reach = stamps.half_px + 3.0 * math.sqrt(psf_sigma_px**2 + PIXEL_VAR)
-    centres = np.column_stack([stamps.x_px, stamps.y_px]).astype(float)
-    return cKDTree(centres).query_pairs(reach, output_type="ndarray").reshape(-1, 2)
+    x = np.asarray(stamps.x_px, dtype=np.float64)
+    y = np.asarray(stamps.y_px, dtype=np.float64)
+    order = np.argsort(x, kind="stable")
+    out = np.empty((4 * x.size, 2), np.int64)
+    n = pairs_within(x, y, order, reach, out)
+    if n > out.shape[0]:
+        out = np.empty((n, 2), np.int64)
+        pairs_within(x, y, order, reach, out)
+    out = out[:n]
+    return out[np.lexsort((out[:, 1], out[:, 0]))]
 
 
 def _merge(out: MethodResult, targets: NDArray, again: MethodResult) -> MethodResult:

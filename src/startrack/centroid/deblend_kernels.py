@@ -6,7 +6,9 @@
   deblending with the bare IWCoG fixed point;
 * :func:`residual_peaks` -- per stamp, the most significant peak of the
   filtered residual (stamp minus every model) away from the star itself;
-* :func:`quantile_linear` -- numpy's default (linear) quantile of a sample.
+* :func:`quantile_linear` -- numpy's default (linear) quantile of a sample;
+* :func:`pairs_within` -- the stamps close enough to reach each other (a
+  sweep along x: a few hundred stars cost less than building a k-d tree).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ __all__ = [
     "CONVERGED_PX",
     "bare_passes",
     "distinct_candidates",
+    "pairs_within",
     "quantile_linear",
     "residual_peaks",
     "subtract_models",
@@ -290,3 +293,29 @@ def distinct_candidates(nx, ny, known_x, known_y):  # pragma: no cover - compile
             keep[n_keep] = j
             n_keep += 1
     return keep[:n_keep]
+
+
+@numba.njit(cache=True, nogil=True)
+def pairs_within(x, y, order, reach, out):  # pragma: no cover - compiled
+    """Pairs ``(i, j)``, ``i < j``, of points closer than ``reach`` (``d <= reach``).
+
+    ``order``: the points sorted by ``x``; a sweep along x stops at the
+    first point farther in x alone.  Writes up to ``out.shape[0]`` pairs into
+    ``out`` and returns how many there are (call again with room for all).
+    """
+    r2 = reach * reach
+    n = order.size
+    k = 0
+    for p in range(n):
+        i = order[p]
+        for q in range(p + 1, n):
+            j = order[q]
+            dx = x[j] - x[i]
+            if dx > reach:
+                break
+            dy = y[j] - y[i]
+            if dx * dx + dy * dy <= r2:
+                if k < out.shape[0]:
+                    out[k, 0], out[k, 1] = min(i, j), max(i, j)
+                k += 1
+    return k
