@@ -442,6 +442,21 @@ def accuracy_table(acc: dict, names: list[str], labels: dict[str, str]) -> list[
     return lines
 
 
+def issue_target_lines(one: dict) -> list[str]:
+    """Issue 16's figure: find_stars (IWCoG) over tetra3rs, one thread, same run."""
+    cpu, wall = one["median_cpu_ms"], one["median_ms"]
+    lines = [
+        "Issue 16 target, `find_stars` (detection + IWCoG) <= tetra3rs `extract_centroids` "
+        "on the same frames, one thread each (this run, medians):\n",
+        "| tetra3rs | find_stars / tetra3rs, CPU | find_stars / tetra3rs, wall | met |",
+        "|---|---:|---:|---|",
+    ]
+    for label, key in (("defaults", "t3_default"), ("tuned detection", "t3_tuned")):
+        rc, rw = cpu["iwcog"] / cpu[key], wall["iwcog"] / wall[key]
+        lines.append(f"| {label} | {rc:.2f} | {rw:.2f} | {'yes' if rc <= 1.0 else 'no'} |")
+    return lines
+
+
 def settings_text(settings: dict) -> str:
     return ", ".join(f"`{k}={v!r}`" for k, v in settings.items()) or "(defaults)"
 
@@ -501,7 +516,7 @@ def driver(args) -> int:
         ("detection alone (background + filter + label + maxima)", "detect", ""),
         ("detection + CoG", "cog", ""),
         ("detection + WCoG", "wcog", ""),
-        ("detection + IWCoG (default)", "iwcog", "<= 10 ms"),
+        ("detection + IWCoG (default)", "iwcog", "<= tetra3rs (both); ~11 ms budget"),
         ("detection + Gaussian fit, all stars", "gauss", ""),
         ("detection + Gaussian fit of 30 stars", "gauss30", "<= 30 ms"),
         ("tetra3rs `extract_centroids`, defaults", "t3_default", "peer"),
@@ -515,6 +530,8 @@ def driver(args) -> int:
             f"| {label} | {m1:.1f} | {m1 / b1:.2f} | {p1:.1f} | {p1 / c1:.2f} | {ma:.1f} | "
             f"{ma / ba:.2f} | {target} |"
         )
+    lines.append("")
+    lines += issue_target_lines(one)
     lines.append("")
     lines.append(
         "Warm-up (`startrack warmup` in a fresh process, threads pinned): with an empty numba "
