@@ -233,6 +233,38 @@ def _mesh_at(level, noise, by, bx, x, y, out):  # pragma: no cover - compiled
         out[1, k] = (1.0 - ty) * top + ty * bottom
 
 
+@numba.njit(cache=True, nogil=True)
+def _median_filter_odd(mesh, size, out):  # pragma: no cover - compiled
+    """``scipy.ndimage.median_filter(mesh, size, mode="nearest")`` for an odd
+    ``size``: the middle value of each edge-extended window (the same values)."""
+    ny, nx = mesh.shape
+    r = size // 2
+    win = np.empty(size * size)
+    for j in range(ny):
+        for i in range(nx):
+            k = 0
+            for a in range(-r, r + 1):
+                row = mesh[min(max(j + a, 0), ny - 1)]
+                for b in range(-r, r + 1):
+                    val = row[min(max(i + b, 0), nx - 1)]
+                    p = k  # insertion sort: a window is a handful of values
+                    while p > 0 and win[p - 1] > val:
+                        win[p] = win[p - 1]
+                        p -= 1
+                    win[p] = val
+                    k += 1
+            out[j, i] = win[k // 2]
+
+
+def _median_filter(mesh: NDArray[np.float64], size: int) -> NDArray[np.float64]:
+    """Median filter of a box mesh over ``size`` x ``size`` boxes, edges extended."""
+    if size % 2 == 0:
+        return ndimage.median_filter(mesh, size=size, mode="nearest")
+    out = np.empty_like(mesh)
+    _median_filter_odd(mesh, size, out)
+    return out
+
+
 def _box_stats(
     image: NDArray, ny: int, nx: int, by: int, bx: int, step: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -296,8 +328,8 @@ def estimate_background(
     step = max(1, min(step_px, by // 4, bx // 4))
     mean, std = _box_stats(img, ny, nx, by, bx, step)
     if filter_boxes > 1 and (ny > 1 or nx > 1):
-        mean = ndimage.median_filter(mean, size=filter_boxes, mode="nearest")
-        std = ndimage.median_filter(std, size=filter_boxes, mode="nearest")
+        mean = _median_filter(mean, filter_boxes)
+        std = _median_filter(std, filter_boxes)
     # The median filter has already removed the boxes a bright star or a
     # nebula pulled away; the global values are the medians of the mesh.
     level, noise = float(np.median(mean)), float(np.median(std))

@@ -60,6 +60,17 @@ def _interp_index(n: int, box: int, boxes: int) -> tuple[NDArray, NDArray, NDArr
     return i0, i1, f - i0
 
 
+@numba.njit(cache=True, nogil=True)
+def _mesh_along_columns(level, noise, cx0, cx1, tx, clip, levx, cutx):  # pragma: no cover
+    """Each mesh row's level interpolated along the columns and the clip (the
+    nearest box's noise times ``clip``), in float64 and stored as float32."""
+    for j in range(level.shape[0]):
+        for c in range(tx.size):
+            t = tx[c]
+            levx[j, c] = (1.0 - t) * level[j, cx0[c]] + t * level[j, cx1[c]]
+            cutx[j, c] = clip * (noise[j, cx0[c]] if t < 0.5 else noise[j, cx1[c]])
+
+
 @numba.njit(cache=True, nogil=True, fastmath=True)
 def _line_sums(
     image, levx, cutx, ry0, ry1, ty, row_sum, row_n, col_sum, col_n
@@ -135,11 +146,9 @@ def row_column_pattern(image: NDArray, background: Background) -> ReadoutPattern
     cx0, cx1, tx = _interp_index(w, background.box_x_px, nx)
     rows = np.zeros((2, h), np.float32)
     cols = np.zeros((2, w), np.float32)
-    # C order (the fancy indexing gives Fortran order): the kernel's rows vectorise.
-    levx = np.ascontiguousarray((1.0 - tx) * level[:, cx0] + tx * level[:, cx1], np.float32)
-    cutx = np.ascontiguousarray(
-        _CLIP_SIGMA * np.where(tx < 0.5, noise[:, cx0], noise[:, cx1]), np.float32
-    )
+    levx = np.empty((ny, w), np.float32)
+    cutx = np.empty((ny, w), np.float32)
+    _mesh_along_columns(level, noise, cx0, cx1, tx, _CLIP_SIGMA, levx, cutx)
     _line_sums(
         np.ascontiguousarray(image),
         levx,
