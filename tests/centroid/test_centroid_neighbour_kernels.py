@@ -1,0 +1,83 @@
+"""The compiled neighbour searches and mesh filter against brute-force references.
+
+Close stamp pairs (:func:`~startrack.centroid.deblend.close_pairs`), the
+local PSF reference of the companion term (the median over the nearest
+reference stars) and the background mesh's median filter are checked
+against numpy/scipy written out in the test: a full distance matrix, a
+per-star sort of the distances with ``np.median``, ``ndimage.median_filter``.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from startrack.centroid.background import _median_filter
+from startrack.centroid.deblend import close_pairs
+from startrack.centroid.stamps import PIXEL_VAR
+from startrack.centroid.uncertainty import _local_reference
+
+
+@pytest.mark.parametrize(("n", "seed"), [(0, 0), (1, 1), (2, 2), (300, 3), (2000, 4)])
+def test_close_pairs_match_distance_matrix(n, seed):
+    rng = np.random.default_rng(seed)
+    x = rng.integers(0, 512, n)
+    y = rng.integers(0, 512, n)
+    x[: n // 5] = x[n // 5 : 2 * (n // 5)]  # equal columns: the sweep's ties
+    stamps = SimpleNamespace(x_px=x, y_px=y, half_px=4)
+    psf = 0.8
+    reach = 4 + 3.0 * np.sqrt(psf**2 + PIXEL_VAR)
+    d2 = (x[:, None] - x[None, :]) ** 2 + (y[:, None] - y[None, :]) ** 2
+    i, j = np.nonzero(np.triu(d2 <= reach**2, k=1))
+    got = close_pairs(stamps, psf)
+    assert got.shape == (i.size, 2)
+    np.testing.assert_array_equal(got, np.column_stack([i, j]))  # sorted (i, j), i < j
+
+
+def _brute_reference(x, y, values, ref, k):
+    """Per star, the median of each row of ``values`` over its k nearest references."""
+    idx = np.flatnonzero(ref & np.isfinite(values).all(axis=0))
+    out = np.zeros_like(values)
+    for g in np.flatnonzero(np.isfinite(x) & np.isfinite(y)):
+        d2 = (x[idx] - x[g]) ** 2 + (y[idx] - y[g]) ** 2
+        near = idx[np.argsort(np.where(np.isfinite(d2), d2, np.inf), kind="stable")[:k]]
+        out[:, g] = np.median(values[:, near], axis=1)
+    return out
+
+
+@pytest.mark.parametrize(("n", "n_ref"), [(400, 100), (400, 6), (60, 9), (500, 300)])
+def test_local_reference_matches_sorted_distances(n, n_ref):
+    rng = np.random.default_rng(n + n_ref)
+    x = rng.uniform(0, 1024, n)
+    y = rng.uniform(0, 1024, n)
+    x[3] = np.nan  # a star without a position: no value
+    y[7] = np.nan
+    values = rng.normal(size=(3, n))
+    values[1, 5] = np.nan  # never a reference
+    ref = np.zeros(n, dtype=bool)
+    ref[rng.choice(n, n_ref, replace=False)] = True
+    ref[[3, 7]] = True  # positionless references come last (at infinite distance)
+    got = _local_reference(x, y, values, ref)
+    np.testing.assert_allclose(got, _brute_reference(x, y, values, ref, 9), rtol=0, atol=1e-15)
+    assert np.all(got[:, [3, 7]] == 0.0)
+
+
+def test_local_reference_needs_five_references():
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(0, 100, (2, 20))
+    ref = np.zeros(20, dtype=bool)
+    ref[:4] = True
+    assert np.all(_local_reference(x, y, rng.normal(size=(3, 20)), ref) == 0.0)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 6), (4, 7), (16, 16), (33, 40)])
+@pytest.mark.parametrize("size", [1, 2, 3, 5])
+def test_mesh_median_filter_matches_ndimage(shape, size):
+    rng = np.random.default_rng(shape[0] * 100 + shape[1])
+    mesh = rng.normal(100.0, 3.0, size=shape)
+    mesh.ravel()[::3] = 100.0  # ties
+    expected = ndimage.median_filter(mesh, size=size, mode="nearest")
+    np.testing.assert_array_equal(_median_filter(mesh, size), expected)
