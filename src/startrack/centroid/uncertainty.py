@@ -84,7 +84,7 @@ ALL_TERMS = ("prnu", "residual", "companion", "floor")
 
 # Bright, clean stars that set the local PSF anisotropy (SNR, how many, at least).
 _REFERENCE_SNR, _REFERENCE_K, _REFERENCE_MIN = 30.0, 9, 5
-# Up to this many star x reference pairs a distance matrix beats a k-d tree.
+# Up to this many star x reference pairs a compiled sweep beats a k-d tree.
 _BRUTE_FORCE_PAIRS = 200_000
 # Weighted moments saturate at the weight's own variance: cap the inversion.
 _MAX_MOMENT_FRACTION = 0.95
