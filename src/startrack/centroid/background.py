@@ -117,13 +117,15 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
 
     Exact order statistics without a sort: one pass for the box minimum, one
     to count the levels above it (the last bin collects everything beyond
-    :data:`_HIST_LEVELS`), then the occupied levels.  A box whose 84.13 %
-    point or clip range reaches the overflow bin is sorted instead.
+    :data:`_HIST_LEVELS`), then the levels up to the clip range only.  The
+    histogram is cleared level by level, or sample by sample when the
+    sample spans more levels than it has values (a star in a filtered
+    image).  A box whose 84.13 % point or clip range reaches the overflow
+    bin is sorted instead.
     """
     n = sy * sx
     k16, k50, k84 = _ranks(n)
     top = _HIST_LEVELS
-    cnt = np.zeros(top + 1, np.int64)
     buf = np.empty(n, np.float64)
     sample = np.empty(n, np.int64)
     sub = np.zeros((4, top + 1), np.int64)
@@ -148,13 +150,10 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
                 v = min(sample[k] - lo, top)
                 sub[0, v] += 1
                 hi = max(hi, v)
-            for v in range(hi + 1):
-                cnt[v] = sub[0, v] + sub[1, v] + sub[2, v] + sub[3, v]
-            sub[:, : hi + 1] = 0
             c = 0
             p16 = p50 = p84 = -1
             for v in range(top + 1):
-                c += cnt[v]
+                c += sub[0, v] + sub[1, v] + sub[2, v] + sub[3, v]
                 if p16 < 0 and c > k16:
                     p16 = v
                 if p50 < 0 and c > k50:
@@ -167,8 +166,21 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
             reach = math.floor(3.0 * sigma0)
             first = max(0, p50 - reach)
             last = p50 + reach
+            m0 = m1 = m2 = 0.0
+            if last < top:
+                for v in range(first, last + 1):
+                    d = float(v - p50)
+                    cv = sub[0, v] + sub[1, v] + sub[2, v] + sub[3, v]
+                    m0 += cv
+                    m1 += cv * d
+                    m2 += cv * d * d
+            if hi < n:
+                sub[:, : hi + 1] = 0
+            else:
+                for k in range(n):
+                    v = min(sample[k] - lo, top)
+                    sub[0, v] = sub[1, v] = sub[2, v] = sub[3, v] = 0
             if last >= top:
-                cnt[: hi + 1] = 0
                 k = 0
                 for a in range(sy):
                     for b in range(sx):
@@ -176,13 +188,6 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
                         k += 1
                 mean[j, i], std[j, i] = _sorted_stats(np.sort(buf))
                 continue
-            m0 = m1 = m2 = 0.0
-            for v in range(first, last + 1):
-                d = float(v - p50)
-                m0 += cnt[v]
-                m1 += cnt[v] * d
-                m2 += cnt[v] * d * d
-            cnt[: hi + 1] = 0
             mean[j, i], std[j, i] = _clipped_stats(m0, m1, m2, float(p50 + lo))
 
 
@@ -226,6 +231,38 @@ def _mesh_at(level, noise, by, bx, x, y, out):  # pragma: no cover - compiled
         top = (1.0 - tx) * noise[i0, j0] + tx * noise[i0, j1]
         bottom = (1.0 - tx) * noise[i1, j0] + tx * noise[i1, j1]
         out[1, k] = (1.0 - ty) * top + ty * bottom
+
+
+@numba.njit(cache=True, nogil=True)
+def _median_filter_odd(mesh, size, out):  # pragma: no cover - compiled
+    """``scipy.ndimage.median_filter(mesh, size, mode="nearest")`` for an odd
+    ``size``: the middle value of each edge-extended window (the same values)."""
+    ny, nx = mesh.shape
+    r = size // 2
+    win = np.empty(size * size)
+    for j in range(ny):
+        for i in range(nx):
+            k = 0
+            for a in range(-r, r + 1):
+                row = mesh[min(max(j + a, 0), ny - 1)]
+                for b in range(-r, r + 1):
+                    val = row[min(max(i + b, 0), nx - 1)]
+                    p = k  # insertion sort: a window is a handful of values
+                    while p > 0 and win[p - 1] > val:
+                        win[p] = win[p - 1]
+                        p -= 1
+                    win[p] = val
+                    k += 1
+            out[j, i] = win[k // 2]
+
+
+def _median_filter(mesh: NDArray[np.float64], size: int) -> NDArray[np.float64]:
+    """Median filter of a box mesh over ``size`` x ``size`` boxes, edges extended."""
+    if size % 2 == 0:
+        return ndimage.median_filter(mesh, size=size, mode="nearest")
+    out = np.empty_like(mesh)
+    _median_filter_odd(mesh, size, out)
+    return out
 
 
 def _box_stats(
@@ -291,8 +328,8 @@ def estimate_background(
     step = max(1, min(step_px, by // 4, bx // 4))
     mean, std = _box_stats(img, ny, nx, by, bx, step)
     if filter_boxes > 1 and (ny > 1 or nx > 1):
-        mean = ndimage.median_filter(mean, size=filter_boxes, mode="nearest")
-        std = ndimage.median_filter(std, size=filter_boxes, mode="nearest")
+        mean = _median_filter(mean, filter_boxes)
+        std = _median_filter(std, filter_boxes)
     # The median filter has already removed the boxes a bright star or a
     # nebula pulled away; the global values are the medians of the mesh.
     level, noise = float(np.median(mean)), float(np.median(std))
