@@ -1,6 +1,6 @@
 """Digital twin (issue 15): ``startrack twin`` on each of the 8 ESA frames, time and fidelity.
 
-Run: ``.venv/bin/python benchmarks/twin.py [--repeats N] [--figures]``.
+Run: ``.venv/bin/python benchmarks/twin.py [--repeats N] [--seeds N] [--figures]``.
 
 Frames: ``../shared/realsky/*.tiff``; camera from ``calibrate sky`` on the 8
 frames; gain by photon transfer over them.  Every thread pool is pinned to
@@ -43,7 +43,7 @@ from startrack.centroid import find_stars  # noqa: E402
 from startrack.fileio import atomic_write_text  # noqa: E402
 from startrack.frames import read_frame  # noqa: E402
 from startrack.identify import IdentifyConfig, identify  # noqa: E402
-from startrack.twin import digital_twin, photon_transfer_of_images  # noqa: E402
+from startrack.twin import TwinConfig, digital_twin, photon_transfer_of_images  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 FRAMES_DIR = HERE.parent.parent / "shared" / "realsky"
@@ -61,6 +61,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=3, help="timed runs per frame (3)")
     p.add_argument("--figures", action="store_true", help="also write the docs/images PNG")
+    p.add_argument(
+        "--seeds", type=int, default=5, help="twin seeds for the detected counts' spread (5)"
+    )
     args = p.parse_args()
     paths = sorted(FRAMES_DIR.glob("*.tiff"))
     if len(paths) != 8:
@@ -75,7 +78,7 @@ def main() -> None:
         max_time_s=IDENTIFY_MAX_TIME_S,
     )
     digital_twin(frames[0], camera, photon_transfer=ptc)  # warm-up
-    rows = []
+    rows, seeds = [], []
     for path, frame in zip(paths, frames, strict=True):
         t_twin, c_twin, c_base = [], [], []
         twin = None
@@ -86,6 +89,13 @@ def main() -> None:
             _, dc, _ = _timed(lambda f=frame: identify(find_stars(f), camera, config=config))
             c_base.append(dc)
         c = twin.comparison()
+        counts = [c["n_detected"]["twin"]] + [
+            digital_twin(
+                frame, camera, photon_transfer=ptc, config=TwinConfig(seed=seed)
+            ).comparison()["n_detected"]["twin"]
+            for seed in range(1, args.seeds)
+        ]
+        seeds.append((path.name, c["n_detected"]["real"], counts, twin.faint_stars))
         med = statistics.median
         rows.append((path.name, med(t_twin), med(c_twin), med(c_base), c, twin))
         print(path.name, f"{rows[-1][1]:.2f} s wall, {rows[-1][2]:.2f} s CPU", flush=True)
@@ -119,6 +129,39 @@ def main() -> None:
             f"{100 * c['background_adu']['relative']:+.2f} % | "
             f"{100 * c['noise_adu']['relative']:+.2f} % | {twin.n_faint_stars} |"
         )
+    lines += [
+        "",
+        f"Detected stars over {args.seeds} twin seeds (0-{args.seeds - 1}; noise, faint-star "
+        "positions and the rounding of their numbers), and the faint-star model's field: "
+        "galactic latitude, Hipparcos survey limit (earlier than G5 / G5 and later) and the "
+        "catalog stars that scale the counts.",
+        "",
+        "| frame | b deg | survey limit V | scaling stars | real | twin (seeds) | "
+        "relative min / median / max | all seeds within 15 % |",
+        "|---|---:|---:|---:|---:|---|---:|---|",
+    ]
+    for name, real, counts, faint in seeds:
+        rel = sorted(100 * (n / real - 1) for n in counts)
+        lines.append(
+            f"| {name[18:-10]} | {faint.galactic_b_deg:+.1f} | "
+            f"{faint.survey_limit_v_mag[0]:.2f} / {faint.survey_limit_v_mag[1]:.2f} | "
+            f"{faint.n_normalise} | {real:.0f} | {', '.join(f'{n:.0f}' for n in counts)} | "
+            f"{rel[0]:+.1f} / {statistics.median(rel):+.1f} / {rel[-1]:+.1f} % | "
+            f"{'yes' if max(abs(r) for r in rel) < 15 else 'no'} |"
+        )
+    per_seed = [
+        sum(abs(counts[k] / real - 1) < 0.15 for _, real, counts, _ in seeds)
+        for k in range(args.seeds)
+    ]
+    lines += [
+        "",
+        f"- frames within 15 % per seed: {', '.join(map(str, per_seed))} of {len(seeds)}; "
+        f"all 8 frames together per seed: "
+        + ", ".join(
+            f"{100 * (sum(c[k] for _, _, c, _ in seeds) / sum(r for _, r, _, _ in seeds) - 1):+.1f} %"
+            for k in range(args.seeds)
+        ),
+    ]
     med_t = statistics.median(r[1] for r in rows)
     med_c = statistics.median(r[2] for r in rows)
     worst_c = max(r[2] for r in rows)

@@ -22,8 +22,8 @@ height_px = 768
 pitch_mm = 0.0069
 f_mm = 35.0
 """
-#: Fields this close to the galactic plane, deg: there the twin's faint stars, drawn
-#: from all-sky average counts, fall short (docs/twin.md).
+#: Fields this close to the galactic plane, deg: there Hipparcos's survey limit is lowest
+#: and most of the twin's detected stars beyond it are the faint-star model's.
 MILKY_WAY_B_DEG = 10.0
 
 
@@ -84,35 +84,40 @@ def _galactic_latitude_deg(twin) -> float:
 
 
 def test_twin_detected_counts(esa_twins):
-    """Detected stars within 15 % on the fields away from the galactic plane (together).
+    """Detected stars per frame within 15 % (plus 3 sigma of the twin's draw), and together.
 
-    On the three within 10 deg of it (galactic latitude -7, -4 and +10 deg) the
-    twin shows 15-26 % fewer stars (reported, not hidden): checked there against
-    30 %.  Without the faint stars beyond the catalog's completeness it falls
-    27-31 % short on those.
+    The faint stars follow Hipparcos's survey limit at each field's latitude
+    and colour (docs/twin.md).  A twin is one draw of its noise, its faint
+    stars' positions and the rounding of their numbers: its count scatters by
+    4-9 % between seeds on these 45-330-star frames (docs/twin.md, 5 seeds),
+    so a single frame is held to 15 % plus 3 sigma of sqrt(N_twin), and the 8
+    frames together (~1300 stars, 3 % scatter), and the three within 10 deg
+    of the galactic plane together (~700 stars, 4 %), to 15 % flat.
     """
     _, _, twins = esa_twins
-    real_off = twin_off = 0.0
+    real_all = twin_all = real_plane = twin_plane = 0.0
     for twin in twins:
         counts = twin.comparison()["n_detected"]
-        rel = counts["relative"]
-        plane = abs(_galactic_latitude_deg(twin)) < MILKY_WAY_B_DEG
-        # The twin's count is one Poisson draw of its faint stars and noise:
-        # sqrt(N_twin) / N_real is 6-10 % on these 44-280-star frames, so a
-        # single frame is held to 15 % plus 3 sigma of that draw, and the
-        # off-plane frames together (~540 stars, 4 % scatter) to 15 % flat.
         poisson = np.sqrt(max(counts["twin"], 1.0)) / counts["real"]
-        limit = 0.30 if plane else 0.15 + 3.0 * poisson
-        assert abs(rel) < limit, (twin.name, rel, limit)
+        assert abs(counts["relative"]) < 0.15 + 3.0 * poisson, (twin.name, counts)
         assert twin.n_faint_stars > 0
-        if not plane:
-            real_off += counts["real"]
-            twin_off += counts["twin"]
-    assert real_off > 0
-    assert abs(twin_off / real_off - 1.0) < 0.15, (twin_off, real_off)
+        faint = twin.faint_stars
+        assert faint.galactic_b_deg == pytest.approx(_galactic_latitude_deg(twin), abs=0.5)
+        real_all += counts["real"]
+        twin_all += counts["twin"]
+        if abs(faint.galactic_b_deg) < MILKY_WAY_B_DEG:
+            real_plane += counts["real"]
+            twin_plane += counts["twin"]
+    assert real_plane > 0
+    assert abs(twin_all / real_all - 1.0) < 0.15, (twin_all, real_all)
+    assert abs(twin_plane / real_plane - 1.0) < 0.15, (twin_plane, real_plane)
 
 
-@pytest.mark.xfail(reason="Milky Way fields 15-26 % short (docs/twin.md)", strict=True)
+@pytest.mark.xfail(
+    reason="4 fields 10-13 % short on average over seeds; one draw passes or not by seed "
+    "(docs/twin.md)",
+    strict=False,
+)
 def test_twin_detected_counts_all_within_15_percent(esa_twins):
     _, _, twins = esa_twins
     rel = np.array([t.comparison()["n_detected"]["relative"] for t in twins])

@@ -5,7 +5,8 @@ background (:mod:`.sensor`: gain by photon transfer, bias and read noise,
 sky, gradient and vignetting), its stars (:mod:`.measure`: attitude,
 identified stars, zero point and colour term, PSF width), renders the same
 field with those parameters (the catalog to its limit, plus the stars
-fainter than its completeness, :mod:`.faint`) and measures the twin the same
+fainter than its completeness, :mod:`.faint` with the counts and the Hipparcos
+survey limits of :mod:`.starcounts`) and measures the twin the same
 way; :mod:`.plots` draws the side-by-side comparison.  See ``docs/twin.md``.
 """
 

@@ -80,6 +80,8 @@ DEFAULT_EXPOSURE_S = 1.0
 _PSF_TOLERANCE = 0.02
 # ... and its measured zero point within this of the frame's, mag.
 _ZP_TOLERANCE_MAG = 0.02
+# The faint stars' random stream, apart from the render's noise (same seed).
+_FAINT_STREAM = 0xFA1
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -165,6 +167,8 @@ class Twin:
     n_faint_stars : int
         Stars added beyond the catalog's completeness.
     seconds : float
+    faint_stars : startrack.twin.faint.FaintStars or None
+        The faint-star model of the field (None with ``faint_stars`` off).
     """
 
     name: str
@@ -183,6 +187,7 @@ class Twin:
     rendered_zero_point_mag: float
     n_faint_stars: int
     seconds: float
+    faint_stars: Any = None
 
     def comparison(self) -> dict[str, dict[str, float]]:
         """Real, twin and their difference (relative or in mag) for each compared quantity."""
@@ -235,6 +240,9 @@ class Twin:
             },
             "epoch_jyear": self.epoch_jyear,
             "n_faint_stars": self.n_faint_stars,
+            "faint_stars": None
+            if self.faint_stars is None
+            else dataclasses.asdict(self.faint_stars),
             "real": self.real.to_dict(),
             "twin": self.twin.to_dict(),
             "comparison": self.comparison(),
@@ -292,27 +300,33 @@ def _scaled(psf: PSF, ratio: float) -> PSF:
     )
 
 
-def _twin_catalog(real: FrameMeasurement, camera: Camera, epoch_jyear: float):
-    """Catalog stars around the field at their instrumental magnitude ``Hp + c (B-V)``."""
+def _field_catalog(real: FrameMeasurement, camera: Camera, epoch_jyear: float):
+    """Catalog stars around the field (Hp, B-V), the cone's axis and radius."""
     from startrack.attitude import boresight_icrs
     from startrack.calibrate.sky.frames import catalog_at_epoch
-    from startrack.catalog import Catalog
 
     full = catalog_at_epoch(epoch_jyear)
+    axis = boresight_icrs(real.attitude)
     radius = math.radians(0.5 * camera.fov_diagonal_deg * 1.1 + 0.5)
-    sub = full[full.cone_indices(boresight_icrs(real.attitude), radius)]
-    bv = sub.bv_mag.copy()
+    return full[full.cone_indices(axis, radius)], axis, radius
+
+
+def _instrumental(catalog, colour_term: float):
+    """The catalog at instrumental magnitudes ``Hp + c (B-V)`` (the median B-V where none)."""
+    from startrack.catalog import Catalog
+
+    bv = catalog.bv_mag.copy()
     bv[~np.isfinite(bv)] = float(np.nanmedian(bv)) if np.any(np.isfinite(bv)) else 0.0
     return Catalog.from_arrays(
-        hip=sub.hip,
-        ra_rad=sub.ra_rad,
-        dec_rad=sub.dec_rad,
-        mag=sub.mag + real.zero_point.colour_term * bv,
-        pm_ra_mas_per_yr=sub.pm_ra_mas_per_yr,
-        pm_dec_mas_per_yr=sub.pm_dec_mas_per_yr,
-        parallax_mas=sub.parallax_mas,
-        bv_mag=sub.bv_mag,
-        epoch_jyear=sub.epoch_jyear,
+        hip=catalog.hip,
+        ra_rad=catalog.ra_rad,
+        dec_rad=catalog.dec_rad,
+        mag=catalog.mag + colour_term * bv,
+        pm_ra_mas_per_yr=catalog.pm_ra_mas_per_yr,
+        pm_dec_mas_per_yr=catalog.pm_dec_mas_per_yr,
+        parallax_mas=catalog.parallax_mas,
+        bv_mag=catalog.bv_mag,
+        epoch_jyear=catalog.epoch_jyear,
         name="twin",
     )
 
@@ -410,14 +424,25 @@ def digital_twin(
         vignetting=shape.vignetting,
         pitch_mm=camera.pitch_mm,
     )
-    catalog = _twin_catalog(real, camera, epoch)
-    n_faint = 0
+    field, axis, radius = _field_catalog(real, camera, epoch)
+    colour_term = real.zero_point.colour_term
+    faint = None
     if cfg.faint_stars:
         from startrack.twin.faint import add_faint_stars
 
-        catalog, n_faint = add_faint_stars(
-            catalog, real, camera, noise_adu=background.noise_adu, rng=cfg.seed
+        # Stars to where their flux is twice the background noise: far below detection.
+        faint_limit = real.zero_point.zero_point_mag - 2.5 * math.log10(
+            max(2.0 * background.noise_adu, 1e-9)
         )
+        field, faint = add_faint_stars(
+            field,
+            axis_icrs=axis,
+            radius_rad=radius,
+            faint_limit_mag=faint_limit,
+            colour_term=colour_term,
+            rng=np.random.default_rng((cfg.seed, _FAINT_STREAM)),
+        )
+    catalog = _instrumental(field, colour_term)
     tuned_psf = cfg.psf is None
     psf = cfg.psf or _fitted_psf(real, camera, cfg)
     zero_point = real.zero_point.zero_point_mag
@@ -470,6 +495,7 @@ def digital_twin(
         epoch_jyear=epoch,
         psf=psf,
         rendered_zero_point_mag=zero_point,
-        n_faint_stars=n_faint,
+        n_faint_stars=0 if faint is None else faint.n_added,
+        faint_stars=faint,
         seconds=time.perf_counter() - t0,
     )
