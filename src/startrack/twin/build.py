@@ -52,6 +52,7 @@ from startrack.render import (
     RenderConfig,
     Renderer,
 )
+from startrack.twin.faint import FaintStars, add_faint_stars
 from startrack.twin.measure import FWHM_PER_SIGMA, FrameMeasurement, measure_frame
 from startrack.twin.sensor import (
     BackgroundShape,
@@ -187,7 +188,7 @@ class Twin:
     rendered_zero_point_mag: float
     n_faint_stars: int
     seconds: float
-    faint_stars: Any = None
+    faint_stars: FaintStars | None = None
 
     def comparison(self) -> dict[str, dict[str, float]]:
         """Real, twin and their difference (relative or in mag) for each compared quantity."""
@@ -428,8 +429,6 @@ def digital_twin(
     colour_term = real.zero_point.colour_term
     faint = None
     if cfg.faint_stars:
-        from startrack.twin.faint import add_faint_stars
-
         # Stars to where their flux is twice the background noise: far below detection.
         faint_limit = real.zero_point.zero_point_mag - 2.5 * math.log10(
             max(2.0 * background.noise_adu, 1e-9)
