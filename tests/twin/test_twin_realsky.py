@@ -114,9 +114,10 @@ def test_twin_detected_counts(esa_twins):
 
 
 @pytest.mark.xfail(
-    reason="4 fields 10-13 % short on average over seeds; one draw passes or not by seed "
+    reason="the default seed leaves one field 15-18 % short; 4 fields 10-13 % short on "
+    "average over seeds "
     "(docs/twin.md)",
-    strict=False,
+    strict=True,
 )
 def test_twin_detected_counts_all_within_15_percent(esa_twins):
     _, _, twins = esa_twins
