@@ -124,15 +124,13 @@ RECOVERY_PSFS = {
     "name",
     [
         "gaussian",
-        # Measured 2.2-5.9 % (Moffat) and 3.7-4.1 % (optical), in
-        # docs/render.md.  Strict: a fix that reaches 2 % must say so.
-        pytest.param(
-            "moffat",
-            marks=pytest.mark.xfail(strict=True, reason="2.2-5.9 % > 2 % (docs/render.md)"),
-        ),
+        "moffat",
+        # Measured 3.4-3.9 % (docs/render.md): the star positions and the PSF of a
+        # sharp-edged spot trade a pixel-phase-periodic warp the images cannot
+        # tell apart.  Strict: a fix that reaches 2 % must say so.
         pytest.param(
             "optical",
-            marks=pytest.mark.xfail(strict=True, reason="3.7-4.1 % > 2 % (docs/render.md)"),
+            marks=pytest.mark.xfail(strict=True, reason="3.4-3.9 % > 2 % (docs/render.md)"),
         ),
     ],
 )

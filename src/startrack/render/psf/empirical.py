@@ -16,24 +16,32 @@ detector pixels.  Two builders (Anderson & King 2000's effective PSF):
   linalg.spsolve`` on the normal equations), alternating with per-star
   Gauss-Newton fits of position, flux and a local background; the PSF
   vanishes outside the cutout's inscribed circle (which fixes the
-  background/pedestal degeneracy) and is re-centred on its centroid after
-  each pass (which fixes the shift one).  A curvature penalty is annealed
-  from strong (1e2 of the data's weight) to weak (1e-2) over the passes:
-  with a weak one from the start the PSF absorbs part of every star's
-  initial position error and the alternation stalls (noiseless stars with
-  0.05 px start errors: 2 % of the peak off, against 0.1 % annealed).
-  Pixels off the model by more than 5 sigma (cosmic rays, hot pixels) and
-  stars fitting far worse than the rest (unseen blends) are dropped.
+  background/pedestal degeneracy) and is re-centred on its windowed
+  centroid after each pass (which fixes the shift one; the window keeps the
+  noisy far wings out of it).  A curvature penalty is annealed from strong
+  (1e2 of the data's weight) to weak (1e-2) over the passes: with a weak one
+  from the start the PSF absorbs part of every star's initial position
+  error and the alternation stalls (noiseless stars with 0.05 px start
+  errors: 2 % of the peak off, against 0.1 % annealed).  The last solve
+  uses the penalty two-fold cross-validation over the stars prefers (a
+  smooth PSF wants a strong one, a sharp-edged spot a weak one).  Shot
+  noise is weighted from the model, not the data.  Pixels off the model by
+  more than 5 sigma (cosmic rays, hot pixels) and stars fitting far worse
+  than the rest (unseen blends) are dropped, once the penalty is weak.
 * ``"epsfbuilder"`` -- photutils' ``EPSFBuilder`` (iterative stacking of the
   stars' residuals, each deposited at the nearest oversampled sample, with
   a smoothing kernel); slower, and no better here.
 
-Measured on rendered frames of the default detector (largest difference
-from the rendering effective PSF, in units of its peak; ``docs/render.md``):
-a Gaussian of sigma 1.2 px 0.8-1.1 % from 4-8 frames; a Moffat (FWHM 3 px,
-beta 4) 2-6 %; the default defocused optical PSF 3.7-4.1 % (EPSFBuilder
-4.6 %): a sharp-edged spot needs more samples per pixel than the stars
-constrain.
+Measured on 8 rendered frames of the default detector (largest difference
+from the rendering effective PSF within 5 px, in units of its peak;
+``docs/render.md``): a Gaussian of sigma 1.2 px 0.7-1.4 %, a Moffat (FWHM 3 px,
+beta 4) 1.8-1.9 %, the default defocused optical PSF 3.4-3.9 % (seeds 11, 21).  The last is a
+degeneracy, not noise: with free star positions an effective PSF is
+defined only up to a warp periodic in the pixel phase (each star's position
+moved by ``delta(phase)``, the PSF by the same at that phase: the same
+images), and for a sharp-edged spot the warp the fit settles on is several
+% of its peak (noiseless stars: 2.2 %; with the true positions held: 1.0 %
+at 8 samples/px).
 
 The result is a :class:`~startrack.render.psf.sampled.SampledPSF` (written by
 :func:`~startrack.render.psf.grid_file.write_psf_fits`, read back like any
@@ -56,7 +64,7 @@ from scipy import ndimage
 
 from startrack.errors import ConfigError
 from startrack.render.psf.kernels import bspline3_weights
-from startrack.render.psf.sampled import SampledPSF
+from startrack.render.psf.sampled import SampledPSF, half_max_width_px
 
 __all__ = ["BUILDERS", "EmpiricalPSF", "fit_empirical_psf", "select_psf_stars"]
 
@@ -64,6 +72,12 @@ __all__ = ["BUILDERS", "EmpiricalPSF", "fit_empirical_psf", "select_psf_stars"]
 BUILDERS = ("lsq", "epsfbuilder")
 _PASSES = 8
 _CLIP_SIGMA = 5.0
+# Outliers are clipped only once the penalty is this weak (``_fit_zone``).
+_CLIP_MAX_SMOOTHING = 0.1
+# Reference-point window, in units of the PSF's half-max-equivalent sigma.
+_WINDOW_PER_WIDTH = 1.5
+# Final curvature weights the cross-validation chooses from (relative to the data's).
+_FINAL_SMOOTHING = (1e-2, 1e-1, 1.0)
 # Curvature-penalty weight of each pass, relative to the data's (annealed: docstring).
 _SMOOTHING = tuple(np.logspace(2.0, -2.0, _PASSES))
 
@@ -128,6 +142,8 @@ class _Stars:
     y: NDArray
     flux: NDArray
     bkg: NDArray
+    noise2: NDArray  # background variance (N, S, S)
+    gain: NDArray  # (N,) e- per unit: the shot noise of a signal s is s / gain
 
 
 def _cutouts(prepared, size_px: int, min_snr: float, shape, n_zones: int) -> list[list]:
@@ -143,7 +159,8 @@ def _cutouts(prepared, size_px: int, min_snr: float, shape, n_zones: int) -> lis
             var = noise2[y0 : y0 + size_px, x0 : x0 + size_px] + np.clip(cut, 0.0, None) / gain
             iz = min(int((y + 0.5) * n_zones // h), n_zones - 1) * n_zones
             iz += min(int((x + 0.5) * n_zones // w), n_zones - 1)
-            zones[iz].append((cut, var, x0, y0, x - x0, y - y0, float(table["flux"][i])))
+            n2 = noise2[y0 : y0 + size_px, x0 : x0 + size_px]
+            zones[iz].append((cut, var, x0, y0, x - x0, y - y0, float(table["flux"][i]), n2, gain))
     return zones
 
 
@@ -188,60 +205,142 @@ def _smoothness(m: int, free: NDArray) -> scipy.sparse.csr_matrix:
 
 def _fit_zone(st: _Stars, size_px: int, oversampling: int) -> tuple[NDArray, NDArray, float]:
     """Least-squares effective PSF of one zone: (samples (M, M), kept-star mask, chi2)."""
-    m = size_px * oversampling + 1
-    centre = (m - 1) / 2.0
-    gg = (np.arange(m) - centre) / oversampling
-    radius = (size_px - 1) / 2.0
-    free = (np.hypot(gg[:, None], gg[None, :]) <= radius).ravel()
-    free_idx = np.flatnonzero(free)
-    remap = np.full(m * m, -1, np.int64)
-    remap[free_idx] = np.arange(free_idx.size)
-    smooth = _smoothness(m, free)
+    solve = _Solver(size_px, oversampling)
     keep = np.ones(st.x.size, bool)
     pix_ok = np.ones(st.data.shape, bool)
-    coef = np.zeros(m * m)
     chi2 = math.nan
     for smoothing in _SMOOTHING:
-        col, wt, valid = _spline_rows(st.x, st.y, size_px, oversampling, centre, m)
-        use = valid & pix_ok & keep[:, None, None]
+        grid = _recentre(solve(st, pix_ok & keep[:, None, None], smoothing), st, solve)
+        _fit_stars(st, grid, size_px, oversampling, solve.centre, pix_ok & keep[:, None, None])
+        model = _model(st, grid, size_px, oversampling, solve.centre)
+        # Shot noise from the model, not the data: weights from the data favour
+        # the pixels that fluctuate low (a Moffat's core 0.9 % of its peak high
+        # against its wings, 8 frames).
+        signal = np.clip(model - st.bkg[:, None, None], 0.0, None)
+        st.var = st.noise2 + signal / st.gain[:, None, None]
+        z2 = (st.data - model) ** 2 / st.var
+        # Outliers only against a sharp model: against the smoothed one of the
+        # first passes a sharp core is all "outliers", and once dropped it
+        # cannot sharpen again.
+        if smoothing <= _CLIP_MAX_SMOOTHING:
+            pix_ok = z2 <= _CLIP_SIGMA**2
+            per_star = np.array([z2[i][pix_ok[i]].mean() for i in range(st.x.size)])
+            med = float(np.median(per_star[keep]))
+            keep &= per_star <= 3.0 * med + 1.0
+        chi2 = float(z2[pix_ok & keep[:, None, None]].mean())
+    use = pix_ok & keep[:, None, None]
+    grid = _recentre(solve(st, use, _cross_validated_smoothing(st, use, solve)), st, solve)
+    return _samples(grid), keep, chi2
+
+
+class _Solver:
+    """Weighted linear least-squares B-spline coefficients of one zone's stars.
+
+    The PSF vanishes outside the cutout's inscribed circle (free coefficients
+    inside it only); a curvature penalty (second differences along both
+    axes) relative to the data's weight fills what the stars constrain badly.
+    """
+
+    def __init__(self, size_px: int, oversampling: int):
+        m = size_px * oversampling + 1
+        self.m, self.size_px, self.oversampling = m, size_px, oversampling
+        self.centre = (m - 1) / 2.0
+        self.gg = (np.arange(m) - self.centre) / oversampling  # px from the grid's centre
+        radius = (size_px - 1) / 2.0
+        free = (np.hypot(self.gg[:, None], self.gg[None, :]) <= radius).ravel()
+        self.free_idx = np.flatnonzero(free)
+        self.remap = np.full(m * m, -1, np.int64)
+        self.remap[self.free_idx] = np.arange(self.free_idx.size)
+        smooth = _smoothness(m, free)
+        self.reg = (smooth.T @ smooth).tocsc()
+
+    def __call__(self, st: _Stars, use: NDArray, smoothing: float) -> NDArray:
+        """Unit-flux coefficient grid (M, M) from the stars' pixels ``use``."""
+        m, o = self.m, self.oversampling
+        col, wt, valid = _spline_rows(st.x, st.y, self.size_px, o, self.centre, m)
+        use = valid & use
         sig = np.sqrt(st.var)
         rhs = ((st.data - st.bkg[:, None, None]) / sig)[use]
-        c = remap[col[use]]  # (R, 16); -1 outside the free disc
+        c = self.remap[col[use]]  # (R, 16); -1 outside the free disc
         v = wt[use] * (st.flux[:, None, None, None] / sig[..., None])[use]
         v[c < 0] = 0.0
         rows = np.repeat(np.arange(rhs.size), 16)
         a = scipy.sparse.csr_matrix(
-            (v.ravel(), (rows, np.maximum(c, 0).ravel())), shape=(rhs.size, free_idx.size)
+            (v.ravel(), (rows, np.maximum(c, 0).ravel())), shape=(rhs.size, self.free_idx.size)
         )
-        # Normal equations (sparse, banded: a coefficient meets its 7x7
-        # neighbours) with a weak curvature penalty that fills samples no star
-        # constrains well; its scale is ~1e-4 of the data's.
+        # Normal equations (sparse, banded: a coefficient meets its 7x7 neighbours).
         ata = (a.T @ a).tocsc()
-        reg = smooth.T @ smooth
-        lam2 = smoothing * ata.diagonal().mean() / max(reg.diagonal().mean(), 1e-300)
-        sol = scipy.sparse.linalg.spsolve(ata + lam2 * reg, a.T @ rhs)
+        lam2 = smoothing * ata.diagonal().mean() / max(self.reg.diagonal().mean(), 1e-300)
+        sol = scipy.sparse.linalg.spsolve(ata + lam2 * self.reg, a.T @ rhs)
         coef = np.zeros(m * m)
-        coef[free_idx] = sol
+        coef[self.free_idx] = sol
         grid = coef.reshape(m, m)
-        samples = _samples(grid)
-        # Unit flux, reference point at the centroid (pins the shift degeneracy).
-        total = samples.sum() / oversampling**2
-        grid /= total
-        samples /= total
-        w_s = samples / samples.sum()
-        sx, sy = float((w_s * gg[None, :]).sum()), float((w_s * gg[:, None]).sum())
-        grid = _shift(grid, sx * oversampling, sy * oversampling)
-        st.x += sx
-        st.y += sy
-        _fit_stars(st, grid, size_px, oversampling, centre, pix_ok & keep[:, None, None])
-        model = _model(st, grid, size_px, oversampling, centre)
-        z2 = (st.data - model) ** 2 / st.var
-        pix_ok = z2 <= _CLIP_SIGMA**2
-        per_star = np.array([z2[i][pix_ok[i]].mean() for i in range(st.x.size)])
-        med = float(np.median(per_star[keep]))
-        keep &= per_star <= 3.0 * med + 1.0
-        chi2 = float(z2[pix_ok & keep[:, None, None]].mean())
-    return _samples(grid), keep, chi2
+        return grid / (_samples(grid).sum() / o**2)  # unit flux
+
+
+def _recentre(grid: NDArray, st: _Stars, solve: _Solver) -> NDArray:
+    """The grid moved so that its reference point is the centre; the stars moved with it."""
+    sx, sy = _reference_point(_samples(grid), solve.gg, solve.oversampling)
+    st.x += sx
+    st.y += sy
+    return _shift(grid, sx * solve.oversampling, sy * solve.oversampling)
+
+
+def _reference_point(samples: NDArray, gg: NDArray, oversampling: int) -> tuple[float, float]:
+    """The PSF's windowed centroid, px from the grid's centre (pins the shift degeneracy).
+
+    The fixed point of the centroid under a Gaussian window of 1.5 times the
+    PSF's half-max-equivalent sigma centred on it: for a symmetric PSF its
+    centre, as for the plain centroid, but without the lever arm of the noisy
+    far wings (which moved a Moffat's plain centroid by 0.015 px: 1.5 % of
+    its peak at the core's flank).
+    """
+    s2 = 2.0 * (_WINDOW_PER_WIDTH * half_max_width_px(samples, oversampling)) ** 2
+    cx = cy = 0.0
+    for _ in range(50):
+        w = samples * np.exp(-((gg[None, :] - cx) ** 2 + (gg[:, None] - cy) ** 2) / s2)
+        w /= w.sum()
+        nx, ny = float((w * gg[None, :]).sum()), float((w * gg[:, None]).sum())
+        # Over-relaxed: a window under-reports the offset of a PSF of its width.
+        nx, ny = cx + 2.0 * (nx - cx), cy + 2.0 * (ny - cy)
+        done = abs(nx - cx) + abs(ny - cy) < 1e-7
+        cx, cy = nx, ny
+        if done:
+            break
+    return cx, cy
+
+
+def _cross_validated_smoothing(st: _Stars, use: NDArray, solve: _Solver) -> float:
+    """The final curvature weight: the candidate whose PSF best predicts held-out stars.
+
+    Two-fold over the stars: the PSF of one half (each candidate weight)
+    predicts the other half's pixels, each held-out star's flux and
+    background re-fitted linearly, positions as converged; the weight of the
+    least held-out chi-square wins.  A smooth PSF from noisy stars wants a
+    strong penalty (the samples' noise at 2-3 cycles/px is not the PSF's), a
+    sharp-edged spot a weak one.
+    """
+    folds = np.arange(st.x.size) % 2
+    # The same penalty on the PSF's curvature in px whatever the sample spacing h:
+    # the relative weight of second differences of the coefficients goes as h^-4.
+    scale = (solve.oversampling / 4.0) ** 4
+    best, best_chi2 = math.nan, math.inf
+    for smoothing in np.array(_FINAL_SMOOTHING) * scale:
+        chi2 = 0.0
+        for k in (0, 1):
+            held = folds == k
+            grid = solve(st, use & ~held[:, None, None], smoothing)
+            e = _evaluate(grid, st, solve.size_px, solve.oversampling, solve.centre)[held]
+            d, w = st.data[held], use[held] / st.var[held]
+            s_ee, s_e1, s_11 = (w * e * e).sum((1, 2)), (w * e).sum((1, 2)), w.sum((1, 2))
+            s_de, s_d1 = (w * d * e).sum((1, 2)), (w * d).sum((1, 2))
+            det = s_ee * s_11 - s_e1**2
+            flux = (s_de * s_11 - s_d1 * s_e1) / np.where(det > 0, det, 1.0)
+            bkg = (s_d1 - flux * s_e1) / np.where(s_11 > 0, s_11, 1.0)
+            chi2 += float((w * (d - flux[:, None, None] * e - bkg[:, None, None]) ** 2).sum())
+        if chi2 < best_chi2:
+            best, best_chi2 = smoothing, chi2
+    return best
 
 
 def _samples(coef: NDArray) -> NDArray:
@@ -307,7 +406,7 @@ def _epsfbuilder(zone, size_px: int, oversampling: int, max_iters: int) -> NDArr
     from photutils.psf import EPSFBuilder, EPSFStars, extract_stars
 
     stars = []
-    for cut, _var, _x0, _y0, x, y, _flux in zone:
+    for cut, _var, _x0, _y0, x, y, *_ in zone:
         stars += list(extract_stars(NDData(cut), Table({"x": [x], "y": [y]}), size=size_px))
     builder = EPSFBuilder(oversampling=oversampling, maxiters=max_iters, progress_bar=False)
     with warnings.catch_warnings():
@@ -357,7 +456,7 @@ def fit_empirical_psf(
     builder : {"lsq", "epsfbuilder"}
         How the PSF is built (module docstring; default ``"lsq"``).
     max_iters : int
-        EPSFBuilder iterations (default 10; ``"lsq"`` makes 6 passes).
+        EPSFBuilder iterations (default 10; ``"lsq"`` makes 8 passes).
     progress : callable, optional
         Called with 1 after each frame is prepared (e.g. a tqdm's ``update``).
 
@@ -418,8 +517,11 @@ def fit_empirical_psf(
         if builder == "epsfbuilder":
             samples = _epsfbuilder(zone, size_px, oversampling, max_iters)
         else:
-            cut, var, x0, y0, x, y, flux = (np.asarray(v, float) for v in zip(*zone, strict=True))
-            st = _Stars(cut, var, x0, y0, x, y, np.maximum(flux, 1e-9), np.zeros(x.size))
+            cut, var, x0, y0, x, y, flux, n2, gain = (
+                np.asarray(v, float) for v in zip(*zone, strict=True)
+            )
+            flux = np.maximum(flux, 1e-9)
+            st = _Stars(cut, var, x0, y0, x, y, flux, np.zeros(x.size), n2, gain)
             samples, keep, chi2[k] = _fit_zone(st, size_px, oversampling)
             counts[k] = int(keep.sum())
         cube[k] = samples / samples.sum() * oversampling**2  # the stamp holds all the flux
