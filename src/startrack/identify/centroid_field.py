@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 from startrack.errors import IdentificationError
 from startrack.identify.numerics import stable_argsort
 
-__all__ = ["CentroidField"]
+__all__ = ["CentroidField", "centroid_columns"]
 
 _EMPTY = np.zeros(0)
 
@@ -52,6 +52,57 @@ def _clean_sort(x, y, sigma, flux, has_sigma, has_flux, default_sigma):
     return idx, xs, ys, ss, fs
 
 
+def centroid_columns(centroids) -> tuple[NDArray, NDArray, NDArray | None, NDArray | None]:
+    """``(x_px, y_px, sigma_px or None, flux or None)`` float64 arrays of identification's input.
+
+    ``centroids`` is an astropy Table or mapping with columns ``x_px, y_px``
+    (optionally ``sigma_px``, ``flux``) or an (N, 2) array of ``(x_px, y_px)``
+    (an optional third column is flux).
+
+    Raises
+    ------
+    IdentificationError
+        For missing columns, a wrong shape or columns of different lengths.
+    """
+    flux = None
+    sigma = None
+    # An astropy Table's columns are a mapping: reading them there is much
+    # faster than through Table.__getitem__ (this is the per-frame path).
+    if type(centroids) is dict:
+        cols = centroids
+    else:
+        cols = getattr(centroids, "columns", None)
+        if not isinstance(cols, Mapping):
+            cols = centroids if isinstance(centroids, Mapping) else None
+    if cols is not None:
+        if "x_px" not in cols or "y_px" not in cols:
+            raise IdentificationError(
+                f"centroids need columns x_px and y_px; found {', '.join(map(str, cols))}"
+            )
+        x = np.asarray(cols["x_px"], dtype=np.float64)
+        y = np.asarray(cols["y_px"], dtype=np.float64)
+        if "sigma_px" in cols:
+            sigma = np.asarray(cols["sigma_px"], dtype=np.float64)
+        if "flux" in cols:
+            flux = np.asarray(cols["flux"], dtype=np.float64)
+    else:
+        arr = np.asarray(centroids, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[1] not in (2, 3):
+            raise IdentificationError(
+                "centroids must be a table with x_px, y_px or an (N, 2) array of "
+                f"(x_px, y_px) (optionally a 3rd flux column), got shape {arr.shape}"
+            )
+        x, y = arr[:, 0].copy(), arr[:, 1].copy()
+        if arr.shape[1] == 3:
+            flux = arr[:, 2].copy()
+    if x.shape != y.shape or x.ndim != 1:
+        raise IdentificationError("x_px and y_px must be 1-D arrays of the same length")
+    for name, col in (("sigma_px", sigma), ("flux", flux)):
+        if col is not None and col.shape != x.shape:
+            raise IdentificationError(f"{name} must have the length of x_px ({x.size})")
+    return x, y, sigma, flux
+
+
 @dataclass
 class CentroidField:
     """Centroids of one image prepared for identification.
@@ -75,39 +126,11 @@ class CentroidField:
     @classmethod
     def from_input(cls, centroids, *, default_sigma_px: float) -> CentroidField:
         """Accept an astropy Table / mapping with ``x_px, y_px`` or an (N, 2) array."""
-        flux = None
-        sigma = None
-        # An astropy Table's columns are a mapping: reading them there is much
-        # faster than through Table.__getitem__ (this is the per-frame path).
-        cols = getattr(centroids, "columns", None)
-        if not isinstance(cols, Mapping):
-            cols = centroids if isinstance(centroids, Mapping) else None
-        if cols is not None:
-            if "x_px" not in cols or "y_px" not in cols:
-                raise IdentificationError(
-                    f"centroids need columns x_px and y_px; found {', '.join(map(str, cols))}"
-                )
-            x = np.asarray(cols["x_px"], dtype=np.float64)
-            y = np.asarray(cols["y_px"], dtype=np.float64)
-            if "sigma_px" in cols:
-                sigma = np.asarray(cols["sigma_px"], dtype=np.float64)
-            if "flux" in cols:
-                flux = np.asarray(cols["flux"], dtype=np.float64)
-        else:
-            arr = np.asarray(centroids, dtype=np.float64)
-            if arr.ndim != 2 or arr.shape[1] not in (2, 3):
-                raise IdentificationError(
-                    "centroids must be a table with x_px, y_px or an (N, 2) array of "
-                    f"(x_px, y_px) (optionally a 3rd flux column), got shape {arr.shape}"
-                )
-            x, y = arr[:, 0].copy(), arr[:, 1].copy()
-            if arr.shape[1] == 3:
-                flux = arr[:, 2].copy()
-        if x.shape != y.shape or x.ndim != 1:
-            raise IdentificationError("x_px and y_px must be 1-D arrays of the same length")
-        for name, col in (("sigma_px", sigma), ("flux", flux)):
-            if col is not None and col.shape != x.shape:
-                raise IdentificationError(f"{name} must have the length of x_px ({x.size})")
+        return cls.from_columns(*centroid_columns(centroids), default_sigma_px=default_sigma_px)
+
+    @classmethod
+    def from_columns(cls, x, y, sigma, flux, *, default_sigma_px: float) -> CentroidField:
+        """The field of :func:`centroid_columns`' arrays (``sigma``, ``flux`` may be None)."""
         idx, xs, ys, ss, fs = _clean_sort(
             x, y, _EMPTY if sigma is None else sigma, _EMPTY if flux is None else flux,
             sigma is not None, flux is not None, float(default_sigma_px),

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from startrack.camera import Camera, is_camera
 from startrack.errors import IdentificationError
 from startrack.identify.apparent import apparent_catalog, check_observer, default_catalog
-from startrack.identify.centroid_field import CentroidField
+from startrack.identify.centroid_field import CentroidField, centroid_columns
 from startrack.identify.config import IdentifyConfig
 from startrack.identify.database import (
     PairDatabase,
@@ -27,10 +27,12 @@ from startrack.identify.solution import (
     CameraGeometry,
     Stage,
     camera_geometry,
+    identified,
     image_context,
+    raw_ideal_pixels,
     to_identification,
 )
-from startrack.identify.tracking import track_solve
+from startrack.identify.tracking import track_frame
 from startrack.identify.triangle import triangle_order, triangle_search
 from startrack.identify.verify import finalize_kernel
 
@@ -53,6 +55,8 @@ _CHUNK = 64
 # it predicts (or of the centroids, if fewer) is held back for the wide stage.
 _MIN_MATCH_FRACTION = 0.3
 _EMPTY_I = np.zeros(0, dtype=np.int64)
+_EMPTY_F = np.zeros(0)
+_NO_Q = np.zeros((0, 2))
 # Pattern databases cover fields of view on this geometric ladder (deg).
 _FOV_LADDER = 1.05
 _DEFAULT_CONFIG = IdentifyConfig()
@@ -99,16 +103,16 @@ def _ladder_range(geo: CameraGeometry, k_range: tuple[float, float]) -> tuple[fl
 
 
 def _last_call(fn):
-    """``fn`` memoised for its last arguments by identity (before its own ``lru_cache``).
+    """``fn`` memoised for its last arguments (before its own ``lru_cache``).
 
     A sequence passes the same configuration objects frame after frame;
-    hashing a frozen dataclass of twenty fields costs more than the call.
+    hashing a frozen dataclass of twenty fields costs more than the call,
+    comparing the argument tuple (identity first, element by element) does not.
     """
-    last: list = [(), None]
+    last: list = [None, None]
 
     def call(*args):
-        prev = last[0]
-        if len(prev) == len(args) and all(a is b for a, b in zip(prev, args, strict=True)):
+        if args == last[0]:
             return last[1]
         out = fn(*args)
         last[0], last[1] = args, out
@@ -159,6 +163,20 @@ def _final_settings(stage: Stage, cfg: IdentifyConfig) -> np.ndarray:
     return np.array(
         [stage.model_error_px, cfg.n_sigma, cfg.final_gate_sigma, cfg.mag_tolerance_mag]
     )
+
+
+@_last_call
+@lru_cache(maxsize=32)
+def _tracking_settings(cfg: IdentifyConfig, stage: Stage) -> tuple:
+    """:func:`~startrack.identify.tracking.track_frame`'s settings of a configuration and stage.
+
+    ``(stage array, cfg array, finalize settings, fit_focal, max_search_centroids,
+    default_sigma_px)`` (memoised: do not modify).
+    """
+    return (
+        stage.array(), _cfg_array(cfg), _final_settings(stage, cfg), stage.fit_focal,
+        int(cfg.max_search_centroids), float(cfg.default_sigma_px),
+    )  # fmt: skip
 
 
 class _Search:
@@ -279,6 +297,60 @@ class _Search:
         )
 
 
+def _track(
+    cols: tuple,
+    camera,
+    geo: CameraGeometry,
+    cfg: IdentifyConfig,
+    database: PairDatabase,
+    prior_m: NDArray,
+    sigma_rad: float,
+    sky: tuple | None,
+    stage: Stage,
+    t0: float,
+) -> tuple[Identification | None, NDArray | None]:
+    """Tracking from the prior, one compiled call: ``(result or None, search state)``.
+
+    :func:`~startrack.identify.tracking.track_frame` on the input columns;
+    None when tracking failed (the state then carries its hypotheses) or the
+    field has fewer than 3 centroids.
+    """  # fmt: skip
+    _, cat = database.kernel_arrays
+    on = None
+    if sky is not None:
+        # The prior says where the field is: track on the apparent
+        # directions of the stars around it (no second refinement).
+        reach = math.atan(geo.t_max) + cfg.tracking_gate_sigma * sigma_rad
+        on = apparent_catalog(cat, database.hip, prior_m, reach, *sky[:2], frame=sky[2])
+    x, y, sigma, flux = cols
+    st, cfg_arr, settings, fit_focal, n_search, default_sigma = _tracking_settings(cfg, stage)
+    columns = (
+        x, y, _EMPTY_F if sigma is None else sigma, _EMPTY_F if flux is None else flux,
+        sigma is not None, flux is not None, default_sigma,
+    )  # fmt: skip
+    q_raw = _NO_Q if geo.inv_aff is not None else raw_ideal_pixels(camera, x, y, geo)
+    out = track_frame(
+        columns, q_raw, geo.kernel_arrays, n_search, cat if on is None else on[0],
+        cat[0] if on is None else on[1], database.hip, on is not None, prior_m, sigma_rad,
+        st, cfg_arr, settings, fit_focal,
+    )  # fmt: skip
+    code, fmp, k, n_pred, n_full, nm, f, ints = out
+    if code != 1:
+        return None, (f if code == 2 else None)
+    o, v = 13 + 4 * nm, 3 * nm
+    seen = None if on is None else sky[0]
+    return identified(
+        m=f[4:13].reshape(3, 3), k=k, fmp=fmp, centroid_index=ints[:nm], hip=ints[nm:],
+        x_px=f[13 : 13 + nm], y_px=f[13 + nm : 13 + 2 * nm], sigma_px=f[13 + 2 * nm : o - nm],
+        residual_arcsec=f[o - nm : o], icrs_vectors=f[o : o + v].reshape(nm, 3),
+        cam_vectors=f[o + v : o + 2 * v].reshape(nm, 3) if on is None
+        else f[o + 2 * v : o + 3 * v].reshape(nm, 3),
+        n_predicted=n_pred, n_centroids=n_full, geo=geo, mode="tracking", t0=t0,
+        apparent_vectors=None if on is None else f[o + v : o + 2 * v].reshape(nm, 3),
+        observer=seen, observer_frame=None if on is None else sky[2],
+    ), None  # fmt: skip
+
+
 def _too_few(field: CentroidField, need: int, what: str, t0: float) -> Identification:
     return Identification(
         status="too_few_stars",
@@ -372,13 +444,18 @@ def identify(
             f"fit_focal needs a 'pinhole-radial' camera (it searches the focal length), "
             f"got a {camera.model!r} one (used at its own scale: fit_focal=None)"
         )
-    field = CentroidField.from_input(centroids, default_sigma_px=cfg.default_sigma_px)
-    if field.n < 3:
-        return _too_few(field, 3, "identification", t0)
+    cols = centroid_columns(centroids)
+    prior_m = None
     if prior is not None:
         sigma_deg = 1.0 if prior_sigma_deg is None else float(prior_sigma_deg)
         if not (math.isfinite(sigma_deg) and sigma_deg > 0):
             raise IdentificationError(f"prior_sigma_deg must be > 0, got {prior_sigma_deg!r}")
+        prior_m = prior.as_matrix() if hasattr(prior, "as_matrix") else prior
+        prior_m = np.ascontiguousarray(prior_m, dtype=np.float64)
+        if prior_m.shape != (3, 3):
+            raise IdentificationError(
+                f"prior must be a Rotation or a (3, 3) matrix, got shape {prior_m.shape}"
+            )
     if database is None:
         # Loading (or building) the database is a one-time cost: not timed.
         t_db = time.perf_counter()
@@ -391,10 +468,23 @@ def identify(
         t0 += time.perf_counter() - t_cat
     sky = None if observer is None else (observer, catalog, observer_frame)
     geo = camera_geometry(camera)
-    search = _Search.start(field, camera, geo, cfg, t0)
-    full_field, field = field, search.field
     _, cat = database.kernel_arrays
     tight, wide = _stages(cfg, geo.has_focal_length)
+    state = None
+    if prior_m is not None:
+        tracked, state = _track(
+            cols, camera, geo, cfg, database, prior_m, math.radians(sigma_deg), sky, tight, t0
+        )
+        if tracked is not None:
+            return tracked
+    field = CentroidField.from_columns(*cols, default_sigma_px=cfg.default_sigma_px)
+    if field.n < 3:
+        return _too_few(field, 3, "identification", t0)
+    search = _Search.start(field, camera, geo, cfg, t0)
+    if state is not None:
+        # The tracking attempt's hypotheses count against lost-in-space's answer.
+        search.state[:] = state
+    full_field, field = field, search.field
 
     def done(fin, fmp, mode, stage, found_on=None) -> Identification:
         """The result; ``found_on = (apparent kernel catalog, its ICRS vectors)`` if so found."""
@@ -419,26 +509,6 @@ def identify(
             )
         return result
 
-    if prior is not None:
-        prior_m = prior.as_matrix() if hasattr(prior, "as_matrix") else prior
-        prior_m = np.ascontiguousarray(prior_m, dtype=np.float64)
-        if prior_m.shape != (3, 3):
-            raise IdentificationError(
-                f"prior must be a Rotation or a (3, 3) matrix, got shape {prior_m.shape}"
-            )
-        sigma_rad = math.radians(sigma_deg)
-        on = None
-        if sky is not None:
-            # The prior says where the field is: track on the apparent
-            # directions of the stars around it (no second refinement).
-            reach = math.atan(geo.t_max) + cfg.tracking_gate_sigma * sigma_rad
-            on = apparent_catalog(cat, database.hip, prior_m, reach, *sky[:2], frame=sky[2])
-        ok, fmp, fin = track_solve(
-            cat if on is None else on[0], search.img, prior_m, sigma_rad, tight.array(),
-            search.cfg_arr, search.state, np.inf, _final_settings(tight, cfg), tight.fit_focal,
-        )  # fmt: skip
-        if ok:
-            return done(fin, fmp, "tracking", tight, found_on=on)
     # A calibrated camera is usually solved within the first few triangles; if
     # not, the plate-scale (pattern) stage runs before the rest of the
     # triangles, so a wrong focal length costs little.

@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from startrack.attitude import matrix_to_radec_roll
+
 if TYPE_CHECKING:
     from scipy.spatial.transform import Rotation
 
@@ -129,14 +131,19 @@ class Identification:
 
         return Rotation.from_matrix(self.attitude_matrix, assume_valid=True)
 
-    @cached_property
+    @property
     def _radec_roll(self) -> tuple[float, float, float]:
-        if self.attitude_matrix is None:
-            return math.nan, math.nan, math.nan
-        from startrack.attitude import matrix_to_radec_roll
-
-        ra, dec, roll = matrix_to_radec_roll(self.attitude_matrix)
-        return float(ra), float(dec), float(roll)
+        # Kept in the instance dictionary on first use (a cached_property's
+        # lock costs more than the formulas).
+        hit = self.__dict__.get("_radec_roll_cache")
+        if hit is None:
+            if self.attitude_matrix is None:
+                hit = (math.nan, math.nan, math.nan)
+            else:
+                ra, dec, roll = matrix_to_radec_roll(self.attitude_matrix)
+                hit = (float(ra), float(dec), float(roll))
+            self.__dict__["_radec_roll_cache"] = hit
+        return hit
 
     @property
     def ra_deg(self) -> float:

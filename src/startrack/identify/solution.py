@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 from numba import njit
@@ -24,7 +24,15 @@ from startrack.identify.centroid_field import CentroidField
 from startrack.identify.numerics import median_of
 from startrack.identify.result import Identification
 
-__all__ = ["CameraGeometry", "Stage", "camera_geometry", "image_context", "to_identification"]
+__all__ = [
+    "CameraGeometry",
+    "Stage",
+    "camera_geometry",
+    "identified",
+    "image_context",
+    "raw_ideal_pixels",
+    "to_identification",
+]
 
 _RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
 
@@ -99,6 +107,12 @@ class CameraGeometry:
     height_px: int
     has_focal_length: bool
 
+    @cached_property
+    def kernel_arrays(self) -> tuple:
+        """``(inv_aff or aff, aff, [f_px, t_max, W, H])``: the tracking kernel's camera."""
+        dims = np.array([self.f_px, self.t_max, float(self.width_px), float(self.height_px)])
+        return (self.aff if self.inv_aff is None else self.inv_aff, self.aff, dims)
+
     def fov_deg(self, k: float = 1.0) -> float:
         """Horizontal field of view for plate-scale factor ``k`` (focal length / k), deg."""
         return math.degrees(2.0 * math.atan(0.5 * self.width_px * k / self.f_px))
@@ -113,6 +127,14 @@ _LAST_GEOMETRY: list = [None, None]
 def _ideal(camera, x_px, y_px, f_px: float) -> NDArray[np.float64]:
     v = np.asarray(camera.pixel_to_vector(x_px, y_px), dtype=np.float64).reshape(-1, 3)
     return f_px * v[:, :2] / v[:, 2:3]
+
+
+def raw_ideal_pixels(camera, x_px: NDArray, y_px: NDArray, geo: CameraGeometry) -> NDArray:
+    """Ideal pixels (N, 2) of input rows through the camera's model (NaN rows stay NaN)."""
+    q = np.full((x_px.shape[0], 2), np.nan)
+    ok = np.isfinite(x_px) & np.isfinite(y_px)
+    q[ok] = _ideal(camera, x_px[ok], y_px[ok], geo.f_px)
+    return q
 
 
 def _affine_fit(src: NDArray, dst: NDArray) -> tuple[NDArray, float]:
@@ -229,30 +251,70 @@ def to_identification(
     ``n_centroids`` is the number given (default ``field.n``).
     """
     _, m, k, cen, stars, res, n_pred, b = fin
+    return identified(
+        m=m, k=k, fmp=fmp, centroid_index=field.order[cen], hip=hip[stars],
+        x_px=field.x_px[cen], y_px=field.y_px[cen], sigma_px=field.sigma_px[cen],
+        icrs_vectors=vectors[stars], cam_vectors=b, residual_arcsec=res * _RAD_TO_ARCSEC,
+        n_predicted=n_pred, n_centroids=field.n if n_centroids is None else n_centroids,
+        geo=geo, mode=mode, t0=t0,
+        apparent_vectors=None if apparent is None else apparent[stars],
+        observer=observer, observer_frame=observer_frame,
+    )  # fmt: skip
+
+
+def identified(
+    *,
+    m: NDArray[np.float64],
+    k: float,
+    fmp: float,
+    centroid_index: NDArray[np.int64],
+    hip: NDArray[np.int64],
+    x_px: NDArray[np.float64],
+    y_px: NDArray[np.float64],
+    sigma_px: NDArray[np.float64],
+    icrs_vectors: NDArray[np.float64],
+    cam_vectors: NDArray[np.float64],
+    residual_arcsec: NDArray[np.float64],
+    n_predicted: int,
+    n_centroids: int,
+    geo: CameraGeometry,
+    mode: str,
+    t0: float,
+    apparent_vectors: NDArray[np.float64] | None = None,
+    observer=None,
+    observer_frame: int | None = None,
+) -> Identification:
+    """The identified :class:`Identification` of matched pairs (arrays in match order).
+
+    ``m, k`` are the kernels' attitude and plate-scale factor; with
+    ``apparent_vectors`` the pairs were matched against apparent directions
+    seen by ``observer`` (at its entry ``observer_frame``).
+    """
     extra = {}
-    if apparent is not None:
+    if apparent_vectors is not None:
         extra = {
-            "apparent_vectors": apparent[stars],
+            "apparent_vectors": apparent_vectors,
             "observer": observer,
             "observer_frame": observer_frame,
         }
+    k = float(k)
     return Identification._fast(
         **extra,
         status="identified",
         attitude_matrix=m,
-        centroid_index=field.order[cen],
-        hip=hip[stars],
-        x_px=field.x_px[cen],
-        y_px=field.y_px[cen],
-        sigma_px=field.sigma_px[cen],
-        icrs_vectors=vectors[stars],
-        cam_vectors=b,
-        residual_arcsec=res * _RAD_TO_ARCSEC,
+        centroid_index=centroid_index,
+        hip=hip,
+        x_px=x_px,
+        y_px=y_px,
+        sigma_px=sigma_px,
+        icrs_vectors=icrs_vectors,
+        cam_vectors=cam_vectors,
+        residual_arcsec=residual_arcsec,
         false_match_probability=float(fmp),
-        focal_scale=1.0 / float(k),
+        focal_scale=1.0 / k,
         time_ms=(time.perf_counter() - t0) * 1e3,
         mode=mode,
-        n_centroids=field.n if n_centroids is None else n_centroids,
-        n_predicted=int(n_pred),
-        fov_deg=geo.fov_deg(float(k)),
+        n_centroids=int(n_centroids),
+        n_predicted=int(n_predicted),
+        fov_deg=geo.fov_deg(k),
     )

@@ -21,7 +21,9 @@ import math
 import numpy as np
 from numba import njit
 
+from startrack.identify.centroid_field import _clean_sort
 from startrack.identify.numerics import median_of, stable_argsort, wahba_matrix
+from startrack.identify.solution import _context_arrays
 from startrack.identify.verify import (
     cam_vectors,
     empty_result,
@@ -34,9 +36,10 @@ from startrack.identify.verify import (
     with_grid,
 )
 
-__all__ = ["track_kernel", "track_solve"]
+__all__ = ["track_frame", "track_kernel", "track_solve"]
 
 _N_BRIGHT = 20
+_RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
 
 
 @njit(cache=True, nogil=True)
@@ -176,3 +179,115 @@ def track_solve(
     m, k, radius, p_star, p_cen, fmp = hyp
     fin = finalize_kernel(cat, image, m, k, radius, p_star, p_cen, fit_focal, settings, mag_cut)
     return fin[0], fmp, fin
+
+
+@njit(cache=True, nogil=True)
+def _rows(a, idx):
+    """``a[idx]`` of a 2-D array (rows gathered into a new C array)."""
+    out = np.empty((idx.shape[0], a.shape[1]))
+    for t in range(idx.shape[0]):
+        for d in range(a.shape[1]):
+            out[t, d] = a[idx[t], d]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def track_frame(
+    columns, q_raw, geometry, n_search, cat, vectors, hip, want_apparent, prior,
+    prior_sigma_rad, stage, cfg, settings, fit_focal,
+):  # fmt: skip
+    """One frame tracked from its raw centroid columns to the result's arrays, in one call.
+
+    What :func:`startrack.identify.identify` does with a prior, compiled:
+    clean and sort the centroids
+    (:meth:`~startrack.identify.centroid_field.CentroidField.from_columns`),
+    their ideal pixels (:func:`~startrack.identify.solution.image_context`),
+    :func:`track_solve` on the ``n_search`` brightest (0: all), the re-match
+    of a solution against every centroid when there are more, and the
+    matched pairs gathered as :func:`~startrack.identify.solution.to_identification`
+    does.
+
+    Parameters
+    ----------
+    columns : tuple
+        ``(x_px, y_px, sigma_px, flux, has_sigma, has_flux, default_sigma_px)``
+        as the input gave them (empty arrays for missing columns).
+    q_raw : ndarray (N, 2) or (0, 2)
+        Ideal pixels of every input row (cameras that are not affine), else empty.
+    geometry : tuple
+        ``(inv_aff, aff, [f_px, t_max, W, H])`` of the camera.
+    cat, vectors, hip : the kernel catalog matched against, the ICRS vectors and HIP
+        numbers of its stars.
+    want_apparent : bool
+        Also return ``cat[0]`` of the matched stars (apparent directions).
+
+    Returns
+    -------
+    tuple
+        ``(code, fmp, k, n_predicted, n_centroids, n_matches, floats, ints)``;
+        ``code`` 1 identified, 2 tracking failed, 0 fewer than 3 centroids.
+        Two arrays instead of a dozen (each array handed back to Python costs
+        a microsecond): ``floats`` holds the search state (4; after a failure,
+        the hypotheses counted against lost-in-space's answer), ``M`` (9, row
+        major), then per match ``x_px, y_px, sigma_px, residual_arcsec`` (M
+        each), the ICRS, apparent (only ``want_apparent``) and camera vectors
+        ((M, 3) each, row major); ``ints`` the centroid indices and HIP numbers
+        (M each).
+    """
+    x, y, sigma, flux, has_sigma, has_flux, default_sigma = columns
+    inv_aff, aff, geo4 = geometry
+    idx, xs, ys, ss, fs = _clean_sort(x, y, sigma, flux, has_sigma, has_flux, default_sigma)
+    state = np.array([0.0, 0.0, 1.0, 0.0])
+    n_full = xs.shape[0]
+    e_i = np.zeros(0, dtype=np.int64)
+    if n_full < 3:
+        return 0, 1.0, 1.0, 0, n_full, 0, state, e_i
+    q_in = q_raw if q_raw.shape[0] == 0 else _rows(q_raw, idx)
+    q, inst, med_full = _context_arrays(xs, ys, ss, fs, has_flux, q_in, inv_aff)
+    n = n_full if n_search <= 0 else min(n_search, n_full)
+    # The search sees the n brightest (a prefix of the sorted field).
+    med = med_full if n == n_full else median_of(ss[:n])
+    geom = np.array([geo4[0], geo4[1], geo4[2], geo4[3], med])
+    image = (q[:n], ss[:n], inst[:n], aff, geom)
+    ok, fmp, fin = track_solve(
+        cat, image, prior, prior_sigma_rad, stage, cfg, state, np.inf, settings, fit_focal
+    )
+    if not ok:
+        return 2, fmp, 1.0, 0, n_full, 0, state, e_i
+    _, m, k, cen, stars, res, n_pred, b = fin
+    if n_full > n:
+        # The fainter centroids join (the answer is kept if they lose pairs):
+        # core._rematch with the result's plate scale 1 / (1 / k).
+        model_error, n_sigma = settings[0], settings[1]
+        radius = n_sigma * math.hypot(med_full, model_error / n_sigma)
+        geom_full = np.array([geo4[0], geo4[1], geo4[2], geo4[3], med_full])
+        full = finalize_kernel(
+            cat, (q, ss, inst, aff, geom_full), m, 1.0 / (1.0 / k), max(radius, 1.0), e_i, e_i,
+            fit_focal, settings, np.inf,
+        )  # fmt: skip
+        if full[0] and full[3].shape[0] >= stars.shape[0]:
+            _, m, k, cen, stars, res, n_pred, b = full
+    nm = cen.shape[0]
+    n_vec = 3 if want_apparent else 2
+    floats = np.empty(13 + 4 * nm + 3 * n_vec * nm)
+    floats[:4] = state
+    ints = np.empty(2 * nm, dtype=np.int64)
+    for r in range(3):
+        for c in range(3):
+            floats[4 + 3 * r + c] = m[r, c]
+    o = 13
+    for t in range(nm):
+        i, j = cen[t], stars[t]
+        floats[o + t] = xs[i]
+        floats[o + nm + t] = ys[i]
+        floats[o + 2 * nm + t] = ss[i]
+        floats[o + 3 * nm + t] = res[t] * _RAD_TO_ARCSEC
+        ints[t] = idx[i]
+        ints[nm + t] = hip[j]
+        v = o + 4 * nm + 3 * t
+        for d in range(3):
+            floats[v + d] = vectors[j, d]
+            floats[v + 3 * nm + d] = cat[0][j, d] if want_apparent else b[t, d]
+            if want_apparent:
+                floats[v + 6 * nm + d] = b[t, d]
+    return 1, fmp, k, n_pred, n_full, nm, floats, ints
