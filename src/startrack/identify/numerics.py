@@ -26,6 +26,7 @@ __all__ = [
     "matrix_quat",
     "matrix_rotvec",
     "median_of",
+    "propagate_prior",
     "rotvec_matrix",
     "sort_small",
     "stable_argsort",
@@ -328,6 +329,20 @@ def rotvec_matrix(v: np.ndarray) -> np.ndarray:
     m[1, 2] = b * y * z - a * x
     m[2, 1] = b * y * z + a * x
     return m
+
+
+@njit(cache=True, nogil=True)
+def propagate_prior(last: np.ndarray, w0: np.ndarray, w1: np.ndarray, n_rates: int, dt: float):
+    """``Rot(-w dt) @ last`` with ``w`` the mean of the first ``n_rates`` of ``w0, w1`` (rad/s).
+
+    A tracked sequence's prior propagation (:class:`startrack.pipeline.run.tracking.Tracker`)
+    in one compiled call; ``n_rates`` is 1 (``w0`` alone) or 2.
+    """
+    v = np.empty(3)
+    for d in range(3):
+        w = 0.5 * (w0[d] + w1[d]) if n_rates == 2 else w0[d] + w1[d]
+        v[d] = -w * dt
+    return rotvec_matrix(v) @ last
 
 
 @njit(cache=True, nogil=True)

@@ -193,6 +193,7 @@ def point_chunk(scenario: Any, timeline: Timeline, *, collect_matches: bool = Fa
     )
     flux_all = 10.0 ** (-0.4 * stars.mag)
     kept: list[tuple[int, Any]] = []
+    found: list[int] = []
     for k in frames:
         lo, hi = bounds[k], bounds[k + 1]
         centroids = {
@@ -216,9 +217,11 @@ def point_chunk(scenario: Any, timeline: Timeline, *, collect_matches: bool = Fa
         if not ident.identified:
             records.cause[k] = 3 if ident.status == "too_few_stars" else 4
             continue
-        records.set_identified(k, ident, stars.hip[lo:hi])
-        if collect_matches:
-            kept.append((int(timeline.index[k]), ident))
+        found.append(k)
+        kept.append((int(timeline.index[k]), ident))
+    records.set_identified(
+        found, [r for _, r in kept], [stars.hip[bounds[k] : bounds[k + 1]] for k in found]
+    )
     records.finish_errors(timeline.q_cam_nominal)
     return records, (matches_of(kept) if collect_matches else None)
 

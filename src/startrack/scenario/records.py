@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Any
 
 import numpy as np
 from numba import njit
@@ -60,6 +59,27 @@ def _rms_sigma_and_spread(x, y, sigma):
     for t in range(n):
         d2 += (x[t] - mx) ** 2 + (y[t] - my) ** 2
     return math.sqrt(ss / n), math.sqrt(d2 / n)
+
+
+@njit(cache=True, nogil=True)
+def _frame_stats(m, bounds, hip, truth, x, y, sigma):
+    """Per frame ``k`` (rows ``bounds[k]:bounds[k+1]`` of the matches): quaternion, wrong
+    HIPs (when ``truth`` is given), :func:`_rms_sigma_and_spread`."""
+    k_n = m.shape[0]
+    q = np.empty((k_n, 4))
+    wrong = np.zeros(k_n, dtype=np.int64)
+    rms = np.full(k_n, np.nan)
+    spread = np.full(k_n, np.nan)
+    for k in range(k_n):
+        q[k] = matrix_quat(m[k])
+        lo, hi = bounds[k], bounds[k + 1]
+        if truth.shape[0]:
+            for t in range(lo, hi):
+                if truth[t] != hip[t]:
+                    wrong[k] += 1
+        if hi > lo:
+            rms[k], spread[k] = _rms_sigma_and_spread(x[lo:hi], y[lo:hi], sigma[lo:hi])
+    return q, wrong, rms, spread
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,16 +170,34 @@ class FrameRecords:
     def mode_names(self) -> NDArray[np.str_]:
         return np.asarray(MODE_NAMES)[self.mode]
 
-    def set_identified(self, i: int, ident: Any, truth_hip: NDArray | None) -> None:
-        """Record frame ``i``'s identification (matches, wrong stars, attitude, geometry)."""
-        self.n_matches[i] = ident.n_matches
+    def set_identified(self, frames: NDArray, idents: list, truth_hip: NDArray | None) -> None:
+        """Record identified frames: matches, wrong stars, attitude, geometry (one compiled pass).
+
+        ``idents[j]`` is frame ``frames[j]``'s :class:`~startrack.identify.Identification`;
+        ``truth_hip`` (optional) the true HIP of every centroid of those
+        frames, ``truth_hip[j]`` frame ``j``'s (indexed by ``centroid_index``).
+        """
+        if not idents:
+            return
+        frames = np.asarray(frames, dtype=np.int64)
+        n = np.array([r.n_matches for r in idents], dtype=np.int64)
+        bounds = np.concatenate([[0], np.cumsum(n)])
+        cat = np.concatenate
+        truth = cat([t[r.centroid_index] for t, r in zip(truth_hip, idents, strict=True)]) if (
+            truth_hip is not None
+        ) else np.zeros(0, np.int64)  # fmt: skip
+        q, wrong, sigma, spread = _frame_stats(
+            np.stack([r.attitude_matrix for r in idents]), bounds, cat([r.hip for r in idents]),
+            truth, cat([r.x_px for r in idents]), cat([r.y_px for r in idents]),
+            cat([r.sigma_px for r in idents]),
+        )  # fmt: skip
+        self.n_matches[frames] = n
         if truth_hip is not None:
-            self.n_wrong[i] = int(np.count_nonzero(truth_hip[ident.centroid_index] != ident.hip))
-        self.q_est[i] = matrix_quat(ident.attitude_matrix)
-        if ident.n_matches:
-            self.sigma_px[i], self.spread_px[i] = _rms_sigma_and_spread(
-                ident.x_px, ident.y_px, ident.sigma_px
-            )
+            self.n_wrong[frames] = wrong
+        self.q_est[frames] = q
+        some = n > 0
+        self.sigma_px[frames[some]] = sigma[some]
+        self.spread_px[frames[some]] = spread[some]
 
     def finish_errors(self, q_true: NDArray) -> None:
         """Fill :attr:`error_rad` from :attr:`q_est` and the truth quaternions."""

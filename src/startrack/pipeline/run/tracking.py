@@ -32,7 +32,7 @@ from scipy.spatial.transform import Rotation
 
 from startrack.errors import ConfigError
 from startrack.identify import identify
-from startrack.identify.numerics import matrix_rotvec, rotvec_matrix
+from startrack.identify.numerics import matrix_rotvec, propagate_prior, rotvec_matrix
 
 __all__ = ["MODES", "TrackStep", "Tracker", "TrackingConfig", "chunk_bounds"]
 
@@ -151,16 +151,21 @@ class Tracker:
     _last: NDArray | None = None
     _last_t: float = math.nan
     _last_rate: NDArray | None = None
-    _estimated_rate: NDArray | None = None
+    # The last two solutions at distinct times ``(newer, older, dt)``: the rate
+    # estimated from them is computed only when a prior needs it (no rate given).
+    _pair: tuple | None = None
 
     def reset(self) -> None:
         """Forget the prior (the next frame is lost-in-space)."""
-        self._last, self._last_t, self._last_rate, self._estimated_rate = (
-            None,
-            math.nan,
-            None,
-            None,
-        )
+        self._last, self._last_t, self._last_rate, self._pair = None, math.nan, None, None
+
+    @property
+    def _estimated_rate(self) -> NDArray | None:
+        """Sensor-frame rate from the last two solutions, rad/s (None without two)."""
+        if self._pair is None:
+            return None
+        newer, older, dt = self._pair
+        return -matrix_rotvec(newer @ older.T) / dt
 
     def prior_matrix(
         self, t_s: float, rate_rad_s: NDArray | None = None
@@ -172,15 +177,19 @@ class Tracker:
         dt = float(t_s) - self._last_t
         if not math.isfinite(dt) or abs(dt) > cfg.max_gap_s:
             return None, math.nan
-        if self._last_rate is not None and rate_rad_s is not None:
-            w = 0.5 * (self._last_rate + rate_rad_s)
-        elif self._last_rate is not None or rate_rad_s is not None:
-            w = self._last_rate if rate_rad_s is None else rate_rad_s
-        elif self._estimated_rate is not None:
-            w = self._estimated_rate
+        last_rate = self._last_rate
+        if last_rate is not None or rate_rad_s is not None:
+            # The mean of the two rates when both are known (one compiled call).
+            prior = propagate_prior(
+                self._last,
+                _ZERO_RATE if last_rate is None else last_rate,
+                _ZERO_RATE if rate_rad_s is None else rate_rad_s,
+                (last_rate is not None) + (rate_rad_s is not None),
+                dt,
+            )
         else:
-            w = _ZERO_RATE
-        prior = rotvec_matrix(-w * dt) @ self._last
+            w = self._estimated_rate
+            prior = propagate_prior(self._last, _ZERO_RATE if w is None else w, _ZERO_RATE, 1, dt)
         return prior, cfg.prior_sigma_deg + cfg.rate_sigma_deg_per_s * abs(dt)
 
     def prior(
@@ -242,8 +251,7 @@ class Tracker:
         m = ident.attitude_matrix
         if ident.identified and m is not None:
             if self._last is not None and math.isfinite(self._last_t) and t_s != self._last_t:
-                dq = matrix_rotvec(m @ self._last.T)
-                self._estimated_rate = -dq / (float(t_s) - self._last_t)
+                self._pair = (m, self._last, float(t_s) - self._last_t)
             self._last, self._last_t, self._last_rate = m, float(t_s), rate
         return TrackStep(
             identification=ident,
