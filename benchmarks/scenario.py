@@ -25,7 +25,11 @@ off zenith, Hp <= 5.5, 0.1 px centroid noise):
   against ``startrack run --source sim`` (render + pipeline of random
   attitudes, lost-in-space) on the same camera in the same run.
 
-Writes ``benchmarks/results/scenario.md``.
+Writes ``benchmarks/results/scenario.md``.  ``--day-only`` runs the full
+86,400-frame day on 2 workers end to end (what ``startrack scenario run
+--workers 2`` does: Dask start-up, the truth, the frames, the report's
+numbers) and prints its wall time against the 120 s target, without
+touching the results file.
 """
 
 from __future__ import annotations
@@ -72,6 +76,7 @@ def timed(fn):
 def point_level(n_frames: int, repeat: int) -> tuple[list[list[str]], dict]:
     cases = {
         "tracking (chunks of 500)": scenario(),
+        "tracking, no aberration": scenario(environment={"aberration": False}),
         "lost-in-space every frame (baseline)": scenario(tracking={"enabled": False}),
     }
     run_scenario(cases["tracking (chunks of 500)"], n_frames=50, progress=False)  # warm caches
@@ -131,6 +136,8 @@ def day_run(n_frames: int, workers: int) -> dict:
         "wrong": s["wrong_stars"],
         "excluded": s["unavailable_frames"]["excluded"],
         "driver_cpu_s": cpu,
+        # Dask start-up, task shipping, joining and the report's numbers.
+        "overhead_s": wall - s["timing"]["frames_s"] - s["timing"]["timeline_s"],
     }
 
 
@@ -179,6 +186,11 @@ def main() -> None:
     )
     ap.add_argument("--skip-day", action="store_true", help="skip the 24-hour run")
     ap.add_argument(
+        "--day-only",
+        action="store_true",
+        help="only the 24-hour run (86,400 frames, 2 workers), printed; no results file",
+    )
+    ap.add_argument(
         "--day-frames",
         type=int,
         default=86_400,
@@ -189,6 +201,17 @@ def main() -> None:
     n_day = 3600 if args.quick else args.day_frames
     n_image = 5 if args.quick else 20
     load0 = os.getloadavg()[0]
+    if args.day_only:
+        day = day_run(n_day, workers=2)
+        print(
+            f"24-hour SSO scenario, {day['frames']} frames, point level, 2 workers: "
+            f"{day['wall_s']:.1f} s wall (target <= 120 s for 86,400): frame loop "
+            f"{day['frames_s']:.1f} s, truth {day['timeline_s']:.1f} s, start-up and the rest "
+            f"{day['overhead_s']:.1f} s; availability {day['availability']:.4f}, "
+            f"tracking / LIS {day['tracking']} / {day['lis']}, wrong stars {day['wrong']}; "
+            f"load {0.5 * (load0 + os.getloadavg()[0]):.1f}"
+        )
+        return
     rows, info = point_level(n_point, args.repeat)
     print("point level:", info)
     day = None if args.skip_day else day_run(n_day, workers=2)
@@ -245,6 +268,7 @@ def main() -> None:
                     "wall s",
                     "frame loop s",
                     "timeline s",
+                    "start-up and the rest s",
                     "frames/s (wall)",
                     "availability",
                     "tracking / LIS frames",
@@ -256,6 +280,7 @@ def main() -> None:
                         f"{day['wall_s']:.1f}",
                         f"{day['frames_s']:.1f}",
                         f"{day['timeline_s']:.1f}",
+                        f"{day['overhead_s']:.1f}",
                         f"{day['frames'] / day['wall_s']:.0f}",
                         f"{day['availability']:.4f}",
                         f"{day['tracking']} / {day['lis']}",

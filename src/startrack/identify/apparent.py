@@ -172,7 +172,7 @@ def _sequence_catalog(cat, hip, boresight, reach, observer, catalog, frame: int)
         and hit[2] <= frame < hit[3]
         and float(hit[4] @ boresight) >= hit[5]
     ):
-        from startrack.sky import apparent_directions
+        from startrack.sky.apparent_place import apparent_place
 
         extra = math.radians(_BATCH_REACH_DEG)
         near = np.flatnonzero(vectors @ boresight >= math.cos(min(math.pi, reach + extra)))
@@ -181,15 +181,13 @@ def _sequence_catalog(cat, hip, boresight, reach, observer, catalog, frame: int)
         # apparent ones of every frame of the batch (its own state each).
         u_icrs, _ = _directions(catalog, hip[near], None, None, _epoch_jyear(observer))
         plx = catalog.parallax_mas[catalog.index_of(hip[near])]
-        u_app = apparent_directions(
-            np.tile(u_icrs, (hi - lo, 1)), observer=observer, parallax_mas=np.tile(plx, hi - lo),
-            frame=np.repeat(np.arange(lo, hi), near.shape[0]),
-        )  # fmt: skip
+        # The batch's states against its stars, (frames, stars, 3) in one call.
+        u_app = apparent_place(u_icrs, observer=observer.state[lo:hi][:, None], parallax_mas=plx)
         icrs = vectors.copy()
         icrs[near] = u_icrs
         hit = (
             observer, key, lo, hi, boresight.copy(), math.cos(extra), near, icrs,
-            u_app.reshape(hi - lo, near.shape[0], 3), vectors.copy(),
+            u_app, vectors.copy(),
         )  # fmt: skip
         if len(_BATCHES) > 16:
             _BATCHES.clear()

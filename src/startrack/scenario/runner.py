@@ -216,24 +216,17 @@ def run_scenarios(
 
         for s in scenarios:
             initial_camera(s)  # a non-pinhole camera fails before any work
-    timelines, timeline_s = [], []
-    for s in scenarios:
-        t0 = time.perf_counter()
-        timelines.append(build_timeline(s, n_frames=n_frames))
-        timeline_s.append(time.perf_counter() - t0)
-    total = sum(len(t) for t in timelines)
     bar = tqdm(
-        total=total,
+        total=0,
         unit="frame",
         desc="scenario",
         disable=not progress_enabled(progress),
         leave=False,
     )
     parts: list[dict[int, tuple]] = [{} for _ in scenarios]
-    chunks = [
-        chunk_bounds(0, len(t), s.tracking.chunk_frames)
-        for s, t in zip(scenarios, timelines, strict=True)
-    ]
+    chunks: list[list[tuple[int, int]]] = []
+    timelines: list[Timeline] = []
+    timeline_s: list[float] = []
     results: list[ScenarioResult | None] = [None] * len(scenarios)
     t_frames: list[float] = [math.nan] * len(scenarios)
 
@@ -248,6 +241,18 @@ def run_scenarios(
         opened = dask_client(workers=workers, scheduler=scheduler) if client is None else None
         with opened if opened is not None else contextlib.nullcontext(client) as active:
             n_workers = worker_count(active, workers)
+            # The workers load their imports, kernels, catalog and database
+            # while this process computes the truth.
+            warming = _warm_workers(active, scenarios[0], levels[0])
+            for s in scenarios:
+                t0 = time.perf_counter()
+                timelines.append(build_timeline(s, n_frames=n_frames))
+                timeline_s.append(time.perf_counter() - t0)
+                chunks.append(chunk_bounds(0, len(timelines[-1]), s.tracking.chunk_frames))
+            bar.total = sum(len(t) for t in timelines)
+            bar.refresh()
+            if warming:
+                active.gather(warming)
             t_loop = time.perf_counter()
 
             def done(item):
@@ -274,6 +279,23 @@ def run_scenarios(
     finally:
         bar.close()
     return [r for r in results if r is not None]
+
+
+def _warm_chunk(scenario: Any, level: str) -> None:
+    """A one-frame chunk of ``scenario``, its answer dropped: loads what the real ones need."""
+    from startrack.scenario.timeline import build_timeline
+
+    _run_chunk(scenario, build_timeline(scenario, n_frames=1), level, False, ())
+
+
+def _warm_workers(client: Any, scenario: Any, level: str) -> list:
+    """Futures of :func:`_warm_chunk` on every worker of ``client`` (none without one)."""
+    if client is None:
+        return []
+    return [
+        client.submit(_warm_chunk, scenario, level, workers=[w], pure=False)
+        for w in client.scheduler_info().get("workers", {})
+    ]
 
 
 def _finish(scenario, level, timeline, parts, calibrate, timeline_s, frames_s, workers, t_start):

@@ -241,16 +241,16 @@ def aberration(
 
 
 @numba.njit(cache=True, nogil=True)
-def _apparent_kernel(u, plx_rad, eb, e, beta, em, deflect, out):  # pragma: no cover - compiled
-    """The three steps of the module docstring, one star at a time.
+def _apparent_kernel(u, plx_rad, eb, e, beta, em, rows, deflect, out):  # pragma: no cover
+    """The three steps of the module docstring, one star at a time (compiled).
 
     ``u``, ``out``: (M, 3); ``plx_rad``: (M,); the state arrays ``eb``, ``e``
-    (unit), ``beta`` (v/c): (K, 3) and ``em``: (K,) with K = 1 (one state for
-    all) or K = M (one per element).
+    (unit), ``beta`` (v/c): (K, 3) and ``em``: (K,); element ``i`` is seen
+    from state ``rows[i]`` (``rows`` empty: state 0, K = 1).
     """
-    per_element = eb.shape[0] > 1
+    per_element = rows.shape[0] > 0
     for i in range(u.shape[0]):
-        j = i if per_element else 0
+        j = rows[i] if per_element else 0
         s = plx_rad[i]
         # 1. parallax
         p0 = u[i, 0] - s * eb[j, 0]
@@ -288,28 +288,32 @@ def _apparent_kernel(u, plx_rad, eb, e, beta, em, deflect, out):  # pragma: no c
         out[i, 2] = r2 * inv
 
 
+_NO_ROWS = np.zeros(0, dtype=np.intp)
+
+
 def _forward(
     u: NDArray, plx_rad: NDArray, observer: ObserverState, *, deflection: bool
 ) -> NDArray:
     """Broadcast directions and states, then run the compiled kernel."""
     shape = np.broadcast_shapes(u.shape, observer.position_bcrs_au.shape)
     em = observer.sun_distance_au
-    state = (
-        observer.position_bcrs_au,
-        observer.heliocentric_position_au / em,
-        observer.beta,
-        np.broadcast_to(em, observer.position_bcrs_au.shape),
-    )
-    if all(a.ndim == 1 for a in state):  # one state for every star: no copies
-        eb, e, beta, em_k = (np.ascontiguousarray(a.reshape(1, 3)) for a in state)
+    lead = observer.position_bcrs_au.shape[:-1]
+    # The K distinct states once, and each element's row among them (a state
+    # per frame and many stars per frame: no copy of the states per star).
+    eb, e, beta, em_k = (
+        np.ascontiguousarray(a.reshape(-1, a.shape[-1]))
+        for a in (observer.position_bcrs_au, observer.heliocentric_position_au / em,
+                  observer.beta, em)
+    )  # fmt: skip
+    if lead:
+        rows = np.arange(eb.shape[0]).reshape(lead)
+        rows = np.ascontiguousarray(np.broadcast_to(rows, shape[:-1]).reshape(-1))
     else:
-        eb, e, beta, em_k = (
-            np.ascontiguousarray(np.broadcast_to(a, shape).reshape(-1, 3)) for a in state
-        )
+        rows = _NO_ROWS
     flat_u = np.ascontiguousarray(np.broadcast_to(u, shape).reshape(-1, 3))
     flat_plx = np.ascontiguousarray(np.broadcast_to(plx_rad, shape[:-1]).reshape(-1))
     out = np.empty_like(flat_u)
-    _apparent_kernel(flat_u, flat_plx, eb, e, beta, em_k[:, 0].copy(), deflection, out)
+    _apparent_kernel(flat_u, flat_plx, eb, e, beta, em_k[:, 0].copy(), rows, deflection, out)
     return out.reshape(shape)
 
 
