@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 
-__all__ = ["render_markdown"]
+__all__ = ["case_table", "render_markdown"]
 
 
 def _pct(c: dict, n: int, what: str) -> str:
@@ -43,35 +43,7 @@ def render_markdown(runs: dict, comp: dict) -> str:
             continue
         label = "one thread each (pinned to one core)" if th == "1" else "all threads each"
         lines += ["", f"### Point level, {label} (load {run['load']:.1f})", ""]
-        lines.append(
-            "| case | solver | correct | wrong | median ms | CPU median ms | p99 ms | "
-            "first call ms | ours / this |"
-        )
-        lines.append("|---|---|---|---|---|---|---|---|---|")
-        for name, c in run["cases"].items():
-            n = c["n"]
-            for s in c["counts"]:
-                cnt = c["counts"][s]
-                wrong = _pct(cnt, n, "wrong")
-                if s == "ours" and cnt["attitude_only"]:
-                    wrong += f" ({cnt['attitude_only']} attitude only)"
-                ratio = c["median_ms"]["ours"] / c["median_ms"][s]
-                lines.append(
-                    f"| {name} | {_SOLVER[s]} | {_pct(cnt, n, 'correct')} | {wrong} | "
-                    f"{c['median_ms'][s]:.3f} | {c.get('cpu_median_ms', {}).get(s, math.nan):.3f} | "
-                    f"{c['p99_ms'][s]:.2f} | "
-                    f"{c['first_ms'].get(s, math.nan):.1f} | "
-                    f"{'-' if s == 'ours' else f'{ratio:.2f}x'} |"
-                )
-        tuned = {k: v["tuned"] for k, v in run["cases"].items() if v["tuned"]}
-        if tuned:
-            lines.append("")
-            lines.append(
-                "tetra3rs tuned (grid over database `pattern_max_error` 0.001/0.003 and "
-                "`match_radius` 0.003/0.006/0.01 x `pattern_checking_stars` 12/24, chosen on "
-                "separate attitudes): "
-                + "; ".join(f"{k}: {json.dumps(v)}" for k, v in tuned.items())
-            )
+        lines += case_table(run)
         r = run["rendered"]
         lines += ["", f"Lost-in-space on the 40 brightest centroids of {r['n_frames']} rendered "
                   "seed frames (known camera; tetra3rs with its FOV estimate from the same "
@@ -130,6 +102,40 @@ def render_markdown(runs: dict, comp: dict) -> str:
             f"takes {sky['import_s']:.2f} s in this run.",
         ]
     return "\n".join(lines)
+
+
+def case_table(run: dict) -> list[str]:
+    """The point-level cases of one run: correct / wrong rates, times, ratios to tetra3rs."""
+    lines = []
+    lines.append(
+        "| case | solver | correct | wrong | median ms | CPU median ms | p99 ms | "
+        "first call ms | ours / this |"
+    )
+    lines.append("|---|---|---|---|---|---|---|---|---|")
+    for name, c in run["cases"].items():
+        n = c["n"]
+        for s in c["counts"]:
+            cnt = c["counts"][s]
+            wrong = _pct(cnt, n, "wrong")
+            if s == "ours" and cnt["attitude_only"]:
+                wrong += f" ({cnt['attitude_only']} attitude only)"
+            ratio = c["median_ms"]["ours"] / c["median_ms"][s]
+            lines.append(
+                f"| {name} | {_SOLVER[s]} | {_pct(cnt, n, 'correct')} | {wrong} | "
+                f"{c['median_ms'][s]:.3f} | {c.get('cpu_median_ms', {}).get(s, math.nan):.3f} | "
+                f"{c['p99_ms'][s]:.2f} | "
+                f"{c['first_ms'].get(s, math.nan):.1f} | "
+                f"{'-' if s == 'ours' else f'{ratio:.2f}x'} |"
+            )
+    tuned = {k: v["tuned"] for k, v in run["cases"].items() if v["tuned"]}
+    if tuned:
+        lines.append("")
+        lines.append(
+            "tetra3rs tuned (grid over database `pattern_max_error` 0.001/0.003 and "
+            "`match_radius` 0.003/0.006/0.01 x `pattern_checking_stars` 12/24, chosen on "
+            "separate attitudes): " + "; ".join(f"{k}: {json.dumps(v)}" for k, v in tuned.items())
+        )
+    return lines
 
 
 _SOLVER = {"ours": "startrack", "t3_default": "tetra3rs default", "t3_tuned": "tetra3rs tuned"}

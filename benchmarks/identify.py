@@ -176,7 +176,7 @@ def _score_t3(b, truth_b, limit) -> str:
     return "correct" if _angle_arcsec(b, truth_b) <= limit else "wrong"
 
 
-def run_cases(n: int, *, with_tetra3: bool, n_tune: int) -> dict:
+def run_cases(n: int, *, with_tetra3: bool, n_tune: int, only: str | None = None) -> dict:
     from scipy.spatial.transform import Rotation
 
     from startrack.attitude import boresight_icrs, random_attitudes
@@ -193,6 +193,8 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int) -> dict:
     out = {"cases": {}, "t3_build_s": {str(k): v[1] for k, v in t3dbs.items()}}
     dpp_px = math.hypot(cam.x0_mm - initial.x0_mm, cam.y0_mm - initial.y0_mm) / cam.pitch_mm
     for ci, (name, (fcfg, which, prior_deg)) in enumerate(_cases().items()):
+        if only is not None and only not in name:
+            continue
         id_cam = cam if which == "true" else initial
         limit = 60.0 if which == "true" else 60.0 + dpp_px * cam.plate_scale_arcsec_per_px
         tuned = None
@@ -486,6 +488,12 @@ def run_worker(args) -> dict:
     warm_s = warmup()
     out = {"threads": args.threads, "warmup_s": warm_s, "import_and_warmup_s": 0.0}
     out["import_and_warmup_s"] = time.perf_counter() - t0
+    if args.cases is not None:
+        out.update(
+            run_cases(args.n, with_tetra3=not args.no_tetra3, n_tune=args.n_tune, only=args.cases)
+        )
+        out["load"] = os.getloadavg()[0]
+        return out
     out["pair_db"] = time_pair_database()
     out.update(run_cases(args.n, with_tetra3=not args.no_tetra3, n_tune=args.n_tune))
     out["rendered"] = run_rendered(6, args.repeats, with_tetra3=not args.no_tetra3)
@@ -525,6 +533,39 @@ def compile_times() -> dict:
     return res
 
 
+def _cases_only(args) -> int:
+    """``--cases``: the chosen cases in a one-thread child, prepended to the results file."""
+    from _identify_report import case_table
+
+    cmd = [sys.executable, __file__, "--threads", "1", "--n", str(args.n), "--n-tune",
+           str(args.n_tune), "--cases", args.cases]  # fmt: skip
+    if args.no_tetra3:
+        cmd.append("--no-tetra3")
+    proc = subprocess.run(cmd, env=_child_env("1"), capture_output=True, text=True, check=True)
+    run = json.loads(proc.stdout.strip().splitlines()[-1])
+    argv = " ".join(a for a in sys.argv[1:])
+    text = "\n".join(
+        [
+            f"## Cases matching {args.cases!r} (`benchmarks/identify.py {argv}`)",
+            "",
+            f"One thread, pinned to one core; {args.n} attitudes per case, the full run's seeds; "
+            "wall-clock medians per call, Python overhead included (tables, result objects, "
+            "`ra_deg` read), CPU medians beside them; ratios = startrack / tetra3rs wall medians "
+            f"in the same run; load {run['load']:.1f}.",
+            "",
+            *case_table(run),
+        ]
+    )
+    print(text)
+    from startrack.fileio import atomic_write_text
+
+    title = "# Identification benchmark (`benchmarks/identify.py`)\n\n"
+    old = RESULTS.read_text() if RESULTS.exists() else title
+    rest = old[len(title) :] if old.startswith(title) else old
+    atomic_write_text(RESULTS, title + text + "\n\n" + rest, mkdir=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="100 attitudes per case")
@@ -532,6 +573,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n-tune", type=int, default=60, help="attitudes per tetra3rs tuning run")
     p.add_argument("--repeats", type=int, default=30, help="repeats per rendered frame")
     p.add_argument("--no-tetra3", action="store_true", help="skip the tetra3rs comparison")
+    p.add_argument(
+        "--cases",
+        metavar="TEXT",
+        help="only the point-level cases whose name contains TEXT (e.g. tracking), one "
+        "thread; the section goes on top of the results file, the full run's kept below",
+    )
     p.add_argument("--threads", choices=("1", "all"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.quick:
@@ -539,6 +586,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         print(json.dumps(run_worker(args)))
         return 0
+    if args.cases is not None:
+        return _cases_only(args)
     comp = compile_times()
     runs = {}
     for th in ("1", "all"):
