@@ -68,3 +68,26 @@ def test_rotation_kernels_match_scipy():
         q = ref.as_quat()
         assert np.allclose(matrix_quat(m), q if q[3] >= 0 else -q, atol=1e-12)
         assert np.allclose(matrix_rotvec(m), ref.as_rotvec(), atol=1e-9)
+
+
+def test_tracking_rematch_distorted_camera(catalog, seed_camera, seed_db):
+    """Tracking on the 15 brightest, then every centroid joins (distortion: no affine shortcut).
+
+    Truth from the simulation: every reported HIP is the star at that
+    centroid, and stars beyond the 15 searched are matched too.
+    """
+    from startrack.identify import IdentifyConfig
+
+    camera = seed_camera.replace(k1_per_mm2=2e-4)
+    truth = from_radec_roll(250.0, 36.0, 10.0)
+    field = simulate_field(catalog, camera, truth, config=CLEAN, rng=11)
+    assert field.x_px.size > 20
+    near = Rotation.from_rotvec(np.radians(0.5) * np.array([0.0, 0.6, 0.8])) * truth
+    cfg = IdentifyConfig(max_search_centroids=15)
+    r = identify(
+        field.to_table(), camera, database=seed_db, prior=near, prior_sigma_deg=1, config=cfg
+    )
+    assert r.identified and r.mode == "tracking"
+    assert r.n_centroids == field.x_px.size
+    assert np.all(field.hip[r.centroid_index] == r.hip)
+    assert r.n_matches > 15
