@@ -343,6 +343,17 @@ def test_truth_exclusion_angles_follow_the_geometry(seed_camera):
         assert ("earth" in frame.meta["excluded"]) == (got < half_angle_deg)
 
 
+def test_observer_inside_the_raised_limb_sphere_is_refused(seed_camera):
+    """50 km up is above the Earth but inside the exclusion's limb sphere (100 km):
+    a one-line ConfigError that names the sphere, not a NaN angle."""
+    from startrack.errors import ConfigError
+
+    observer = Observer(time=MOON_DATE, gcrs_position_km=[EARTH_RADIUS_KM + 50.0, 0.0, 0.0])
+    cfg = RenderConfig(environment=Environment(bodies=False, stray_light=False))
+    with pytest.raises(ConfigError, match=r"above the Earth's limb sphere \(6478\.1 km\)"):
+        Renderer(seed_camera, cfg).render((0.0, 60.0, 0.0), rng=1, observer=observer)
+
+
 def test_earth_far_away_is_a_lambert_sphere(seed_camera):
     """From 90,000 km the whole Earth is in the field: its electrons are the Lambert sphere's
     (2/3) A (R/d)^2 E_sun [sin a + (pi - a) cos a] / pi, through the same photometry."""

@@ -60,6 +60,7 @@ from startrack.sky.bodies import (
     bright_limb_position_angle_rad,
     earth_limb,
     illuminated_fraction,
+    raised_limb_angle_rad,
 )
 from startrack.sky.body_states import FrameBodies, frame_bodies
 from startrack.sky.exclusion import (
@@ -303,14 +304,11 @@ def frame_environment(
     limb = None if pos is None else earth_limb(pos, boresight)
     earth_rad = math.nan
     if limb is not None:
-        dist = math.sqrt(float(pos @ pos))
-        radius = EARTH_RADIUS_KM + ang.earth_limb_altitude_km
-        if dist <= radius:
-            raise ConfigError(
-                f"observer must be above the Earth's limb sphere ({radius:.1f} km), "
-                f"got |r| = {dist:.1f} km"
+        earth_rad = float(
+            raised_limb_angle_rad(
+                pos, limb[2], limb[0], limb_altitude_km=ang.earth_limb_altitude_km
             )
-        earth_rad = float(limb[2]) + float(limb[0]) - math.asin(radius / dist)
+        )
     excluded = excluded_bodies(off_rad["sun"], earth_rad, off_rad["moon"], angles=ang)[0]
     angles_deg = {
         "sun": math.degrees(off_rad["sun"]),

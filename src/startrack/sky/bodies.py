@@ -75,6 +75,7 @@ __all__ = [
     "illuminated_fraction",
     "moon_magnitude",
     "planet_magnitude",
+    "raised_limb_angle_rad",
 ]
 
 #: Earth's equatorial radius (WGS 84), km.
@@ -333,13 +334,7 @@ def earth_limb(
     r = np.asarray(observer_gcrs_position_km, dtype=np.float64)
     b = np.asarray(boresight, dtype=np.float64)
     b = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    dist = np.linalg.norm(r, axis=-1)
-    radius = radius_km + limb_altitude_km
-    if np.any(dist <= radius):
-        raise ConfigError(
-            f"observer must be above the Earth's limb sphere ({radius:.1f} km), "
-            f"got |r| = {np.min(dist):.1f} km"
-        )
+    dist, radius = _above_limb_sphere(r, radius_km + limb_altitude_km)
     rho = np.arcsin(radius / dist)
     nadir = -r / dist[..., None]
     cos_nb = np.clip(np.sum(nadir * b, -1), -1.0, 1.0)
@@ -353,3 +348,56 @@ def earth_limb(
     perp /= np.linalg.norm(perp, axis=-1, keepdims=True)
     limb = np.cos(rho)[..., None] * nadir + np.sin(rho)[..., None] * perp
     return rho, limb, angle_between_rad(nadir, b) - rho
+
+
+def raised_limb_angle_rad(
+    observer_gcrs_position_km: ArrayLike,
+    limb_angle_rad: ArrayLike,
+    angular_radius_rad: ArrayLike,
+    *,
+    limb_altitude_km: float,
+    radius_km: float = EARTH_RADIUS_KM,
+) -> NDArray[np.float64]:
+    """:func:`earth_limb`'s limb angle for a sphere ``limb_altitude_km`` higher.
+
+    The boresight's angle from nadir is the same; only the disk grows, so the
+    limb angle of the raised sphere follows from the surface one without a
+    second geometry (e.g. the exclusion's limb 100 km up from the limb the
+    stray light uses).
+
+    Parameters
+    ----------
+    observer_gcrs_position_km : array_like, shape (..., 3)
+        Spacecraft position relative to Earth's centre, km.
+    limb_angle_rad, angular_radius_rad : array_like, shape (...)
+        :func:`earth_limb`'s ``limb_angle_rad`` and ``angular_radius_rad`` for
+        the sphere of ``radius_km``.
+    limb_altitude_km : float
+        Height of the raised limb above ``radius_km``, km.
+    radius_km : float
+        Earth radius of the surface angles (default WGS 84 equatorial), km.
+
+    Returns
+    -------
+    ndarray, shape (...)
+        Angle from the boresight to the raised limb, rad (negative inside its disk).
+    """
+    dist, radius = _above_limb_sphere(
+        np.asarray(observer_gcrs_position_km, dtype=np.float64), radius_km + limb_altitude_km
+    )
+    return (
+        np.asarray(limb_angle_rad, dtype=np.float64)
+        + np.asarray(angular_radius_rad, dtype=np.float64)
+        - np.arcsin(radius / dist)
+    )
+
+
+def _above_limb_sphere(r: NDArray, radius_km: float) -> tuple[NDArray, float]:
+    """``(|r|, radius_km)``, or a ConfigError for an observer not above that sphere."""
+    dist = np.linalg.norm(r, axis=-1)
+    if np.any(dist <= radius_km):
+        raise ConfigError(
+            f"observer must be above the Earth's limb sphere ({radius_km:.1f} km), "
+            f"got |r| = {np.min(dist):.1f} km"
+        )
+    return dist, radius_km
