@@ -34,23 +34,25 @@ from __future__ import annotations
 
 import functools
 import importlib.resources
+import math
 import threading
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from startrack.errors import ConfigError
 from startrack.sky.apparent_place import (
+    _DEFLECTION_FLOOR,
     AU_KM,
     C_KM_S,
+    SCHWARZSCHILD_RADIUS_SUN_AU,
     ObserverState,
-    aberration,
     angle_between_rad,
-    light_deflection,
 )
 from startrack.sky.chebyshev import SegmentArrays, SegmentTable, chain_posvel
 from startrack.sky.timescale import tdb_jd
@@ -284,12 +286,13 @@ def observer_state(
     vel = _offsets(gcrs_velocity_km_s, n, "gcrs_velocity_km_s")
     p_all, v_all = eph.posvel_bodies_km(("earth", "sun"), jd1, jd2)  # one compiled call
     obs_p, obs_v, sun_p = p_all[0] + pos, v_all[0] + vel, p_all[1]
-    state = ObserverState(
+    if scalar:  # the one time's row, built (and validated) once
+        obs_p, obs_v, sun_p = obs_p[0], obs_v[0], sun_p[0]
+    return ObserverState(
         position_bcrs_au=obs_p / AU_KM,
         velocity_bcrs_km_s=obs_v,
         heliocentric_position_au=(obs_p - sun_p) / AU_KM,
     )
-    return state[0] if scalar else state
 
 
 @dataclass(frozen=True)
@@ -342,13 +345,97 @@ def _unit(v: NDArray) -> NDArray:
     return v / _norm(v)[..., None]
 
 
-def _light_time(p: NDArray, v: NDArray, a: NDArray, obs: NDArray) -> tuple[NDArray, NDArray]:
-    """tau with c tau = |p - v tau + a tau^2/2 - obs|, and that emission position."""
-    tau = _norm(p - obs) / C_KM_S
-    for _ in range(2):  # contraction by |v|/c ~ 1e-4 per pass: 1e-12 relative after 2
-        emitted = p - v * tau[..., None] + 0.5 * a * (tau**2)[..., None]
-        tau = _norm(emitted - obs) / C_KM_S
-    return tau, p - v * tau[..., None] + 0.5 * a * (tau**2)[..., None]
+@numba.njit(cache=True, nogil=True, inline="always")
+def _dot(a0, a1, a2, b0, b1, b2):  # pragma: no cover
+    """``a . b`` summed in the order numpy's ``einsum`` pairs three terms (bit-equal results)."""
+    return (a0 * b0 + a2 * b2) + a1 * b1
+
+
+@numba.njit(cache=True, nogil=True)
+def _bodies_kernel(
+    p_all, v_all, obs_p, obs_v, point_like, is_sun,
+    apparent, astrometric, rel, helio, dist, tau, phase,
+):  # pragma: no cover  # fmt: skip
+    """Light time, directions, deflection, aberration and phase of the bodies ``p_all[2:]``.
+
+    ``p_all``, ``v_all``: (2 + B, T, 3) barycentric states (row 0 the Earth,
+    row 1 the Sun); ``obs_p``, ``obs_v``: (T, 3) the observer's; outputs
+    (B, T, 3) and (B, T).  Deflection and aberration are the formulas of
+    :func:`~startrack.sky.apparent_place.light_deflection` and
+    :func:`~startrack.sky.apparent_place.aberration` with ``q`` from the Sun
+    to the body at light emission, evaluated one element at a time in the
+    rounding order of those numpy functions (results equal to the bit).
+    """
+    for t in range(obs_p.shape[0]):
+        o0, o1, o2 = obs_p[t, 0], obs_p[t, 1], obs_p[t, 2]
+        s0, s1, s2 = p_all[1, t, 0], p_all[1, t, 1], p_all[1, t, 2]
+        h0, h1, h2 = o0 - s0, o1 - s1, o2 - s2
+        h = math.sqrt(_dot(h0, h1, h2, h0, h1, h2))
+        e0, e1, e2 = h0 / h, h1 / h, h2 / h
+        srs_em = SCHWARZSCHILD_RADIUS_SUN_AU / (h / AU_KM)
+        b0, b1, b2 = obs_v[t, 0] / C_KM_S, obs_v[t, 1] / C_KM_S, obs_v[t, 2] / C_KM_S
+        g = math.sqrt(1.0 - _dot(b0, b1, b2, b0, b1, b2))
+        for k in range(apparent.shape[0]):
+            x0, x1, x2 = p_all[k + 2, t, 0], p_all[k + 2, t, 1], p_all[k + 2, t, 2]
+            w0, w1, w2 = v_all[k + 2, t, 0], v_all[k + 2, t, 1], v_all[k + 2, t, 2]
+            a0 = a1 = a2 = 0.0
+            if not point_like[k]:  # half the Sun's acceleration, -GM r / |r|^3 / 2
+                r0, r1, r2 = x0 - s0, x1 - s1, x2 - s2
+                r3 = math.sqrt(_dot(r0, r1, r2, r0, r1, r2)) ** 3.0
+                a0 = 0.5 * (-GM_SUN_KM3_S2 * r0 / r3)
+                a1 = 0.5 * (-GM_SUN_KM3_S2 * r1 / r3)
+                a2 = 0.5 * (-GM_SUN_KM3_S2 * r2 / r3)
+            # c tau = |p - v tau + a tau^2 / 2 - o|: two passes (contraction by |v|/c
+            # ~ 1e-4 each: 1e-12 relative), then the emission point at that tau.
+            d0, d1, d2 = x0 - o0, x1 - o1, x2 - o2
+            lt = math.sqrt(_dot(d0, d1, d2, d0, d1, d2)) / C_KM_S
+            for n in range(3):
+                q0 = x0 - w0 * lt + a0 * (lt * lt)
+                q1 = x1 - w1 * lt + a1 * (lt * lt)
+                q2 = x2 - w2 * lt + a2 * (lt * lt)
+                d0, d1, d2 = q0 - o0, q1 - o1, q2 - o2
+                if n < 2:
+                    lt = math.sqrt(_dot(d0, d1, d2, d0, d1, d2)) / C_KM_S
+            tau[k, t] = lt
+            rel[k, t, 0], rel[k, t, 1], rel[k, t, 2] = d0, d1, d2
+            dk = math.sqrt(_dot(d0, d1, d2, d0, d1, d2))
+            dist[k, t] = dk
+            u0, u1, u2 = d0 / dk, d1 / dk, d2 / dk
+            astrometric[k, t, 0], astrometric[k, t, 1], astrometric[k, t, 2] = u0, u1, u2
+            if is_sun[k]:  # the Sun does not deflect its own light; no phase
+                helio[k, t, 0] = helio[k, t, 1] = helio[k, t, 2] = 0.0
+                phase[k, t] = 0.0
+            else:
+                f0 = q0 - (s0 - v_all[1, t, 0] * lt)
+                f1 = q1 - (s1 - v_all[1, t, 1] * lt)
+                f2 = q2 - (s2 - v_all[1, t, 2] * lt)
+                helio[k, t, 0], helio[k, t, 1], helio[k, t, 2] = f0, f1, f2
+                # Deflection, p x (e x q) = e (p.q) - q (p.e), q = Sun -> emitted body.
+                c0, c1, c2 = q0 - s0, q1 - s1, q2 - s2
+                c = math.sqrt(_dot(c0, c1, c2, c0, c1, c2))
+                c0, c1, c2 = c0 / c, c1 / c, c2 / c
+                wd = srs_em / max(1.0 + _dot(c0, c1, c2, e0, e1, e2), _DEFLECTION_FLOOR)
+                pq = _dot(u0, u1, u2, c0, c1, c2)
+                pe = _dot(u0, u1, u2, e0, e1, e2)
+                u0 = u0 + wd * (e0 * pq - c0 * pe)
+                u1 = u1 + wd * (e1 * pq - c1 * pe)
+                u2 = u2 + wd * (e2 * pq - c2 * pe)
+                un = math.sqrt(_dot(u0, u1, u2, u0, u1, u2))
+                u0, u1, u2 = u0 / un, u1 / un, u2 / un
+                # Phase: the angle between body -> Sun and body -> observer.
+                f = math.sqrt(_dot(f0, f1, f2, f0, f1, f2))
+                m0, m1, m2 = -f0 / f - (-d0 / dk), -f1 / f - (-d1 / dk), -f2 / f - (-d2 / dk)
+                n0, n1, n2 = -f0 / f + (-d0 / dk), -f1 / f + (-d1 / dk), -f2 / f + (-d2 / dk)
+                sm = math.sqrt(_dot(m0, m1, m2, m0, m1, m2))
+                phase[k, t] = 2.0 * math.atan2(sm, math.sqrt(_dot(n0, n1, n2, n0, n1, n2)))
+            # Aberration (Klioner 2003, ERFA eraAb).
+            pdv = _dot(u0, u1, u2, b0, b1, b2)
+            wa = 1.0 + pdv / (1.0 + g)
+            r0 = g * u0 + wa * b0 + srs_em * (b0 - pdv * u0)
+            r1 = g * u1 + wa * b1 + srs_em * (b1 - pdv * u1)
+            r2 = g * u2 + wa * b2 + srs_em * (b2 - pdv * u2)
+            rn = math.sqrt(_dot(r0, r1, r2, r0, r1, r2))
+            apparent[k, t, 0], apparent[k, t, 1], apparent[k, t, 2] = r0 / rn, r1 / rn, r2 / rn
 
 
 def solar_system(
@@ -393,34 +480,22 @@ def solar_system(
     # Earth, the Sun and every body in one compiled evaluation (B, T, 3).
     p_all, v_all = eph.posvel_bodies_km(("earth", "sun", *names), jd1, jd2)
     obs_p, obs_v = p_all[0] + pos, v_all[0] + vel
-    sun_p, sun_v = p_all[1], v_all[1]
-    helio_obs = obs_p - sun_p
-    em_au = _norm(helio_obs)[:, None] / AU_KM
-    e = _unit(helio_obs)
+    sun_p = p_all[1]
     out: dict[str, BodyState] = {}
     if names:
-        # All bodies at once, on a leading body axis (B, T, 3): one pass of numpy.
-        p, v = p_all[2:], v_all[2:]
-        # The Sun's pull for the planets; none for the Sun (r = 0) and the Moon
-        # (tau = 1.3 s: |a| tau^2 / 2 < 1 m).
-        point_like = np.array([name in ("sun", "moon") for name in names])
-        r = p - sun_p
-        r[point_like] = 1.0
-        acc = -GM_SUN_KM3_S2 * r / _norm(r)[..., None] ** 3
-        acc[point_like] = 0.0
-        tau, emitted = _light_time(p, v, acc, obs_p)
-        rel = emitted - obs_p
-        astrometric = _unit(rel)
-        helio = emitted - (sun_p - sun_v * tau[..., None])
-        is_sun = np.array([name == "sun" for name in names])
-        q = _unit(np.where(is_sun[:, None, None], rel, emitted - sun_p))
-        natural = light_deflection(astrometric, q, e, em_au)
-        natural[is_sun] = astrometric[is_sun]  # the Sun does not deflect its own light
-        apparent = aberration(natural, obs_v, em_au)
-        helio[is_sun] = 0.0
-        finite = np.where(is_sun[:, None, None], rel, helio)  # no 0/0 for the Sun
-        phase = np.where(is_sun[:, None], 0.0, angle_between_rad(-finite, -rel))
-        dist = _norm(rel)
+        # All bodies at once (B, T): one compiled pass.  The Sun's pull for the
+        # planets; none for the Sun (r = 0) and the Moon (tau = 1.3 s:
+        # |a| tau^2 / 2 < 1 m).
+        shape = p_all[2:].shape
+        apparent, astrometric, rel, helio = (np.empty(shape) for _ in range(4))
+        dist, tau, phase = (np.empty(shape[:2]) for _ in range(3))
+        _bodies_kernel(
+            np.ascontiguousarray(p_all), np.ascontiguousarray(v_all),
+            np.ascontiguousarray(obs_p), np.ascontiguousarray(obs_v),
+            np.array([name in ("sun", "moon") for name in names]),
+            np.array([name == "sun" for name in names]),
+            apparent, astrometric, rel, helio, dist, tau, phase,
+        )  # fmt: skip
         for k, name in enumerate(names):
             out[name] = BodyState(
                 name=name,

@@ -137,26 +137,30 @@ class Observer:
         """True when a time is given (apparent directions then differ from the catalog's)."""
         return self.time is not None
 
-    @property
+    @functools.cached_property
     def epoch_jyear(self) -> float | None:
-        """Mid-point of the observer's time(s) as a Julian year (None without a time)."""
+        """Mid-point of the observer's time(s) as a Julian year (None without a time; cached)."""
         if self.time is None:
             return None
-        jyear = np.atleast_1d(self.time.jyear)
+        from startrack.sky.timescale import julian_year
+
+        jyear = np.atleast_1d(julian_year(self.time))  # Time.jyear, without its format object
         return float(0.5 * (jyear.min() + jyear.max()))
 
-    @property
+    @functools.cached_property
     def iso_utc(self) -> str | None:
         """The (one) time as ISO 8601 UTC with a trailing ``Z``, the frames' timestamp form."""
         if self.time is None:
             return None
+        from startrack.sky.timescale import utc_isot
+
         t = self.time if self.time.isscalar else self.time.ravel()
         if not t.isscalar:
             if len(t) != 1:
                 raise ConfigError(f"this observer holds {len(t)} times; one frame needs one time")
             t = t[0]
         with _quiet_leap_seconds():
-            return str(t.utc.isot) + "Z"
+            return utc_isot(t) + "Z"
 
     def later(self, seconds: float) -> Observer:
         """The same spacecraft state ``seconds`` later (frame ``i`` of a sequence)."""

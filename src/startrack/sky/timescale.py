@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import math
 import warnings
 from collections.abc import Iterator
 from typing import Any
@@ -40,7 +41,14 @@ from numpy.typing import NDArray
 
 from startrack.errors import ConfigError
 
-__all__ = ["FutureLeapSecondWarning", "as_time", "offline_iers", "tdb_jd"]
+__all__ = [
+    "FutureLeapSecondWarning",
+    "as_time",
+    "julian_year",
+    "offline_iers",
+    "tdb_jd",
+    "utc_isot",
+]
 
 
 class FutureLeapSecondWarning(UserWarning):
@@ -127,6 +135,42 @@ def tdb_jd(time: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     return jd1, jd2 + tdb_minus_tt_s / 86400.0
 
 
+def julian_year(time: Any) -> NDArray[np.float64]:
+    """Julian epoch of ``time`` in its own scale, as ``Time.jyear`` (ERFA ``epj``), years.
+
+    Straight from the two-part Julian date: no astropy format object per call.
+    """
+    import erfa
+
+    return erfa.epj(time.jd1, time.jd2)
+
+
+def utc_isot(time: Any) -> str:
+    """One time as ISO 8601 UTC, ``YYYY-MM-DDTHH:MM:SS.fff`` (astropy's ``isot`` string).
+
+    ERFA ``d2dtf`` at the time's ``precision`` on its UTC Julian date, the
+    call astropy's ``isot`` makes, formatted as astropy does, without the
+    format machinery (~10 us instead of ~170 us a frame).  Years outside
+    1-9999 go through astropy.
+
+    Parameters
+    ----------
+    time : astropy.time.Time
+        A scalar time in any scale (converted to UTC first).
+    """
+    import erfa
+
+    with _leap_second_warning():
+        t = time if time.scale == "utc" else time.utc
+        iy, im, iday, ihmsf = erfa.d2dtf(b"UTC", t.precision, t.jd1, t.jd2)
+    year, precision = int(iy), t.precision
+    if not 1 <= year <= 9999:
+        return str(t.isot)
+    hour, minute, sec, frac = (int(v) for v in np.ravel(ihmsf)[0].item())
+    text = f"{year:d}-{int(im):02d}-{int(iday):02d}T{hour:02d}:{minute:02d}:{sec:02d}"
+    return text + (f".{frac:0{precision}d}" if precision > 0 else "")
+
+
 # TT - UTC (days) of each UTC calendar day (MJD) without a leap second, and
 # whether ERFA called that date dubious.  Constant within such a day, so one
 # astropy conversion per day serves every frame time in it.
@@ -144,6 +188,11 @@ def _utc_to_tt(t: Any, dubious: list[bool]) -> tuple[NDArray, NDArray] | None:
 
     jd1 = np.asarray(t.jd1, dtype=np.float64)
     jd2 = np.asarray(t.jd2, dtype=np.float64)
+    if jd1.ndim == 0:  # one frame time: a dict look-up, no array bookkeeping
+        entry = _TT_MINUS_UTC.get(math.floor((float(jd1) - _MJD0) + float(jd2)))
+        if entry is not None:
+            dubious[0] = dubious[0] or entry[1]
+            return jd1, jd2 + entry[0]
     mjd = np.floor((jd1 - _MJD0) + jd2).astype(np.int64)
     days = np.unique(mjd)
     new = [int(d) for d in days if int(d) not in _TT_MINUS_UTC]
