@@ -353,6 +353,15 @@ class PointSourceTransmittance:
 
 
 @functools.lru_cache(maxsize=16)
+def _pst_table(pst: PointSourceTransmittance) -> tuple[NDArray, NDArray]:
+    """The table's angles (deg) and log10 PST as arrays (made once per table)."""
+    deg = np.asarray(pst.off_axis_deg, dtype=np.float64)
+    log10 = np.log10(np.asarray(pst.pst, dtype=np.float64))
+    deg.flags.writeable = log10.flags.writeable = False
+    return deg, log10
+
+
+@functools.lru_cache(maxsize=16)
 def _pst_slopes(pst: PointSourceTransmittance) -> tuple[NDArray, NDArray]:
     """The table's angles (deg) and the slope of ln(PST) per radian in each interval."""
     x = np.asarray(pst.off_axis_deg, dtype=np.float64)
@@ -440,8 +449,7 @@ def earth_stray_light_e_per_px_s(
     # Grid in azimuth phi and w, with the angle from nadir t = rho (1 - w^2): the
     # surface point moves as sqrt(rho - t) near the limb, smooth in w.
     # dOmega = sin t dt dphi with dt = 2 rho w dw; midpoints in w and phi.
-    table_deg = np.asarray(pst.off_axis_deg, dtype=np.float64)
-    table_log10 = np.log10(np.asarray(pst.pst, dtype=np.float64))
+    table_deg, table_log10 = _pst_table(pst)
     weighted = np.empty(n)
     _earth_pst_integral(
         np.ascontiguousarray(b), np.ascontiguousarray(r), np.ascontiguousarray(s),
@@ -450,6 +458,35 @@ def earth_stray_light_e_per_px_s(
     e_sun = photon_irradiance(SUN_V_MAG_AT_1AU) / np.asarray(sun_distance_au, float) ** 2
     e_det = albedo / np.pi * e_sun * weighted  # photons s^-1 m^-2 at the detector
     return e_det * (pixel_pitch_mm * 1e-3) ** 2 * quantum_efficiency
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _interp(x, xp, fp):  # pragma: no cover
+    """``np.interp(x, xp, fp)`` of one float, as numba computes it, without its arrays.
+
+    The same cases and arithmetic as numba's ``np.interp`` for a scalar (NaN in,
+    NaN out; ``fp[0]`` / ``fp[-1]`` outside; the table's value on a node; else
+    ``slope (x - xp[j]) + fp[j]``), for a strictly increasing ``xp``.
+    """
+    n = xp.shape[0]
+    if math.isnan(x):
+        return x
+    if x < xp[0]:
+        return fp[0]
+    if x > xp[n - 1]:
+        return fp[n - 1]
+    j = 0
+    while j < n - 1 and xp[j + 1] <= x:
+        j += 1
+    if j == n - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    out = slope * (x - xp[j]) + fp[j]
+    if math.isnan(out):
+        out = slope * (x - xp[j + 1]) + fp[j + 1]
+        if math.isnan(out) and fp[j] == fp[j + 1]:
+            out = fp[j]
+    return out
 
 
 @numba.njit(cache=True, nogil=True)
@@ -465,6 +502,12 @@ def _earth_pst_integral(b, r, s, table_deg, table_log10, n_radial, n_azimuth, ra
     """
     x = np.empty(3)
     y = np.empty(3)
+    # The azimuths' cosines and sines once (the same phi as in the loop below).
+    cos_phi = np.empty(n_azimuth)
+    sin_phi = np.empty(n_azimuth)
+    for j in range(n_azimuth):
+        phi = (j + 0.5) / n_azimuth * 2.0 * math.pi
+        cos_phi[j], sin_phi[j] = math.cos(phi), math.sin(phi)
     for f in range(r.shape[0]):
         r0, r1, r2 = r[f, 0], r[f, 1], r[f, 2]
         dist2 = r0 * r0 + r1 * r1 + r2 * r2
@@ -487,8 +530,7 @@ def _earth_pst_integral(b, r, s, table_deg, table_log10, n_radial, n_azimuth, ra
             st, ct = math.sin(t), math.cos(t)
             d_omega = st * (2.0 * rho * w / n_radial) * (2.0 * math.pi / n_azimuth)
             for j in range(n_azimuth):
-                phi = (j + 0.5) / n_azimuth * 2.0 * math.pi
-                a, c = st * math.cos(phi), st * math.sin(phi)
+                a, c = st * cos_phi[j], st * sin_phi[j]
                 d0 = ct * n0 + a * x[0] + c * y[0]
                 d1 = ct * n1 + a * x[1] + c * y[1]
                 d2 = ct * n2 + a * x[2] + c * y[2]
@@ -506,7 +548,7 @@ def _earth_pst_integral(b, r, s, table_deg, table_log10, n_radial, n_azimuth, ra
                 theta = 2.0 * math.atan2(
                     math.sqrt(m0 * m0 + m1 * m1 + m2 * m2), math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
                 )
-                pst = 10.0 ** np.interp(math.degrees(theta), table_deg, table_log10)
+                pst = 10.0 ** _interp(math.degrees(theta), table_deg, table_log10)
                 total += pst * cos_inc * d_omega
         out[f] = total
 
