@@ -341,7 +341,7 @@ class PointSourceTransmittance:
     def __call__(self, off_axis_rad: ArrayLike) -> NDArray[np.float64]:
         """PST at off-axis angles (rad)."""
         deg = np.degrees(np.asarray(off_axis_rad, dtype=np.float64))
-        return 10.0 ** np.interp(deg, self.off_axis_deg, np.log10(self.pst))
+        return 10.0 ** np.interp(deg, *_pst_table(self))
 
     def log_slope_per_rad(self, off_axis_rad: ArrayLike) -> NDArray[np.float64]:
         """d ln(PST) / d(theta) of the interpolated table, 1/rad."""
