@@ -73,7 +73,7 @@ def _vec3(value: ArrayLike, name: str) -> NDArray[np.float64]:
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape[-1:] != (3,):
         raise ConfigError(f"{name} must have shape (..., 3), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():  # the method: no wrapper per call
         raise ConfigError(f"{name} must be finite")
     return arr
 
@@ -128,9 +128,9 @@ class ObserverState:
         for name in ("position_bcrs_au", "velocity_bcrs_km_s", "heliocentric_position_au"):
             object.__setattr__(self, name, _vec3(getattr(self, name), name))
         speed = np.linalg.norm(self.velocity_bcrs_km_s, axis=-1)
-        if np.any(speed >= C_KM_S):
+        if (speed >= C_KM_S).any():
             raise ConfigError(f"observer speed must be < c, got {np.max(speed)} km/s")
-        if np.any(np.linalg.norm(self.heliocentric_position_au, axis=-1) <= 0):
+        if (np.linalg.norm(self.heliocentric_position_au, axis=-1) <= 0).any():
             raise ConfigError("observer must not sit at the Sun's centre")
 
     @property

@@ -146,7 +146,7 @@ def planet_magnitude(
     r = np.asarray(sun_distance_au, dtype=np.float64)
     d = np.asarray(observer_distance_au, dtype=np.float64)
     a = np.asarray(phase_angle_deg, dtype=np.float64)
-    if np.any(r <= 0) or np.any(d <= 0):
+    if (r <= 0).any() or (d <= 0).any():
         raise ConfigError("planet distances must be > 0 au")
     dist = 5.0 * np.log10(r * d)
     if name == "mercury":
@@ -342,7 +342,7 @@ def earth_limb(
     norm = np.linalg.norm(perp, axis=-1, keepdims=True)
     perp = perp / np.maximum(norm, 1e-300)
     along = norm[..., 0] <= 1e-12
-    if np.any(along):  # boresight along nadir (or anti-nadir): any perpendicular will do
+    if along.any():  # boresight along nadir (or anti-nadir): any perpendicular will do
         axis = np.where(np.abs(nadir[..., :1]) < 0.9, [1.0, 0, 0], [0, 1.0, 0])
         perp = np.where(along[..., None], _cross(nadir, axis), perp)
     perp /= np.linalg.norm(perp, axis=-1, keepdims=True)
@@ -395,7 +395,7 @@ def raised_limb_angle_rad(
 def _above_limb_sphere(r: NDArray, radius_km: float) -> tuple[NDArray, float]:
     """``(|r|, radius_km)``, or a ConfigError for an observer not above that sphere."""
     dist = np.linalg.norm(r, axis=-1)
-    if np.any(dist <= radius_km):
+    if (dist <= radius_km).any():
         raise ConfigError(
             f"observer must be above the Earth's limb sphere ({radius_km:.1f} km), "
             f"got |r| = {np.min(dist):.1f} km"

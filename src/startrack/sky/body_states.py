@@ -91,9 +91,14 @@ def _frame_arrays(observer: Observer) -> tuple[Any, NDArray | None, NDArray | No
     n = observer.n_frames or 1
     time = observer.frame_tdb_jd()  # converted once per observer (one leap-second warning)
     pos, vel = observer.gcrs_position_km, observer.gcrs_velocity_km_s
-    pos = None if pos is None else np.broadcast_to(pos, (n, 3))
-    vel = None if vel is None else np.broadcast_to(vel, (n, 3))
-    return time, pos, vel, n
+    return time, _per_frame(pos, n), _per_frame(vel, n), n
+
+
+def _per_frame(value: NDArray | None, n: int) -> NDArray | None:
+    """``value`` as (n, 3) rows (one frame: a reshaped view, cheaper than ``broadcast_to``)."""
+    if value is None:
+        return None
+    return value.reshape(1, 3) if n == 1 and value.size == 3 else np.broadcast_to(value, (n, 3))
 
 
 def _keys(time: tuple, pos: NDArray | None, vel: NDArray | None, eph: Any) -> list[tuple]:
@@ -205,11 +210,11 @@ def _magnitude(state: BodyState, year: NDArray) -> NDArray:
     helio = state.heliocentric_position_km[0].tolist()
     key = (
         name,
-        sig(float(state.distance_km[0])),
+        sig(state.distance_km.item(0)),
         sig(math.hypot(*helio)),
-        round(float(state.phase_angle_rad[0]), 7),
+        round(state.phase_angle_rad.item(0), 7),
         tuple(round(v, 7) for v in state.direction[0].tolist()) if name in _RINGED else (),
-        round(float(year[0]), 3) if name == "neptune" else 0.0,
+        round(year.item(0), 3) if name == "neptune" else 0.0,
     )
     with _lock:
         found = _MAG_CACHE.get(key)

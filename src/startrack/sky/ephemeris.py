@@ -186,7 +186,7 @@ class Ephemeris:
     def _check_range(self, jd1: NDArray, jd2: NDArray) -> None:
         jd = jd1 + jd2
         lo, hi = self.jd_range
-        if np.any(jd < lo) or np.any(jd > hi):
+        if (jd < lo).any() or (jd > hi).any():
             raise ConfigError(
                 f"time outside {self.name} (JD {lo}-{hi}, 1899-07-29 to 2053-10-09 for "
                 "DE421); use Ephemeris('builtin') for other dates"
@@ -238,9 +238,9 @@ def _offsets(value: ArrayLike | None, n: int, name: str) -> NDArray[np.float64]:
     if value is None:
         return np.zeros((n, 3))
     arr = np.asarray(value, dtype=np.float64)
-    if arr.shape == (3,):
-        arr = np.broadcast_to(arr, (n, 3))
-    if arr.shape != (n, 3) or not np.all(np.isfinite(arr)):
+    if arr.shape == (3,):  # one row: a view, cheaper than broadcast_to
+        arr = arr[None] if n == 1 else np.broadcast_to(arr, (n, 3))
+    if arr.shape != (n, 3) or not np.isfinite(arr).all():
         raise ConfigError(f"{name} must be 3 finite numbers or shape ({n}, 3), got {arr.shape}")
     return arr
 

@@ -91,10 +91,10 @@ EXCLUDED_STATUS = "excluded"
 
 def _unit(v: ArrayLike, name: str) -> NDArray[np.float64]:
     arr = np.asarray(v, dtype=np.float64)
-    if arr.shape[-1:] != (3,) or not np.all(np.isfinite(arr)):
+    if arr.shape[-1:] != (3,) or not np.isfinite(arr).all():
         raise ConfigError(f"{name} must be finite vectors of shape (..., 3), got {arr.shape}")
     n = np.linalg.norm(arr, axis=-1, keepdims=True)
-    if np.any(n == 0):
+    if (n == 0).any():
         raise ConfigError(f"{name} must not contain zero vectors")
     return arr / n
 
@@ -444,7 +444,7 @@ def earth_stray_light_e_per_px_s(
     n = max(len(b), len(r), len(s))
     b, r, s = (np.broadcast_to(x, (n, 3)) for x in (b, r, s))
     dist = np.linalg.norm(r, axis=-1)
-    if np.any(dist <= EARTH_RADIUS_KM):
+    if (dist <= EARTH_RADIUS_KM).any():
         raise ConfigError("observer must be above the Earth's surface")
     # Grid in azimuth phi and w, with the angle from nadir t = rho (1 - w^2): the
     # surface point moves as sqrt(rho - t) near the limb, smooth in w.

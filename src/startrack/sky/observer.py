@@ -54,7 +54,7 @@ def _state(value: Any, name: str) -> NDArray[np.float64] | None:
     arr = np.asarray(value, dtype=float)
     if arr.shape[-1:] != (3,) or arr.ndim > 2:
         raise ConfigError(f"{name} must have shape (3,) or (n_frames, 3), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ConfigError(f"{name} must be finite")
     arr = arr.copy()
     arr.flags.writeable = False
