@@ -52,7 +52,6 @@ from startrack.sky.apparent_place import (
     C_KM_S,
     SCHWARZSCHILD_RADIUS_SUN_AU,
     ObserverState,
-    angle_between_rad,
 )
 from startrack.sky.chebyshev import SegmentArrays, SegmentTable, chain_posvel
 from startrack.sky.timescale import tdb_jd
@@ -337,14 +336,6 @@ class BodyState:
         return BodyState(name=self.name, **fields)
 
 
-def _norm(v: NDArray) -> NDArray:
-    return np.sqrt(np.einsum("...i,...i->...", v, v))
-
-
-def _unit(v: NDArray) -> NDArray:
-    return v / _norm(v)[..., None]
-
-
 @numba.njit(cache=True, nogil=True, inline="always")
 def _dot(a0, a1, a2, b0, b1, b2):  # pragma: no cover
     """``a . b`` summed in the order numpy's ``einsum`` pairs three terms (bit-equal results)."""
@@ -515,14 +506,42 @@ def solar_system(
 def _earth_state(earth_p: NDArray, pos: NDArray, sun_p: NDArray) -> BodyState:
     rel = -pos  # light time from Earth's centre (< 0.2 s) is irrelevant for the limb
     helio = earth_p - sun_p
-    d = _norm(rel)
+    n = rel.shape[0]
+    d, phase, direction = np.empty(n), np.empty(n), np.empty((n, 3))
+    _earth_kernel(np.ascontiguousarray(rel), np.ascontiguousarray(helio), d, direction, phase)
     return BodyState(
         name="earth",
-        direction=_unit(rel),
-        astrometric_direction=_unit(rel),
+        direction=direction,
+        astrometric_direction=direction.copy(),
         position_km=rel,
         heliocentric_position_km=helio,
         distance_km=d,
         light_time_s=d / C_KM_S,
-        phase_angle_rad=angle_between_rad(-helio, pos),
+        phase_angle_rad=phase,
     )
+
+
+@numba.njit(cache=True, nogil=True)
+def _earth_kernel(rel, helio, dist, direction, phase):  # pragma: no cover
+    """The Earth's distance, direction and phase (Sun-Earth-observer) from the observer.
+
+    ``rel`` the observer -> Earth's centre and ``helio`` the Sun -> Earth vectors
+    (T, 3), km; the phase is ``angle_between_rad(-helio, -rel)`` in numpy's
+    rounding order (as :func:`_bodies_kernel`).
+    """
+    for t in range(rel.shape[0]):
+        d0, d1, d2 = rel[t, 0], rel[t, 1], rel[t, 2]
+        f0, f1, f2 = helio[t, 0], helio[t, 1], helio[t, 2]
+        d = math.sqrt(_dot(d0, d1, d2, d0, d1, d2))
+        dist[t] = d
+        direction[t, 0], direction[t, 1], direction[t, 2] = d0 / d, d1 / d, d2 / d
+        f = math.sqrt(_dot(f0, f1, f2, f0, f1, f2))
+        # -rel is the observer's position from Earth's centre.
+        u0, u1, u2 = -f0 / f, -f1 / f, -f2 / f
+        p0, p1, p2 = -d0, -d1, -d2
+        p = math.sqrt(_dot(p0, p1, p2, p0, p1, p2))
+        w0, w1, w2 = p0 / p, p1 / p, p2 / p
+        m0, m1, m2 = u0 - w0, u1 - w1, u2 - w2
+        n0, n1, n2 = u0 + w0, u1 + w1, u2 + w2
+        sm = math.sqrt(_dot(m0, m1, m2, m0, m1, m2))
+        phase[t] = 2.0 * math.atan2(sm, math.sqrt(_dot(n0, n1, n2, n0, n1, n2)))

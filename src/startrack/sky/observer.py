@@ -126,7 +126,7 @@ class Observer:
     def _len_time(self) -> int | None:
         return None if self.time is None or self.time.isscalar else len(self.time)
 
-    @property
+    @functools.cached_property
     def n_frames(self) -> int | None:
         """Frames the observer describes one by one, or None when it is one state for all."""
         sizes = [n for n in (self._len_time(), *map(_rows, self._states())) if n is not None]
