@@ -157,12 +157,18 @@ def utc_isot(time: Any) -> str:
     ----------
     time : astropy.time.Time
         A scalar time in any scale (converted to UTC first).
+
+    Notes
+    -----
+    ERFA's "dubious year" warning for a date past its leap-second table
+    passes through, as from astropy's ``isot``:
+    :attr:`startrack.sky.Observer.iso_utc` silences it (a frame's one warning
+    comes from :func:`tdb_jd`).
     """
     import erfa
 
-    with _leap_second_warning():
-        t = time if time.scale == "utc" else time.utc
-        iy, im, iday, ihmsf = erfa.d2dtf(b"UTC", t.precision, t.jd1, t.jd2)
+    t = time if time.scale == "utc" else time.utc
+    iy, im, iday, ihmsf = erfa.d2dtf(b"UTC", t.precision, t.jd1, t.jd2)
     year, precision = int(iy), t.precision
     if not 1 <= year <= 9999:
         return str(t.isot)
