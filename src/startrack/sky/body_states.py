@@ -138,13 +138,16 @@ def prepare_frames(observer: Observer, *, ephemeris: Any = None) -> list[FrameBo
         found = [_cache.get(k) for k in keys]
     missing = [i for i, f in enumerate(found) if f is None]
     if missing:
-        idx = np.asarray(missing)
-        computed = _compute(
-            (time[0][idx], time[1][idx]),
-            None if pos is None else pos[idx],
-            None if vel is None else vel[idx],
-            ephemeris,
-        )
+        if len(missing) == len(keys):  # every frame new (one new frame time): no row selection
+            computed = _compute(time, pos, vel, ephemeris)
+        else:
+            idx = np.asarray(missing)
+            computed = _compute(
+                (time[0][idx], time[1][idx]),
+                None if pos is None else pos[idx],
+                None if vel is None else vel[idx],
+                ephemeris,
+            )
         with _lock:
             for i, fb in zip(missing, computed, strict=True):
                 found[i] = fb
