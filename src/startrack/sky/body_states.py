@@ -8,9 +8,10 @@ the :class:`~startrack.sky.ephemeris.BodyState` of each, its V magnitude
 earthshine needs.  Results are cached by (ephemeris, time, position,
 velocity), so the renderer, the exclusion test and the truth of one frame
 share one ephemeris evaluation; :func:`prepare_frames` evaluates the frames of
-a whole sequence or dataset in one vectorised call (one ephemeris evaluation
-per body for all times: 9 bodies for 1000 times in ~25 ms, against ~9 ms per
-time one by one) and fills the cache for the per-frame calls that follow.
+a whole sequence or dataset in one vectorised call (one compiled ephemeris and
+geometry pass for all times: 9 bodies for 1000 times in ~10 ms, ~0.2 ms a
+frame, against ~1 ms for a time alone) and fills the cache for the per-frame
+calls that follow.
 """
 
 from __future__ import annotations
