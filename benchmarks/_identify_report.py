@@ -118,7 +118,9 @@ def case_table(run: dict) -> list[str]:
             cnt = c["counts"][s]
             wrong = _pct(cnt, n, "wrong")
             if s == "ours" and cnt["attitude_only"]:
-                wrong += f" ({cnt['attitude_only']} attitude only)"
+                beyond = cnt.get("attitude_beyond_crb")
+                crb = "" if beyond is None else f", {beyond} beyond its CRB"
+                wrong += f" ({cnt['attitude_only']} attitude only{crb})"
             ratio = c["median_ms"]["ours"] / c["median_ms"][s]
             lines.append(
                 f"| {name} | {_SOLVER[s]} | {_pct(cnt, n, 'correct')} | {wrong} | "
@@ -127,6 +129,17 @@ def case_table(run: dict) -> list[str]:
                 f"{c['first_ms'].get(s, math.nan):.1f} | "
                 f"{'-' if s == 'ours' else f'{ratio:.2f}x'} |"
             )
+    if any(
+        c["counts"]["ours"].get("attitude_beyond_crb") is not None for c in run["cases"].values()
+    ):
+        lines += [
+            "",
+            'Wrong = a wrong HIP or a boresight error > 1 arcmin. "Attitude only": every HIP '
+            'right, the boresight > 1 arcmin; "beyond its CRB": of those, the ones whose error '
+            "is beyond the 99.9 % quantile of the Cramer-Rao covariance of the matched stars "
+            "(`startrack.identify.simulate.boresight_chi2`; the rest is centroid noise: 1 px is "
+            "71 arcsec on the seed sensor).",
+        ]
     tuned = {k: v["tuned"] for k, v in run["cases"].items() if v["tuned"]}
     if tuned:
         lines.append("")

@@ -16,7 +16,12 @@ time is measured in a fresh cache.
 
 Correct = identified, every reported HIP right and the boresight within
 1 arcmin (plus the boresight shift a wrong principal point implies, for the
-initial-guess camera); wrong = identified but not correct.  tetra3rs reports
+initial-guess camera); wrong = identified but not correct.  Of the wrong
+results with every HIP right ("attitude only"), those whose boresight error is
+beyond the 99.9 % quantile of its Cramer-Rao covariance
+(:func:`startrack.identify.simulate.boresight_chi2`) are counted apart: the
+others are noise (at 1 px, 71 arcsec, an efficient estimator puts ~1 % of
+fields with 8-14 stars beyond 1 arcmin).  tetra3rs reports
 Gaia-based ids, so it is scored on the boresight alone.
 """
 
@@ -46,6 +51,8 @@ _THREAD_VARS = (
     "RAYON_NUM_THREADS",
     "STARTRACK_RENDER_THREADS",
 )
+# 99.9 % quantile of chi-square with 2 degrees of freedom: -2 ln(0.001).
+_CHI2_2_999 = -2.0 * math.log(1e-3)
 # tetra3rs tuning grid: database pattern error x solver settings.
 _T3_DB_ERRORS = (0.001, 0.003)
 _T3_GRID = [
@@ -183,10 +190,11 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int, only: str | None = None
     from startrack.camera import Camera
     from startrack.catalog import Catalog
     from startrack.identify import PairDatabase, identify
-    from startrack.identify.simulate import score_identification, simulate_field
+    from startrack.identify.simulate import boresight_chi2, score_identification, simulate_field
 
     cat = Catalog.load()
     cam = Camera.seed_default()
+    f_px = cam.f_mm / cam.pitch_mm
     initial = Camera.seed_initial_guess()
     db = PairDatabase.for_camera(cam, mag_limit=5.5, catalog=cat)
     t3dbs = _t3_databases(with_tetra3)
@@ -205,7 +213,16 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int, only: str | None = None
         rng = np.random.default_rng(20_000 + ci)
         model = _t3_model(id_cam) if t3dbs else None
         solvers = ["ours"] + (["t3_default", "t3_tuned"] if t3dbs else [])
-        counts = {s: {"correct": 0, "wrong": 0, "failed": 0, "attitude_only": 0} for s in solvers}
+        counts = {
+            s: {
+                "correct": 0,
+                "wrong": 0,
+                "failed": 0,
+                "attitude_only": 0,
+                "attitude_beyond_crb": 0,
+            }
+            for s in solvers
+        }
         times = {s: [] for s in solvers}
         cpu = {s: [] for s in solvers}
         first = {}
@@ -231,6 +248,11 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int, only: str | None = None
             counts["ours"][score] += 1
             if score == "wrong" and np.all(field.hip[res.centroid_index] == res.hip):
                 counts["ours"]["attitude_only"] += 1
+                if which == "true":
+                    # Right stars, boresight > 1': noise (chi2 within its 99.9 % quantile)
+                    # or a pull beyond the Cramer-Rao bound of the matched stars.
+                    chi2 = boresight_chi2(res, field.attitude, sigma_px=fcfg.sigma_px, f_px=f_px)
+                    counts["ours"]["attitude_beyond_crb"] += chi2 > _CHI2_2_999
             if t3dbs:
                 xyf = np.column_stack([field.x_px, field.y_px, field.flux])
                 truth_b = boresight_icrs(rots[i])

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from scipy.stats import binom
 
-from startrack.attitude import from_radec_roll
+from startrack.attitude import from_radec_roll, random_attitudes
 from startrack.identify import Identification, IdentifyConfig, false_match_probability, identify
-from startrack.identify.simulate import FieldConfig, simulate_field
+from startrack.identify.simulate import FieldConfig, boresight_chi2, simulate_field
 from startrack.identify.triangle import pattern_shifting_triangles
 
 CLEAN = FieldConfig(mag_limit=5.5, sigma_px=0.1)
@@ -70,24 +70,35 @@ def test_harsh_fields(catalog, seed_camera, seed_db, monte_carlo, design):
     )  # fmt: skip
 
 
-def test_harsh_attitude_error_is_noise_limited(catalog, seed_camera, seed_db):
-    """Cross-boresight errors follow the Cramer-Rao-like bound sigma/sqrt(N) per axis."""
-    from startrack.attitude import attitude_error, random_attitudes
+def test_harsh_attitude_error_is_at_the_cramer_rao_bound(catalog, seed_camera, seed_db):
+    """Harsh fields: the boresight error is chi-square(2) in units of its Cramer-Rao covariance.
 
-    rots = random_attitudes(15, rng=301)
-    z = []
-    for i in range(15):
-        field = simulate_field(catalog, seed_camera, rots[i], config=HARSH, rng=i)
+    The 1-arcmin criterion of the harsh case is a matter of noise: 1 px is
+    71 arcsec on the seed sensor, and an efficient estimator puts about 1 % of
+    fields (those with 8-14 matched stars) beyond it.  What identification
+    controls is that no false star or wrong pair pulls the attitude: then
+    ``boresight_chi2`` (independent of the solver: the QUEST covariance of the
+    matched camera vectors) has mean 2 and its 99.9 % tail holds 0.1 %.
+    """
+    from scipy.stats import chi2
+
+    n = 150
+    rots = random_attitudes(n, rng=301)
+    f_px = seed_camera.f_mm / seed_camera.pitch_mm
+    rng = np.random.default_rng(302)
+    d2 = []
+    for i in range(n):
+        field = simulate_field(catalog, seed_camera, rots[i], config=HARSH, rng=rng)
         r = identify(field.to_table(), seed_camera, database=seed_db)
-        if not r.identified:
-            continue
-        cross, _ = attitude_error(rots[i], r.attitude)
-        sigma_axis = seed_camera.plate_scale_arcsec_per_px * 1.0 / math.sqrt(r.n_matches)
-        z.append(cross / sigma_axis)
-    z = np.array(z)
-    # |cross| / sigma is Rayleigh(1): mean sqrt(pi/2) = 1.25, sd of a 15-mean 0.14.
-    assert len(z) >= 12
-    assert 0.8 <= float(np.mean(z)) <= 1.7
+        if r.identified:
+            d2.append(boresight_chi2(r, rots[i], sigma_px=HARSH.sigma_px, f_px=f_px))
+    d2 = np.array(d2)
+    assert d2.size >= binom.ppf(0.01, n, 0.95)
+    # Mean of chi2(2) is 2 with sd 2 / sqrt(m): a 4-sigma band (a solver 30 % off
+    # the bound, or one pulled field of chi2 ~ 150, fails it).
+    assert abs(float(np.mean(d2)) - 2.0) <= 4.0 * 2.0 / math.sqrt(d2.size), np.sort(d2)[-5:]
+    tail = int(np.sum(d2 > chi2.ppf(0.999, 2)))
+    assert tail <= binom.ppf(0.9999, d2.size, 0.001), np.sort(d2)[-5:]
 
 
 def _initial_limit_arcsec(seed_camera, seed_initial_camera) -> float:

@@ -20,7 +20,13 @@ from startrack.camera import Camera
 from startrack.catalog import Catalog
 from startrack.sky import Observer, noisy_centroids, project_stars
 
-__all__ = ["FieldConfig", "SimulatedField", "score_identification", "simulate_field"]
+__all__ = [
+    "FieldConfig",
+    "SimulatedField",
+    "boresight_chi2",
+    "score_identification",
+    "simulate_field",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -234,3 +240,33 @@ def score_identification(
         return "wrong"
     cross_arcsec, _ = attitude_error(field.attitude, result.attitude)
     return "correct" if cross_arcsec <= max_error_arcsec else "wrong"
+
+
+def boresight_chi2(result, attitude: Rotation, *, sigma_px: float, f_px: float) -> float:
+    """Cross-boresight error of an identified attitude in units of its Cramer-Rao covariance.
+
+    With isotropic centroid noise of ``sigma_px`` per axis, the attitude error
+    (a small rotation in the camera frame) of the M matched camera vectors
+    ``b_i`` has the Fisher information ``(f_px / sigma_px)^2 sum_i (I - b_i
+    b_i^T)`` (the QUEST covariance, Shuster & Oh 1981).  The boresight tilts by
+    the error's x and y components, so for an efficient estimator the returned
+    ``e_xy^T P_xy^-1 e_xy`` is chi-square with 2 degrees of freedom (mean 2,
+    99.9 % quantile 13.8).  A false star or a wrong pair pulling the attitude
+    shows as a value far in that tail.
+
+    Parameters
+    ----------
+    result : Identification
+        An identified result (its ``cam_vectors`` and ``attitude_matrix``).
+    attitude : Rotation
+        The true ``R_cam_from_icrs``.
+    sigma_px : float
+        Centroid noise per axis, px.
+    f_px : float
+        Focal length, px.
+    """
+    b = np.asarray(result.cam_vectors, dtype=np.float64)
+    info = (f_px / sigma_px) ** 2 * (b.shape[0] * np.eye(3) - b.T @ b)
+    cov_xy = np.linalg.inv(info)[:2, :2]
+    err = Rotation.from_matrix(result.attitude_matrix @ attitude.as_matrix().T).as_rotvec()
+    return float(err[:2] @ np.linalg.solve(cov_xy, err[:2]))
