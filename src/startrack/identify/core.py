@@ -32,7 +32,7 @@ from startrack.identify.solution import (
     raw_ideal_pixels,
     to_identification,
 )
-from startrack.identify.tracking import track_frame
+from startrack.identify.tracking import _HEADER, track_frame, tracking_params
 from startrack.identify.triangle import triangle_order, triangle_search
 from startrack.identify.verify import finalize_kernel
 
@@ -179,6 +179,25 @@ def _tracking_settings(cfg: IdentifyConfig, stage: Stage) -> tuple:
     )  # fmt: skip
 
 
+# The geometry, configuration, stage and apparent flag of the last tracking call
+# and their parameter array: a sequence asks for the same frame after frame.
+_LAST_PARAMS: list = [None, None, None, None, None]
+
+
+def _track_params(geo: CameraGeometry, cfg: IdentifyConfig, stage: Stage, apparent: bool):
+    """:func:`~startrack.identify.tracking.tracking_params` of a call (memoised by identity)."""
+    last = _LAST_PARAMS
+    if last[0] is geo and last[1] is cfg and last[2] is stage and last[3] is apparent:
+        return last[4]
+    st, cfg_arr, settings, fit_focal, n_search, default_sigma = _tracking_settings(cfg, stage)
+    params = tracking_params(
+        geo.kernel_arrays, st, cfg_arr, settings, fit_focal=fit_focal, n_search=n_search,
+        default_sigma_px=default_sigma, want_apparent=apparent,
+    )  # fmt: skip
+    last[:] = [geo, cfg, stage, apparent, params]
+    return params
+
+
 class _Search:
     """State of one identification call shared by its stages."""
 
@@ -323,29 +342,27 @@ def _track(
         reach = math.atan(geo.t_max) + cfg.tracking_gate_sigma * sigma_rad
         on = apparent_catalog(cat, database.hip, prior_m, reach, *sky[:2], frame=sky[2])
     x, y, sigma, flux = cols
-    st, cfg_arr, settings, fit_focal, n_search, default_sigma = _tracking_settings(cfg, stage)
-    columns = (
-        x, y, _EMPTY_F if sigma is None else sigma, _EMPTY_F if flux is None else flux,
-        sigma is not None, flux is not None, default_sigma,
-    )  # fmt: skip
+    params = _track_params(geo, cfg, stage, on is not None)
     q_raw = _NO_Q if geo.inv_aff is not None else raw_ideal_pixels(camera, x, y, geo)
-    out = track_frame(
-        columns, q_raw, geo.kernel_arrays, n_search, cat if on is None else on[0],
-        cat[0] if on is None else on[1], database.hip, on is not None, prior_m, sigma_rad,
-        st, cfg_arr, settings, fit_focal,
+    code, f, ints = track_frame(
+        x, y, _EMPTY_F if sigma is None else sigma, _EMPTY_F if flux is None else flux, q_raw,
+        params, prior_m, sigma_rad, cat if on is None else on[0],
+        cat[0] if on is None else on[1], database.hip,
     )  # fmt: skip
-    code, fmp, k, n_pred, n_full, nm, f, ints = out
     if code != 1:
-        return None, (f if code == 2 else None)
-    o, v = 13 + 4 * nm, 3 * nm
+        return None, (f[:4] if code == 2 else None)
+    nm = int(f[8])
+    o = _HEADER + 4 * nm
+    v = 3 * nm
     seen = None if on is None else sky[0]
     return identified(
-        m=f[4:13].reshape(3, 3), k=k, fmp=fmp, centroid_index=ints[:nm], hip=ints[nm:],
-        x_px=f[13 : 13 + nm], y_px=f[13 + nm : 13 + 2 * nm], sigma_px=f[13 + 2 * nm : o - nm],
-        residual_arcsec=f[o - nm : o], icrs_vectors=f[o : o + v].reshape(nm, 3),
+        m=f[9:18].reshape(3, 3), k=f[5], fmp=f[4], centroid_index=ints[:nm], hip=ints[nm:],
+        x_px=f[_HEADER : _HEADER + nm], y_px=f[_HEADER + nm : _HEADER + 2 * nm],
+        sigma_px=f[_HEADER + 2 * nm : o - nm], residual_arcsec=f[o - nm : o],
+        icrs_vectors=f[o : o + v].reshape(nm, 3),
         cam_vectors=f[o + v : o + 2 * v].reshape(nm, 3) if on is None
         else f[o + 2 * v : o + 3 * v].reshape(nm, 3),
-        n_predicted=n_pred, n_centroids=n_full, geo=geo, mode="tracking", t0=t0,
+        n_predicted=int(f[6]), n_centroids=int(f[7]), geo=geo, mode="tracking", t0=t0,
         apparent_vectors=None if on is None else f[o + v : o + 2 * v].reshape(nm, 3),
         observer=seen, observer_frame=None if on is None else sky[2],
     ), None  # fmt: skip

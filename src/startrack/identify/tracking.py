@@ -36,7 +36,7 @@ from startrack.identify.verify import (
     with_grid,
 )
 
-__all__ = ["track_frame", "track_kernel", "track_solve"]
+__all__ = ["track_frame", "track_kernel", "track_solve", "tracking_params"]
 
 _N_BRIGHT = 20
 _RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
@@ -191,11 +191,45 @@ def _rows(a, idx):
     return out
 
 
+#: Layout of :func:`track_frame`'s ``params`` (see :func:`tracking_params`).
+_P_INV_AFF, _P_AFF, _P_GEO, _P_STAGE, _P_CFG, _P_SETTINGS, _P_FLAGS = 0, 6, 12, 16, 20, 29, 33
+_N_PARAMS = 38
+#: Header of :func:`track_frame`'s ``floats``: state (4), fmp, k, n_predicted, n_centroids,
+#: n_matches, M (9, row major); the per-match arrays follow.
+_HEADER = 18
+
+
+def tracking_params(
+    geometry: tuple, stage, cfg, settings, *, fit_focal: bool, n_search: int,
+    default_sigma_px: float, want_apparent: bool,
+) -> np.ndarray:  # fmt: skip
+    """:func:`track_frame`'s constant inputs in one array (one argument to unbox, not twenty).
+
+    ``geometry`` is ``(inv_aff, aff, [f_px, t_max, W, H])``; ``stage``, ``cfg``
+    and ``settings`` the kernels' arrays (:func:`track_kernel`,
+    :func:`~startrack.identify.verify.finalize_kernel`).
+    """
+    inv_aff, aff, geo4 = geometry
+    flags = [float(fit_focal), float(n_search), float(default_sigma_px), float(want_apparent), 0.0]
+    out = np.concatenate(
+        [np.ravel(inv_aff), np.ravel(aff), geo4, stage, cfg, settings, flags]
+    ).astype(np.float64)
+    if out.shape[0] != _N_PARAMS:
+        raise ValueError(f"tracking parameters: {out.shape[0]} values, expected {_N_PARAMS}")
+    return out
+
+
 @njit(cache=True, nogil=True)
-def track_frame(
-    columns, q_raw, geometry, n_search, cat, vectors, hip, want_apparent, prior,
-    prior_sigma_rad, stage, cfg, settings, fit_focal,
-):  # fmt: skip
+def _param_block(params, start, n):
+    """``params[start:start + n]`` as a new C array."""
+    out = np.empty(n)
+    for t in range(n):
+        out[t] = params[start + t]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def track_frame(x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, cat, vectors, hip):
     """One frame tracked from its raw centroid columns to the result's arrays, in one call.
 
     What :func:`startrack.identify.identify` does with a prior, compiled:
@@ -205,43 +239,58 @@ def track_frame(
     :func:`track_solve` on the ``n_search`` brightest (0: all), the re-match
     of a solution against every centroid when there are more, and the
     matched pairs gathered as :func:`~startrack.identify.solution.to_identification`
-    does.
+    does.  Few arguments: unboxing each costs about a microsecond per call.
 
     Parameters
     ----------
-    columns : tuple
-        ``(x_px, y_px, sigma_px, flux, has_sigma, has_flux, default_sigma_px)``
-        as the input gave them (empty arrays for missing columns).
+    x, y : ndarray (N,)
+        Centroids as the input gave them, px.
+    sigma, flux : ndarray (N,) or (0,)
+        Their columns (empty when the input has none).
     q_raw : ndarray (N, 2) or (0, 2)
         Ideal pixels of every input row (cameras that are not affine), else empty.
-    geometry : tuple
-        ``(inv_aff, aff, [f_px, t_max, W, H])`` of the camera.
+    params : ndarray
+        :func:`tracking_params` of the camera, configuration and stage.
+    prior : ndarray (3, 3)
+        Prior ``R_cam_from_icrs``; ``prior_sigma_rad`` its uncertainty.
     cat, vectors, hip : the kernel catalog matched against, the ICRS vectors and HIP
         numbers of its stars.
-    want_apparent : bool
-        Also return ``cat[0]`` of the matched stars (apparent directions).
 
     Returns
     -------
     tuple
-        ``(code, fmp, k, n_predicted, n_centroids, n_matches, floats, ints)``;
-        ``code`` 1 identified, 2 tracking failed, 0 fewer than 3 centroids.
-        Two arrays instead of a dozen (each array handed back to Python costs
-        a microsecond): ``floats`` holds the search state (4; after a failure,
-        the hypotheses counted against lost-in-space's answer), ``M`` (9, row
-        major), then per match ``x_px, y_px, sigma_px, residual_arcsec`` (M
-        each), the ICRS, apparent (only ``want_apparent``) and camera vectors
-        ((M, 3) each, row major); ``ints`` the centroid indices and HIP numbers
-        (M each).
+        ``(code, floats, ints)``; ``code`` 1 identified, 2 tracking failed, 0
+        fewer than 3 centroids.  ``floats`` holds the header (:data:`_HEADER`
+        values: the search state (4; after a failure, the hypotheses counted
+        against lost-in-space's answer), fmp, k, n_predicted, n_centroids,
+        n_matches, ``M`` (9, row major)), then per match ``x_px, y_px,
+        sigma_px, residual_arcsec`` (M each), the ICRS, apparent (only with
+        ``want_apparent``) and camera vectors ((M, 3) each, row major);
+        ``ints`` the centroid indices and HIP numbers (M each).
     """
-    x, y, sigma, flux, has_sigma, has_flux, default_sigma = columns
-    inv_aff, aff, geo4 = geometry
+    inv_aff = _param_block(params, _P_INV_AFF, 6).reshape((2, 3))
+    aff = _param_block(params, _P_AFF, 6).reshape((2, 3))
+    geo4 = _param_block(params, _P_GEO, 4)
+    stage = _param_block(params, _P_STAGE, 4)
+    cfg = _param_block(params, _P_CFG, 9)
+    settings = _param_block(params, _P_SETTINGS, 4)
+    fit_focal = params[_P_FLAGS] != 0.0
+    n_search = int(params[_P_FLAGS + 1])
+    default_sigma = params[_P_FLAGS + 2]
+    want_apparent = params[_P_FLAGS + 3] != 0.0
+    has_sigma = sigma.shape[0] > 0
+    has_flux = flux.shape[0] > 0
     idx, xs, ys, ss, fs = _clean_sort(x, y, sigma, flux, has_sigma, has_flux, default_sigma)
-    state = np.array([0.0, 0.0, 1.0, 0.0])
     n_full = xs.shape[0]
     e_i = np.zeros(0, dtype=np.int64)
+    head = np.zeros(_HEADER)
+    head[2] = 1.0
+    head[4] = 1.0
+    head[5] = 1.0
+    head[7] = n_full
     if n_full < 3:
-        return 0, 1.0, 1.0, 0, n_full, 0, state, e_i
+        return 0, head, e_i
+    state = np.array([0.0, 0.0, 1.0, 0.0])
     q_in = q_raw if q_raw.shape[0] == 0 else _rows(q_raw, idx)
     q, inst, med_full = _context_arrays(xs, ys, ss, fs, has_flux, q_in, inv_aff)
     n = n_full if n_search <= 0 else min(n_search, n_full)
@@ -253,7 +302,9 @@ def track_frame(
         cat, image, prior, prior_sigma_rad, stage, cfg, state, np.inf, settings, fit_focal
     )
     if not ok:
-        return 2, fmp, 1.0, 0, n_full, 0, state, e_i
+        head[:4] = state
+        head[4] = fmp
+        return 2, head, e_i
     _, m, k, cen, stars, res, n_pred, b = fin
     if n_full > n:
         # The fainter centroids join (the answer is kept if they lose pairs):
@@ -269,13 +320,18 @@ def track_frame(
             _, m, k, cen, stars, res, n_pred, b = full
     nm = cen.shape[0]
     n_vec = 3 if want_apparent else 2
-    floats = np.empty(13 + 4 * nm + 3 * n_vec * nm)
+    floats = np.empty(_HEADER + 4 * nm + 3 * n_vec * nm)
     floats[:4] = state
+    floats[4] = fmp
+    floats[5] = k
+    floats[6] = n_pred
+    floats[7] = n_full
+    floats[8] = nm
     ints = np.empty(2 * nm, dtype=np.int64)
     for r in range(3):
         for c in range(3):
-            floats[4 + 3 * r + c] = m[r, c]
-    o = 13
+            floats[9 + 3 * r + c] = m[r, c]
+    o = _HEADER
     for t in range(nm):
         i, j = cen[t], stars[t]
         floats[o + t] = xs[i]
@@ -290,4 +346,4 @@ def track_frame(
             floats[v + 3 * nm + d] = cat[0][j, d] if want_apparent else b[t, d]
             if want_apparent:
                 floats[v + 6 * nm + d] = b[t, d]
-    return 1, fmp, k, n_pred, n_full, nm, floats, ints
+    return 1, floats, ints
