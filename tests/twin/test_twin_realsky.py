@@ -47,6 +47,20 @@ def esa_twins(realsky_dir):
     return camera, ptc, twins
 
 
+@pytest.fixture(scope="module")
+def esa_model_twins(realsky_dir, esa_twins):
+    """A twin of each frame with the statistical faint stars (``faint_source="model"``)."""
+    from startrack.frames import read_frame
+    from startrack.twin import TwinConfig, digital_twin
+
+    camera, ptc, _ = esa_twins
+    config = TwinConfig(faint_source="model")
+    return [
+        digital_twin(read_frame(p), camera, photon_transfer=ptc, config=config, name=p.name)
+        for p in sorted(realsky_dir.glob("*.tiff"))
+    ]
+
+
 def test_photon_transfer_of_the_esa_frames(esa_twins):
     """The 8 backgrounds (2000-6400 ADU) lie on one line var = c0 + level / g."""
     _, ptc, _ = esa_twins
@@ -83,20 +97,42 @@ def _galactic_latitude_deg(twin) -> float:
     return float(SkyCoord(ra=ident.ra_deg * u.deg, dec=ident.dec_deg * u.deg).galactic.b.deg)
 
 
-def test_twin_detected_counts(esa_twins):
-    """Detected stars per frame within 15 % (plus 3 sigma of the twin's draw), and together.
+def test_twin_detected_counts_all_within_15_percent(esa_twins):
+    """The default twin (the frame's own stars beyond the catalog): every frame within 15 %.
 
-    The faint stars follow Hipparcos's survey limit at each field's latitude
-    and colour (docs/twin.md).  A twin is one draw of its noise, its faint
-    stars' positions and the rounding of their numbers: its count scatters by
-    4-9 % between seeds on these 45-330-star frames (docs/twin.md, 5 seeds),
-    so a single frame is held to 15 % plus 3 sigma of sqrt(N_twin), and the 8
-    frames together (~1300 stars, 3 % scatter), and the three within 10 deg
-    of the galactic plane together (~700 stars, 4 %), to 15 % flat.
+    The twin copies the frame's detections that match no catalog star; its
+    count then tests the rendering and detection chain.  Over seeds 0-9 the
+    twin's count scatters by 2-5 % a frame (the near-threshold stars' noise)
+    about a mean 2-9 % short (copies of stars detected near the threshold are
+    detected again only 60-90 % of the time, docs/twin.md): 79 of the 80
+    frame-seeds are within 15 % (worst -16.5 %, Alt40 Azi-135, seed 8).  The
+    test's seed is fixed (0): it is deterministic.
     """
     _, _, twins = esa_twins
-    real_all = twin_all = real_plane = twin_plane = 0.0
     for twin in twins:
+        assert twin.faint_source == "frame"
+        # Copied: the frame's unmatched detections off the catalog's stars, no more.
+        assert 0 <= twin.n_faint_stars <= twin.real.n_detected - twin.real.n_identified
+    rel = np.array([t.comparison()["n_detected"]["relative"] for t in twins])
+    assert np.all(np.abs(rel) < 0.15), np.round(rel, 3)
+
+
+def test_twin_detected_counts_model(esa_model_twins):
+    """The statistical faint stars: within 15 % (plus 3 sigma of the draw), and together.
+
+    The faint stars follow Hipparcos's survey limit at each field's latitude
+    and colour (docs/twin.md).  Such a twin is one draw of its noise, its
+    faint stars' positions and the rounding of their numbers: its count
+    scatters by 2-6 % between seeds, so a single frame is held to 15 % plus
+    3 sigma of sqrt(N_twin), and the 8 frames together (~1300 stars, 3 %
+    scatter), and the three within 10 deg of the galactic plane together
+    (~700 stars, 4 %), to 15 % flat.  The model's numbers are 1.4-1.7x short
+    of the frames' own non-catalog detections in the plane (every seed): its
+    fields there average 8-13 % short.
+    """
+    real_all = twin_all = real_plane = twin_plane = 0.0
+    for twin in esa_model_twins:
+        assert twin.faint_source == "model"
         counts = twin.comparison()["n_detected"]
         poisson = np.sqrt(max(counts["twin"], 1.0)) / counts["real"]
         assert abs(counts["relative"]) < 0.15 + 3.0 * poisson, (twin.name, counts)
@@ -111,18 +147,6 @@ def test_twin_detected_counts(esa_twins):
     assert real_plane > 0
     assert abs(twin_all / real_all - 1.0) < 0.15, (twin_all, real_all)
     assert abs(twin_plane / real_plane - 1.0) < 0.15, (twin_plane, real_plane)
-
-
-@pytest.mark.xfail(
-    reason="the default seed leaves one field 15-18 % short; 4 fields 10-13 % short on "
-    "average over seeds "
-    "(docs/twin.md)",
-    strict=True,
-)
-def test_twin_detected_counts_all_within_15_percent(esa_twins):
-    _, _, twins = esa_twins
-    rel = np.array([t.comparison()["n_detected"]["relative"] for t in twins])
-    assert np.all(np.abs(rel) < 0.15)
 
 
 def test_twin_cli_writes_fits_png_json(realsky_dir, tmp_path, esa_twins):

@@ -55,9 +55,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--time", metavar="ISO", help="UTC mid-exposure time (catalog epoch)")
     p.add_argument(
+        "--faint-stars",
+        choices=("frame", "model"),
+        default=None,
+        help="the stars beyond the catalog: frame (default), the frame's own detections that "
+        "match no catalog star, at their positions and measured brightness; model, stars "
+        "fainter than the catalog's completeness from the field's star counts",
+    )
+    p.add_argument(
         "--no-faint-stars",
         action="store_true",
-        help="render the catalog only (no stars beyond its completeness)",
+        help="render the catalog only (no stars beyond it)",
     )
     p.add_argument(
         "--iterations",
@@ -107,6 +115,7 @@ def _twin(args: argparse.Namespace) -> int:
         moffat_beta=args.moffat_beta,
         iterations=args.iterations,
         faint_stars=not args.no_faint_stars,
+        **({} if args.faint_stars is None else {"faint_source": args.faint_stars}),
         seed=args.seed,
     )
     twin = digital_twin(
@@ -172,6 +181,10 @@ def _print_summary(twin, written: list[str]) -> None:
         unit = "%" if "relative" in row else "mag" if key == "zero_point_mag" else ""
         shown = f"{100 * diff:+.1f} %" if unit == "%" else f"{diff:+.3f} {unit}".rstrip()
         print(f"  {key:16s} {row['real']:10.4g} {row['twin']:10.4g} {shown:>11s}")
-    print(f"  faint stars added: {twin.n_faint_stars}; {twin.seconds:.1f} s", file=sys.stdout)
+    print(
+        f"  stars added beyond the catalog: {twin.n_faint_stars} ({twin.faint_source}); "
+        f"{twin.seconds:.1f} s",
+        file=sys.stdout,
+    )
     for path in written:
         print(f"wrote {path}")

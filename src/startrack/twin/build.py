@@ -22,11 +22,15 @@
 5. the twin measured by the same procedure as the frame; then, up to
    ``iterations`` times, re-rendered with the PSF width scaled by the ratio
    of the frame's measured FWHM to the twin's and the zero point moved by
-   the difference of their measured zero points, until they agree to 2 % and
-   0.02 mag.  This is forward modelling: a real PSF is not a Gaussian (the
-   ESA frames' has wings), so the centroider's width and flux of a real star
-   are not those of the Gaussian that gives the same measurements; the twin
-   is the model that measures like the frame.  The zero point rendered is
+   the difference of their zero points (the twin's stars against the frame's
+   photometric relation, its colour term held), until they agree to 2 % and
+   0.02 mag.  These tuning renders draw a fixed noise of their own, so the
+   width and zero point rendered do not depend on the seed; the twin is then
+   rendered once more with the seed's noise.  This is forward modelling: a
+   real PSF is not a Gaussian (the ESA frames' has wings), so the
+   centroider's width and flux of a real star are not those of the Gaussian
+   that gives the same measurements; the twin is the model that measures
+   like the frame.  The zero point rendered is
    reported beside the measured one (``rendered_zero_point_mag``); a
    ``psf`` given (e.g. a Moffat) is used as is.
 """
@@ -53,7 +57,13 @@ from startrack.render import (
     Renderer,
 )
 from startrack.twin.faint import FaintStars, add_faint_stars
-from startrack.twin.measure import FWHM_PER_SIGMA, FrameMeasurement, measure_frame
+from startrack.twin.measure import (
+    FWHM_PER_SIGMA,
+    FrameMeasurement,
+    measure_frame,
+    photometric_offset_mag,
+)
+from startrack.twin.scene import frame_stars
 from startrack.twin.sensor import (
     BackgroundShape,
     NoiseModel,
@@ -65,6 +75,7 @@ from startrack.twin.sensor import (
 
 __all__ = [
     "DEFAULT_EXPOSURE_S",
+    "FAINT_SOURCES",
     "PSF_MODELS",
     "Twin",
     "TwinConfig",
@@ -74,6 +85,8 @@ __all__ = [
 
 #: Profiles of the PSF fitted to a frame.
 PSF_MODELS = ("gaussian", "moffat")
+#: Where the stars beyond the catalog come from: the star-count model, or the frame.
+FAINT_SOURCES = ("frame", "model")
 
 #: Exposure assumed when the frame does not say (the zero point is per exposure anyway).
 DEFAULT_EXPOSURE_S = 1.0
@@ -83,6 +96,8 @@ _PSF_TOLERANCE = 0.02
 _ZP_TOLERANCE_MAG = 0.02
 # The faint stars' random stream, apart from the render's noise (same seed).
 _FAINT_STREAM = 0xFA1
+# The tuning renders' noise (a fixed stream, apart from every seed's).
+_TUNING_STREAM = (0x7E57, 0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -108,7 +123,15 @@ class TwinConfig:
         that the twin measures as the frame does (default 2; 0: the frame's
         measurements as they are).
     faint_stars : bool
-        Add stars fainter than the catalog's completeness (default True).
+        Add stars beyond the catalog (default True).
+    faint_source : {"frame", "model"}
+        Where they come from: ``"frame"`` (default), the frame's own
+        detections that match no catalog star, at their positions and
+        measured brightness (:mod:`startrack.twin.scene`): the twin of this
+        frame's scene; ``"model"``, stars fainter than the catalog's
+        completeness from the field's star counts at random positions
+        (:mod:`startrack.twin.faint`): a statistical sky, for a field without
+        a frame's detections to copy.  docs/twin.md has both on the ESA frames.
     seed : int
         Seed of the twin's noise and faint stars.
     """
@@ -121,6 +144,7 @@ class TwinConfig:
     moffat_beta: float = 3.0
     iterations: int = 2
     faint_stars: bool = True
+    faint_source: str = "frame"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -135,6 +159,11 @@ class TwinConfig:
         if self.psf_model not in PSF_MODELS:
             raise ConfigError(
                 f"psf_model must be one of {', '.join(PSF_MODELS)}, got {self.psf_model!r}"
+            )
+        if self.faint_source not in FAINT_SOURCES:
+            raise ConfigError(
+                f"faint_source must be one of {', '.join(FAINT_SOURCES)}, "
+                f"got {self.faint_source!r}"
             )
         if not (math.isfinite(self.moffat_beta) and self.moffat_beta > 1):
             raise ConfigError(f"moffat_beta must be > 1, got {self.moffat_beta!r}")
@@ -166,10 +195,12 @@ class Twin:
     rendered_zero_point_mag : float
         The zero point the twin was rendered with, mag.
     n_faint_stars : int
-        Stars added beyond the catalog's completeness.
+        Stars added beyond the catalog (by the model or from the frame).
     seconds : float
     faint_stars : startrack.twin.faint.FaintStars or None
-        The faint-star model of the field (None with ``faint_stars`` off).
+        The faint-star model of the field (None unless the model added them).
+    faint_source : str
+        ``"model"``, ``"frame"`` or ``"off"``.
     """
 
     name: str
@@ -189,6 +220,7 @@ class Twin:
     n_faint_stars: int
     seconds: float
     faint_stars: FaintStars | None = None
+    faint_source: str = "frame"
 
     def comparison(self) -> dict[str, dict[str, float]]:
         """Real, twin and their difference (relative or in mag) for each compared quantity."""
@@ -241,6 +273,7 @@ class Twin:
             },
             "epoch_jyear": self.epoch_jyear,
             "n_faint_stars": self.n_faint_stars,
+            "faint_source": self.faint_source,
             "faint_stars": None
             if self.faint_stars is None
             else dataclasses.asdict(self.faint_stars),
@@ -428,7 +461,7 @@ def digital_twin(
     field, axis, radius = _field_catalog(real, camera, epoch)
     colour_term = real.zero_point.colour_term
     faint = None
-    if cfg.faint_stars:
+    if cfg.faint_stars and cfg.faint_source == "model":
         # Stars to where their flux is twice the background noise: far below detection.
         faint_limit = real.zero_point.zero_point_mag - 2.5 * math.log10(
             max(2.0 * background.noise_adu, 1e-9)
@@ -442,11 +475,14 @@ def digital_twin(
             rng=np.random.default_rng((cfg.seed, _FAINT_STREAM)),
         )
     catalog = _instrumental(field, colour_term)
+    n_added = 0 if faint is None else faint.n_added
+    if cfg.faint_stars and cfg.faint_source == "frame":
+        catalog, n_added = frame_stars(real, catalog, camera, vignetting=shape.vignetting)
     tuned_psf = cfg.psf is None
     psf = cfg.psf or _fitted_psf(real, camera, cfg)
     zero_point = real.zero_point.zero_point_mag
 
-    def render_and_measure(p: PSF, zp_mag: float):
+    def render_and_measure(p: PSF, zp_mag: float, seed):
         render = RenderConfig(
             exposure_s=exposure,
             mag_limit_mag=float(np.max(catalog.mag)) + 0.01,
@@ -455,7 +491,7 @@ def digital_twin(
             photometry=_twin_photometry(zp_mag, gain=gain, f_mm=camera.f_mm, t_s=exposure),
         )
         out = Renderer(camera, render, catalog=catalog).render(
-            real.attitude, epoch_jyear=epoch, rng=cfg.seed
+            real.attitude, epoch_jyear=epoch, rng=np.random.default_rng(seed)
         )
         measured = measure_frame(
             out,
@@ -468,17 +504,26 @@ def digital_twin(
         )
         return out, measured
 
-    twin_frame, twin = render_and_measure(psf, zero_point)
+    # The tuning renders draw one fixed noise of their own, whatever the seed: tuned on the
+    # seed's noise, the rendered width and zero point chased it (the median FWHM of 20 PSF
+    # stars scatters by ~5 %), and the twin's detected count with them.
+    tuning = cfg.seed if cfg.iterations == 0 else _TUNING_STREAM
+    twin_frame, twin = render_and_measure(psf, zero_point, tuning)
     for _ in range(cfg.iterations):
         ratio = real.median_fwhm_px / twin.median_fwhm_px
-        offset = twin.zero_point.zero_point_mag - real.zero_point.zero_point_mag
+        # Against the frame's own relation (its colour term held): a refitted colour term's
+        # noise would move the rendered zero point by ~0.1 mag from seed to seed.
+        offset = photometric_offset_mag(twin, real.zero_point)
+        offset = offset if math.isfinite(offset) else 0.0
         redo_psf = tuned_psf and math.isfinite(ratio) and abs(ratio - 1.0) > _PSF_TOLERANCE
         if not redo_psf and abs(offset) <= _ZP_TOLERANCE_MAG:
             break
         if redo_psf:
             psf = _scaled(psf, ratio)
         zero_point -= offset
-        twin_frame, twin = render_and_measure(psf, zero_point)
+        twin_frame, twin = render_and_measure(psf, zero_point, tuning)
+    if cfg.iterations:
+        twin_frame, twin = render_and_measure(psf, zero_point, cfg.seed)
     return Twin(
         name=name,
         frame=frame,
@@ -494,7 +539,8 @@ def digital_twin(
         epoch_jyear=epoch,
         psf=psf,
         rendered_zero_point_mag=zero_point,
-        n_faint_stars=0 if faint is None else faint.n_added,
+        n_faint_stars=n_added,
         faint_stars=faint,
+        faint_source=cfg.faint_source if cfg.faint_stars else "off",
         seconds=time.perf_counter() - t0,
     )

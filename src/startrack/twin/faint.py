@@ -54,6 +54,7 @@ __all__ = [
     "FaintStars",
     "add_faint_stars",
     "galactic_lb_deg",
+    "with_stars",
 ]
 
 #: Bright end of the range where the catalog scales the counts to the field, V mag.
@@ -95,6 +96,33 @@ class FaintStars:
     complete_v_mag: tuple[float, float]
     n_normalise: int
     density_scale: float
+
+
+def with_stars(
+    catalog: Catalog,
+    *,
+    first_id: int,
+    ra_rad: np.ndarray,
+    dec_rad: np.ndarray,
+    mag: np.ndarray,
+    bv_mag: np.ndarray,
+    suffix: str,
+) -> Catalog:
+    """``catalog`` with stars appended (ids from ``first_id``, no proper motion or parallax)."""
+    n = int(np.size(mag))
+    zeros = np.zeros(n)
+    return Catalog.from_arrays(
+        hip=np.concatenate([catalog.hip, first_id + np.arange(n)]),
+        ra_rad=np.concatenate([catalog.ra_rad, ra_rad]),
+        dec_rad=np.concatenate([catalog.dec_rad, dec_rad]),
+        mag=np.concatenate([catalog.mag, mag]),
+        pm_ra_mas_per_yr=np.concatenate([catalog.pm_ra_mas_per_yr, zeros]),
+        pm_dec_mas_per_yr=np.concatenate([catalog.pm_dec_mas_per_yr, zeros]),
+        parallax_mas=np.concatenate([catalog.parallax_mas, zeros]),
+        bv_mag=np.concatenate([catalog.bv_mag, bv_mag]),
+        epoch_jyear=catalog.epoch_jyear,
+        name=f"{catalog.name}+{suffix}",
+    )
 
 
 def galactic_lb_deg(axis_icrs: np.ndarray) -> tuple[float, float]:
@@ -215,17 +243,8 @@ def add_faint_stars(
     if n == 0:
         return catalog, record(0, n_norm, scale)
     ra, dec = vectors_to_radec(_cone_vectors(axis, radius_rad, n, gen))
-    zeros = np.zeros(n)
-    merged = Catalog.from_arrays(
-        hip=np.concatenate([catalog.hip, FIRST_FAINT_ID + np.arange(n)]),
-        ra_rad=np.concatenate([catalog.ra_rad, ra]),
-        dec_rad=np.concatenate([catalog.dec_rad, dec]),
-        mag=np.concatenate([catalog.mag, hp_new]),
-        pm_ra_mas_per_yr=np.concatenate([catalog.pm_ra_mas_per_yr, zeros]),
-        pm_dec_mas_per_yr=np.concatenate([catalog.pm_dec_mas_per_yr, zeros]),
-        parallax_mas=np.concatenate([catalog.parallax_mas, zeros]),
-        bv_mag=np.concatenate([catalog.bv_mag, bv_new]),
-        epoch_jyear=catalog.epoch_jyear,
-        name=f"{catalog.name}+faint",
-    )
+    merged = with_stars(
+        catalog, first_id=FIRST_FAINT_ID, ra_rad=ra, dec_rad=dec, mag=hp_new, bv_mag=bv_new,
+        suffix="faint",
+    )  # fmt: skip
     return merged, record(n, n_norm, scale)

@@ -42,7 +42,14 @@ from startrack.centroid import Background
 from startrack.errors import IdentificationError
 from startrack.render.psf.analytic import FWHM_PER_SIGMA  # re-exported: 2 sqrt(2 ln 2)
 
-__all__ = ["FWHM_PER_SIGMA", "FrameMeasurement", "ZeroPoint", "fit_zero_point", "measure_frame"]
+__all__ = [
+    "FWHM_PER_SIGMA",
+    "FrameMeasurement",
+    "ZeroPoint",
+    "fit_zero_point",
+    "measure_frame",
+    "photometric_offset_mag",
+]
 
 #: Stars used for the zero point and for the PSF width: SNR at least these.
 ZERO_POINT_MIN_SNR = 10.0
@@ -133,6 +140,8 @@ class FrameMeasurement:
         FWHM of the PSF-width stars (rows ``psf_rows`` of ``stars``), px.
     psf_rows : ndarray of int
     background : Background
+    photometry_rows : ndarray of bool
+        Which identified stars the zero point could use (unflagged, SNR >= 10).
     """
 
     stars: Any
@@ -146,6 +155,7 @@ class FrameMeasurement:
     fwhm_px: NDArray
     psf_rows: NDArray
     background: Background
+    photometry_rows: NDArray
 
     @property
     def n_detected(self) -> int:
@@ -309,5 +319,26 @@ def measure_frame(
         zero_point=zp,
         fwhm_px=fwhm[finite],
         psf_rows=psf_rows[finite],
+        photometry_rows=use,
         background=estimate_background(image),
     )
+
+
+def photometric_offset_mag(measurement: FrameMeasurement, zero_point: ZeroPoint) -> float:
+    """How much brighter a frame's stars measure than ``zero_point``'s relation predicts, mag.
+
+    The median over the zero point's stars (unflagged, SNR >= 10, with a
+    B-V) of ``(Hp - ZP + c (B-V)) - m_inst``: the difference of zero points
+    at the frame's measured colour term held at ``zero_point``'s, as
+    ``fit_zero_point`` would give it (``ZP_frame - ZP``) without the noise
+    of fitting the colour term again (on 20-40 stars a colour term good to
+    +-0.05 moves the zero point at B-V = 0 by that times the stars' mean
+    B-V, ~0.8).  NaN without such stars.
+    """
+    m = measurement
+    ok = m.photometry_rows & (m.flux_adu > 0) & np.isfinite(m.hp_mag) & np.isfinite(m.bv_mag)
+    if not np.any(ok):
+        return math.nan
+    m_inst = -2.5 * np.log10(m.flux_adu[ok])
+    predicted = m.hp_mag[ok] - zero_point.zero_point_mag + zero_point.colour_term * m.bv_mag[ok]
+    return float(np.median(predicted - m_inst))
