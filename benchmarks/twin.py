@@ -14,8 +14,12 @@ kernels) of
   identification of the frame (``find_stars`` + ``identify``), the first
   step of every twin;
 
-and the comparison numbers of the twin (the issue's must-show).  Results go
-to ``benchmarks/results/twin.md``; ``--figures`` also writes
+and the comparison numbers of the twin (the issue's must-show).  Then the
+detected counts over ``--seeds`` seeds for both sources of the stars beyond
+the catalog (``frame``, the default: the frame's unmatched detections;
+``model``: the statistical faint stars), and where each twin's detections
+come from (catalog stars or the added ones, matched to the twin's truth).
+Results go to ``benchmarks/results/twin.md``; ``--figures`` also writes
 ``docs/images/twin_esa_alt60_azi45.png``.
 """
 
@@ -33,6 +37,8 @@ import statistics  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import numpy as np  # noqa: E402
+
 from startrack.calibrate.sky import calibrate_sky, load_sky_frames  # noqa: E402
 from startrack.calibrate.sky.frames import (  # noqa: E402
     IDENTIFY_FOCAL_UNCERTAINTY,
@@ -40,10 +46,12 @@ from startrack.calibrate.sky.frames import (  # noqa: E402
 )
 from startrack.camera import Camera  # noqa: E402
 from startrack.centroid import find_stars  # noqa: E402
+from startrack.centroid.match import match_to_truth  # noqa: E402
 from startrack.fileio import atomic_write_text  # noqa: E402
 from startrack.frames import read_frame  # noqa: E402
 from startrack.identify import IdentifyConfig, identify  # noqa: E402
 from startrack.twin import TwinConfig, digital_twin, photon_transfer_of_images  # noqa: E402
+from startrack.twin.faint import FIRST_FAINT_ID  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 FRAMES_DIR = HERE.parent.parent / "shared" / "realsky"
@@ -55,6 +63,48 @@ def _timed(fn) -> tuple[float, float, object]:
     t0, c0 = time.perf_counter(), time.process_time()
     out = fn()
     return time.perf_counter() - t0, time.process_time() - c0, out
+
+
+def _sources(twin) -> tuple[int, int]:
+    """The twin's detections of catalog stars and of added ones (truth match within 1.5 px)."""
+    truth = twin.twin_frame.stars
+    match = match_to_truth(twin.twin.stars, truth, 1.5)
+    added = np.asarray(truth["hip"])[np.asarray(match.pairs["truth_index"])] >= FIRST_FAINT_ID
+    return int(np.count_nonzero(~added)), int(np.count_nonzero(added))
+
+
+def _seed_rows(seeds, source: str) -> list[str]:
+    """The per-frame, per-seed table of one source."""
+    lines = [
+        "| frame | real | twin (seeds) | relative min / median / max | all seeds within 15 % |",
+        "|---|---:|---|---:|---|",
+    ]
+    for name, real, runs, _ in seeds:
+        counts = [r[source]["n"] for r in runs]
+        rel = sorted(100 * (n / real - 1) for n in counts)
+        lines.append(
+            f"| {name[18:-10]} | {real:.0f} | {', '.join(f'{n:.0f}' for n in counts)} | "
+            f"{rel[0]:+.1f} / {statistics.median(rel):+.1f} / {rel[-1]:+.1f} % | "
+            f"{'yes' if max(abs(r) for r in rel) < 15 else 'no'} |"
+        )
+    n_seeds = len(seeds[0][2])
+    per_seed = [
+        sum(abs(runs[k][source]["n"] / real - 1) < 0.15 for _, real, runs, _ in seeds)
+        for k in range(n_seeds)
+    ]
+    together = [
+        100 * (sum(runs[k][source]["n"] for _, _, runs, _ in seeds)
+               / sum(real for _, real, _, _ in seeds) - 1)
+        for k in range(n_seeds)
+    ]  # fmt: skip
+    lines += [
+        "",
+        f"- frames within 15 % per seed: {', '.join(map(str, per_seed))} of {len(seeds)} "
+        f"({sum(p == len(seeds) for p in per_seed)} of {n_seeds} seeds with all "
+        f"{len(seeds)}); all {len(seeds)} frames together per seed: "
+        + ", ".join(f"{t:+.1f} %" for t in together),
+    ]
+    return lines
 
 
 def main() -> None:
@@ -89,13 +139,21 @@ def main() -> None:
             _, dc, _ = _timed(lambda f=frame: identify(find_stars(f), camera, config=config))
             c_base.append(dc)
         c = twin.comparison()
-        counts = [c["n_detected"]["twin"]] + [
-            digital_twin(
-                frame, camera, photon_transfer=ptc, config=TwinConfig(seed=seed)
-            ).comparison()["n_detected"]["twin"]
-            for seed in range(1, args.seeds)
-        ]
-        seeds.append((path.name, c["n_detected"]["real"], counts, twin.faint_stars))
+        runs = []
+        for seed in range(args.seeds):
+            run = {}
+            for source in ("frame", "model"):
+                t = digital_twin(
+                    frame, camera, photon_transfer=ptc,
+                    config=TwinConfig(seed=seed, faint_source=source),
+                )  # fmt: skip
+                cat, added = _sources(t)
+                run[source] = {
+                    "n": t.twin.n_detected, "cat": cat, "added": added, "rendered": t.n_faint_stars,
+                    "faint": t.faint_stars, "id": t.twin.n_identified,
+                }  # fmt: skip
+            runs.append(run)
+        seeds.append((path.name, c["n_detected"]["real"], runs, twin))
         med = statistics.median
         rows.append((path.name, med(t_twin), med(c_twin), med(c_base), c, twin))
         print(path.name, f"{rows[-1][1]:.2f} s wall, {rows[-1][2]:.2f} s CPU", flush=True)
@@ -117,7 +175,7 @@ def main() -> None:
         "",
         "| frame | twin wall s | twin CPU s | centroid + identify CPU s | CPU ratio | "
         "detected real / twin | ZP diff mag | FWHM diff | background diff | noise diff | "
-        "faint stars |",
+        "stars beyond the catalog |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, tt, tc, tb, c, twin in rows:
@@ -129,37 +187,55 @@ def main() -> None:
             f"{100 * c['background_adu']['relative']:+.2f} % | "
             f"{100 * c['noise_adu']['relative']:+.2f} % | {twin.n_faint_stars} |"
         )
+    mean, sd = statistics.fmean, statistics.pstdev
     lines += [
         "",
-        f"Detected stars over {args.seeds} twin seeds (0-{args.seeds - 1}; noise, faint-star "
-        "positions and the rounding of their numbers), and the faint-star model's field: "
-        "galactic latitude, Hipparcos survey limit (earlier than G5 / G5 and later) and the "
-        "catalog stars that scale the counts.",
+        f"Where the detections come from (means over seeds 0-{args.seeds - 1}): the frame's "
+        "detections identified as catalog stars and the rest (unmatched); the twins' "
+        "detections matched (1.5 px) to a rendered catalog star or to an added star (copies of "
+        "the frame's unmatched detections off the catalog's stars, `frame`; the statistical "
+        "faint stars, `model`), with the added ones' seed scatter against sqrt(mean).",
         "",
-        "| frame | b deg | survey limit V | scaling stars | real | twin (seeds) | "
-        "relative min / median / max | all seeds within 15 % |",
-        "|---|---:|---:|---:|---:|---|---:|---|",
+        "| frame | b deg | l deg | real: detected / identified / unmatched | frame twin: "
+        "copies / detected: catalog + copies | model twin: faint stars / detected: catalog + "
+        "faint (sd, sqrt) |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
-    for name, real, counts, faint in seeds:
-        rel = sorted(100 * (n / real - 1) for n in counts)
+    for name, real, runs, twin in seeds:
+        fr = [r["frame"] for r in runs]
+        mo = [r["model"] for r in runs]
+        fs = mo[0]["faint"]
+        n_id = twin.real.n_identified
         lines.append(
-            f"| {name[18:-10]} | {faint.galactic_b_deg:+.1f} | "
-            f"{faint.survey_limit_v_mag[0]:.2f} / {faint.survey_limit_v_mag[1]:.2f} | "
-            f"{faint.n_normalise} | {real:.0f} | {', '.join(f'{n:.0f}' for n in counts)} | "
-            f"{rel[0]:+.1f} / {statistics.median(rel):+.1f} / {rel[-1]:+.1f} % | "
-            f"{'yes' if max(abs(r) for r in rel) < 15 else 'no'} |"
+            f"| {name[18:-10]} | {fs.galactic_b_deg:+.1f} | {fs.galactic_l_deg:.1f} | "
+            f"{real:.0f} / {n_id} / {real - n_id:.0f} | {fr[0]['rendered']} / "
+            f"{mean(r['cat'] for r in fr):.1f} + {mean(r['added'] for r in fr):.1f} | "
+            f"{mean(r['rendered'] for r in mo):.0f} / {mean(r['cat'] for r in mo):.1f} + "
+            f"{mean(r['added'] for r in mo):.1f} ({sd([r['added'] for r in mo]):.1f}, "
+            f"{mean(r['added'] for r in mo) ** 0.5:.1f}) |"
         )
-    per_seed = [
-        sum(abs(counts[k] / real - 1) < 0.15 for _, real, counts, _ in seeds)
-        for k in range(args.seeds)
-    ]
     lines += [
         "",
-        f"- frames within 15 % per seed: {', '.join(map(str, per_seed))} of {len(seeds)}; "
-        f"all 8 frames together per seed: "
-        + ", ".join(
-            f"{100 * (sum(c[k] for _, _, c, _ in seeds) / sum(r for _, r, _, _ in seeds) - 1):+.1f} %"
-            for k in range(args.seeds)
+        f"Detected stars over {args.seeds} twin seeds (0-{args.seeds - 1}), **default "
+        '(`faint_source="frame"`)**: the frame\'s own unmatched detections copied (the seed '
+        "draws the noise only).",
+        "",
+        *_seed_rows(seeds, "frame"),
+        "",
+        'The same with the statistical faint stars (`faint_source="model"`; the seed '
+        "draws the noise, the faint stars' positions and the rounding of their numbers); the "
+        "model's field: Hipparcos survey limit (earlier than G5 / G5 and later) and the catalog "
+        "stars that scale the counts.",
+        "",
+        *_seed_rows(seeds, "model"),
+        "",
+        "| frame | survey limit V | scaling stars |",
+        "|---|---:|---:|",
+        *(
+            f"| {name[18:-10]} | {runs[0]['model']['faint'].survey_limit_v_mag[0]:.2f} / "
+            f"{runs[0]['model']['faint'].survey_limit_v_mag[1]:.2f} | "
+            f"{runs[0]['model']['faint'].n_normalise} |"
+            for name, _, runs, _ in seeds
         ),
     ]
     med_t = statistics.median(r[1] for r in rows)

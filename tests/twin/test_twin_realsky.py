@@ -102,11 +102,12 @@ def test_twin_detected_counts_all_within_15_percent(esa_twins):
 
     The twin copies the frame's detections that match no catalog star; its
     count then tests the rendering and detection chain.  Over seeds 0-9 the
-    twin's count scatters by 2-5 % a frame (the near-threshold stars' noise)
-    about a mean 2-9 % short (copies of stars detected near the threshold are
-    detected again only 60-90 % of the time, docs/twin.md): 79 of the 80
-    frame-seeds are within 15 % (worst -16.5 %, Alt40 Azi-135, seed 8).  The
-    test's seed is fixed (0): it is deterministic.
+    twin's count scatters by 1.4-4.5 % a frame (the near-threshold stars'
+    noise) about a median 4-10 % short (copies of stars detected near the
+    threshold are detected again only 56-89 % of the time, docs/twin.md): 78
+    of the 80 frame-seeds are within 15 % (Alt40 Azi-135 seed 8 at -16.5 %,
+    Alt60 Azi-135 seed 6 at -15.8 %; 8 of 10 seeds have all 8).  The test's
+    seed is fixed (0): it is deterministic.
     """
     _, _, twins = esa_twins
     for twin in twins:
@@ -126,9 +127,9 @@ def test_twin_detected_counts_model(esa_model_twins):
     scatters by 2-6 % between seeds, so a single frame is held to 15 % plus
     3 sigma of sqrt(N_twin), and the 8 frames together (~1300 stars, 3 %
     scatter), and the three within 10 deg of the galactic plane together
-    (~700 stars, 4 %), to 15 % flat.  The model's numbers are 1.4-1.7x short
-    of the frames' own non-catalog detections in the plane (every seed): its
-    fields there average 8-13 % short.
+    (~700 stars, 4 %), to 15 % flat.  The model's numbers are 1.35-1.5x short
+    of the frames' own non-catalog detections in the plane: its fields there
+    are 9-13 % short (median over seeds 0-9).
     """
     real_all = twin_all = real_plane = twin_plane = 0.0
     for twin in esa_model_twins:

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from startrack.render import Detector, GaussianPSF, Photometry, RenderConfig, Renderer
+from startrack.render import GaussianPSF, Photometry, RenderConfig, Renderer
 from startrack.render.fixed_pattern import relative_illumination
 from startrack.twin import TwinConfig, digital_twin
 
@@ -23,27 +23,16 @@ EXPOSURE_S = 0.2
 ATTITUDE = (83.8, -5.4, 20.0)  # Orion: bright and faint stars
 
 
-def _detector(camera, *, vignetting=()):
-    """The "real" frames' detector: known gain, bias, read noise and sky; no fixed pattern."""
-    return Detector(
-        full_well_e=None,
-        dark_current_e_per_s=0.0,
-        read_noise_e=READ_E,
-        prnu_rms=0.0,
-        dsnu_rms=0.0,
-        hot_pixel_fraction=0.0,
-        bias_adu=BIAS,
-        gain_e_per_adu=GAIN,
-        adc_bits=16,
-        sky_e_per_px_per_s=SKY_E_PER_S,
-        vignetting=vignetting,
-        pitch_mm=camera.pitch_mm,
+def _detector(make, camera, *, vignetting=()):
+    """The "real" frames' detector (``known_detector`` of conftest.py) of this module's values."""
+    return make(
+        camera, gain=GAIN, bias=BIAS, read_e=READ_E, sky_e_per_s=SKY_E_PER_S, vignetting=vignetting
     )
 
 
 @pytest.fixture(scope="module")
-def rendered(seed_camera):
-    det = _detector(seed_camera, vignetting=VIGNETTING)
+def rendered(seed_camera, known_detector):
+    det = _detector(known_detector, seed_camera, vignetting=VIGNETTING)
     config = RenderConfig(
         exposure_s=EXPOSURE_S,
         mag_limit_mag=12.0,
@@ -108,7 +97,7 @@ def test_twin_measures_like_the_frame(rendered):
     assert abs(c["noise_adu"]["relative"]) < 0.02
 
 
-def test_twin_cli_renders_with_a_fitted_psf_file(seed_camera, tmp_path, capsys):
+def test_twin_cli_renders_with_a_fitted_psf_file(seed_camera, known_detector, tmp_path, capsys):
     """``startrack psf fit FRAME`` then ``startrack twin FRAME --psf psf.fits``.
 
     The frame's stars are Moffats (beta 3): the centroider's flux of them is
@@ -124,7 +113,7 @@ def test_twin_cli_renders_with_a_fitted_psf_file(seed_camera, tmp_path, capsys):
     from startrack.frames import write_frame
     from startrack.render import MoffatPSF
 
-    det = _detector(seed_camera)
+    det = _detector(known_detector, seed_camera)
     config = RenderConfig(
         exposure_s=EXPOSURE_S,
         mag_limit_mag=12.0,

@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from startrack.attitude import from_radec_roll
 from startrack.catalog import Catalog, vectors_to_radec
-from startrack.render import Detector, GaussianPSF, Photometry, RenderConfig, Renderer
+from startrack.render import GaussianPSF, Photometry, RenderConfig, Renderer
 from startrack.twin import TwinConfig, digital_twin
 from startrack.twin.faint import with_stars
 from startrack.twin.scene import FIRST_FRAME_STAR_ID
@@ -30,7 +30,7 @@ INJECTED_ID = 30_000_000
 
 
 @pytest.fixture(scope="module")
-def scene(seed_camera):
+def scene(seed_camera, known_detector):
     camera = seed_camera
     rot = from_radec_roll(*ATTITUDE)
     full = Catalog.load()
@@ -51,20 +51,10 @@ def scene(seed_camera):
         full, first_id=INJECTED_ID, ra_rad=ra, dec_rad=dec, mag=mag,
         bv_mag=np.full(N_INJECTED, math.nan), suffix="injected",
     )  # fmt: skip
-    det = Detector(
-        full_well_e=None,
-        dark_current_e_per_s=0.0,
-        read_noise_e=READ_E,
-        prnu_rms=0.0,
-        dsnu_rms=0.0,
-        hot_pixel_fraction=0.0,
-        bias_adu=BIAS,
-        gain_e_per_adu=GAIN,
-        adc_bits=16,
-        sky_e_per_px_per_s=SKY_E_PER_S,
+    det = known_detector(
+        camera, gain=GAIN, bias=BIAS, read_e=READ_E, sky_e_per_s=SKY_E_PER_S,
         vignetting=VIGNETTING,
-        pitch_mm=camera.pitch_mm,
-    )
+    )  # fmt: skip
     config = RenderConfig(
         exposure_s=EXPOSURE_S,
         mag_limit_mag=12.0,

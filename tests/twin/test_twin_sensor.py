@@ -14,7 +14,6 @@ import pytest
 
 from startrack.centroid import estimate_background
 from startrack.errors import ConfigError
-from startrack.render import Detector
 from startrack.render.fixed_pattern import relative_illumination
 from startrack.twin import (
     fit_background_shape,
@@ -28,27 +27,16 @@ from startrack.twin.sensor import difference_noise_adu
 SHAPE = (480, 640)
 
 
-def _flat(*, gain: float, bias: float, read_e: float, sky_e: float, seed: int, **kw) -> np.ndarray:
-    det = Detector(
-        full_well_e=None,
-        dark_current_e_per_s=0.0,
-        read_noise_e=read_e,
-        prnu_rms=0.0,
-        dsnu_rms=0.0,
-        hot_pixel_fraction=0.0,
-        bias_adu=bias,
-        gain_e_per_adu=gain,
-        adc_bits=16,
-        sky_e_per_px_per_s=sky_e,
-        **kw,
-    )
+def _flat(make, *, gain: float, bias: float, read_e: float, sky_e: float, seed: int, **kw):
+    """A starless frame (``make``: conftest's ``known_detector``), ADU."""
+    det = make(gain=gain, bias=bias, read_e=read_e, sky_e_per_s=sky_e, **kw)
     out = det.read_out(
         np.zeros(SHAPE, np.float32), exposure_s=1.0, rng=np.random.default_rng(seed)
     )
     return out.image
 
 
-def test_photon_transfer_recovers_the_gain():
+def test_photon_transfer_recovers_the_gain(known_detector):
     """Frames at five sky levels: var = (read/g)^2 + (level - bias)/g gives g back.
 
     Each frame's variance from ~3e5 differences is good to ~0.3 % (1-sigma),
@@ -56,7 +44,7 @@ def test_photon_transfer_recovers_the_gain():
     """
     gain, bias, read = 2.5, 200.0, 6.0
     images = [
-        _flat(gain=gain, bias=bias, read_e=read, sky_e=s, seed=k)
+        _flat(known_detector, gain=gain, bias=bias, read_e=read, sky_e=s, seed=k)
         for k, s in enumerate((500.0, 1000.0, 1500.0, 2200.0, 3000.0))
     ]
     ptc = photon_transfer_of_images(images)
@@ -97,9 +85,10 @@ def test_noise_model_splits_the_variance():
     assert (level - free.bias_adu) / gain == pytest.approx(noise**2, rel=1e-9)
 
 
-def test_background_shape_recovers_vignetting_and_gradient():
+def test_background_shape_recovers_vignetting_and_gradient(known_detector):
     gain, bias = 1.0, 100.0
     image = _flat(
+        known_detector,
         gain=gain,
         bias=bias,
         read_e=3.0,

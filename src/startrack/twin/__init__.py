@@ -5,9 +5,10 @@ background (:mod:`.sensor`: gain by photon transfer, bias and read noise,
 sky, gradient and vignetting), its stars (:mod:`.measure`: attitude,
 identified stars, zero point and colour term, PSF width), renders the same
 field with those parameters (the catalog to its limit, plus the stars
-fainter than its completeness, :mod:`.faint` with the counts and the Hipparcos
-survey limits of :mod:`.starcounts`) and measures the twin the same
-way; :mod:`.plots` draws the side-by-side comparison.  See ``docs/twin.md``.
+beyond it: the frame's own unmatched detections, :mod:`.scene`, or stars
+fainter than its completeness from :mod:`.faint` with the counts and the
+Hipparcos survey limits of :mod:`.starcounts`) and measures the twin the
+same way; :mod:`.plots` draws the side-by-side comparison.  See ``docs/twin.md``.
 """
 
 from startrack.twin.build import DEFAULT_EXPOSURE_S, Twin, TwinConfig, digital_twin

@@ -47,6 +47,7 @@ __all__ = [
     "FrameMeasurement",
     "ZeroPoint",
     "fit_zero_point",
+    "illumination_at",
     "measure_frame",
     "photometric_offset_mag",
 ]
@@ -188,6 +189,21 @@ class FrameMeasurement:
         }
 
 
+def illumination_at(
+    shape: tuple[int, int], vignetting: tuple[float, ...], x_px: NDArray, y_px: NDArray
+) -> NDArray[np.float64]:
+    """The relative illumination (vignetting) at the pixels nearest ``(x_px, y_px)``; 1 without."""
+    from startrack.render.fixed_pattern import relative_illumination
+
+    x, y = np.asarray(x_px, float), np.asarray(y_px, float)
+    if not any(a != 0.0 for a in vignetting):
+        return np.ones(x.shape)
+    v = relative_illumination(tuple(shape), tuple(vignetting))
+    iy = np.clip(np.round(y).astype(np.int64), 0, shape[0] - 1)
+    ix = np.clip(np.round(x).astype(np.int64), 0, shape[1] - 1)
+    return v[iy, ix].astype(float)
+
+
 def _flag_mask(stars: Any) -> NDArray[np.bool_]:
     """Centroids the centroider trusts (no saturated, edge, failed or sharp flag)."""
     from startrack.centroid import FLAG_EDGE, FLAG_FAILED, FLAG_SATURATED, FLAG_SHARP
@@ -285,7 +301,6 @@ def measure_frame(
     """
     from startrack.calibrate.sky.frames import catalog_at_epoch
     from startrack.centroid import estimate_background
-    from startrack.render.fixed_pattern import relative_illumination
 
     options = {"gain_e_per_adu": gain_e_per_adu, **(centroid_options or {})}
     stars = _centroids(frame, options, psf_sigma_px)
@@ -296,11 +311,7 @@ def measure_frame(
     idx = np.asarray(ident.centroid_index, np.int64)
     flux = np.asarray(stars["flux"], float)[idx]
     image = np.asarray(frame.image, float)
-    if any(a != 0.0 for a in vignetting):
-        v = relative_illumination(image.shape, tuple(vignetting))
-        iy = np.clip(np.round(ident.y_px).astype(np.int64), 0, image.shape[0] - 1)
-        ix = np.clip(np.round(ident.x_px).astype(np.int64), 0, image.shape[1] - 1)
-        flux = flux / v[iy, ix]
+    flux = flux / illumination_at(image.shape, vignetting, ident.x_px, ident.y_px)
     good = _flag_mask(stars)
     snr = np.asarray(stars["snr"], float)
     use = good[idx] & (snr[idx] >= ZERO_POINT_MIN_SNR)

@@ -2,9 +2,9 @@
 
 The statistical model (:mod:`startrack.twin.faint`) predicts how many stars
 a field holds beyond Hipparcos's completeness; it cannot say where they are,
-and on the ESA frames its numbers are 1.4-1.7x short of the frame's own
-non-catalog detections in the three fields within 12 deg of the galactic
-plane, every seed (docs/twin.md).  The twin of *one* frame can instead
+and on the ESA frames its numbers are 1.35-1.5x short of the frame's own
+non-catalog detections in the three fields within 10 deg of the galactic
+plane (docs/twin.md).  The twin of *one* frame can instead
 reproduce that frame's scene: every detection of the frame that the
 identification left unmatched, and that lies on no catalog star, becomes a
 star of the twin
@@ -35,6 +35,7 @@ import numpy as np
 from startrack.camera import Camera
 from startrack.catalog import Catalog, vectors_to_radec
 from startrack.twin.faint import with_stars
+from startrack.twin.measure import illumination_at
 
 __all__ = ["CATALOG_MATCH_RADIUS_PX", "FIRST_FRAME_STAR_ID", "frame_stars"]
 
@@ -95,8 +96,6 @@ def frame_stars(
         ``catalog`` with the added stars (``mag`` the instrumental magnitude, no
         B-V, ids from :data:`FIRST_FRAME_STAR_ID`), and how many were added.
     """
-    from startrack.render.fixed_pattern import relative_illumination
-
     rows = _unmatched_rows(real, catalog, camera)
     if rows.size == 0:
         return catalog, 0
@@ -104,11 +103,7 @@ def frame_stars(
     x = np.asarray(stars["x_px"], float)[rows]
     y = np.asarray(stars["y_px"], float)[rows]
     flux = np.asarray(stars["flux"], float)[rows]
-    if any(a != 0.0 for a in vignetting):
-        v = relative_illumination(camera.shape, tuple(vignetting))
-        iy = np.clip(np.round(y).astype(np.int64), 0, camera.shape[0] - 1)
-        ix = np.clip(np.round(x).astype(np.int64), 0, camera.shape[1] - 1)
-        flux = flux / v[iy, ix]
+    flux = flux / illumination_at(camera.shape, vignetting, x, y)
     mag = real.zero_point.zero_point_mag - 2.5 * np.log10(flux)
     s_icrs = real.attitude.inv().apply(camera.pixel_to_vector(x, y))
     ra, dec = vectors_to_radec(s_icrs)
