@@ -150,6 +150,29 @@ def test_twin_detected_counts_model(esa_model_twins):
     assert abs(twin_plane / real_plane - 1.0) < 0.15, (twin_plane, real_plane)
 
 
+def test_twin_tuning_does_not_depend_on_the_seed(realsky_dir, esa_twins):
+    """The rendered PSF width and zero point are tuned on a noise of their own.
+
+    On Alt40 Azi-45 (19 PSF stars, a median FWHM good to ~5 %) the tuning on
+    each seed's own noise rendered zero points 0.125 mag apart for seeds 0
+    and 1, and 45 or 53 detected stars of the frame's 46 (docs/twin.md).
+    """
+    from startrack.frames import read_frame
+    from startrack.twin import TwinConfig, digital_twin
+
+    camera, ptc, twins = esa_twins
+    path = sorted(realsky_dir.glob("*Alt40_Azi-45_*.tiff"))[0]
+    first = next(t for t in twins if t.name == path.name)
+    # The tuning acts here: the undersampled Gaussian's centroider flux is ~8 % high.
+    assert abs(first.rendered_zero_point_mag - first.real.zero_point.zero_point_mag) > 0.05
+    other = digital_twin(
+        read_frame(path), camera, photon_transfer=ptc, config=TwinConfig(seed=1), name=path.name
+    )
+    assert other.rendered_zero_point_mag == first.rendered_zero_point_mag
+    assert other.psf == first.psf
+    assert not np.array_equal(other.twin_frame.image, first.twin_frame.image)
+
+
 def test_twin_cli_writes_fits_png_json(realsky_dir, tmp_path, esa_twins):
     """``startrack twin`` on one frame: twin.fits (the frame's size), comparison.png, JSON keys."""
     import contextlib
