@@ -42,7 +42,15 @@ from startrack.centroid import Background
 from startrack.errors import IdentificationError
 from startrack.render.psf.analytic import FWHM_PER_SIGMA  # re-exported: 2 sqrt(2 ln 2)
 
-__all__ = ["FWHM_PER_SIGMA", "FrameMeasurement", "ZeroPoint", "fit_zero_point", "measure_frame"]
+__all__ = [
+    "FWHM_PER_SIGMA",
+    "FrameMeasurement",
+    "ZeroPoint",
+    "fit_zero_point",
+    "illumination_at",
+    "measure_frame",
+    "photometric_offset_mag",
+]
 
 #: Stars used for the zero point and for the PSF width: SNR at least these.
 ZERO_POINT_MIN_SNR = 10.0
@@ -133,6 +141,8 @@ class FrameMeasurement:
         FWHM of the PSF-width stars (rows ``psf_rows`` of ``stars``), px.
     psf_rows : ndarray of int
     background : Background
+    photometry_rows : ndarray of bool
+        Which identified stars the zero point could use (unflagged, SNR >= 10).
     """
 
     stars: Any
@@ -146,6 +156,7 @@ class FrameMeasurement:
     fwhm_px: NDArray
     psf_rows: NDArray
     background: Background
+    photometry_rows: NDArray
 
     @property
     def n_detected(self) -> int:
@@ -176,6 +187,21 @@ class FrameMeasurement:
             "background_adu": self.background.level_adu,
             "noise_adu": self.background.noise_adu,
         }
+
+
+def illumination_at(
+    shape: tuple[int, int], vignetting: tuple[float, ...], x_px: NDArray, y_px: NDArray
+) -> NDArray[np.float64]:
+    """The relative illumination (vignetting) at the pixels nearest ``(x_px, y_px)``; 1 without."""
+    from startrack.render.fixed_pattern import relative_illumination
+
+    x, y = np.asarray(x_px, float), np.asarray(y_px, float)
+    if not any(a != 0.0 for a in vignetting):
+        return np.ones(x.shape)
+    v = relative_illumination(tuple(shape), tuple(vignetting))
+    iy = np.clip(np.round(y).astype(np.int64), 0, shape[0] - 1)
+    ix = np.clip(np.round(x).astype(np.int64), 0, shape[1] - 1)
+    return v[iy, ix].astype(float)
 
 
 def _flag_mask(stars: Any) -> NDArray[np.bool_]:
@@ -275,7 +301,6 @@ def measure_frame(
     """
     from startrack.calibrate.sky.frames import catalog_at_epoch
     from startrack.centroid import estimate_background
-    from startrack.render.fixed_pattern import relative_illumination
 
     options = {"gain_e_per_adu": gain_e_per_adu, **(centroid_options or {})}
     stars = _centroids(frame, options, psf_sigma_px)
@@ -286,11 +311,7 @@ def measure_frame(
     idx = np.asarray(ident.centroid_index, np.int64)
     flux = np.asarray(stars["flux"], float)[idx]
     image = np.asarray(frame.image, float)
-    if any(a != 0.0 for a in vignetting):
-        v = relative_illumination(image.shape, tuple(vignetting))
-        iy = np.clip(np.round(ident.y_px).astype(np.int64), 0, image.shape[0] - 1)
-        ix = np.clip(np.round(ident.x_px).astype(np.int64), 0, image.shape[1] - 1)
-        flux = flux / v[iy, ix]
+    flux = flux / illumination_at(image.shape, vignetting, ident.x_px, ident.y_px)
     good = _flag_mask(stars)
     snr = np.asarray(stars["snr"], float)
     use = good[idx] & (snr[idx] >= ZERO_POINT_MIN_SNR)
@@ -309,5 +330,26 @@ def measure_frame(
         zero_point=zp,
         fwhm_px=fwhm[finite],
         psf_rows=psf_rows[finite],
+        photometry_rows=use,
         background=estimate_background(image),
     )
+
+
+def photometric_offset_mag(measurement: FrameMeasurement, zero_point: ZeroPoint) -> float:
+    """How much brighter a frame's stars measure than ``zero_point``'s relation predicts, mag.
+
+    The median over the zero point's stars (unflagged, SNR >= 10, with a
+    B-V) of ``(Hp - ZP + c (B-V)) - m_inst``: the difference of zero points
+    at the frame's measured colour term held at ``zero_point``'s, as
+    ``fit_zero_point`` would give it (``ZP_frame - ZP``) without the noise
+    of fitting the colour term again (on 20-40 stars a colour term good to
+    +-0.05 moves the zero point at B-V = 0 by that times the stars' mean
+    B-V, ~0.8).  NaN without such stars.
+    """
+    m = measurement
+    ok = m.photometry_rows & (m.flux_adu > 0) & np.isfinite(m.hp_mag) & np.isfinite(m.bv_mag)
+    if not np.any(ok):
+        return math.nan
+    m_inst = -2.5 * np.log10(m.flux_adu[ok])
+    predicted = m.hp_mag[ok] - zero_point.zero_point_mag + zero_point.colour_term * m.bv_mag[ok]
+    return float(np.median(predicted - m_inst))
