@@ -18,9 +18,17 @@ them to cancellation beyond ~5 sigma).
 
 The integral itself is the compiled kernels :func:`fill_fractions` and
 :func:`fill_fractions_and_derivatives` (numba, one star's profile over
-precomputed edges): compiled code (the centroid iterations, the fit, the
-deblending) calls them directly; the array functions below loop them over
-many centres.
+precomputed edges); the array functions below loop them over many centres.
+
+The centroid iterations evaluate ~15 profiles per star, and the ``erfc`` of
+each edge was most of their cost: they call :func:`fill_fractions_tabulated`
+and :func:`fill_fractions_and_derivatives_tabulated` instead, the same
+integral with the tail from a table (cubic Hermite interpolation between
+exact values and slopes every 1/128 sigma up to 9 sigma, zero beyond).  Its
+absolute error is below 6e-12 of the flux (relative, 1e-8 within 6 sigma):
+far below any noise or any iteration's tolerance, but not the full
+relative precision of the far tails, which the renderer and the
+Cramer-Rao bound keep.
 """
 
 from __future__ import annotations
@@ -36,11 +44,14 @@ __all__ = [
     "edge_fractions_and_derivatives",
     "fill_fractions",
     "fill_fractions_and_derivatives",
+    "fill_fractions_and_derivatives_tabulated",
+    "fill_fractions_tabulated",
     "normal_tail",
     "pixel_edges",
     "pixel_fractions",
     "pixel_fractions_and_derivatives",
     "pixel_integrated_gaussian_1d",
+    "tabulated_tail",
 ]
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
@@ -94,6 +105,74 @@ def fill_fractions_and_derivatives(edges, centre, sigma, e, de_dc, de_ds):  # pr
         e[k] = _between(za, zb, ta, tb)
         de_dc[k] = -(pb - pa) / sigma
         de_ds[k] = -(zb * pb - za * pa) / sigma
+        za, ta, pa = zb, tb, pb
+
+
+#: Tail table: nodes every 1/_TAIL_PER_SIGMA sigma up to _TAIL_MAX_NODE / _TAIL_PER_SIGMA.
+_TAIL_PER_SIGMA = 128.0
+_TAIL_MAX_NODE = 9 * 128
+
+
+def _tail_coefficients() -> NDArray[np.float64]:
+    """Cubic Hermite coefficients of ``Phi(-z)`` per interval (in the interval's
+    own coordinate ``0 <= s < 1``); the last row (beyond the table) is zero."""
+    z = np.arange(_TAIL_MAX_NODE + 1) / _TAIL_PER_SIGMA
+    f = np.array([0.5 * math.erfc(v * _SQRT1_2) for v in z])
+    d = -np.exp(-0.5 * z * z) * _INV_SQRT_2PI / _TAIL_PER_SIGMA  # slope per interval
+    f0, f1, d0, d1 = f[:-1], f[1:], d[:-1], d[1:]
+    coef = np.zeros((_TAIL_MAX_NODE + 1, 4))
+    coef[:-1, 0] = f0
+    coef[:-1, 1] = d0
+    coef[:-1, 2] = 3.0 * (f1 - f0) - 2.0 * d0 - d1
+    coef[:-1, 3] = 2.0 * (f0 - f1) + d0 + d1
+    return coef
+
+
+_TAIL_COEF = _tail_coefficients()
+
+
+@numba.njit(cache=True, nogil=True)
+def tabulated_tail(z: float) -> float:  # pragma: no cover - compiled
+    """:func:`normal_tail` from the table (absolute error < 6e-12; 0 beyond 9 sigma)."""
+    a = abs(z) * _TAIL_PER_SIGMA
+    if not a < _TAIL_MAX_NODE:
+        return 0.0 if a >= _TAIL_MAX_NODE else math.nan
+    k = int(a)
+    t = a - k
+    return _TAIL_COEF[k, 0] + t * (
+        _TAIL_COEF[k, 1] + t * (_TAIL_COEF[k, 2] + t * _TAIL_COEF[k, 3])
+    )
+
+
+@numba.njit(cache=True, nogil=True)
+def fill_fractions_tabulated(edges, centre, sigma, out):  # pragma: no cover - compiled
+    """:func:`fill_fractions` with :func:`tabulated_tail` (the centroid iterations' profile)."""
+    inv = 1.0 / sigma
+    za = (edges[0] - centre) * inv
+    ta = tabulated_tail(za)
+    for k in range(out.size):
+        zb = (edges[k + 1] - centre) * inv
+        tb = tabulated_tail(zb)
+        out[k] = _between(za, zb, ta, tb)
+        za, ta = zb, tb
+
+
+@numba.njit(cache=True, nogil=True)
+def fill_fractions_and_derivatives_tabulated(
+    edges, centre, sigma, e, de_dc, de_ds
+):  # pragma: no cover - compiled
+    """:func:`fill_fractions_and_derivatives` with :func:`tabulated_tail`."""
+    inv = 1.0 / sigma
+    za = (edges[0] - centre) * inv
+    ta = tabulated_tail(za)
+    pa = math.exp(-0.5 * za * za) * _INV_SQRT_2PI
+    for k in range(e.size):
+        zb = (edges[k + 1] - centre) * inv
+        tb = tabulated_tail(zb)
+        pb = math.exp(-0.5 * zb * zb) * _INV_SQRT_2PI
+        e[k] = _between(za, zb, ta, tb)
+        de_dc[k] = -(pb - pa) * inv
+        de_ds[k] = -(zb * pb - za * pa) * inv
         za, ta, pa = zb, tb, pb
 
 

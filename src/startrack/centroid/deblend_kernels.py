@@ -20,7 +20,7 @@ import numpy as np
 
 from startrack.centroid.binomial import horizontal_sums, vertical_sums
 from startrack.centroid.iwcog import _fixed_point, _matched_flux, _start
-from startrack.pixel_gaussian import fill_fractions
+from startrack.pixel_gaussian import fill_fractions_tabulated
 
 __all__ = [
     "CONVERGED_PX",
@@ -41,8 +41,8 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 @numba.njit(**_JIT)
 def _add_model(out, edges, cx, cy, flux, sigma, sign, valid, ex, ey):  # pragma: no cover
     """``out += sign * flux * E(v - cy) E(u - cx)`` (only where ``valid``)."""
-    fill_fractions(edges, cx, sigma, ex)
-    fill_fractions(edges, cy, sigma, ey)
+    fill_fractions_tabulated(edges, cx, sigma, ex)
+    fill_fractions_tabulated(edges, cy, sigma, ey)
     s = ex.size
     for i in range(s):
         fy = sign * flux * ey[i]

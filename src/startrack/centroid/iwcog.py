@@ -10,7 +10,7 @@ from implicit differentiation of the fixed point (the sandwich variance)
 ``var(x) = sum w_i^2 (u_i - x)^2 var_i / (dF/dx)^2``.
 
 The kernels (numba, one star at a time, the separable profiles ``E(u)``
-from :func:`startrack.pixel_gaussian.fill_fractions`): :func:`_fixed_point`
+from :func:`startrack.pixel_gaussian.fill_fractions_tabulated`): :func:`_fixed_point`
 the iteration, :func:`_sandwich` the variance and the width moment,
 :func:`_measure_stars` the whole measurement of a stack of stamps.
 """
@@ -27,8 +27,8 @@ from startrack.centroid.flags import FLAG_FAILED, FLAG_NOT_CONVERGED
 from startrack.centroid.moments import _finite, width_from_moment
 from startrack.centroid.stamps import MethodResult, Stamps, finish_result, per_star
 from startrack.pixel_gaussian import (
-    fill_fractions,
-    fill_fractions_and_derivatives,
+    fill_fractions_and_derivatives_tabulated,
+    fill_fractions_tabulated,
 )
 
 __all__ = ["iwcog_positions", "measure_iwcog"]
@@ -40,8 +40,8 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"reas
 @numba.njit(**_JIT)
 def _matched_flux(d, v, edges, x, y, psf, ex, ey):  # pragma: no cover - compiled
     """Matched-filter flux ``sum P S / sum P^2`` of a star at ``(x, y)``."""
-    fill_fractions(edges, x, psf, ex)
-    fill_fractions(edges, y, psf, ey)
+    fill_fractions_tabulated(edges, x, psf, ex)
+    fill_fractions_tabulated(edges, y, psf, ey)
     s = ex.size
     num = den = 0.0
     for i in range(s):
@@ -82,8 +82,8 @@ def _fixed_point(
     px = py = prx = pry = 0.0
     for it in range(max_iter):
         if it > 0 or not ready:
-            fill_fractions(edges, x, psf, ex)
-            fill_fractions(edges, y, psf, ey)
+            fill_fractions_tabulated(edges, x, psf, ex)
+            fill_fractions_tabulated(edges, y, psf, ey)
         a = max(flux, 0.0) * inv_gain
         m0 = m1 = m2 = wp = 0.0
         for i in range(s):
@@ -152,8 +152,8 @@ def _sandwich(d, v, edges, u, x, y, psf, n2, gain, flux, nw, bufs):  # pragma: n
     under the plain Gaussian (PSF) weight.
     """
     ex, dex, dsx, ey, dey, dsy, col_a, col_c, col_g, row_b, row_c, row_g = bufs
-    fill_fractions_and_derivatives(edges, x, psf, ex, dex, dsx)
-    fill_fractions_and_derivatives(edges, y, psf, ey, dey, dsy)
+    fill_fractions_and_derivatives_tabulated(edges, x, psf, ex, dex, dsx)
+    fill_fractions_and_derivatives_tabulated(edges, y, psf, ey, dey, dsy)
     s = u.size
     f = max(flux, 0.0)
     col_a[:] = 0.0
@@ -268,8 +268,8 @@ def _measure_stars(
         )
         if full and phase:
             f_model = max(_finite(flux), 0.0)
-            fill_fractions(edges, x, psf[k], ex)
-            fill_fractions(edges, y, psf[k], ey)
+            fill_fractions_tabulated(edges, x, psf[k], ex)
+            fill_fractions_tabulated(edges, y, psf[k], ey)
             for i in range(s):
                 for j in range(s):
                     model[i, j] = f_model * ey[i] * ex[j] if v[i, j] else 0.0

@@ -11,7 +11,7 @@ import math
 from typing import Any
 
 import numpy as np
-from astropy.table import Table
+from astropy.table import Column, Table
 from numpy.typing import NDArray
 
 from startrack.centroid.flags import FLAG_LOW_SNR
@@ -108,5 +108,17 @@ def star_table(
         columns = {k: v[order] for k, v in columns.items()}
     else:
         columns = {k: np.array(v) for k, v in columns.items()}  # own copies
-    # The columns are fresh arrays: no second copy.
-    return Table(columns, copy=False)
+    return _table_of_fresh_columns(columns)
+
+
+def _table_of_fresh_columns(columns: dict[str, NDArray]) -> Table:
+    """A Table holding ``columns`` (fresh arrays, owned by nobody else) without copies.
+
+    ``Table(columns, copy=False)`` costs ~1 ms for 13 columns (it converts and
+    verifies each one again); Columns made here and handed over unverified
+    cost half of that, on every frame.
+    """
+    table = Table()
+    cols = [Column(v, name=k, copy=False) for k, v in columns.items()]
+    table._make_table_from_cols(table, cols, verify=False, names=list(columns))
+    return table

@@ -59,7 +59,7 @@ from startrack.centroid.deblend_kernels import subtract_models
 from startrack.centroid.methods import MethodConfig
 from startrack.centroid.stamps import MethodResult, Stamps
 from startrack.errors import ConfigError
-from startrack.pixel_gaussian import fill_fractions_and_derivatives
+from startrack.pixel_gaussian import fill_fractions_and_derivatives_tabulated
 
 __all__ = [
     "ALL_TERMS",
@@ -102,8 +102,8 @@ def _one_star(
     ``1 / (1 - h) ~ 1 + h``: ``h`` is at most the peak pixel's flux fraction).
     """
     ex, dex, dsx, ey, dey, dsy = bufs
-    fill_fractions_and_derivatives(edges, x, psf, ex, dex, dsx)
-    fill_fractions_and_derivatives(edges, y, psf, ey, dey, dsy)
+    fill_fractions_and_derivatives_tabulated(edges, x, psf, ex, dex, dsx)
+    fill_fractions_and_derivatives_tabulated(edges, y, psf, ey, dey, dsy)
     s = u.size
     f = max(flux, 0.0)
     ixx = iyy = iff = 0.0
