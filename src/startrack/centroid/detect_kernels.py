@@ -61,6 +61,7 @@ def filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max):  # prag
     cur = np.full(w, neg, np.float32)
     nxt = np.full(w, neg, np.float32)
     v = np.empty(w, np.float32)
+    hot = np.empty(33, np.int64)
     _filtered_row(image, 1, v, cur)
     n = 0
     for r in range(1, h - 1):
@@ -70,8 +71,10 @@ def filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max):  # prag
             nxt[:] = neg
         t = thr_rows[row_box[r]]
         # Chunks of 32 columns are counted at once (a vectorised comparison);
-        # only chunks with a pixel above threshold are looked at one by one.
-        # The border columns are -inf: never above.
+        # only chunks with a pixel above threshold are looked at, their
+        # columns above it gathered without a branch (which the noise would
+        # mispredict), then tested one by one.  The border columns are -inf:
+        # never above.
         for c0 in range(0, w, 32):
             c1 = min(c0 + 32, w)
             k = 0
@@ -83,23 +86,27 @@ def filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max):  # prag
                     k += cur[c] > t[c]
             if k == 0:
                 continue
+            m = 0
             for c in range(c0, c1):
+                hot[m] = c
+                m += cur[c] > t[c]
+            for q in range(m):
+                c = hot[q]
                 f = cur[c]
-                if f > t[c]:
-                    if n < idx.size:
-                        idx[n] = r * w + c
-                        val[n] = f
-                        is_max[n] = (
-                            f > prev[c - 1]
-                            and f > prev[c]
-                            and f > prev[c + 1]
-                            and f > cur[c - 1]
-                            and f >= cur[c + 1]
-                            and f >= nxt[c - 1]
-                            and f >= nxt[c]
-                            and f >= nxt[c + 1]
-                        )
-                    n += 1
+                if n < idx.size:
+                    idx[n] = r * w + c
+                    val[n] = f
+                    is_max[n] = (
+                        (f > prev[c - 1])
+                        & (f > prev[c])
+                        & (f > prev[c + 1])
+                        & (f > cur[c - 1])
+                        & (f >= cur[c + 1])
+                        & (f >= nxt[c - 1])
+                        & (f >= nxt[c])
+                        & (f >= nxt[c + 1])
+                    )
+                n += 1
         prev, cur, nxt = cur, nxt, prev
     return n
 
