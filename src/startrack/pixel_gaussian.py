@@ -24,8 +24,9 @@ The centroid iterations evaluate ~15 profiles per star, and the ``erfc`` of
 each edge was most of their cost: they call :func:`fill_fractions_tabulated`
 and :func:`fill_fractions_and_derivatives_tabulated` instead, the same
 integral with the tail from a table (cubic Hermite interpolation between
-exact values and slopes every 1/128 sigma up to 9 sigma, zero beyond).  Its
-absolute error is below 6e-12 of the flux (relative, 1e-8 within 6 sigma):
+exact values and slopes every 1/128 sigma up to 9 sigma, zero beyond; the
+density of the derivatives is the interpolant's slope).  Its absolute error
+is below 6e-12 of the flux (relative, 1e-8 within 6 sigma; 3e-9 on the density):
 far below any noise or any iteration's tolerance, but not the full
 relative precision of the far tails, which the renderer and the
 Cramer-Rao bound keep.
@@ -158,18 +159,30 @@ def fill_fractions_tabulated(edges, centre, sigma, out):  # pragma: no cover - c
 
 
 @numba.njit(cache=True, nogil=True)
+def _tabulated_tail_and_density(z):  # pragma: no cover - compiled
+    """``Phi(-|z|)`` and the normal density ``phi(z)`` from the table (the density
+    is the interpolant's slope: error < 3e-9; 0 beyond 9 sigma)."""
+    a = abs(z) * _TAIL_PER_SIGMA
+    if not a < _TAIL_MAX_NODE:
+        return (0.0, 0.0) if a >= _TAIL_MAX_NODE else (math.nan, math.nan)
+    k = int(a)
+    t = a - k
+    c1, c2, c3 = _TAIL_COEF[k, 1], _TAIL_COEF[k, 2], _TAIL_COEF[k, 3]
+    tail = _TAIL_COEF[k, 0] + t * (c1 + t * (c2 + t * c3))
+    return tail, -(c1 + t * (2.0 * c2 + 3.0 * t * c3)) * _TAIL_PER_SIGMA
+
+
+@numba.njit(cache=True, nogil=True)
 def fill_fractions_and_derivatives_tabulated(
     edges, centre, sigma, e, de_dc, de_ds
 ):  # pragma: no cover - compiled
-    """:func:`fill_fractions_and_derivatives` with :func:`tabulated_tail`."""
+    """:func:`fill_fractions_and_derivatives` with the tail and the density from the table."""
     inv = 1.0 / sigma
     za = (edges[0] - centre) * inv
-    ta = tabulated_tail(za)
-    pa = math.exp(-0.5 * za * za) * _INV_SQRT_2PI
+    ta, pa = _tabulated_tail_and_density(za)
     for k in range(e.size):
         zb = (edges[k + 1] - centre) * inv
-        tb = tabulated_tail(zb)
-        pb = math.exp(-0.5 * zb * zb) * _INV_SQRT_2PI
+        tb, pb = _tabulated_tail_and_density(zb)
         e[k] = _between(za, zb, ta, tb)
         de_dc[k] = -(pb - pa) * inv
         de_ds[k] = -(zb * pb - za * pa) * inv

@@ -149,42 +149,45 @@ def _sandwich(d, v, edges, u, x, y, psf, n2, gain, flux, nw, bufs):  # pragma: n
 
     ``F(x) = sum w S (u - x)``, ``dF/dx = sum S (w'(u - x) - w)``; the sums
     factor over rows and columns.  The width moment is the second moment
-    under the plain Gaussian (PSF) weight.
+    under the plain Gaussian (PSF) weight.  ``v``: the valid pixels as 0/1
+    (branch-free, so that the rows vectorise).
     """
     ex, dex, dsx, ey, dey, dsy, col_a, col_c, col_g, row_b, row_c, row_g = bufs
     fill_fractions_and_derivatives_tabulated(edges, x, psf, ex, dex, dsx)
     fill_fractions_and_derivatives_tabulated(edges, y, psf, ey, dey, dsy)
     s = u.size
     f = max(flux, 0.0)
+    inv_gain = 1.0 / gain
     col_a[:] = 0.0
     col_c[:] = 0.0
     col_g[:] = 0.0
     wm = sws = 0.0
     for i in range(s):
-        row_b[i] = row_c[i] = row_g[i] = 0.0
+        eyi = ey[i]
+        rb = rc = rg = 0.0
         for j in range(s):
-            if not v[i, j]:
-                continue
-            p = ey[i] * ex[j]
+            vij = v[i, j]
+            p = eyi * ex[j]
             model = f * p
-            var = n2 + model / gain
+            var = n2 + model * inv_gain
             if nw:
                 w = p / var
                 shrink = n2 / (var * var)
             else:
                 w = p
                 shrink = 1.0
-            ms = model * shrink
-            c = w * w * var
-            g = p * d[i, j]
-            wm += model * w
-            sws += w * d[i, j]
-            col_a[j] += ms * ey[i]
-            row_b[i] += ms * ex[j]
+            ms = model * shrink * vij
+            c = w * w * var * vij
+            g = p * d[i, j] * vij
+            wm += model * w * vij
+            sws += w * d[i, j] * vij
+            col_a[j] += ms * eyi
+            rb += ms * ex[j]
             col_c[j] += c
-            row_c[i] += c
+            rc += c
             col_g[j] += g
-            row_g[i] += g
+            rg += g
+        row_b[i], row_c[i], row_g[i] = rb, rc, rg
     den_x = den_y = wm
     vx = vy = gx = gy = sg = 0.0
     for k in range(s):
@@ -272,7 +275,7 @@ def _measure_stars(
             fill_fractions_tabulated(edges, y, psf[k], ey)
             for i in range(s):
                 for j in range(s):
-                    model[i, j] = f_model * ey[i] * ex[j] if v[i, j] else 0.0
+                    model[i, j] = f_model * ey[i] * ex[j] * vf[i, j]
             mx, my, _, _, _, _ = _fixed_point(
                 model,
                 vf,
@@ -298,7 +301,7 @@ def _measure_stars(
             bits |= FLAG_FAILED
         if full:
             var_x, var_y, sws, m2 = _sandwich(
-                d, v, edges, u, x, y, psf[k], noise2[k], gain, flux, nw, bufs
+                d, vf, edges, u, x, y, psf[k], noise2[k], gain, flux, nw, bufs
             )
             if not (sws > 0 and flux > 0):
                 bits |= FLAG_FAILED
