@@ -42,6 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "centred_fractions",
+    "derivatives_many",
     "edge_fractions_and_derivatives",
     "fill_fractions",
     "fill_fractions_and_derivatives",
@@ -196,7 +197,10 @@ def _fractions_many(edges, centres, sigmas, out):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _derivatives_many(edges, centres, sigmas, e, de_dc, de_ds):  # pragma: no cover
+def derivatives_many(edges, centres, sigmas, e, de_dc, de_ds):  # pragma: no cover
+    """:func:`fill_fractions_and_derivatives` of each centre (and width) into the rows
+    of ``e``, ``de_dc``, ``de_ds`` (compiled loop; the array form is
+    :func:`edge_fractions_and_derivatives`)."""
     for i in range(centres.size):
         fill_fractions_and_derivatives(edges, centres[i], sigmas[i], e[i], de_dc[i], de_ds[i])
 
@@ -301,7 +305,7 @@ def edge_fractions_and_derivatives(
     shape, c, s = _flat_pair(centre_px, sigma_px)
     n_px = edges.size - 1
     e, de_dc, de_ds = (np.empty((c.size, n_px)) for _ in range(3))
-    _derivatives_many(edges, c, s, e, de_dc, de_ds)
+    derivatives_many(edges, c, s, e, de_dc, de_ds)
     return tuple(a.reshape(*shape, n_px) for a in (e, de_dc, de_ds))
 
 

@@ -1,8 +1,11 @@
 """Least-squares fit of a pixel-integrated Gaussian star (the ``gauss`` method).
 
-The model ``F P_i(x, y, s) + B`` is fitted to each stamp with
-:func:`scipy.optimize.least_squares` (Levenberg-Marquardt, analytic
-Jacobian), weighted by the variance model at the starting point (IWCoG);
+The model ``F P_i(x, y, s) + B`` is fitted to each stamp with MINPACK's
+Levenberg-Marquardt (``lmder``, analytic Jacobian) through
+:func:`scipy.optimize.leastsq` -- the routine ``least_squares(method="lm")``
+calls, with its settings (``diag`` from the Jacobian, ``gtol`` 1e-8), without
+its per-call wrapping (0.4 ms a star in scipy 1.17) -- weighted by the
+variance model at the starting point (IWCoG);
 saturated pixels are left out.  The uncertainty is the covariance
 ``(J^T J)^-1`` of the weighted Jacobian.  :func:`_gauss_one` is the per-star
 inner loop (the part a compiled version replaces).
@@ -12,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
+from scipy.optimize import leastsq
 
 from startrack.centroid.flags import FLAG_FAILED, FLAG_NOT_CONVERGED
 from startrack.centroid.iwcog import measure_iwcog
@@ -24,7 +27,7 @@ from startrack.centroid.stamps import (
     pixel_variance,
     psf_model,
 )
-from startrack.pixel_gaussian import edge_fractions_and_derivatives, pixel_edges
+from startrack.pixel_gaussian import derivatives_many, pixel_edges
 
 __all__ = ["measure_gauss"]
 
@@ -38,18 +41,21 @@ def _gauss_one(data: NDArray, inv_sigma: NDArray, u: NDArray, p0: NDArray, max_n
     d = data[iy, ix]
     inv = inv_sigma[iy, ix]
     edges = pixel_edges(u)
-    cache: dict[str, object] = {"p": None}
+    # Both axes' profiles, x then y (rows), refilled in place.
+    prof = np.empty((3, 2, u.size))
+    centre, sig = np.empty(2), np.empty(2)
+    last = [b""]
 
     def parts(p):
         # MINPACK asks for the residual and the Jacobian at the same point.
         key = p.tobytes()  # cheaper than np.array_equal for 5 numbers
-        if cache["p"] != key:
-            s = abs(p[3]) + 1e-9
-            cache["p"] = key
-            # Both axes in one call: (2, S) profiles, x then y.
-            e, de, ds = edge_fractions_and_derivatives(edges, p[:2], s)
-            cache["v"] = (e[0], de[0], ds[0], e[1], de[1], ds[1])
-        return cache["v"]
+        if last[0] != key:
+            last[0] = key
+            centre[:] = p[:2]
+            sig[:] = abs(p[3]) + 1e-9
+            derivatives_many(edges, centre, sig, prof[0], prof[1], prof[2])
+        e, de, ds = prof
+        return e[0], de[0], ds[0], e[1], de[1], ds[1]
 
     def fun(p):
         ex, _, _, ey, _, _ = parts(p)
@@ -66,9 +72,13 @@ def _gauss_one(data: NDArray, inv_sigma: NDArray, u: NDArray, p0: NDArray, max_n
         j[:, 4] = 1.0
         return j * inv[:, None]
 
-    res = least_squares(fun, p0, jac=jac, method="lm", xtol=1e-8, ftol=1e-10, max_nfev=max_nfev)
-    j = jac(res.x)
-    return res.x, j.T @ j, bool(res.status > 0), int(res.nfev)
+    if iy.size < p0.size or not np.isfinite(fun(p0)).all():
+        raise ValueError("too few pixels or residuals not finite at the start")
+    x, _, info, _, ier = leastsq(
+        fun, p0, Dfun=jac, full_output=True, ftol=1e-10, xtol=1e-8, gtol=1e-8, maxfev=max_nfev
+    )
+    j = jac(x)
+    return x, j.T @ j, ier in (1, 2, 3, 4), int(info["nfev"])
 
 
 def measure_gauss(
