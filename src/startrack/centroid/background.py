@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
+from startrack.centroid.medians import median
 from startrack.errors import ConfigError, FrameFormatError
 
 __all__ = ["Background", "apply_dark_flat", "estimate_background"]
@@ -332,7 +333,7 @@ def estimate_background(
         std = _median_filter(std, filter_boxes)
     # The median filter has already removed the boxes a bright star or a
     # nebula pulled away; the global values are the medians of the mesh.
-    level, noise = float(np.median(mean)), float(np.median(std))
+    level, noise = median(mean), median(std)
     if noise_floor_adu is None:
         if np.issubdtype(img.dtype, np.integer):
             noise_floor_adu = 1.0 / math.sqrt(12.0)

@@ -44,6 +44,7 @@ from startrack.centroid.detect import Detections, detect_sources
 from startrack.centroid.flags import FLAG_BLENDED, FLAG_SHARP
 from startrack.centroid.frame_input import check_image, frame_defaults, to_luminance
 from startrack.centroid.measure import DEFAULT_PSF_SIGMA_PX, measure_stars
+from startrack.centroid.medians import median
 from startrack.centroid.methods import MethodConfig, check_method
 from startrack.centroid.moments import adaptive_width
 from startrack.centroid.pattern import remove_pattern, row_column_pattern
@@ -188,7 +189,7 @@ def _psf_width(
     widths = widths[np.isfinite(widths) & (widths > 0.3)]
     if widths.size < _PSF_MIN_STARS:
         return DEFAULT_PSF_SIGMA_PX, "default"
-    return float(np.median(widths)), "measured"
+    return median(widths), "measured"
 
 
 def _reject_sharp(

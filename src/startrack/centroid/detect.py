@@ -42,6 +42,7 @@ from startrack.centroid.detect_kernels import (
     label_regions,
     split_blends,
 )
+from startrack.centroid.medians import median
 from startrack.centroid.sharpness import neighbour_ratios
 from startrack.errors import ConfigError
 
@@ -153,7 +154,7 @@ def _filtered_background(
     by, bx = max(1, rows // ny), max(1, cols // nx)
     _, fstd = _box_stats(sub[0], min(ny, rows), min(nx, cols), by, bx, 1)
     raw_noise = background.mesh_noise_adu
-    ratio = float(np.median(fstd) / max(float(np.median(raw_noise)) * scale, 1e-30))
+    ratio = float(median(fstd) / max(median(raw_noise) * scale, 1e-30))
     if not (math.isfinite(ratio) and ratio > 0):
         ratio = WHITE_NOISE_RATIO
     ratio *= scale

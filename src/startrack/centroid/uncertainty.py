@@ -56,6 +56,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from startrack.centroid.deblend_kernels import subtract_models
+from startrack.centroid.medians import row_medians
 from startrack.centroid.methods import MethodConfig
 from startrack.centroid.stamps import MethodResult, Stamps
 from startrack.errors import ConfigError
@@ -508,8 +509,8 @@ def _companion_excess(
     spread = np.zeros(3)
     if ref.sum() >= _REFERENCE_MIN:
         noise = np.vstack([t.trace_sigma, t.e1_sigma, t.e2_sigma])[:, ref]
-        mad = 1.4826 * np.median(np.abs(dev[:, ref]), axis=1)
-        spread = np.sqrt(np.maximum(mad**2 - np.median(noise**2, axis=1), 0.0))
+        mad = 1.4826 * row_medians(np.abs(dev[:, ref]))
+        spread = np.sqrt(np.maximum(mad**2 - row_medians(noise**2), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         chi2 = (
             tr**2 / (t.trace_sigma**2 + spread[0] ** 2)
