@@ -40,6 +40,8 @@ def _row_medians(a, out):  # pragma: no cover - compiled
 def row_medians(values: ArrayLike) -> NDArray[np.float64]:
     """``numpy.median(values, axis=-1)`` of float64 rows, shape ``values.shape[:-1]``."""
     a = np.asarray(values, dtype=np.float64)
+    if a.shape[-1] == 0:
+        return np.full(a.shape[:-1], np.nan)
     flat = np.ascontiguousarray(a.reshape(-1, a.shape[-1]))
     out = np.empty(flat.shape[0])
     _row_medians(flat, out)
