@@ -56,10 +56,11 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from startrack.centroid.deblend_kernels import subtract_models
+from startrack.centroid.medians import row_medians
 from startrack.centroid.methods import MethodConfig
 from startrack.centroid.stamps import MethodResult, Stamps
 from startrack.errors import ConfigError
-from startrack.pixel_gaussian import fill_fractions_and_derivatives
+from startrack.pixel_gaussian import fill_fractions_and_derivatives_tabulated
 
 __all__ = [
     "ALL_TERMS",
@@ -102,8 +103,8 @@ def _one_star(
     ``1 / (1 - h) ~ 1 + h``: ``h`` is at most the peak pixel's flux fraction).
     """
     ex, dex, dsx, ey, dey, dsy = bufs
-    fill_fractions_and_derivatives(edges, x, psf, ex, dex, dsx)
-    fill_fractions_and_derivatives(edges, y, psf, ey, dey, dsy)
+    fill_fractions_and_derivatives_tabulated(edges, x, psf, ex, dex, dsx)
+    fill_fractions_and_derivatives_tabulated(edges, y, psf, ey, dey, dsy)
     s = u.size
     f = max(flux, 0.0)
     ixx = iyy = iff = 0.0
@@ -508,8 +509,8 @@ def _companion_excess(
     spread = np.zeros(3)
     if ref.sum() >= _REFERENCE_MIN:
         noise = np.vstack([t.trace_sigma, t.e1_sigma, t.e2_sigma])[:, ref]
-        mad = 1.4826 * np.median(np.abs(dev[:, ref]), axis=1)
-        spread = np.sqrt(np.maximum(mad**2 - np.median(noise**2, axis=1), 0.0))
+        mad = 1.4826 * row_medians(np.abs(dev[:, ref]))
+        spread = np.sqrt(np.maximum(mad**2 - row_medians(noise**2), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         chi2 = (
             tr**2 / (t.trace_sigma**2 + spread[0] ** 2)
