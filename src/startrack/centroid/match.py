@@ -22,7 +22,14 @@ from scipy.spatial import cKDTree
 
 from startrack.errors import ConfigError
 
-__all__ = ["TruthMatch", "match_to_truth", "merge_unresolved", "pull_bins", "truth_snr"]
+__all__ = [
+    "TruthMatch",
+    "match_pairs",
+    "match_to_truth",
+    "merge_unresolved",
+    "pull_bins",
+    "truth_snr",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -73,6 +80,64 @@ def _column(table, name: str) -> NDArray[np.float64]:
         raise ConfigError(f"table has no usable column {name!r}") from exc
 
 
+def match_pairs(
+    cx: ArrayLike, cy: ArrayLike, tx: ArrayLike, ty: ArrayLike, radius_px: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """One-to-one centroid-truth pairs closer than ``radius_px``, nearest first.
+
+    All pairs closer than ``radius_px`` are taken in order of increasing
+    distance, each centroid and each truth star at most once (NaN positions
+    never match).
+
+    Parameters
+    ----------
+    cx, cy : array_like
+        Centroid positions, px.
+    tx, ty : array_like
+        Truth positions, px.
+    radius_px : float
+        Largest accepted distance, px.
+
+    Returns
+    -------
+    centroid_index, truth_index : ndarray of int64
+        Matched rows, in order of increasing distance.
+    distance_px : ndarray
+        Their distances, px.
+    """
+    cx, cy = np.asarray(cx, dtype=float), np.asarray(cy, dtype=float)
+    tx, ty = np.asarray(tx, dtype=float), np.asarray(ty, dtype=float)
+    ci_all = np.flatnonzero(np.isfinite(cx) & np.isfinite(cy))
+    ti_all = np.flatnonzero(np.isfinite(tx) & np.isfinite(ty))
+    if not (ci_all.size and ti_all.size):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    tree = cKDTree(np.column_stack([tx[ti_all], ty[ti_all]]))
+    sdm = tree.sparse_distance_matrix(
+        cKDTree(np.column_stack([cx[ci_all], cy[ci_all]])), radius_px, output_type="ndarray"
+    )
+    order = np.argsort(sdm["v"], kind="stable")
+    t_cand, c_cand = ti_all[sdm["i"][order]], ci_all[sdm["j"][order]]
+    # A candidate whose centroid and truth star are in no other candidate is
+    # taken whatever the order; only the contested ones need the greedy pass.
+    contested = (np.bincount(t_cand, minlength=tx.size)[t_cand] > 1) | (
+        np.bincount(c_cand, minlength=cx.size)[c_cand] > 1
+    )
+    take = ~contested
+    used_t: set[int] = set()
+    used_c: set[int] = set()
+    for k in np.flatnonzero(contested).tolist():
+        t, c = int(t_cand[k]), int(c_cand[k])
+        if t not in used_t and c not in used_c:
+            used_t.add(t)
+            used_c.add(c)
+            take[k] = True
+    return (
+        c_cand[take].astype(np.int64),
+        t_cand[take].astype(np.int64),
+        np.asarray(sdm["v"][order][take], dtype=float),
+    )
+
+
 def match_to_truth(
     centroids,
     truth_stars,
@@ -108,37 +173,14 @@ def match_to_truth(
         counted &= np.asarray(truth_stars["in_frame"], dtype=bool)
     if count_mask is not None:
         counted &= np.asarray(count_mask, dtype=bool)
-    good_c = np.isfinite(cx) & np.isfinite(cy)
-    good_t = np.isfinite(tx) & np.isfinite(ty)
-    ci_all = np.flatnonzero(good_c)
-    ti_all = np.flatnonzero(good_t)
-    pairs_c, pairs_t, dist = [], [], []
-    if ci_all.size and ti_all.size:
-        tree = cKDTree(np.column_stack([tx[ti_all], ty[ti_all]]))
-        sdm = tree.sparse_distance_matrix(
-            cKDTree(np.column_stack([cx[ci_all], cy[ci_all]])), radius_px, output_type="ndarray"
-        )
-        order = np.argsort(sdm["v"], kind="stable")
-        used_t: set[int] = set()
-        used_c: set[int] = set()
-        for k in order:
-            t, c = int(ti_all[sdm["i"][k]]), int(ci_all[sdm["j"][k]])
-            if t in used_t or c in used_c:
-                continue
-            used_t.add(t)
-            used_c.add(c)
-            pairs_c.append(c)
-            pairs_t.append(t)
-            dist.append(float(sdm["v"][k]))
-    pc = np.asarray(pairs_c, dtype=np.int64)
-    pt = np.asarray(pairs_t, dtype=np.int64)
+    pc, pt, dist = match_pairs(cx, cy, tx, ty, radius_px)
     pairs = Table(
         {
             "centroid_index": pc,
             "truth_index": pt,
             "dx_px": cx[pc] - tx[pt],
             "dy_px": cy[pc] - ty[pt],
-            "distance_px": np.asarray(dist, dtype=float),
+            "distance_px": dist,
         }
     )
     cnames = getattr(centroids, "colnames", None) or list(getattr(centroids, "keys", list)())

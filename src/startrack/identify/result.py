@@ -211,11 +211,15 @@ class Identification:
         """
         from astropy.table import Table
 
+        return Table(self.match_columns(frame=frame))
+
+    def match_columns(self, *, frame: int | str = 0) -> dict[str, NDArray]:
+        """The columns of :meth:`to_matches` as plain arrays (cheap to make and to ship)."""
         cols = {"frame": np.full(self.n_matches, frame), **self._star_columns()}
         if self.observer is not None:
             app = self.apparent_vectors
             cols.update(ux_app=app[:, 0], uy_app=app[:, 1], uz_app=app[:, 2])
-        return Table(cols)
+        return cols
 
     @property
     def q_cam_from_icrs_xyzw(self) -> list[float] | None:

@@ -43,8 +43,8 @@ def records_from_results(
         records.n_matches[k] = res.n_matches
         records.n_wrong[k] = int(res.n_wrong or 0)
         records.q_est[k] = res.attitude.as_quat()
-        m = res.matches
-        if m is not None and len(m):
+        m = res.match_columns
+        if m is not None and len(m["frame"]):
             x, y = np.asarray(m["x_px"], float), np.asarray(m["y_px"], float)
             records.sigma_px[k] = float(np.sqrt(np.mean(np.asarray(m["sigma_px"], float) ** 2)))
             records.spread_px[k] = float(

@@ -14,6 +14,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
 from scipy.spatial.transform import Rotation
 
 from startrack.camera import Camera
@@ -38,15 +39,19 @@ REIDENTIFY_PASSES = 2
 
 def collect_matches(frames: list[FrameResult]):
     """The calibration ``Matches`` of all identified frames (frame = run index)."""
-    from astropy.table import vstack
-
     from startrack.calibrate.onorbit.matches import Matches
     from startrack.errors import CalibrationError
 
-    tables = [f.matches for f in frames if f.identified and f.matches is not None]
-    if not tables:
+    parts = [f.match_columns for f in frames if f.identified and f.match_columns is not None]
+    if not parts:
         raise CalibrationError("no frame was identified: nothing to calibrate")
-    return Matches.from_table(vstack(tables, metadata_conflicts="silent"))
+    if any(set(p) != set(parts[0]) for p in parts):
+        raise CalibrationError(
+            "some frames were matched against apparent directions and some not: "
+            "give every frame's time and observer, or none"
+        )
+    # One table of all frames' columns (rows in frame order, as a Table vstack).
+    return Matches.from_table({k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
 
 
 def calibrate_run(frames: list[FrameResult], initial: Camera, *, method: str):
@@ -160,11 +165,11 @@ def reidentify(
     rows = []
     options = dict(identify_options or {})
     for f in frames:
-        if f.stars is None:
+        if f.star_columns is None:
             continue
         prior = priors.get(f.index) if priors is not None else None
         track = {"prior": prior, "prior_sigma_deg": prior_sigma_deg} if prior is not None else {}
-        ident = stage_calls.identify(f.stars, camera, config=config, **track, **options)
+        ident = stage_calls.identify(f.star_columns, camera, config=config, **track, **options)
         if identifications_out is not None:
             identifications_out[f.index] = ident
         cross = roll = math.nan

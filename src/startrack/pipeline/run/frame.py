@@ -35,6 +35,8 @@ __all__ = [
 
 # Truth matching radius for centroid errors, px (far below the star spacing).
 _TRUTH_RADIUS_PX = 1.5
+# Where FrameResult keeps the Tables it made of its columns (not pickled).
+_TABLE_CACHE_KEYS = ("_star_columns_table", "_match_columns_table")
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -73,12 +75,16 @@ class FrameResult:
         Measured minus truth position of those centroids, px.
     centroid_sigma_px : ndarray
         The centroider's own 1-sigma of those centroids, px.
-    stars : astropy.table.Table or None
-        The centroid table (kept for re-identification after calibration).
+    star_columns : dict of ndarray or None
+        The centroid table's columns ``x_px, y_px, flux, sigma_px, snr, flags``
+        (those it has; kept for re-identification after calibration).  Plain
+        arrays travel between processes at a fraction of a Table's cost;
+        :attr:`stars` is the same as a Table.
     truth_hip : ndarray of int64 or None
         Truth HIP at each centroid (-1: none within 1.5 px); None without truth.
-    matches : astropy.table.Table or None
-        The calibration "matches" of this frame (``Identification.to_matches``).
+    match_columns : dict of ndarray or None
+        The columns of this frame's calibration "matches"
+        (``Identification.match_columns``); :attr:`matches` is the Table.
     attitude_true : Rotation or None
     image : ndarray or None
         Pixels, kept only for :attr:`RunConfig.keep_frame`.
@@ -115,9 +121,9 @@ class FrameResult:
     centroid_dx_px: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     centroid_dy_px: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     centroid_sigma_px: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
-    stars: Any = None
+    star_columns: dict[str, NDArray] | None = None
     truth_hip: NDArray[np.int64] | None = None
-    matches: Any = None
+    match_columns: dict[str, NDArray] | None = None
     attitude_true: Rotation | None = None
     image: NDArray | None = None
     truth_xy_mag: NDArray | None = None
@@ -130,6 +136,30 @@ class FrameResult:
     @property
     def identified(self) -> bool:
         return self.status == "identified"
+
+    @property
+    def stars(self) -> Any:
+        """The centroid table (:attr:`star_columns` as an astropy Table, made on first use)."""
+        return self._table("star_columns")
+
+    @property
+    def matches(self) -> Any:
+        """The calibration "matches" table (:attr:`match_columns` as an astropy Table)."""
+        return self._table("match_columns")
+
+    def _table(self, name: str) -> Any:
+        # Kept in the instance dictionary, and left out of the pickled state:
+        # only the arrays travel.
+        key = f"_{name}_table"
+        table = self.__dict__.get(key)
+        if table is None and getattr(self, name) is not None:
+            from astropy.table import Table
+
+            table = self.__dict__[key] = Table(getattr(self, name), copy=False)
+        return table
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in _TABLE_CACHE_KEYS}
 
     @property
     def correct(self) -> bool | None:
@@ -289,8 +319,8 @@ def process_frame(
         "focal_scale": float(ident.focal_scale),
         "false_match_probability": float(ident.false_match_probability),
         "timings_ms": timings,
-        "stars": _slim_stars(stars),
-        "matches": ident.to_matches(frame=index) if ident.identified else None,
+        "star_columns": _star_columns(stars),
+        "match_columns": ident.match_columns(frame=index) if ident.identified else None,
         "attitude_true": frame.attitude,
         "message": ident.message,
         "mode": mode,
@@ -361,28 +391,28 @@ def frame_rate_rad_s(frame: Any) -> NDArray[np.float64] | None:
     return None
 
 
-def _slim_stars(stars: Any) -> Any:
-    keep = [c for c in ("x_px", "y_px", "flux", "sigma_px", "snr", "flags") if c in stars.colnames]
-    slim = stars[keep]
-    slim.meta = {}
-    return slim
+#: Centroid columns a result keeps (re-identification needs positions, flux and sigma).
+_KEPT_STAR_COLUMNS = ("x_px", "y_px", "flux", "sigma_px", "snr", "flags")
+
+
+def _star_columns(stars: Any) -> dict[str, NDArray]:
+    return {c: np.asarray(stars[c]) for c in _KEPT_STAR_COLUMNS if c in stars.colnames}
 
 
 def _truth_comparison(stars: Any, truth: Any, ident: Any) -> dict[str, Any]:
-    from startrack.centroid import match_to_truth
+    from startrack.centroid.match import match_pairs
 
     inside = np.asarray(truth["in_frame"], bool)
     out: dict[str, Any] = {"n_truth_in_frame": int(np.count_nonzero(inside))}
     if len(stars) == 0:
         out["n_wrong"] = 0
         return out
-    tm = match_to_truth(stars, truth, _TRUTH_RADIUS_PX)
-    ci = np.asarray(tm.pairs["centroid_index"], int)
-    ti = np.asarray(tm.pairs["truth_index"], int)
-    mags = np.asarray(truth["mag"], float)
-    out["centroid_mag"] = mags[ti]
-    out["centroid_dx_px"] = np.asarray(tm.pairs["dx_px"], float)
-    out["centroid_dy_px"] = np.asarray(tm.pairs["dy_px"], float)
+    cx, cy = (np.asarray(stars[c], float) for c in ("x_px", "y_px"))
+    tx, ty = (np.asarray(truth[c], float) for c in ("x_px", "y_px"))
+    ci, ti, _ = match_pairs(cx, cy, tx, ty, _TRUTH_RADIUS_PX)
+    out["centroid_mag"] = np.asarray(truth["mag"], float)[ti]
+    out["centroid_dx_px"] = cx[ci] - tx[ti]
+    out["centroid_dy_px"] = cy[ci] - ty[ti]
     sig = np.asarray(stars["sigma_px"], float) if "sigma_px" in stars.colnames else None
     out["centroid_sigma_px"] = sig[ci] if sig is not None else np.full(ci.size, np.nan)
     # Truth HIP of every centroid (-1: no truth star within the radius).
