@@ -109,14 +109,20 @@ def match_pairs(
     tx, ty = np.asarray(tx, dtype=float), np.asarray(ty, dtype=float)
     ci_all = np.flatnonzero(np.isfinite(cx) & np.isfinite(cy))
     ti_all = np.flatnonzero(np.isfinite(tx) & np.isfinite(ty))
-    if not (ci_all.size and ti_all.size):
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
-    tree = cKDTree(np.column_stack([tx[ti_all], ty[ti_all]]))
-    sdm = tree.sparse_distance_matrix(
-        cKDTree(np.column_stack([cx[ci_all], cy[ci_all]])), radius_px, output_type="ndarray"
-    )
-    order = np.argsort(sdm["v"], kind="stable")
-    t_cand, c_cand = ti_all[sdm["i"][order]], ci_all[sdm["j"][order]]
+    # Candidates: the truth stars within radius_px in x of each centroid (a
+    # sorted sweep: a k-d tree costs ~1 ms to build for a frame's few hundred
+    # stars), then those within radius_px in distance.
+    by_x = ti_all[np.argsort(tx[ti_all], kind="stable")]
+    tx_sorted = tx[by_x]
+    lo = np.searchsorted(tx_sorted, cx[ci_all] - radius_px, side="left")
+    n = np.searchsorted(tx_sorted, cx[ci_all] + radius_px, side="right") - lo
+    c_cand = np.repeat(ci_all, n)
+    t_cand = by_x[np.arange(int(n.sum())) + np.repeat(lo - (np.cumsum(n) - n), n)]
+    dx, dy = cx[c_cand] - tx[t_cand], cy[c_cand] - ty[t_cand]
+    dist = np.sqrt(dx * dx + dy * dy)
+    near = dist <= radius_px
+    order = np.argsort(dist[near], kind="stable")
+    c_cand, t_cand, dist = c_cand[near][order], t_cand[near][order], dist[near][order]
     # A candidate whose centroid and truth star are in no other candidate is
     # taken whatever the order; only the contested ones need the greedy pass.
     contested = (np.bincount(t_cand, minlength=tx.size)[t_cand] > 1) | (
@@ -131,11 +137,7 @@ def match_pairs(
             used_t.add(t)
             used_c.add(c)
             take[k] = True
-    return (
-        c_cand[take].astype(np.int64),
-        t_cand[take].astype(np.int64),
-        np.asarray(sdm["v"][order][take], dtype=float),
-    )
+    return c_cand[take].astype(np.int64), t_cand[take].astype(np.int64), dist[take]
 
 
 def match_to_truth(

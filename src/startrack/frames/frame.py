@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -24,6 +25,31 @@ __all__ = ["STAR_COLUMNS", "UNITS", "Frame"]
 STAR_COLUMNS = ("hip", "mag", "x_px", "y_px", "electrons", "in_frame", "saturated")
 #: Units a frame's pixels may be in.
 UNITS = ("adu", "electron")
+
+
+class _StarTable:
+    """The :attr:`Frame.stars` field: a Table, or a mapping of columns made into one on first use.
+
+    A renderer's truth has a dozen columns, and an astropy Table of them costs
+    more than centroiding needs (~1.5 ms); most frames of a run are only ever
+    read column by column (:attr:`Frame.star_columns`).
+    """
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self._key = f"_{name}"
+
+    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
+        if obj is None:
+            return None  # the dataclass default
+        value = obj.__dict__.get(self._key)
+        if value is not None and not hasattr(value, "colnames"):
+            from astropy.table import Table
+
+            value = obj.__dict__[self._key] = Table(dict(value))
+        return value
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        obj.__dict__[self._key] = value
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -48,10 +74,12 @@ class Frame:
         truth for rendered frames).
     attitude : scipy.spatial.transform.Rotation, optional
         ``R_cam_from_icrs`` (truth when known).
-    stars : astropy.table.Table, optional
+    stars : astropy.table.Table or mapping of arrays, optional
         Truth stars, at least :data:`STAR_COLUMNS`: ``hip``, ``mag`` (mag),
         ``x_px``, ``y_px`` (mid-exposure position, px), ``electrons`` (total
         signal, e-), ``in_frame`` (centre on the detector), ``saturated``.
+        Given as columns (a dict), the attribute is their Table, made on
+        first access; :attr:`star_columns` reads them without one.
     gain_e_per_adu : float, optional
         Conversion gain, e-/ADU.
     bias_adu : float, optional
@@ -67,7 +95,7 @@ class Frame:
     epoch_jyear: float | None = None
     camera: CameraModel | None = None
     attitude: Rotation | None = None
-    stars: Any = None
+    stars: Any = _StarTable()
     gain_e_per_adu: float | None = None
     bias_adu: float | None = None
     meta: dict = field(default_factory=dict)
@@ -112,14 +140,23 @@ class Frame:
             raise FrameFormatError(
                 f"image shape {image.shape} does not match the camera's (H, W) {self.camera.shape}"
             )
-        if self.stars is not None:
-            missing = [c for c in STAR_COLUMNS if c not in self.stars.colnames]
+        columns = self.star_columns
+        if columns is not None:
+            missing = [c for c in STAR_COLUMNS if c not in columns]
             if missing:
                 raise FrameFormatError(f"stars table lacks column(s) {', '.join(missing)}")
         if not isinstance(self.meta, dict):
             raise FrameFormatError(f"meta must be a dict, got {type(self.meta).__name__}")
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def star_columns(self) -> Mapping[str, Any] | None:
+        """The truth stars' columns by name (None without truth), no Table made."""
+        value = self.__dict__.get("_stars")
+        if value is None or not hasattr(value, "colnames"):
+            return value
+        return value.columns
+
     @property
     def shape(self) -> tuple[int, int]:
         """Image shape ``(height_px, width_px)``."""
@@ -135,6 +172,7 @@ class Frame:
 
     def replace(self, **changes: Any) -> Frame:
         """A copy with some fields changed (``dataclasses.replace``)."""
+        changes.setdefault("stars", self.__dict__.get("_stars"))  # columns stay columns
         return dataclasses.replace(self, **changes)
 
     def electrons(self) -> NDArray[np.float32]:

@@ -339,9 +339,6 @@ class Renderer:
         columns = self._truth_columns(stars, sel, electrons, saturated, peak_e, paths)
         if env is not None:
             env.truth(columns, body[sel], stars.bv_mag[sel], detector=detector, exposure_s=t_exp)
-        from astropy.table import Table
-
-        table = Table(columns)  # one construction: astropy's column additions cost ~0.2 ms each
         meta = {
             "renderer": "startrack.render",
             "psf": repr(cfg.psf),
@@ -367,7 +364,7 @@ class Renderer:
             epoch_jyear=epoch,
             camera=cam,
             attitude=att,
-            stars=table,
+            stars=columns,  # the Frame makes its Table on first access (~1.5 ms)
             gain_e_per_adu=detector.gain_e_per_adu if adc else None,
             bias_adu=detector.bias_adu if adc else None,
             meta=meta,

@@ -327,13 +327,13 @@ def process_frame(
         "t_s": t_s,
         "attitude": ident.attitude if ident.identified else None,
     }
-    truth = frame.stars
+    truth = frame.star_columns  # no Table of the truth is made
     if frame.attitude is not None and ident.attitude is not None:
         from startrack.attitude import attitude_error
 
         cross, roll = attitude_error(frame.attitude, ident.attitude)
         out["cross_err_arcsec"], out["roll_err_arcsec"] = float(cross), float(roll)
-    if truth is not None and len(truth) > 0:
+    if truth is not None and len(truth["hip"]) > 0:
         out.update(_truth_comparison(stars, truth, ident))
     elif truth is not None:
         out["n_truth_in_frame"] = 0
@@ -341,7 +341,7 @@ def process_frame(
         out["n_wrong"] = ident.n_matches
     if keep_image:
         out["image"] = np.asarray(frame.image)
-        if truth is not None and len(truth):
+        if truth is not None and len(truth["hip"]):
             inside = np.asarray(truth["in_frame"], bool)
             out["truth_xy_mag"] = np.stack(
                 [np.asarray(truth[c], float)[inside] for c in ("x_px", "y_px", "mag")], -1
