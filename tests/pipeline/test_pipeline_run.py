@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -210,7 +211,7 @@ def test_a_batch_task_gives_each_frames_own_result():
     from startrack.pipeline.run.frame import process_simulated_frame
     from startrack.pipeline.run.workers import (
         MAX_BATCH_FRAMES,
-        batch_frames,
+        batch_bounds,
         process_simulated_frames,
     )
 
@@ -230,6 +231,12 @@ def test_a_batch_task_gives_each_frames_own_result():
         np.testing.assert_array_equal(res.centroid_dx_px, alone.centroid_dx_px)
         assert (res.image is not None) == (res.index == 4)
     np.testing.assert_array_equal(batch[1].image, source.frame(4).image)
-    assert batch_frames(120, 2) == MAX_BATCH_FRAMES
-    assert batch_frames(20, 2) == 2  # >= 4 tasks per worker
-    assert batch_frames(3, 2) == 1
+    for first, n, workers in ((0, 120, 2), (5, 20, 2), (0, 3, 2), (7, 1000, 3)):
+        bounds = batch_bounds(first, n, workers)
+        sizes = [hi - lo for lo, hi in bounds]
+        # Contiguous, every frame once, at most MAX_BATCH_FRAMES a task, never growing,
+        # the last task of each worker a single frame (nobody idles through a batch).
+        assert bounds[0][0] == first and bounds[-1][1] == first + n
+        assert all(a[1] == b[0] for a, b in itertools.pairwise(bounds))
+        assert max(sizes) <= MAX_BATCH_FRAMES and sizes == sorted(sizes, reverse=True)
+        assert sizes[-workers:] == [1] * min(workers, len(sizes))

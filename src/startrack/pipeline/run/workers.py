@@ -12,7 +12,7 @@ identified in order by one :class:`~startrack.pipeline.run.tracking.Tracker`
 (:func:`process_chunk`); the chunks are fixed by the tracking configuration,
 so the results do not depend on the worker count.  Without tracking, a
 simulated run's task is a batch of frames (:func:`process_simulated_frames`,
-:func:`batch_frames`), each frame independent of the others: the same
+:func:`batch_bounds`), each frame independent of the others: the same
 results as one task per frame.
 """
 
@@ -30,7 +30,7 @@ from startrack.pipeline.run.tracking import TrackingConfig, chunk_bounds
 __all__ = [
     "MAX_BATCH_FRAMES",
     "UNAVAILABLE_STATUSES",
-    "batch_frames",
+    "batch_bounds",
     "process_chunk",
     "process_frames",
     "process_simulated_frames",
@@ -226,7 +226,7 @@ def process_frames(
             (source, range(lo, hi), config.camera),
             {"centroid_options": centroid, "keep_frame": config.keep_frame},
         )
-        for lo, hi in chunk_bounds(first, n, batch_frames(n, n_workers))
+        for lo, hi in batch_bounds(first, n, n_workers)
     )
     map_tasks(client, process_simulated_frames, batches, done_chunk)
     return n_workers, t_loop
@@ -236,10 +236,23 @@ def process_frames(
 MAX_BATCH_FRAMES = 8
 
 
-def batch_frames(n_frames: int, n_workers: int) -> int:
-    """Frames per task: up to :data:`MAX_BATCH_FRAMES`, with >= 4 tasks per worker
-    (so that the last tasks still balance the workers)."""
-    return max(1, min(MAX_BATCH_FRAMES, n_frames // (4 * max(1, n_workers))))
+def batch_bounds(first: int, n_frames: int, n_workers: int) -> list[tuple[int, int]]:
+    """``[(lo, hi), ...]`` frame ranges of an untracked run's worker tasks.
+
+    Guided sizes: each task takes 1/(2 x workers) of the frames still left, at
+    most :data:`MAX_BATCH_FRAMES`, so the tasks shrink to one frame at the end
+    and no worker idles through another's last batch (with equal batches of 8
+    one worker ran alone for half a batch on average: ~6 % of a 120-frame run
+    on 2 workers); the scheduler's cost is still paid once per batch.
+    """
+    share = 2 * max(1, n_workers)
+    out: list[tuple[int, int]] = []
+    lo, end = first, first + n_frames
+    while lo < end:
+        size = min(MAX_BATCH_FRAMES, max(1, -(-(end - lo) // share)))
+        out.append((lo, lo + size))
+        lo += size
+    return out
 
 
 def process_simulated_frames(
