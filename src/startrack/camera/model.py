@@ -198,8 +198,15 @@ class DetectorGeometry:
 
     # ------------------------------------------------------------------ field of view
     def _fov_between(self, a: tuple[float, float], b: tuple[float, float]) -> float:
-        v = self.pixel_to_vector(np.array([a[0], b[0]]), np.array([a[1], b[1]]))
-        return math.degrees(math.acos(float(np.clip(v[0] @ v[1], -1.0, 1.0))))
+        # Kept in the instance dictionary: the models are frozen, and
+        # identification asks for the field of view on every frame (a
+        # projection of two points each time costs ~0.1 ms).
+        cache = self.__dict__.setdefault("_fov_cache", {})
+        hit = cache.get((a, b))
+        if hit is None:
+            v = self.pixel_to_vector(np.array([a[0], b[0]]), np.array([a[1], b[1]]))
+            hit = cache[(a, b)] = math.degrees(math.acos(float(np.clip(v[0] @ v[1], -1.0, 1.0))))
+        return hit
 
     @property
     def fov_deg(self) -> float:
