@@ -116,16 +116,37 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
         loop["cpu1"], loop["t1"] = time.process_time(), time.perf_counter()
 
     t0 = time.perf_counter()
-    res = run_pipeline(cfg, workers=workers, progress=False, on_frame=stamp)
+    if workers == 1:
+        res = run_pipeline(cfg, workers=1, progress=False, on_frame=stamp)
+        cluster_s = 0.0
+        cpu_all_ms = 1e3 * (loop.get("cpu1", 0.0) - loop.get("cpu0", 0.0))
+    else:
+        # The cluster is opened here so that every process's CPU time can be read
+        # around the run: the workers' (client.run) and this one's (client and
+        # scheduler).  Each worker renders and processes frame 0 first (catalogs,
+        # database), then run_pipeline warms it once more (one frame each).
+        from startrack.pipeline._cluster import dask_client
+        from startrack.pipeline.run.driver import simulated_source
+        from startrack.pipeline.run.workers import warm_worker
+
+        with dask_client(workers=workers) as client:
+            client.run(warm_worker, simulated_source(cfg), None, 0)
+            cluster_s = time.perf_counter() - t0
+            w0, c0 = sum(client.run(time.process_time).values()), time.process_time()
+            res = run_pipeline(cfg, client=client, progress=False, on_frame=stamp)
+            w1, c1 = sum(client.run(time.process_time).values()), time.process_time()
+        cpu_all_ms = 1e3 * ((w1 - w0) + (c1 - c0)) * n_frames / (n_frames + workers)
     total = time.perf_counter() - t0
     s = res.summary()
     span = loop["t1"] - loop["t0"]
     return {
         "cpu_per_wall": (loop["cpu1"] - loop["cpu0"]) / span if span > 0 else float("nan"),
         "cpu_ms_per_frame": 1e3 * (loop["cpu1"] - loop["cpu0"]) / max(1, s["frames"] - 1),
+        # Every process's CPU per frame (1 worker: the loop's, this process).
+        "cpu_all_ms_per_frame": cpu_all_ms / max(1, s["frames"] - (1 if workers == 1 else 0)),
         "fps": res.frames_per_s,
         "wall_s": res.wall_s,
-        "startup_s": res.warmup_s,
+        "startup_s": cluster_s + res.warmup_s,
         "total_s": total,
         "identified": s["identified"],
         "frames": s["frames"],
@@ -207,6 +228,7 @@ def main() -> None:
     datasets = {w: bench_dataset(n_ds, w, seed=200, fmt="fits") for w in (1, 2)}
     formats = {f: bench_dataset(n_ds, 1, seed=200, fmt=f) for f in ("png", "tiff", "exr")}
     scale_run = runs[2]["fps"] / (2 * runs[1]["fps"])
+    cpu_eff = runs[1]["cpu_all_ms_per_frame"] / runs[2]["cpu_all_ms_per_frame"]
     scale_ds = datasets[2]["fps"] / (2 * datasets[1]["fps"])
 
     lines = [
@@ -264,6 +286,12 @@ def main() -> None:
         f"{two_solo:.1f} frames/s together, i.e. {100 * two_solo / (2 * runs[1]['fps']):.0f} % "
         "of twice the 1-process rate: the ceiling this machine allows right now. The "
         f"2-worker run reaches {100 * runs[2]['fps'] / two_solo:.0f} % of that ceiling.",
+        "",
+        f"CPU per frame, every process counted: 1 worker {runs[1]['cpu_all_ms_per_frame']:.1f} "
+        f"ms, 2 workers {runs[2]['cpu_all_ms_per_frame']:.1f} ms (workers, client and "
+        f"scheduler): CPU efficiency {100 * cpu_eff:.0f} %, the scaling Dask's own CPU cost "
+        "allows on cores nothing else uses (a CPU-time ratio: it holds on a loaded machine, "
+        "where the wall-clock scaling does not).",
         "",
         f"Scaling 1 -> 2 workers against the pinned 1-core baseline: {100 * scale_run:.0f} % "
         f"(target >= 85 %: {'PASS' if scale_run >= 0.85 else 'FAIL'}); "
