@@ -100,8 +100,13 @@ def bench_stages(n_frames: int, seed: int) -> dict:
         c4 = time.process_time()
         for key, dt in zip(cpu, (c1 - c0, c2 - c1, c3 - c2, c4 - c3), strict=True):
             cpu[key].append(1e3 * dt)
-    out = {k: statistics.median(v) for k, v in cpu.items()}
-    out["else"] = out.pop("frame") - out["centroid"] - out["identify"]
+    # "else" frame by frame (process_frame minus the same frame's centroid and
+    # identify), then its median: a difference of medians swings with their noise.
+    rest = [
+        f - c - i for f, c, i in zip(cpu["frame"], cpu["centroid"], cpu["identify"], strict=True)
+    ]
+    out = {k: statistics.median(v) for k, v in cpu.items() if k != "frame"}
+    out["else"] = statistics.median(rest)
     return out
 
 
