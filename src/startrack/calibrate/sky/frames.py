@@ -236,16 +236,16 @@ def _keep_snr(result: Any, min_snr: float) -> Any:
 
     from startrack.centroid import FLAG_EDGE, FLAG_FAILED, FLAG_SATURATED, FLAG_SHARP
 
-    stars = result.stars
+    stars = result.star_columns
     if stars is None:
         return result
-    keep = np.ones(len(stars), bool)
-    if min_snr > 0 and "snr" in stars.colnames:
+    keep = np.ones(len(stars["x_px"]), bool)
+    if min_snr > 0 and "snr" in stars:
         keep &= np.asarray(stars["snr"], float) >= min_snr
-    if "flags" in stars.colnames:
+    if "flags" in stars:
         bad = FLAG_EDGE | FLAG_SATURATED | FLAG_FAILED | FLAG_SHARP
         keep &= (np.asarray(stars["flags"], np.int64) & bad) == 0
-    return dataclasses.replace(result, stars=stars[keep])
+    return dataclasses.replace(result, star_columns={k: v[keep] for k, v in stars.items()})
 
 
 def faint_database(
