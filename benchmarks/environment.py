@@ -186,7 +186,8 @@ def speed(repeats):
     from startrack.sky.apparent_place import apparent_place
     from startrack.sky.bodies import body_magnitude
     from startrack.sky.ephemeris import de421_path, observer_state, solar_system
-    from startrack.sky.exclusion import exclusion, stray_light_e_per_px_s
+    from startrack.sky.exclusion import exclusion
+    from startrack.sky.stray_light import stray_light_e_per_px_s
 
     cat = Catalog.load(epoch_jyear=2027.0)
     idx = np.argsort(cat.mag)[:20000]

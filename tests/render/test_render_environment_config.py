@@ -13,7 +13,8 @@ from startrack.render.colour import QuantumEfficiency
 from startrack.render.environment import Environment
 from startrack.render.photometry import Photometry
 from startrack.render.sensor_toml import read_render_tables
-from startrack.sky.exclusion import ExclusionAngles, PointSourceTransmittance
+from startrack.sky.exclusion import ExclusionAngles
+from startrack.sky.stray_light import PointSourceTransmittance
 
 RED_QE = """
 [photometry.qe_curve]

@@ -10,13 +10,11 @@ import pytest
 from startrack.camera import Camera
 from startrack.errors import ConfigError
 from startrack.sky.bodies import EARTH_RADIUS_KM, SUN_V_MAG_AT_1AU, earth_limb
-from startrack.sky.exclusion import (
+from startrack.sky.exclusion import ExclusionAngles, exclusion, off_axis_angle_rad
+from startrack.sky.stray_light import (
     EARTH_ALBEDO,
-    ExclusionAngles,
     PointSourceTransmittance,
     earth_stray_light_e_per_px_s,
-    exclusion,
-    off_axis_angle_rad,
     photon_irradiance,
     stray_light_e_per_px_s,
     stray_light_gradient,

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import time
-from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -32,7 +31,8 @@ from startrack.identify.solution import (
     raw_ideal_pixels,
     to_identification,
 )
-from startrack.identify.tracking import _HEADER, track_frame, tracking_params
+from startrack.identify.stage_settings import cfg_array, final_settings, stages, track_params
+from startrack.identify.tracking import _HEADER, track_frame
 from startrack.identify.triangle import triangle_order, triangle_search
 from startrack.identify.verify import finalize_kernel
 
@@ -102,102 +102,6 @@ def _ladder_range(geo: CameraGeometry, k_range: tuple[float, float]) -> tuple[fl
     return lo, hi
 
 
-def _last_call(fn):
-    """``fn`` memoised for its last arguments (before its own ``lru_cache``).
-
-    A sequence passes the same configuration objects frame after frame;
-    hashing a frozen dataclass of twenty fields costs more than the call,
-    comparing the argument tuple (identity first, element by element) does not.
-    """
-    last: list = [None, None]
-
-    def call(*args):
-        if args == last[0]:
-            return last[1]
-        out = fn(*args)
-        last[0], last[1] = args, out
-        return out
-
-    call.__doc__ = fn.__doc__
-    return call
-
-
-@_last_call
-@lru_cache(maxsize=32)
-def _stages(cfg: IdentifyConfig, has_focal_length: bool) -> tuple[Stage, Stage]:
-    """The calibrated (triangle) and plate-scale (pattern) stages of a configuration."""
-    fit_tight = cfg.fit_focal if cfg.fit_focal is not None else cfg.focal_uncertainty > 0.002
-    tight = Stage(
-        cfg.focal_uncertainty, 0.0, cfg.model_error_px, bool(fit_tight and has_focal_length)
-    )
-    eps = cfg.fallback_focal_uncertainty if has_focal_length else 0.0
-    wide = Stage(eps, cfg.fallback_principal_point_px, cfg.fallback_model_error_px, True)
-    return tight, wide
-
-
-@_last_call
-@lru_cache(maxsize=32)
-def _cfg_array(cfg: IdentifyConfig) -> np.ndarray:
-    """The kernels' settings array of a configuration (memoised: do not modify)."""
-    arr = np.array(
-        [
-            cfg.n_sigma,
-            cfg.max_candidates_per_triangle,
-            cfg.max_verifications_per_triangle,
-            cfg.max_hypotheses,
-            cfg.min_verified_stars,
-            cfg.max_false_match_probability,
-            cfg.final_gate_sigma,
-            cfg.mag_tolerance_mag,
-            cfg.tracking_gate_sigma,
-        ],
-        dtype=np.float64,
-    )
-    return arr
-
-
-@_last_call
-@lru_cache(maxsize=32)
-def _final_settings(stage: Stage, cfg: IdentifyConfig) -> np.ndarray:
-    """:func:`finalize_kernel`'s settings array (memoised: do not modify)."""
-    return np.array(
-        [stage.model_error_px, cfg.n_sigma, cfg.final_gate_sigma, cfg.mag_tolerance_mag]
-    )
-
-
-@_last_call
-@lru_cache(maxsize=32)
-def _tracking_settings(cfg: IdentifyConfig, stage: Stage) -> tuple:
-    """:func:`~startrack.identify.tracking.track_frame`'s settings of a configuration and stage.
-
-    ``(stage array, cfg array, finalize settings, fit_focal, max_search_centroids,
-    default_sigma_px)`` (memoised: do not modify).
-    """
-    return (
-        stage.array(), _cfg_array(cfg), _final_settings(stage, cfg), stage.fit_focal,
-        int(cfg.max_search_centroids), float(cfg.default_sigma_px),
-    )  # fmt: skip
-
-
-# The geometry, configuration, stage and apparent flag of the last tracking call
-# and their parameter array: a sequence asks for the same frame after frame.
-_LAST_PARAMS: list = [None, None, None, None, None]
-
-
-def _track_params(geo: CameraGeometry, cfg: IdentifyConfig, stage: Stage, apparent: bool):
-    """:func:`~startrack.identify.tracking.tracking_params` of a call (memoised by identity)."""
-    last = _LAST_PARAMS
-    if last[0] is geo and last[1] is cfg and last[2] is stage and last[3] is apparent:
-        return last[4]
-    st, cfg_arr, settings, fit_focal, n_search, default_sigma = _tracking_settings(cfg, stage)
-    params = tracking_params(
-        geo.kernel_arrays, st, cfg_arr, settings, fit_focal=fit_focal, n_search=n_search,
-        default_sigma_px=default_sigma, want_apparent=apparent,
-    )  # fmt: skip
-    last[:] = [geo, cfg, stage, apparent, params]
-    return params
-
-
 class _Search:
     """State of one identification call shared by its stages."""
 
@@ -211,7 +115,7 @@ class _Search:
         self.cfg = cfg
         self.t0 = t0
         self.img = image_context(field, camera, geo)
-        self.cfg_arr = _cfg_array(cfg)
+        self.cfg_arr = cfg_array(cfg)
         # n_hypotheses, best rejected matches, best rejected fmp, weak matches
         self.state = np.array([0.0, 0.0, 1.0, 0.0])
         self.weak: tuple | None = None
@@ -230,7 +134,7 @@ class _Search:
     def finalize(self, cat: tuple, hyp: tuple, stage: Stage, mag_cut: float = np.inf) -> tuple:
         """Refine a verified hypothesis ``(M, k, radius, pair stars, pair centroids, fmp)``."""
         m, k, radius, p_star, p_cen, _ = hyp
-        settings = _final_settings(stage, self.cfg)
+        settings = final_settings(stage, self.cfg)
         return finalize_kernel(
             cat, self.img, m, k, radius, p_star, p_cen, stage.fit_focal, settings, mag_cut
         )
@@ -342,7 +246,7 @@ def _track(
         reach = math.atan(geo.t_max) + cfg.tracking_gate_sigma * sigma_rad
         on = apparent_catalog(cat, database.hip, prior_m, reach, *sky[:2], frame=sky[2])
     x, y, sigma, flux = cols
-    params = _track_params(geo, cfg, stage, on is not None)
+    params = track_params(geo, cfg, stage, on is not None)
     q_raw = _NO_Q if geo.inv_aff is not None else raw_ideal_pixels(camera, x, y, geo)
     code, f, ints = track_frame(
         x, y, _EMPTY_F if sigma is None else sigma, _EMPTY_F if flux is None else flux, q_raw,
@@ -486,7 +390,7 @@ def identify(
     sky = None if observer is None else (observer, catalog, observer_frame)
     geo = camera_geometry(camera)
     _, cat = database.kernel_arrays
-    tight, wide = _stages(cfg, geo.has_focal_length)
+    tight, wide = stages(cfg, geo.has_focal_length)
     state = None
     if prior_m is not None:
         tracked, state = _track(
@@ -589,7 +493,7 @@ def _rematch(
         apparent = cat[0]
     img = image_context(full_field, camera, geo)
     radius = cfg.n_sigma * math.hypot(float(img[4][4]), stage.model_error_px / cfg.n_sigma)
-    settings = _final_settings(stage, cfg)
+    settings = final_settings(stage, cfg)
     final = finalize_kernel(
         cat, img, result.attitude_matrix, 1.0 / result.focal_scale, max(radius, 1.0),
         _EMPTY_I, _EMPTY_I, stage.fit_focal, settings, mag_cut,

@@ -14,10 +14,10 @@ spacecraft's GCRS position and velocity when given) and the true attitude:
   stars and planets behind them are not drawn (``meta["environment"]["n_occulted"]``);
 * **stray light** -- outside the field, each bright body adds background
   through the baffle's point-source transmittance at its off-axis angle
-  (:func:`~startrack.sky.exclusion.stray_light_e_per_px_s`; the sunlit Earth by
-  :func:`~startrack.sky.exclusion.earth_stray_light_e_per_px_s`), with the
+  (:func:`~startrack.sky.stray_light.stray_light_e_per_px_s`; the sunlit Earth by
+  :func:`~startrack.sky.stray_light.earth_stray_light_e_per_px_s`), with the
   linear gradient across the frame its PST slope gives
-  (:func:`~startrack.sky.exclusion.stray_light_gradient`).  Both are fed to the
+  (:func:`~startrack.sky.stray_light.stray_light_gradient`).  Both are fed to the
   detector's own ``sky_e_per_px_per_s`` and ``sky_gradient`` for that frame:
   ``sky = S0 + sum S_i`` and ``gradient = (S0 g0 + sum S_i g_i) / sky``.
 
@@ -63,12 +63,11 @@ from startrack.sky.bodies import (
     raised_limb_angle_rad,
 )
 from startrack.sky.body_states import FrameBodies, frame_bodies
-from startrack.sky.exclusion import (
+from startrack.sky.exclusion import ExclusionAngles, excluded_bodies
+from startrack.sky.stray_light import (
     EARTH_ALBEDO,
-    ExclusionAngles,
     PointSourceTransmittance,
     earth_stray_light_e_per_px_s,
-    excluded_bodies,
     stray_light_e_per_px_s,
     stray_light_gradient,
 )

@@ -48,7 +48,8 @@ from startrack.errors import ConfigError
 from startrack.render.colour import QuantumEfficiency
 from startrack.render.environment import Environment
 from startrack.render.photometry import Photometry
-from startrack.sky.exclusion import ExclusionAngles, PointSourceTransmittance
+from startrack.sky.exclusion import ExclusionAngles
+from startrack.sky.stray_light import PointSourceTransmittance
 
 if sys.version_info >= (3, 11):
     import tomllib
