@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy import optimize
 
 from startrack.attitude import random_attitudes
 from startrack.cli.main import main
@@ -119,33 +120,77 @@ RECOVERY_PSFS = {
 }
 
 
+def _registered_max_residual(fitted, truth, dx, dy):
+    """Largest ``|s fitted(x + u, y + v) - truth|`` at the best (u, v, s): minimax.
+
+    An effective PSF's origin is a convention (the star positions absorb any
+    sub-pixel shift of it: the images are the same) and so is its flux scale
+    (the stars' fluxes absorb it), so the distance between two ePSFs is the
+    least one over shift and scale; measured in the issue's max norm, the
+    least largest difference (never more than the unregistered one).
+    """
+
+    def worst(p):
+        return float(np.max(np.abs(p[2] * fitted(dx + p[0], dy + p[1]) - truth)))
+
+    start = np.array([0.0, 0.0, 1.0])
+    simplex = start + np.vstack([np.zeros(3), 0.01 * np.eye(3)])
+    res = optimize.minimize(
+        worst, start, method="Nelder-Mead", options={"initial_simplex": simplex, "xatol": 1e-5}
+    )
+    return min(float(res.fun), worst(start))
+
+
+def test_fitted_psf_sums_to_one_at_every_pixel_phase(frame_files):
+    # A pixel-integrated PSF whose light all falls on pixels puts the same
+    # total on the pixel lattice at any sub-pixel phase: sum_k E(k - phi) = 1
+    # (the pixels tile the plane).  Unconstrained, a phase-periodic flux
+    # modulation of the ePSF is invisible (each star's flux absorbs it): 0.56 %
+    # peak-to-peak over the phases at 4 samples/px on these frames; the
+    # builder's constraint holds it to ~1e-7 (the re-centring's re-spline).
+    from startrack.frames import read_frame
+
+    result = fit_empirical_psf([read_frame(p) for p in frame_files], oversampling=4)
+    k = np.arange(-result.size_px, result.size_px + 1)
+    phases = np.linspace(0.0, 1.0, 7)
+    sums = [
+        result.psf.effective(k[None, :] - fx, k[:, None] - fy).sum()
+        for fx in phases
+        for fy in phases
+    ]
+    assert np.ptp(sums) <= 1e-4 and np.mean(sums) == pytest.approx(1.0, abs=1e-4)
+
+
 @pytest.mark.slow
+@pytest.mark.parametrize("seed", [11, 21])
 @pytest.mark.parametrize(
     "name",
     [
         "gaussian",
         "moffat",
-        # Measured 3.4-3.9 % (docs/render.md): the star positions and the PSF of a
-        # sharp-edged spot trade a pixel-phase-periodic warp the images cannot
-        # tell apart.  Strict: a fix that reaches 2 % must say so.
+        # Measured 3.4-3.9 % (docs/render.md): the default curvature penalty
+        # (chosen by cross-validation) flattens the sharp-edged spot's rim and
+        # interior ripple; not a translation (the best shift is < 0.002 px).
+        # Strict: a fix that reaches 2 % must say so.
         pytest.param(
             "optical",
             marks=pytest.mark.xfail(strict=True, reason="3.4-3.9 % > 2 % (docs/render.md)"),
         ),
     ],
 )
-def test_empirical_psf_recovers_the_rendering_psf(seed_camera, name):
-    # 8 frames of the default detector (full noise, PRNU, hot pixels): 230-820
+def test_empirical_psf_recovers_the_rendering_psf(seed_camera, name, seed):
+    # 8 frames of the default detector (full noise, PRNU, hot pixels): 290-850
     # isolated stars of SNR >= 30.  The issue's bound: the fitted effective PSF
-    # within 2 % of the peak of the rendering one everywhere within 5 px.  An
-    # empirical PSF cannot hold the light beyond its cutout (the frame's
+    # within 2 % of the peak of the rendering one everywhere within 5 px, up to
+    # the ePSF's conventions (origin and flux scale: _registered_max_residual).
+    # An empirical PSF cannot hold the light beyond its cutout (the frame's
     # background estimate and each star's local background take it), so both
-    # are normalised to unit flux within the cutout's inscribed circle, as
-    # photutils' EPSFBuilder normalises within its norm_radius.
+    # are first normalised to unit flux within the cutout's inscribed circle,
+    # as photutils' EPSFBuilder normalises within its norm_radius.
     psf = RECOVERY_PSFS[name]
     renderer = Renderer(seed_camera, RenderConfig(psf=psf, exposure_s=0.2))
-    attitudes = random_attitudes(8, rng=11)
-    frames = [renderer.render(attitudes[i], rng=11 + i) for i in range(8)]
+    attitudes = random_attitudes(8, rng=seed)
+    frames = [renderer.render(attitudes[i], rng=seed + i) for i in range(8)]
     result = fit_empirical_psf(frames)
     assert result.n_stars.sum() >= 200
     radius = (result.size_px - 1) / 2.0
@@ -157,5 +202,8 @@ def test_empirical_psf_recovers_the_rendering_psf(seed_camera, name):
     d = np.linspace(-5.0, 5.0, 101)
     dx, dy = np.meshgrid(d, d)
     truth = _pixel_effective(psf, seed_camera, dx, dy) / truth_flux
-    fitted = result.psf.effective(dx, dy) / fitted_flux
-    assert np.max(np.abs(fitted - truth)) <= 0.02 * truth.max()
+
+    def fitted(x, y):
+        return result.psf.effective(x, y) / fitted_flux
+
+    assert _registered_max_residual(fitted, truth, dx, dy) <= 0.02 * truth.max()

@@ -16,9 +16,15 @@ detector pixels.  Two builders (Anderson & King 2000's effective PSF):
   linalg.spsolve`` on the normal equations), alternating with per-star
   Gauss-Newton fits of position, flux and a local background; the PSF
   vanishes outside the cutout's inscribed circle (which fixes the
-  background/pedestal degeneracy) and is re-centred on its windowed
-  centroid after each pass (which fixes the shift one; the window keeps the
-  noisy far wings out of it).  A curvature penalty is annealed from strong
+  background/pedestal degeneracy), its lattice sums are held equal at every
+  pixel phase (``sum_k E(k - phi)`` the same for all ``phi``, as for any
+  pixel-integrated PSF on pixels that tile the plane: this fixes the flux
+  one, a modulation of the PSF periodic in the pixel phase that the stars'
+  fluxes absorb -- noiseless spot, true positions, no penalty, 8/px: 1.09 %
+  of the peak off without it, 0.05 % with; equality constraints solved with
+  the normal equations as one sparse KKT system) and it is re-centred on its
+  windowed centroid after each pass (which fixes the shift one; the window
+  keeps the noisy far wings out of it).  A curvature penalty is annealed from strong
   (1e2 of the data's weight) to weak (1e-2) over the passes: with a weak one
   from the start the PSF absorbs part of every star's initial position
   error and the alternation stalls (noiseless stars with 0.05 px start
@@ -33,15 +39,20 @@ detector pixels.  Two builders (Anderson & King 2000's effective PSF):
   a smoothing kernel); slower, and no better here.
 
 Measured on 8 rendered frames of the default detector (largest difference
-from the rendering effective PSF within 5 px, in units of its peak;
-``docs/render.md``): a Gaussian of sigma 1.2 px 0.7-1.4 %, a Moffat (FWHM 3 px,
-beta 4) 1.8-1.9 %, the default defocused optical PSF 3.4-3.9 % (seeds 11, 21).  The last is a
-degeneracy, not noise: with free star positions an effective PSF is
-defined only up to a warp periodic in the pixel phase (each star's position
-moved by ``delta(phase)``, the PSF by the same at that phase: the same
-images), and for a sharp-edged spot the warp the fit settles on is several
-% of its peak (noiseless stars: 2.2 %; with the true positions held: 1.0 %
-at 8 samples/px).
+from the rendering effective PSF within 5 px, in units of its peak, at the
+best sub-pixel shift and flux scale: the ePSF's origin and scale are
+conventions the stars' positions and fluxes absorb; ``docs/render.md``): a
+Gaussian of sigma 1.2 px, a Moffat (FWHM 3 px, beta 4) and the default
+defocused optical PSF, seeds 11 and 21: the optical spot 3.3 % on both, above
+the issue's 2 %.  It is not a translation (the best shift is < 0.005 px),
+nor chiefly the positions' warp: with the true positions held, 3.9 % at
+the cross-validated penalty, 2.9 % / 1.9 % with the final penalty forced to
+1e-3 (noise then dominates: the two seeds' residual maps
+correlate at 0.35, against 0.94 with the cross-validated penalty).  What is
+left is the curvature penalty, which flattens the spot's sharp rim and
+interior ripple (the free fit with the final penalty forced to 1e-3: 2.8 %,
+seed 11), and the 4/px spline's own limit (0.9 % for the best fit of the
+spot); cross-validation prefers the stronger penalty.
 
 The result is a :class:`~startrack.render.psf.sampled.SampledPSF` (written by
 :func:`~startrack.render.psf.grid_file.write_psf_fits`, read back like any
@@ -203,6 +214,33 @@ def _smoothness(m: int, free: NDArray) -> scipy.sparse.csr_matrix:
     return d[:, free].tocsc()
 
 
+def _phase_sums(m: int, oversampling: int, free: NDArray) -> scipy.sparse.csr_matrix:
+    """Constraints ``G c = 0``: every pixel phase's lattice sum of coefficients equal.
+
+    The lattice sum ``sum_k E(k - phi)`` of a spline effective PSF is
+    ``sum_r C_r P_r(phi)`` with ``C_r`` the sum of the coefficients of residue
+    class ``r = (ix mod o, iy mod o)`` and ``sum_r P_r = 1``: all ``C_r``
+    equal makes it the same at every phase.  Rows: class ``r`` minus class 0.
+    """
+    o = oversampling
+    iy, ix = np.divmod(free, m)
+    cls = (iy % o) * o + (ix % o)
+    n_cls = o * o
+    if n_cls == 1:
+        return scipy.sparse.csr_matrix((0, free.size))
+    rows, cols, vals = [], [], []
+    j = np.arange(free.size)
+    for r in range(1, n_cls):
+        sel = cls == r
+        rows += [np.full(sel.sum(), r - 1), np.full((cls == 0).sum(), r - 1)]
+        cols += [j[sel], j[cls == 0]]
+        vals += [np.ones(sel.sum()), -np.ones((cls == 0).sum())]
+    return scipy.sparse.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(n_cls - 1, free.size),
+    )
+
+
 def _fit_zone(st: _Stars, size_px: int, oversampling: int) -> tuple[NDArray, NDArray, float]:
     """Least-squares effective PSF of one zone: (samples (M, M), kept-star mask, chi2)."""
     solve = _Solver(size_px, oversampling)
@@ -253,6 +291,7 @@ class _Solver:
         self.remap[self.free_idx] = np.arange(self.free_idx.size)
         smooth = _smoothness(m, free)
         self.reg = (smooth.T @ smooth).tocsc()
+        self.phase_sums = _phase_sums(m, oversampling, self.free_idx)
 
     def __call__(self, st: _Stars, use: NDArray, smoothing: float) -> NDArray:
         """Unit-flux coefficient grid (M, M) from the stars' pixels ``use``."""
@@ -271,7 +310,12 @@ class _Solver:
         # Normal equations (sparse, banded: a coefficient meets its 7x7 neighbours).
         ata = (a.T @ a).tocsc()
         lam2 = smoothing * ata.diagonal().mean() / max(self.reg.diagonal().mean(), 1e-300)
-        sol = scipy.sparse.linalg.spsolve(ata + lam2 * self.reg, a.T @ rhs)
+        h = (ata + lam2 * self.reg).tocsc()
+        g = self.phase_sums * math.sqrt(h.diagonal().mean())  # scaled like h: a stable pivot
+        n_c = g.shape[0]
+        kkt = scipy.sparse.bmat([[h, g.T], [g, None]], format="csc")
+        rhs_kkt = np.concatenate([a.T @ rhs, np.zeros(n_c)])
+        sol = scipy.sparse.linalg.spsolve(kkt, rhs_kkt)[: self.free_idx.size]
         coef = np.zeros(m * m)
         coef[self.free_idx] = sol
         grid = coef.reshape(m, m)
