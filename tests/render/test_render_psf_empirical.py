@@ -168,13 +168,13 @@ def test_fitted_psf_sums_to_one_at_every_pixel_phase(frame_files):
     [
         "gaussian",
         "moffat",
-        # Measured 3.4-3.9 % (docs/render.md): the default curvature penalty
+        # Measured 3.3 % registered on both seeds (docs/render.md): the curvature penalty
         # (chosen by cross-validation) flattens the sharp-edged spot's rim and
         # interior ripple; not a translation (the best shift is < 0.002 px).
         # Strict: a fix that reaches 2 % must say so.
         pytest.param(
             "optical",
-            marks=pytest.mark.xfail(strict=True, reason="3.4-3.9 % > 2 % (docs/render.md)"),
+            marks=pytest.mark.xfail(strict=True, reason="3.3 % > 2 % (docs/render.md)"),
         ),
     ],
 )
