@@ -30,7 +30,7 @@ def stray_light_e_per_px_s(scenario: Any, timeline: Any) -> NDArray[np.float64]:
     Uses the photometry's quantum efficiency and the default point-source
     transmittance of :mod:`startrack.sky.exclusion`.
     """
-    from startrack.sky import exclusion as ex
+    from startrack.sky import stray_light as ex
 
     if not scenario.environment.stray_light or len(timeline) == 0:
         return np.zeros(len(timeline))
