@@ -8,16 +8,24 @@ kernels on small synthetic inputs of the types the stages use (8- and
 16-bit integer and float32 frames), so that the first real frame runs at
 full speed; ``startrack warmup`` (which ``make demo`` runs first) reports
 the time on stderr.
+
+numba keys each cached kernel to its own source file only: a kernel that
+inlines a compiled function from another module keeps the old machine code
+when only that other module changes.  :func:`clear_kernel_cache` (``startrack
+warmup --fresh``) deletes startrack's cached kernels, for a checkout whose
+kernels were edited or an upgrade over an old install.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["STAGES", "warm_up"]
+__all__ = ["STAGES", "clear_kernel_cache", "kernel_cache_dirs", "warm_up"]
 
 
 def _synthetic_frame(rng: np.random.Generator) -> np.ndarray:
@@ -102,3 +110,69 @@ def warm_up(stages: Sequence[str] | None = None) -> dict[str, float]:
         STAGES[name]()
         seconds[name] = time.perf_counter() - t0
     return seconds
+
+
+def _probe() -> None:  # a function for numba's cache locators to place
+    pass
+
+
+def kernel_cache_dirs(*, root: str | os.PathLike | None = None) -> list[Path]:
+    """The directories where numba may keep cached kernels of the package under ``root``.
+
+    Each module directory's ``__pycache__``, and numba's own places for it
+    below ``NUMBA_CACHE_DIR`` (when set) and below the user-wide cache (used
+    when the package directory is not writable), as numba's cache locators
+    name them.
+    """
+    from numba.core import config
+    from numba.core.caching import UserProvidedCacheLocator, UserWideCacheLocator
+
+    package = Path(root) if root is not None else Path(__file__).resolve().parent
+    dirs: list[Path] = []
+    for folder in sorted({p.parent for p in package.rglob("*.py")}):
+        probe = str(folder / "__init__.py")
+        dirs.append(folder / "__pycache__")
+        locators = [UserWideCacheLocator]
+        if config.CACHE_DIR:
+            locators.append(UserProvidedCacheLocator)
+        for locator in locators:
+            dirs.append(Path(locator(_probe, probe).get_cache_path()))
+    return dirs
+
+
+def clear_kernel_cache(*, root: str | os.PathLike | None = None) -> int:
+    """Delete the numba kernels cached on disk for the package under ``root``.
+
+    The ``*.nbi`` (index) and ``*.nbc`` (machine code) files in every place
+    :func:`kernel_cache_dirs` names; byte code and sources are kept.
+
+    Parameters
+    ----------
+    root : path-like, optional
+        The package directory (default: the installed ``startrack``).
+
+    Returns
+    -------
+    int
+        Number of cache files deleted.
+
+    Raises
+    ------
+    FrameIOError
+        When a cache file cannot be deleted (the files before it are gone).
+    """
+    n = 0
+    for folder in kernel_cache_dirs(root=root):
+        if folder.is_dir():
+            for path in folder.glob("*.nb[ic]"):
+                try:
+                    path.unlink()
+                except OSError as exc:
+                    from startrack.errors import FrameIOError
+
+                    raise FrameIOError(
+                        f"cannot delete the cached kernel {path} ({exc.strerror}); "
+                        "delete it by hand or set NUMBA_CACHE_DIR to a writable directory"
+                    ) from None
+                n += 1
+    return n

@@ -16,6 +16,13 @@ def register(sub: Commands) -> None:
         _warmup,
         help="compile the compiled kernels once (cached on disk) and report the time",
     )
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="delete startrack's cached kernels first and compile them all again (after "
+        "editing a kernel module, or an upgrade over an old install: numba keys each "
+        "cached kernel to its own source file only)",
+    )
     add_output_flags(p, json_help="seconds per stage on stdout, as JSON")
 
 
@@ -24,8 +31,11 @@ def _warmup(args: argparse.Namespace) -> int:
     when it was compiled before; the time goes to stderr. The first run after an install pays
     the compilation; later runs take well under a second.
     """
-    from startrack.warmup import warm_up
+    from startrack.warmup import clear_kernel_cache, warm_up
 
+    if args.fresh:
+        n = clear_kernel_cache()
+        print(f"startrack: deleted {n} cached kernel files", file=sys.stderr)
     seconds = warm_up()
     parts = ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items())
     print(
