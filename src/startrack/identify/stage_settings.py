@@ -22,7 +22,6 @@ __all__ = [
     "last_call",
     "stages",
     "track_params",
-    "tracking_settings",
 ]
 
 
@@ -89,20 +88,6 @@ def final_settings(stage: Stage, cfg: IdentifyConfig) -> np.ndarray:
     )
 
 
-@last_call
-@lru_cache(maxsize=32)
-def tracking_settings(cfg: IdentifyConfig, stage: Stage) -> tuple:
-    """:func:`~startrack.identify.tracking.track_frame`'s settings of a configuration and stage.
-
-    ``(stage array, cfg array, finalize settings, fit_focal, max_search_centroids,
-    default_sigma_px)`` (memoised: do not modify).
-    """
-    return (
-        stage.array(), cfg_array(cfg), final_settings(stage, cfg), stage.fit_focal,
-        int(cfg.max_search_centroids), float(cfg.default_sigma_px),
-    )  # fmt: skip
-
-
 # The geometry, configuration, stage and apparent flag of the last tracking call
 # and their parameter array: a sequence asks for the same frame after frame.
 _LAST_PARAMS: list = [None, None, None, None, None]
@@ -113,10 +98,10 @@ def track_params(geo: CameraGeometry, cfg: IdentifyConfig, stage: Stage, apparen
     last = _LAST_PARAMS
     if last[0] is geo and last[1] is cfg and last[2] is stage and last[3] is apparent:
         return last[4]
-    st, cfg_arr, settings, fit_focal, n_search, default_sigma = tracking_settings(cfg, stage)
     params = tracking_params(
-        geo.kernel_arrays, st, cfg_arr, settings, fit_focal=fit_focal, n_search=n_search,
-        default_sigma_px=default_sigma, want_apparent=apparent,
+        geo.kernel_arrays, stage.array(), cfg_array(cfg), final_settings(stage, cfg),
+        fit_focal=stage.fit_focal, n_search=int(cfg.max_search_centroids),
+        default_sigma_px=float(cfg.default_sigma_px), want_apparent=apparent,
     )  # fmt: skip
     last[:] = [geo, cfg, stage, apparent, params]
     return params
