@@ -1,4 +1,4 @@
-"""One check for numeric options: finite numbers, optionally bounded below.
+"""One check for numeric options (finite, optionally bounded below) and one for named choices.
 
 Every stage validates its numeric settings the same way and says so in one
 line: what was wrong with which option, and what is allowed (``f_mm must be
@@ -8,6 +8,7 @@ finite and > 0, got -1.0``).  The error class is the caller's (a
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -15,7 +16,7 @@ from numpy.typing import NDArray
 
 from startrack.errors import ConfigError
 
-__all__ = ["check_finite"]
+__all__ = ["check_choice", "check_finite"]
 
 
 def check_finite(
@@ -47,3 +48,17 @@ def check_finite(
         got = f", got {value!r}" if arr.ndim == 0 else ""
         raise error(f"{name} must be finite{bound}{got}")
     return float(arr) if arr.ndim == 0 else arr
+
+
+def check_choice(
+    what: str, value: Any, allowed: Iterable[str], *, error: type[Exception] = ConfigError
+) -> Any:
+    """``value`` if it is one of ``allowed``, else raises ``error``.
+
+    The message is ``unknown {what} 'x'; allowed: a, b``, ``what`` naming the
+    option as the user wrote it (``--model``, ``world axes`` ...).
+    """
+    allowed = tuple(allowed)
+    if value not in allowed:
+        raise error(f"unknown {what} {value!r}; allowed: {', '.join(allowed)}")
+    return value

@@ -134,3 +134,19 @@ def test_clock_jitter_degrades_fit(bright):
     # 2 s of jitter moves stars by ~15 arcsec/s * cos(40 deg) * 2 s ~ 0.3 px.
     scale = 15.04 * math.cos(math.radians(39.9)) * 2.0 / truth.plate_scale_arcsec_per_px
     assert rms[2.0] ** 2 - rms[0.0] ** 2 == pytest.approx(scale**2, rel=0.35)
+
+
+def test_site_range_names_the_field():
+    """Each weather/site field out of range fails naming it and its allowed range."""
+    from startrack.errors import ConfigError
+
+    bad = {
+        "latitude_deg": (91.0, r"\[-90, 90\], got 91"),
+        "height_m": (2e4, r"\[-500, 10000\] m, got 20000"),
+        "relative_humidity": (1.5, r"\[0, 1\], got 1.5"),
+        "wavelength_um": (0.2, r"\[0.3, 2.5\], got 0.2"),
+    }
+    for name, (value, allowed) in bad.items():
+        with pytest.raises(ConfigError, match=rf"^{name} must be within {allowed}$"):
+            FieldSite(**{name: value})
+    assert FieldSite(pressure_hpa=0.0).refraction_coefficients() == (0.0, 0.0)

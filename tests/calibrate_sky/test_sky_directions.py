@@ -115,3 +115,15 @@ def test_frame_sky_axes():
     assert FrameSky(time=TIME).axes(model_refraction=True) == "apparent"
     assert FrameSky(time=TIME, site=SITE).axes(model_refraction=True) == "observed"
     assert FrameSky(time=TIME, site=SITE).axes(model_refraction=False) == "apparent"
+
+
+@pytest.mark.parametrize("convert", [world_directions, icrs_directions])
+def test_unknown_world_axes_named_first(convert):
+    """An unknown axes name is reported as such, also for a frame without time or site."""
+    from startrack.errors import ConfigError
+
+    u = radec_to_vectors(np.array([10.0]), np.array([20.0]))
+    with pytest.raises(
+        ConfigError, match=r"unknown world axes 'galactic'; allowed: icrs, apparent, observed"
+    ):
+        convert(u, FrameSky(), "galactic")

@@ -56,6 +56,18 @@ __all__ = [
 EARTH_ROTATION_RAD_PER_S = 7.292115e-5
 
 
+# Allowed value of each FieldSite field: (low, high, unit shown in the message).
+_SITE_RANGES = {
+    "latitude_deg": (-90.0, 90.0, ""),
+    "longitude_deg": (-360.0, 360.0, ""),
+    "height_m": (-500.0, 1e4, " m"),
+    "pressure_hpa": (0.0, 1200.0, ""),
+    "temperature_c": (-90.0, 60.0, ""),
+    "relative_humidity": (0.0, 1.0, ""),
+    "wavelength_um": (0.3, 2.5, ""),
+}
+
+
 @dataclass(frozen=True, kw_only=True)
 class FieldSite:
     """Observing site and weather.
@@ -79,28 +91,12 @@ class FieldSite:
     wavelength_um: float = 0.6
 
     def __post_init__(self) -> None:
-        if not -90.0 <= self.latitude_deg <= 90.0:
-            raise ConfigError(f"latitude_deg must be within [-90, 90], got {self.latitude_deg:g}")
-        if not -360.0 <= self.longitude_deg <= 360.0:
-            raise ConfigError(
-                f"longitude_deg must be within [-360, 360], got {self.longitude_deg:g}"
-            )
-        if not -500.0 <= self.height_m <= 1e4:
-            raise ConfigError(f"height_m must be within [-500, 10000] m, got {self.height_m:g}")
-        if not 0.0 <= self.pressure_hpa <= 1200.0:
-            raise ConfigError(f"pressure_hpa must be within [0, 1200], got {self.pressure_hpa:g}")
-        if not -90.0 <= self.temperature_c <= 60.0:
-            raise ConfigError(
-                f"temperature_c must be within [-90, 60], got {self.temperature_c:g}"
-            )
-        if not 0.0 <= self.relative_humidity <= 1.0:
-            raise ConfigError(
-                f"relative_humidity must be within [0, 1], got {self.relative_humidity:g}"
-            )
-        if not 0.3 <= self.wavelength_um <= 2.5:
-            raise ConfigError(
-                f"wavelength_um must be within [0.3, 2.5], got {self.wavelength_um:g}"
-            )
+        for name, (low, high, unit) in _SITE_RANGES.items():
+            value = getattr(self, name)
+            if not low <= value <= high:
+                raise ConfigError(
+                    f"{name} must be within [{low:g}, {high:g}]{unit}, got {value:g}"
+                )
 
     @staticmethod
     def standard_pressure_hpa(height_m: float) -> float:

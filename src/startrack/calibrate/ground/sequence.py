@@ -44,6 +44,7 @@ from startrack.calibrate.ground.principal_point import (
 from startrack.calibrate.ground.sky import SkyObservations, observe_night_sky
 from startrack.calibrate.ground.tilt import tilt_from_circle, tilt_from_star_pair
 from startrack.camera import Camera
+from startrack.checks import check_choice
 from startrack.errors import ConfigError
 
 __all__ = [
@@ -462,8 +463,7 @@ def _replace(cfg: GroundConfig, **kw) -> GroundConfig:
 
 def run_method(cfg: GroundConfig, method: str) -> tuple[list[Step], Any]:
     """Run one METHOD (or ``all``); returns the steps and the calibrated camera/model."""
-    if method not in METHODS:
-        raise ConfigError(f"unknown method {method!r}; allowed: {', '.join(METHODS)}")
+    check_choice("method", method, METHODS)
     if method == "all":
         return run_all(cfg)
     runner = {

@@ -18,6 +18,7 @@ from types import MappingProxyType
 from typing import Any
 
 from startrack.camera import Camera
+from startrack.checks import check_choice
 from startrack.errors import ConfigError
 
 from .batch import batch
@@ -101,12 +102,7 @@ def get_estimator(name: str) -> Estimator:
     ConfigError
         For an unknown name (the message lists the known ones).
     """
-    try:
-        return ESTIMATORS[name]
-    except (KeyError, TypeError):
-        raise ConfigError(
-            f"unknown calibration method {name!r}; allowed: {', '.join(METHODS)}"
-        ) from None
+    return ESTIMATORS[check_choice("calibration method", name, METHODS)]
 
 
 def estimators_accepting(option: str) -> tuple[str, ...]:

@@ -39,7 +39,8 @@ from startrack.calibrate.sky.model import (
     TracelessSpace,
 )
 from startrack.camera import Camera
-from startrack.errors import CalibrationError, ConfigError
+from startrack.checks import check_choice
+from startrack.errors import CalibrationError
 
 __all__ = ["GATE_PROBABILITY", "BundleResult", "bundle_adjust", "bundle_crb"]
 
@@ -282,10 +283,7 @@ def bundle_adjust(
     CalibrationError
         A frame has fewer stars than its parameters, or the fit fails.
     """
-    if model not in CAMERA_PARAMETERS:
-        raise ConfigError(
-            f"unknown camera model {model!r}; allowed: {', '.join(CAMERA_PARAMETERS)}"
-        )
+    check_choice("camera model", model, CAMERA_PARAMETERS)
     n_frames = len(attitudes)
     if n_frames < 1 or len(stars) == 0:
         raise CalibrationError("bundle adjustment needs at least one frame with stars")

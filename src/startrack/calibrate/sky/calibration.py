@@ -32,6 +32,7 @@ from startrack.calibrate.sky.frames import SkyFrame, faint_database
 from startrack.calibrate.sky.model import CAMERA_PARAMETERS, SkyStars
 from startrack.calibrate.sky.result import SkyCalibration
 from startrack.camera import Camera
+from startrack.checks import check_choice
 from startrack.errors import CalibrationError, ConfigError
 
 __all__ = ["REFRACTION_MODES", "SkyCalibrationConfig", "calibrate_sky"]
@@ -73,14 +74,8 @@ class SkyCalibrationConfig:
     prior_sigma_deg: float = 0.05
 
     def __post_init__(self) -> None:
-        if self.model not in CAMERA_PARAMETERS:
-            raise ConfigError(
-                f"unknown --model {self.model!r}; allowed: {', '.join(CAMERA_PARAMETERS)}"
-            )
-        if self.refraction not in REFRACTION_MODES:
-            raise ConfigError(
-                f"unknown --refraction {self.refraction!r}; allowed: {', '.join(REFRACTION_MODES)}"
-            )
+        check_choice("--model", self.model, CAMERA_PARAMETERS)
+        check_choice("--refraction", self.refraction, REFRACTION_MODES)
         if self.passes < 1:
             raise ConfigError(f"passes must be >= 1, got {self.passes}")
         if not (self.gate_sigma > 0 and self.prior_sigma_deg > 0):

@@ -35,6 +35,7 @@ from startrack.calibrate.ground.field import (
     icrs_from_enu,
     remove_refraction,
 )
+from startrack.checks import check_choice
 from startrack.errors import ConfigError
 
 __all__ = [
@@ -93,6 +94,7 @@ def _observer(time: str):
 
 def world_directions(u_icrs: NDArray, sky: FrameSky, axes: str) -> NDArray[np.float64]:
     """World unit vectors ``(N, 3)`` of catalog directions ``u_icrs`` for one frame."""
+    check_choice("world axes", axes, WORLD_AXES)
     u = np.asarray(u_icrs, float)
     if axes == "icrs":
         return u.copy()
@@ -102,16 +104,15 @@ def world_directions(u_icrs: NDArray, sky: FrameSky, axes: str) -> NDArray[np.fl
         from startrack.sky.apparent_place import apparent_place
 
         return apparent_place(u, observer=_observer(sky.time))
-    if axes == "observed":
-        if sky.site is None:
-            raise ConfigError("'observed' world axes need the site")
-        vacuum = enu_directions(u, sky.time, sky.site, refraction=False)
-        return apply_refraction(vacuum, sky.site)
-    raise ConfigError(f"unknown world axes {axes!r}; allowed: {', '.join(WORLD_AXES)}")
+    if sky.site is None:
+        raise ConfigError("'observed' world axes need the site")
+    vacuum = enu_directions(u, sky.time, sky.site, refraction=False)
+    return apply_refraction(vacuum, sky.site)
 
 
 def icrs_directions(world: NDArray, sky: FrameSky, axes: str) -> NDArray[np.float64]:
     """Catalog (ICRS) unit vectors of world directions: the inverse of :func:`world_directions`."""
+    check_choice("world axes", axes, WORLD_AXES)
     w = np.asarray(world, float)
     if axes == "icrs":
         return w.copy()
@@ -119,9 +120,7 @@ def icrs_directions(world: NDArray, sky: FrameSky, axes: str) -> NDArray[np.floa
         from startrack.sky.apparent_place import catalog_place
 
         return catalog_place(w, observer=_observer(sky.time))
-    if axes == "observed":
-        return icrs_from_enu(remove_refraction(w, sky.site), sky.time, sky.site)
-    raise ConfigError(f"unknown world axes {axes!r}; allowed: {', '.join(WORLD_AXES)}")
+    return icrs_from_enu(remove_refraction(w, sky.site), sky.time, sky.site)
 
 
 def world_from_icrs(u_icrs: NDArray, world: NDArray) -> Rotation:
