@@ -217,6 +217,8 @@ def test_named_cameras():
     assert load_camera("seed") == Camera.seed_default()
     assert load_camera(None, default="seed-initial") == Camera.seed_initial_guess()
     assert load_camera(Camera.seed_default()) is not None
+    with pytest.raises(CameraError, match=r"^unknown default camera 'nope'; allowed: seed, "):
+        load_camera(None, default="nope")
 
 
 @pytest.mark.parametrize(

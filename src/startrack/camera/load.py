@@ -18,6 +18,7 @@ from startrack.camera.model import CameraModel
 from startrack.camera.pinhole import Camera
 from startrack.camera.polynomial import PolynomialCamera
 from startrack.camera.toml import model_name, read_toml
+from startrack.checks import check_choice
 from startrack.errors import CameraError
 
 __all__ = [
@@ -98,10 +99,7 @@ def load_camera(
     if is_camera(spec):
         return spec  # type: ignore[return-value]
     if spec is None:
-        if default not in NAMED_CAMERAS:
-            raise CameraError(
-                f"unknown default camera {default!r}; allowed: {', '.join(NAMED_CAMERAS)}"
-            )
+        check_choice("default camera", default, NAMED_CAMERAS, error=CameraError)
         return NAMED_CAMERAS[default]()
     if isinstance(spec, str) and spec in NAMED_CAMERAS:
         return NAMED_CAMERAS[spec]()
