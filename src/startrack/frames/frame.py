@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from startrack.camera import CAMERA_MODELS, CameraModel, is_camera
+from startrack.checks import check_choice
 from startrack.errors import FrameFormatError
 
 __all__ = ["STAR_COLUMNS", "UNITS", "Frame"]
@@ -109,8 +110,7 @@ class Frame:
                 f"frame image must be integer or float, got dtype {image.dtype}"
             )
         object.__setattr__(self, "image", image)
-        if self.units not in UNITS:
-            raise FrameFormatError(f"units must be one of {UNITS}, got {self.units!r}")
+        check_choice("units", self.units, UNITS, error=FrameFormatError)
         for name in ("exposure_s", "epoch_jyear", "gain_e_per_adu", "bias_adu"):
             value = getattr(self, name)
             if value is None:

@@ -48,13 +48,13 @@ once per QE curve on a 0.005 mag B-V grid and interpolated (error < 1e-5 mag).
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from startrack.checks import check_table
 from startrack.errors import ConfigError
 
 __all__ = [
@@ -121,12 +121,9 @@ class QuantumEfficiency:
     qe: tuple[float, ...] = field(default=_FSI_CMOS_QE)
 
     def __post_init__(self) -> None:
-        wl = tuple(float(x) for x in self.wavelength_nm)
-        qe = tuple(float(x) for x in self.qe)
-        if len(wl) < 2 or len(wl) != len(qe):
-            raise ConfigError("wavelength_nm and qe must be two tables of the same length >= 2")
-        if any(b <= a for a, b in itertools.pairwise(wl)) or wl[0] <= 0:
-            raise ConfigError(f"wavelength_nm must increase and be > 0, got {wl}")
+        wl, qe = check_table(
+            "wavelength_nm", self.wavelength_nm, "qe", self.qe, x_low=0.0, strict=True
+        )
         if not all(0.0 <= q <= 1.0 for q in qe) or max(qe) == 0:
             raise ConfigError(f"qe values must lie within [0, 1] and not all be 0, got {qe}")
         object.__setattr__(self, "wavelength_nm", wl)

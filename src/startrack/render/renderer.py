@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 
 from startrack.camera import Camera, is_camera
 from startrack.catalog import CATALOG_EPOCH_JYEAR, DEFAULT_EPOCH_JYEAR, Catalog
+from startrack.checks import check_finite
 from startrack.errors import AttitudeError, ConfigError
 from startrack.frames import Frame
 from startrack.render.detector import Detector
@@ -67,16 +68,6 @@ def _timestamp(epoch_jyear: float) -> str:
     from astropy.time import Time
 
     return Time(epoch_jyear, format="jyear", scale="tt").utc.isot + "Z"
-
-
-def _check_exposure(exposure_s: Any) -> float:
-    try:
-        value = float(exposure_s)
-    except (TypeError, ValueError):
-        raise ConfigError(f"exposure_s must be a number, got {exposure_s!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise ConfigError(f"exposure_s must be finite and >= 0 s, got {exposure_s!r}")
-    return value
 
 
 def _check_epoch(epoch_jyear: Any, observer: Observer | None = None) -> float:
@@ -163,11 +154,8 @@ class RenderConfig:
     environment: Environment = field(default_factory=Environment)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "exposure_s", _check_exposure(self.exposure_s))
-        mag = float(self.mag_limit_mag)
-        if not math.isfinite(mag):
-            raise ConfigError(f"mag_limit_mag must be finite, got {self.mag_limit_mag!r}")
-        object.__setattr__(self, "mag_limit_mag", mag)
+        for name, low in (("exposure_s", 0.0), ("mag_limit_mag", None)):
+            object.__setattr__(self, name, check_finite(name, getattr(self, name), low=low))
         if not isinstance(self.psf, PSF):
             raise ConfigError(f"psf must be a PSF object, got {type(self.psf).__name__}")
         if not isinstance(self.detector, Detector):

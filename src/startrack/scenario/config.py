@@ -18,7 +18,12 @@ from typing import Any
 
 from startrack.errors import ConfigError
 from startrack.pipeline.run.tracking import TrackingConfig
-from startrack.scenario.orbit import EARTH_RADIUS_KM, KeplerianOrbit, TleOrbit
+from startrack.scenario.orbit import (
+    EARTH_RADIUS_KM,
+    KEPLERIAN_ELEMENTS,
+    KeplerianOrbit,
+    TleOrbit,
+)
 from startrack.scenario.tables import (
     AttitudeConfig,
     CalibrationConfig,
@@ -48,17 +53,8 @@ _TABLES = (
     "environment",
 )
 _TOP = ("name", "seed", "level", *_TABLES)
-_KEPLER_KEYS = (
-    "altitude_km",
-    "semi_major_axis_km",
-    "eccentricity",
-    "inclination_deg",
-    "raan_deg",
-    "arg_perigee_deg",
-    "true_anomaly_deg",
-    "epoch_utc",
-    "j2",
-)
+# [orbit]: the elements (or altitude_km for the semi-major axis), their epoch and J2.
+_KEPLER_KEYS = ("altitude_km", *KEPLERIAN_ELEMENTS, "epoch_utc", "j2")
 _TRACKING_KEYS = (
     "enabled",
     "chunk_frames",

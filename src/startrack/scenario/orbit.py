@@ -52,6 +52,7 @@ __all__ = [
     "EARTH_MU_KM3_S2",
     "EARTH_RADIUS_KM",
     "J2",
+    "KEPLERIAN_ELEMENTS",
     "KeplerianOrbit",
     "OrbitState",
     "TleOrbit",
@@ -106,6 +107,17 @@ def _argument_of_latitude_deg(r: NDArray, v: NDArray) -> NDArray:
     return np.degrees(u) % 360.0
 
 
+#: The six elements of a :class:`KeplerianOrbit` (its float fields), in order.
+KEPLERIAN_ELEMENTS = (
+    "semi_major_axis_km",
+    "eccentricity",
+    "inclination_deg",
+    "raan_deg",
+    "arg_perigee_deg",
+    "true_anomaly_deg",
+)
+
+
 @dataclass(frozen=True, kw_only=True)
 class KeplerianOrbit:
     """Mean Keplerian elements at an epoch, propagated with J2 secular drift.
@@ -131,14 +143,7 @@ class KeplerianOrbit:
     j2: bool = True
 
     def __post_init__(self) -> None:
-        for name in (
-            "semi_major_axis_km",
-            "eccentricity",
-            "inclination_deg",
-            "raan_deg",
-            "arg_perigee_deg",
-            "true_anomaly_deg",
-        ):
+        for name in KEPLERIAN_ELEMENTS:
             value = float(getattr(self, name))
             if not math.isfinite(value):
                 raise ConfigError(f"orbit {name} must be finite, got {value!r}")

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from startrack.errors import ConfigError
+from startrack.checks import check_choice
 from startrack.scenario.config import LEVELS
 from startrack.scenario.matches import concat_matches
 from startrack.scenario.records import CAUSES, FrameRecords
@@ -181,9 +181,7 @@ class ScenarioResult:
 
 def _check_level(level: str | None, scenario: Any) -> str:
     level = scenario.level if level is None else level
-    if level not in LEVELS:
-        raise ConfigError(f"level must be one of {', '.join(LEVELS)}, got {level!r}")
-    return level
+    return check_choice("level", level, LEVELS)
 
 
 def run_scenarios(

@@ -34,7 +34,6 @@ linear gradient across the frame in the detector's ``sky_gradient`` convention.
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -43,6 +42,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from startrack.checks import check_table
 from startrack.errors import ConfigError
 from startrack.sky.apparent_place import angle_between_rad
 from startrack.sky.bodies import EARTH_RADIUS_KM, SUN_V_MAG_AT_1AU
@@ -87,12 +87,15 @@ class PointSourceTransmittance:
     pst: tuple[float, ...] = field(default=_DEFAULT_PST)
 
     def __post_init__(self) -> None:
-        deg = tuple(float(x) for x in self.off_axis_deg)
-        pst = tuple(float(x) for x in self.pst)
-        if len(deg) < 2 or len(deg) != len(pst):
-            raise ConfigError("off_axis_deg and pst must be two tables of the same length >= 2")
-        if any(b <= a for a, b in itertools.pairwise(deg)) or deg[0] < 0 or deg[-1] > 180:
-            raise ConfigError(f"off_axis_deg must increase within [0, 180] deg, got {deg}")
+        deg, pst = check_table(
+            "off_axis_deg",
+            self.off_axis_deg,
+            "pst",
+            self.pst,
+            x_low=0.0,
+            x_high=180.0,
+            unit=" deg",
+        )
         if not all(math.isfinite(p) and p > 0 for p in pst):
             raise ConfigError(f"pst values must be finite and > 0, got {pst}")
         object.__setattr__(self, "off_axis_deg", deg)

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from startrack.camera import Camera
+from startrack.checks import check_choice
 from startrack.errors import ConfigError
 from startrack.render import (
     PSF,
@@ -156,15 +157,8 @@ class TwinConfig:
             raise ConfigError(f"bias_adu must be a finite number >= 0, got {self.bias_adu!r}")
         if self.psf is not None and not isinstance(self.psf, PSF):
             raise ConfigError(f"psf must be a PSF, got {type(self.psf).__name__}")
-        if self.psf_model not in PSF_MODELS:
-            raise ConfigError(
-                f"psf_model must be one of {', '.join(PSF_MODELS)}, got {self.psf_model!r}"
-            )
-        if self.faint_source not in FAINT_SOURCES:
-            raise ConfigError(
-                f"faint_source must be one of {', '.join(FAINT_SOURCES)}, "
-                f"got {self.faint_source!r}"
-            )
+        check_choice("psf_model", self.psf_model, PSF_MODELS)
+        check_choice("faint_source", self.faint_source, FAINT_SOURCES)
         if not (math.isfinite(self.moffat_beta) and self.moffat_beta > 1):
             raise ConfigError(f"moffat_beta must be > 1, got {self.moffat_beta!r}")
         if int(self.iterations) != self.iterations or self.iterations < 0:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from startrack.checks import check_choice
 from startrack.errors import CameraDisconnected, CameraTimeout, ConfigError, ProtocolError
 from startrack.hardware.serial.camera import SerialCamera
 from startrack.hardware.serial.link import LinkStats
@@ -116,10 +117,7 @@ class SerialCameraSource(BaseSource):
         super().__init__(count=count)
         if on_error not in ("raise", "skip"):
             raise ConfigError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
-        if centroids not in CENTROID_MODES:
-            raise ConfigError(
-                f"centroids must be one of {', '.join(CENTROID_MODES)}, got {centroids!r}"
-            )
+        check_choice("centroids", centroids, CENTROID_MODES)
         if not 1 <= int(window_px) <= 4096:
             raise ConfigError(f"window_px must be in 1..4096, got {window_px}")
         self.name = f"serial:{port}"

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from startrack.checks import check_choice
 from startrack.errors import ConfigError, StartrackError
 from startrack.hardware.serial.faults import FaultConfig, FaultInjector
 from startrack.hardware.serial.payloads import (
@@ -118,11 +119,7 @@ class EmulatorConfig:
                 f"max_payload_bytes must be in 64..{MAX_PAYLOAD_BYTES}, "
                 f"got {self.max_payload_bytes}"
             )
-        if self.protocol_version not in SUPPORTED_VERSIONS:
-            raise ConfigError(
-                f"protocol_version must be one of {SUPPORTED_VERSIONS}, "
-                f"got {self.protocol_version}"
-            )
+        check_choice("protocol_version", self.protocol_version, SUPPORTED_VERSIONS)
         if not 1 <= self.max_requests_in_flight <= 0xFFFF:
             raise ConfigError(
                 f"max_requests_in_flight must be in 1..65535, got {self.max_requests_in_flight}"

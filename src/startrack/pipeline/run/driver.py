@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from startrack.camera import Camera
+from startrack.checks import check_choice
 from startrack.errors import ConfigError
 from startrack.pipeline.run.frame import FrameResult, rms
 
@@ -80,10 +81,7 @@ class RunConfig:
     chunk_frames: int | None = None
 
     def __post_init__(self) -> None:
-        if self.tracking not in TRACKING_CHOICES:
-            raise ConfigError(
-                f"tracking must be one of {', '.join(TRACKING_CHOICES)}, got {self.tracking!r}"
-            )
+        check_choice("tracking", self.tracking, TRACKING_CHOICES)
         if self.chunk_frames is not None and (
             isinstance(self.chunk_frames, bool) or int(self.chunk_frames) < 1
         ):
