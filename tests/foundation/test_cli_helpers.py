@@ -10,6 +10,7 @@ from startrack.centroid import METHODS
 from startrack.cli._common import (
     CENTROID_METHODS,
     add_centroid_method,
+    add_epoch_argument,
     add_output_flags,
     add_vector_argument,
     args_for,
@@ -43,6 +44,24 @@ def test_vector_argument_takes_one_finite_float_per_name(capsys):
             p.parse_args(bad)
         assert info.value.code == 2
     assert "must be finite: 'nan'" in capsys.readouterr().err
+
+
+def test_epoch_argument_is_one_finite_julian_year_in_every_command(capsys):
+    p = _parser()
+    add_epoch_argument(p, default="the frames' time")
+    assert p.parse_args([]).epoch_jyear is None
+    assert p.parse_args(["--epoch-jyear", "1991.25"]).epoch_jyear == 1991.25
+    assert "(default: the frames' time)" in " ".join(p.format_help().split())
+    # render and pipeline matches take the same flag: NaN is refused by both (exit 2).
+    top = build_parser()
+    for argv in (
+        ["render", "--ra-deg", "0", "--dec-deg", "0", "--roll-deg", "0", "--out", "x.fits"],
+        ["matches", "id.json", "--out", "m.ecsv"],
+    ):
+        with pytest.raises(SystemExit) as info:
+            top.parse_args([*argv, "--epoch-jyear", "nan"])
+        assert info.value.code == 2
+        assert "must be finite: 'nan'" in capsys.readouterr().err
 
 
 def test_actions_are_required_and_land_in_name_command(capsys):

@@ -17,6 +17,7 @@ __all__ = [
     "Commands",
     "add_centroid_method",
     "add_cluster_arguments",
+    "add_epoch_argument",
     "add_observer_arguments",
     "add_output_flags",
     "add_vector_argument",
@@ -192,6 +193,16 @@ def add_vector_argument(
 def add_centroid_method(p: argparse.ArgumentParser, flag: str, *, help: str | None) -> None:
     """``--method`` / ``--centroid-method``: one of :data:`CENTROID_METHODS`, default iwcog."""
     p.add_argument(flag, choices=CENTROID_METHODS, default="iwcog", help=help)
+
+
+def add_epoch_argument(p: argparse.ArgumentParser, *, default: str) -> None:
+    """``--epoch-jyear``: the catalog's (proper-motion) epoch; ``default`` says which if absent."""
+    p.add_argument(
+        "--epoch-jyear",
+        type=finite_float,
+        default=None,
+        help=f"catalog (proper-motion) epoch, Julian year (default: {default})",
+    )
 
 
 def args_for(args: argparse.Namespace, names: Iterable[str]) -> dict[str, Any]:

@@ -10,6 +10,7 @@ from startrack.cli._common import (
     Commands,
     add_centroid_method,
     add_cluster_arguments,
+    add_epoch_argument,
     add_observer_arguments,
     add_output_flags,
     non_negative_int,
@@ -141,12 +142,7 @@ def register(sub: Commands) -> None:
     mt.add_argument(
         "--sigma-px", type=float, default=0.1, help="sigma_px without stars files (0.1)"
     )
-    mt.add_argument(
-        "--epoch-jyear",
-        type=float,
-        default=None,
-        help="catalog epoch (default: the frames' time, else 2026.0)",
-    )
+    add_epoch_argument(mt, default="the frames' time, else J2026.0")
     mt.add_argument(
         "--sidecars",
         nargs="+",

@@ -7,6 +7,7 @@ import time
 
 from startrack.cli._common import (
     Commands,
+    add_epoch_argument,
     add_observer_arguments,
     add_output_flags,
     add_vector_argument,
@@ -44,12 +45,7 @@ def register(sub: Commands) -> None:
     p.add_argument(
         "--mag-limit", type=finite_float, default=8.0, help="faintest magnitude drawn (8.0)"
     )
-    p.add_argument(
-        "--epoch-jyear",
-        type=finite_float,
-        default=None,
-        help="catalog (proper-motion) epoch (default: the --time's, else J2026.0)",
-    )
+    add_epoch_argument(p, default="the --time's, else J2026.0")
     add_observer_arguments(
         p, what="sets the frame's timestamp and draws the stars at their apparent directions"
     )
