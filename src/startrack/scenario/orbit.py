@@ -40,7 +40,7 @@ neglected in the velocity (< 1e-7 km/s).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -105,17 +105,6 @@ def _argument_of_latitude_deg(r: NDArray, v: NDArray) -> NDArray:
     hh = h / np.linalg.norm(h, axis=-1, keepdims=True)
     u = np.arctan2(np.einsum("ti,ti->t", np.cross(node, r), hh), np.einsum("ti,ti->t", node, r))
     return np.degrees(u) % 360.0
-
-
-#: The six elements of a :class:`KeplerianOrbit` (its float fields), in order.
-KEPLERIAN_ELEMENTS = (
-    "semi_major_axis_km",
-    "eccentricity",
-    "inclination_deg",
-    "raan_deg",
-    "arg_perigee_deg",
-    "true_anomaly_deg",
-)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -235,6 +224,10 @@ class KeplerianOrbit:
             # The perigee turns about the orbit normal, the node about the pole.
             v = v + argp_dot * np.cross(w_vec, r) + raan_dot * np.cross([0.0, 0.0, 1.0], r)
         return OrbitState(r, v, _argument_of_latitude_deg(r, v))
+
+
+#: The six elements of a :class:`KeplerianOrbit` (its float fields), in order.
+KEPLERIAN_ELEMENTS = tuple(f.name for f in fields(KeplerianOrbit) if f.type == "float")
 
 
 def _solve_kepler(mean: NDArray, e: float) -> NDArray:
