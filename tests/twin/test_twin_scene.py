@@ -122,5 +122,5 @@ def test_twin_detects_the_copies(scene):
 def test_faint_source_checked():
     from startrack.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="faint_source must be one of frame, model"):
+    with pytest.raises(ConfigError, match="unknown faint_source 'tycho'; allowed: frame, model"):
         TwinConfig(faint_source="tycho")

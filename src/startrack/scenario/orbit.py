@@ -40,7 +40,7 @@ neglected in the velocity (< 1e-7 km/s).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -52,6 +52,7 @@ __all__ = [
     "EARTH_MU_KM3_S2",
     "EARTH_RADIUS_KM",
     "J2",
+    "KEPLERIAN_ELEMENTS",
     "KeplerianOrbit",
     "OrbitState",
     "TleOrbit",
@@ -131,14 +132,7 @@ class KeplerianOrbit:
     j2: bool = True
 
     def __post_init__(self) -> None:
-        for name in (
-            "semi_major_axis_km",
-            "eccentricity",
-            "inclination_deg",
-            "raan_deg",
-            "arg_perigee_deg",
-            "true_anomaly_deg",
-        ):
+        for name in KEPLERIAN_ELEMENTS:
             value = float(getattr(self, name))
             if not math.isfinite(value):
                 raise ConfigError(f"orbit {name} must be finite, got {value!r}")
@@ -230,6 +224,10 @@ class KeplerianOrbit:
             # The perigee turns about the orbit normal, the node about the pole.
             v = v + argp_dot * np.cross(w_vec, r) + raan_dot * np.cross([0.0, 0.0, 1.0], r)
         return OrbitState(r, v, _argument_of_latitude_deg(r, v))
+
+
+#: The six elements of a :class:`KeplerianOrbit` (its float fields), in order.
+KEPLERIAN_ELEMENTS = tuple(f.name for f in fields(KeplerianOrbit) if f.type == "float")
 
 
 def _solve_kepler(mean: NDArray, e: float) -> NDArray:
