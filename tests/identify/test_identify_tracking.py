@@ -91,3 +91,50 @@ def test_tracking_rematch_distorted_camera(catalog, seed_camera, seed_db):
     assert r.n_centroids == field.x_px.size
     assert np.all(field.hip[r.centroid_index] == r.hip)
     assert r.n_matches > 15
+
+
+def test_radec_roll_kernel_inverts_the_attitude_convention():
+    """The tracker's compiled boresight angles against the analytic convention and astropy.
+
+    ``from_radec_roll`` builds ``R_cam_from_icrs`` from the Euler chain of the
+    convention (docs/conventions.md); its third row is the boresight, whose
+    right ascension and declination astropy gives independently.  Near the
+    pole, at ra 0/360 and roll +-180 the wrap-arounds are exercised.
+    """
+    from astropy.coordinates import CartesianRepresentation, SkyCoord
+
+    from startrack.identify.tracking import radec_roll_deg
+
+    rng = np.random.default_rng(5)
+    cases = [(0.0, 0.0, 0.0), (359.9999, 45.0, 179.9999), (1e-7, -89.999, -179.9)]
+    cases += [(200.0, 89.99, 0.0)]
+    draws = rng.uniform([0.0, -89.0, -180.0], [360.0, 89.0, 180.0], size=(40, 3))
+    cases += [tuple(d) for d in draws]
+    for ra, dec, roll in cases:
+        m = from_radec_roll(ra, dec, roll).as_matrix()
+        got = radec_roll_deg(m)
+        sky = SkyCoord(CartesianRepresentation(*m[2]), frame="icrs")
+        # Angles compared on the circle (359.9999 and -1e-4 are the same ra).
+        for a, b in ((got[0], ra), (got[0], sky.ra.deg), (got[2], roll)):
+            assert abs((a - b + 180.0) % 360.0 - 180.0) < 1e-8, (ra, dec, roll, got)
+        assert abs(got[1] - dec) < 1e-8 and abs(got[1] - sky.dec.deg) < 1e-8
+        # ra of a boresight at -1e-16 rad wraps to 360.0, as matrix_to_radec_roll does.
+        assert 0.0 <= got[0] <= 360.0 and -180.0 < got[2] <= 180.0
+
+
+def test_tracking_angles_near_the_truth(catalog, seed_camera, seed_db):
+    """A tracked result's ra/dec/roll against the simulated attitude.
+
+    0.1 px noise on ~20 stars at 71 arcsec/px: the boresight is good to
+    ~2 arcsec per axis and the roll (lever ~350 px) to ~15 arcsec, 1 sigma;
+    the bounds are ~4 sigma.
+    """
+    truth = from_radec_roll(300.0, 52.0, -120.0)
+    field = simulate_field(catalog, seed_camera, truth, config=CLEAN, rng=8)
+    near = Rotation.from_rotvec(np.radians(0.9) * np.array([0.0, 0.8, -0.6])) * truth
+    r = identify(field.to_table(), seed_camera, database=seed_db, prior=near, prior_sigma_deg=1)
+    assert r.identified and r.mode == "tracking"
+    cos_dec = np.cos(np.radians(52.0))
+    assert abs(r.ra_deg - 300.0) * cos_dec * 3600.0 < 10.0, r.ra_deg
+    assert abs(r.dec_deg - 52.0) * 3600.0 < 10.0, r.dec_deg
+    assert abs(r.roll_deg + 120.0) * 3600.0 < 60.0, r.roll_deg

@@ -255,20 +255,22 @@ def _track(
     )  # fmt: skip
     if code != 1:
         return None, (f[:4] if code == 2 else None)
-    nm = int(f[8])
+    head = f[:_HEADER].tolist()  # Python floats in one call
+    nm = int(head[8])
     o = _HEADER + 4 * nm
     v = 3 * nm
     seen = None if on is None else sky[0]
     return identified(
-        m=f[9:18].reshape(3, 3), k=f[5], fmp=f[4], centroid_index=ints[:nm], hip=ints[nm:],
-        x_px=f[_HEADER : _HEADER + nm], y_px=f[_HEADER + nm : _HEADER + 2 * nm],
+        m=f[9:18].reshape(3, 3), k=head[5], fmp=head[4], centroid_index=ints[:nm],
+        hip=ints[nm:], x_px=f[_HEADER : _HEADER + nm], y_px=f[_HEADER + nm : _HEADER + 2 * nm],
         sigma_px=f[_HEADER + 2 * nm : o - nm], residual_arcsec=f[o - nm : o],
         icrs_vectors=f[o : o + v].reshape(nm, 3),
         cam_vectors=f[o + v : o + 2 * v].reshape(nm, 3) if on is None
         else f[o + 2 * v : o + 3 * v].reshape(nm, 3),
-        n_predicted=int(f[6]), n_centroids=int(f[7]), geo=geo, mode="tracking", t0=t0,
+        n_predicted=int(head[6]), n_centroids=int(head[7]), geo=geo, mode="tracking", t0=t0,
         apparent_vectors=None if on is None else f[o + v : o + 2 * v].reshape(nm, 3),
         observer=seen, observer_frame=None if on is None else sky[2],
+        radec_roll=(head[18], head[19], head[20]),
     ), None  # fmt: skip
 
 

@@ -110,17 +110,22 @@ class Identification:
             raise ValueError(f"status must be one of {', '.join(STATUSES)}, got {self.status!r}")
 
     @classmethod
-    def _fast(cls, **values: Any) -> Identification:
+    def _fast(cls, values: dict[str, Any]) -> Identification:
         """The constructor of the per-frame path: the same object as ``cls(**values)``.
 
         A frozen dataclass sets each of its 21 fields through
         ``object.__setattr__``, which costs more than a tracking solve's
-        kernels; filling the instance dictionary directly does not.
+        kernels; filling the instance dictionary from one dict does not.
+        ``values`` may also hold ``_radec_roll_cache``, the boresight angles
+        (deg) of ``attitude_matrix`` when the caller has them.
         """
         if values.get("status") not in STATUSES:
+            values.pop("_radec_roll_cache", None)
             return cls(**values)  # the usual error
         obj = object.__new__(cls)
-        obj.__dict__.update(_defaults(), **values)
+        d = obj.__dict__
+        d.update(_defaults())
+        d.update(values)
         return obj
 
     @cached_property

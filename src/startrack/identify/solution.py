@@ -283,38 +283,39 @@ def identified(
     apparent_vectors: NDArray[np.float64] | None = None,
     observer=None,
     observer_frame: int | None = None,
+    radec_roll: tuple[float, float, float] | None = None,
 ) -> Identification:
     """The identified :class:`Identification` of matched pairs (arrays in match order).
 
     ``m, k`` are the kernels' attitude and plate-scale factor; with
     ``apparent_vectors`` the pairs were matched against apparent directions
-    seen by ``observer`` (at its entry ``observer_frame``).
+    seen by ``observer`` (at its entry ``observer_frame``); ``radec_roll`` are
+    the boresight angles of ``m`` (deg) when the caller computed them.
     """
-    extra = {}
-    if apparent_vectors is not None:
-        extra = {
-            "apparent_vectors": apparent_vectors,
-            "observer": observer,
-            "observer_frame": observer_frame,
-        }
     k = float(k)
-    return Identification._fast(
-        **extra,
-        status="identified",
-        attitude_matrix=m,
-        centroid_index=centroid_index,
-        hip=hip,
-        x_px=x_px,
-        y_px=y_px,
-        sigma_px=sigma_px,
-        icrs_vectors=icrs_vectors,
-        cam_vectors=cam_vectors,
-        residual_arcsec=residual_arcsec,
-        false_match_probability=float(fmp),
-        focal_scale=1.0 / k,
-        time_ms=(time.perf_counter() - t0) * 1e3,
-        mode=mode,
-        n_centroids=int(n_centroids),
-        n_predicted=int(n_predicted),
-        fov_deg=geo.fov_deg(k),
-    )
+    values = {
+        "status": "identified",
+        "attitude_matrix": m,
+        "centroid_index": centroid_index,
+        "hip": hip,
+        "x_px": x_px,
+        "y_px": y_px,
+        "sigma_px": sigma_px,
+        "icrs_vectors": icrs_vectors,
+        "cam_vectors": cam_vectors,
+        "residual_arcsec": residual_arcsec,
+        "false_match_probability": float(fmp),
+        "focal_scale": 1.0 / k,
+        "time_ms": (time.perf_counter() - t0) * 1e3,
+        "mode": mode,
+        "n_centroids": int(n_centroids),
+        "n_predicted": int(n_predicted),
+        "fov_deg": geo.fov_deg(k),
+    }
+    if apparent_vectors is not None:
+        values["apparent_vectors"] = apparent_vectors
+        values["observer"] = observer
+        values["observer_frame"] = observer_frame
+    if radec_roll is not None:
+        values["_radec_roll_cache"] = radec_roll
+    return Identification._fast(values)

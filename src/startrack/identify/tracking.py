@@ -36,7 +36,7 @@ from startrack.identify.verify import (
     with_grid,
 )
 
-__all__ = ["track_frame", "track_kernel", "track_solve", "tracking_params"]
+__all__ = ["radec_roll_deg", "track_frame", "track_kernel", "track_solve", "tracking_params"]
 
 _N_BRIGHT = 20
 _RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
@@ -195,8 +195,8 @@ def _rows(a, idx):
 _P_INV_AFF, _P_AFF, _P_GEO, _P_STAGE, _P_CFG, _P_SETTINGS, _P_FLAGS = 0, 6, 12, 16, 20, 29, 33
 _N_PARAMS = 38
 #: Header of :func:`track_frame`'s ``floats``: state (4), fmp, k, n_predicted, n_centroids,
-#: n_matches, M (9, row major); the per-match arrays follow.
-_HEADER = 18
+#: n_matches, M (9, row major), ra, dec, roll (deg); the per-match arrays follow.
+_HEADER = 21
 
 
 def tracking_params(
@@ -217,6 +217,26 @@ def tracking_params(
     if out.shape[0] != _N_PARAMS:
         raise ValueError(f"tracking parameters: {out.shape[0]} values, expected {_N_PARAMS}")
     return out
+
+
+@njit(cache=True, nogil=True)
+def radec_roll_deg(m):
+    """Boresight ``(ra, dec, roll)`` of ``R_cam_from_icrs``, deg, compiled.
+
+    :func:`startrack.attitude.matrix_to_radec_roll` of one matrix, its
+    formulas in its order (the result's angles come with the solve instead of
+    a Python call on first read).
+    """
+    x0, x1, x2 = m[0, 0], m[0, 1], m[0, 2]
+    b0, b1, b2 = m[2, 0], m[2, 1], m[2, 2]
+    rxy = math.hypot(b0, b1)
+    dec = math.atan2(b2, rxy)
+    ra = 0.0 if rxy < 1e-12 else math.atan2(b1, b0)
+    sr, cr, sd, cd = math.sin(ra), math.cos(ra), math.sin(dec), math.cos(dec)
+    roll = math.degrees(math.atan2(-sd * cr * x0 - sd * sr * x1 + cd * x2, -sr * x0 + cr * x1))
+    if roll <= -180.0:
+        roll += 360.0
+    return math.degrees(ra) % 360.0, math.degrees(dec), roll
 
 
 @njit(cache=True, nogil=True)
@@ -263,7 +283,8 @@ def track_frame(x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, cat, v
         fewer than 3 centroids.  ``floats`` holds the header (:data:`_HEADER`
         values: the search state (4; after a failure, the hypotheses counted
         against lost-in-space's answer), fmp, k, n_predicted, n_centroids,
-        n_matches, ``M`` (9, row major)), then per match ``x_px, y_px,
+        n_matches, ``M`` (9, row major), its ``ra, dec, roll`` (deg,
+        :func:`radec_roll_deg`)), then per match ``x_px, y_px,
         sigma_px, residual_arcsec`` (M each), the ICRS, apparent (only with
         ``want_apparent``) and camera vectors ((M, 3) each, row major);
         ``ints`` the centroid indices and HIP numbers (M each).
@@ -331,6 +352,7 @@ def track_frame(x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, cat, v
     for r in range(3):
         for c in range(3):
             floats[9 + 3 * r + c] = m[r, c]
+    floats[18], floats[19], floats[20] = radec_roll_deg(m)
     o = _HEADER
     for t in range(nm):
         i, j = cen[t], stars[t]
