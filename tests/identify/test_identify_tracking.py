@@ -138,3 +138,28 @@ def test_tracking_angles_near_the_truth(catalog, seed_camera, seed_db):
     assert abs(r.ra_deg - 300.0) * cos_dec * 3600.0 < 10.0, r.ra_deg
     assert abs(r.dec_deg - 52.0) * 3600.0 < 10.0, r.dec_deg
     assert abs(r.roll_deg + 120.0) * 3600.0 < 60.0, r.roll_deg
+
+
+def test_tracking_catalog_layout_cone_queries_match_brute_force(seed_db):
+    """The tracker's packed database arrays, unpacked in compiled code, against brute force.
+
+    HIP numbers and magnitudes come back star for star, and a cone query through
+    the unpacked sky grid returns exactly the stars a dot product over the whole
+    catalog puts inside the cone.
+    """
+    from startrack.identify.skygrid import cone_query
+    from startrack.identify.tracking import _unpack_catalog
+
+    vectors = np.ascontiguousarray(seed_db.vectors, dtype=np.float64)
+    (vec, mag, grid), hip = _unpack_catalog(vectors, *seed_db.tracking_catalog)
+    assert vec is vectors or np.array_equal(vec, vectors)
+    assert np.array_equal(hip, seed_db.hip) and np.array_equal(mag, seed_db.mag)
+    rng = np.random.default_rng(9)
+    buf = np.empty(vectors.shape[0], dtype=np.int64)
+    centres = rng.normal(size=(30, 3))
+    centres = np.vstack([centres, [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]])
+    for c, r_deg in zip(centres, rng.uniform(2.0, 20.0, centres.shape[0]), strict=True):
+        c = c / np.linalg.norm(c)
+        n = cone_query(grid, vec, c[0], c[1], c[2], np.radians(r_deg), buf)
+        brute = np.flatnonzero(vectors @ c >= np.cos(np.radians(r_deg)))
+        assert np.array_equal(np.sort(buf[:n]), brute), r_deg

@@ -248,10 +248,11 @@ def _track(
     x, y, sigma, flux = cols
     params = track_params(geo, cfg, stage, on is not None)
     q_raw = _NO_Q if geo.inv_aff is not None else raw_ideal_pixels(camera, x, y, geo)
+    cat_f, cat_i = database.tracking_catalog
     code, f, ints = track_frame(
         x, y, _EMPTY_F if sigma is None else sigma, _EMPTY_F if flux is None else flux, q_raw,
-        params, prior_m, sigma_rad, cat if on is None else on[0],
-        cat[0] if on is None else on[1], database.hip,
+        params, prior_m, sigma_rad, cat[0] if on is None else on[0][0],
+        cat[0] if on is None else on[1], cat_f, cat_i,
     )  # fmt: skip
     if code != 1:
         return None, (f[:4] if code == 2 else None)

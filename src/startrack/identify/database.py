@@ -32,6 +32,7 @@ from startrack.catalog import Catalog
 from startrack.errors import IdentificationError
 from startrack.identify.skygrid import build_sky_grid
 from startrack.identify.store import StoredDatabase, bright_stars, catalog_digest
+from startrack.identify.tracking import tracking_catalog
 
 __all__ = [
     "STARS_PER_FIELD",
@@ -311,6 +312,15 @@ class PairDatabase(StoredDatabase):
             self.sky_grid,
         )
         return pairs, cat
+
+    @cached_property
+    def tracking_catalog(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tracking kernel's database arrays (built on first use).
+
+        :func:`startrack.identify.tracking.tracking_catalog` of
+        :attr:`kernel_arrays`' catalog and the HIP numbers.
+        """
+        return tracking_catalog(self.kernel_arrays[1], self.hip)
 
     def range_indices(self, lo_rad: float, hi_rad: float) -> tuple[int, int]:
         """Sorted-pair index range ``[start, stop)`` of separations within ``[lo, hi]`` rad.

@@ -36,7 +36,14 @@ from startrack.identify.verify import (
     with_grid,
 )
 
-__all__ = ["radec_roll_deg", "track_frame", "track_kernel", "track_solve", "tracking_params"]
+__all__ = [
+    "radec_roll_deg",
+    "track_frame",
+    "track_kernel",
+    "track_solve",
+    "tracking_catalog",
+    "tracking_params",
+]
 
 _N_BRIGHT = 20
 _RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
@@ -239,6 +246,44 @@ def radec_roll_deg(m):
     return math.degrees(ra) % 360.0, math.degrees(dec), roll
 
 
+def tracking_catalog(cat: tuple, hip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`track_frame`'s database arrays but the vectors: ``(floats, ints)``.
+
+    ``cat`` is a kernel catalog ``(vectors (S, 3), mag (S,), sky grid)`` and
+    ``hip`` its HIP numbers; ``floats = [mag, grid params]``, ``ints = [S,
+    sizes (3), cell_start, cell_star, band_offset, band_nra, hip]``.  Two
+    arrays unbox in a fraction of the time of a nested tuple of seven (whose
+    type numba's dispatcher works out in Python on every call).
+    """
+    vectors, mag, (cell_start, cell_star, band_offset, band_nra, grid_params) = cat
+    n_stars = vectors.shape[0]
+    if mag.shape != (n_stars,) or hip.shape != (n_stars,) or cell_star.shape != (n_stars,):
+        raise ValueError("tracking catalog: mag, hip and the grid must hold every star")
+    floats = np.concatenate([mag, grid_params]).astype(np.float64)
+    sizes = [n_stars, cell_start.shape[0], band_offset.shape[0], band_nra.shape[0]]
+    parts = [sizes, cell_start, cell_star, band_offset, band_nra, hip]
+    ints = np.concatenate([np.asarray(a, dtype=np.int64) for a in parts])
+    return floats, ints
+
+
+@njit(cache=True, nogil=True)
+def _unpack_catalog(vectors, cat_f, cat_i):
+    """The kernel catalog and HIP numbers of :func:`tracking_catalog`'s arrays (views)."""
+    n_stars, n_start, n_offset, n_nra = cat_i[0], cat_i[1], cat_i[2], cat_i[3]
+    o = 4
+    cell_start = cat_i[o : o + n_start]
+    o += n_start
+    cell_star = cat_i[o : o + n_stars]
+    o += n_stars
+    band_offset = cat_i[o : o + n_offset]
+    o += n_offset
+    band_nra = cat_i[o : o + n_nra]
+    o += n_nra
+    hip = cat_i[o : o + n_stars]
+    grid = (cell_start, cell_star, band_offset, band_nra, cat_f[n_stars : n_stars + 2])
+    return (vectors, cat_f[:n_stars], grid), hip
+
+
 @njit(cache=True, nogil=True)
 def _param_block(params, start, n):
     """``params[start:start + n]`` as a new C array."""
@@ -249,7 +294,9 @@ def _param_block(params, start, n):
 
 
 @njit(cache=True, nogil=True)
-def track_frame(x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, cat, vectors, hip):
+def track_frame(
+    x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, directions, vectors, cat_f, cat_i
+):
     """One frame tracked from its raw centroid columns to the result's arrays, in one call.
 
     What :func:`startrack.identify.identify` does with a prior, compiled:
@@ -273,8 +320,11 @@ def track_frame(x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, cat, v
         :func:`tracking_params` of the camera, configuration and stage.
     prior : ndarray (3, 3)
         Prior ``R_cam_from_icrs``; ``prior_sigma_rad`` its uncertainty.
-    cat, vectors, hip : the kernel catalog matched against, the ICRS vectors and HIP
-        numbers of its stars.
+    directions, vectors : ndarray (S, 3)
+        Directions of the database stars matched against (catalog or
+        apparent) and their ICRS directions (the same array when catalog).
+    cat_f, cat_i : ndarray
+        The rest of the database (:func:`tracking_catalog`).
 
     Returns
     -------
@@ -289,6 +339,7 @@ def track_frame(x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, cat, v
         ``want_apparent``) and camera vectors ((M, 3) each, row major);
         ``ints`` the centroid indices and HIP numbers (M each).
     """
+    cat, hip = _unpack_catalog(directions, cat_f, cat_i)
     inv_aff = _param_block(params, _P_INV_AFF, 6).reshape((2, 3))
     aff = _param_block(params, _P_AFF, 6).reshape((2, 3))
     geo4 = _param_block(params, _P_GEO, 4)
