@@ -39,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _identify_t3 import angle_arcsec, score_t3, t3_databases, t3_model, t3_solve, tune_t3
+
 __all__ = ["main"]
 
 RESULTS = Path(__file__).resolve().parent / "results" / "identify.md"
@@ -53,13 +55,6 @@ _THREAD_VARS = (
 )
 # 99.9 % quantile of chi-square with 2 degrees of freedom: -2 ln(0.001).
 _CHI2_2_999 = -2.0 * math.log(1e-3)
-# tetra3rs tuning grid: database pattern error x solver settings.
-_T3_DB_ERRORS = (0.001, 0.003)
-_T3_GRID = [
-    {"match_radius": r, "pattern_checking_stars": s}
-    for r in (0.003, 0.006, 0.01)
-    for s in (12, 24)
-]
 
 
 def _cases():
@@ -80,80 +75,6 @@ def _cases():
         "initial-guess camera (f 41 mm)": (FieldConfig(sigma_px=0.1), "initial", None),
         "tracking, 1 deg prior error": (FieldConfig(sigma_px=0.1), "true", 1.0),
     }
-
-
-# --------------------------------------------------------------------------- tetra3rs
-def _t3_model(camera):
-    import tetra3rs
-
-    return tetra3rs.CameraModel(
-        focal_length_px=camera.f_mm / camera.pitch_mm,
-        image_width=camera.width_px,
-        image_height=camera.height_px,
-        crpix=[camera.x0_mm / camera.pitch_mm, camera.y0_mm / camera.pitch_mm],
-    )
-
-
-def _t3_solve(t3db, xy_flux, camera, model, prior, settings):
-    """tetra3rs on one centroid list: (boresight ICRS vector or None, ms)."""
-    from startrack.catalog import radec_to_vectors
-
-    cx, cy = camera.centre_px
-    arr = np.column_stack([xy_flux[:, 0] - cx, xy_flux[:, 1] - cy, xy_flux[:, 2]])
-    kwargs = dict(settings)
-    if prior is not None:
-        # tetra3rs's camera frame is ours turned 180 deg about the boresight
-        # (+x right, +y down): R_t3 = diag(-1, -1, 1) R_ours.
-        kwargs["attitude_hint"] = np.diag([-1.0, -1.0, 1.0]) @ np.asarray(
-            prior.as_matrix() if hasattr(prior, "as_matrix") else prior
-        )
-        kwargs["hint_uncertainty_deg"] = 1.0
-    t0 = time.perf_counter()
-    res = t3db.solve_from_centroids(arr, camera_model=model, **kwargs)
-    b = radec_to_vectors(math.radians(res.ra_deg), math.radians(res.dec_deg)) if res else None
-    return b, (time.perf_counter() - t0) * 1e3
-
-
-def _t3_databases(with_tetra3: bool) -> dict:
-    if not with_tetra3:
-        return {}
-    try:
-        import tetra3rs
-    except ImportError:
-        return {}
-    out = {}
-    for err in _T3_DB_ERRORS:
-        t0 = time.perf_counter()
-        db = tetra3rs.SolverDatabase.generate_from_gaia(
-            max_fov_deg=21.5, min_fov_deg=19.0, pattern_max_error=err
-        )
-        out[err] = (db, time.perf_counter() - t0)
-    return out
-
-
-def _angle_arcsec(a, b) -> float:
-    return math.degrees(math.acos(min(1.0, float(a @ b)))) * 3600.0
-
-
-def _tune_t3(t3dbs, samples, id_cam, limit):
-    """The tetra3rs database and settings with most correct, then least median time.
-
-    ``samples`` are ``(centroids (N, 3) x, y, flux, prior or None, true boresight)``
-    drawn apart from the evaluation.
-    """
-    model = _t3_model(id_cam)
-    best = None
-    for err, (db, _) in t3dbs.items():
-        for settings in _T3_GRID:
-            ok, ts = 0, []
-            for xyf, prior, truth_b in samples:
-                b, ms = _t3_solve(db, xyf, id_cam, model, prior, settings)
-                ts.append(ms)
-                ok += b is not None and _angle_arcsec(b, truth_b) <= limit
-            score = (ok, -float(np.median(ts)))
-            if best is None or score > best[0]:
-                best = (score, err, settings)
-    return best[1], best[2]
 
 
 def _simulated_samples(cat, cam, fcfg, prior_deg, n, seed):
@@ -177,12 +98,6 @@ def _simulated_samples(cat, cam, fcfg, prior_deg, n, seed):
 
 
 # --------------------------------------------------------------------------- cases
-def _score_t3(b, truth_b, limit) -> str:
-    if b is None:
-        return "failed"
-    return "correct" if _angle_arcsec(b, truth_b) <= limit else "wrong"
-
-
 def run_cases(n: int, *, with_tetra3: bool, n_tune: int, only: str | None = None) -> dict:
     from scipy.spatial.transform import Rotation
 
@@ -197,7 +112,7 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int, only: str | None = None
     f_px = cam.f_mm / cam.pitch_mm
     initial = Camera.seed_initial_guess()
     db = PairDatabase.for_camera(cam, mag_limit=5.5, catalog=cat)
-    t3dbs = _t3_databases(with_tetra3)
+    t3dbs = t3_databases(with_tetra3)
     out = {"cases": {}, "t3_build_s": {str(k): v[1] for k, v in t3dbs.items()}}
     dpp_px = math.hypot(cam.x0_mm - initial.x0_mm, cam.y0_mm - initial.y0_mm) / cam.pitch_mm
     for ci, (name, (fcfg, which, prior_deg)) in enumerate(_cases().items()):
@@ -208,10 +123,10 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int, only: str | None = None
         tuned = None
         if t3dbs:
             samples = _simulated_samples(cat, cam, fcfg, prior_deg, n_tune, 50_000 + ci)
-            tuned = _tune_t3(t3dbs, samples, id_cam, limit)
+            tuned = tune_t3(t3dbs, samples, id_cam, limit)
         rots = random_attitudes(n, rng=10_000 + ci)
         rng = np.random.default_rng(20_000 + ci)
-        model = _t3_model(id_cam) if t3dbs else None
+        model = t3_model(id_cam) if t3dbs else None
         solvers = ["ours"] + (["t3_default", "t3_tuned"] if t3dbs else [])
         counts = {
             s: {
@@ -261,12 +176,12 @@ def run_cases(n: int, *, with_tetra3: bool, n_tune: int, only: str | None = None
                     ("t3_tuned", (tuned[0], tuned[1])),
                 ):
                     c0 = time.process_time()
-                    b, ms = _t3_solve(t3dbs[dbk][0], xyf, id_cam, model, prior_m, settings)
+                    b, ms = t3_solve(t3dbs[dbk][0], xyf, id_cam, model, prior_m, settings)
                     cpu[s].append((time.process_time() - c0) * 1e3)
                     if i == 0:
                         first[s] = ms
                     times[s].append(ms)
-                    counts[s][_score_t3(b, truth_b, limit)] += 1
+                    counts[s][score_t3(b, truth_b, limit)] += 1
         out["cases"][name] = {
             "n": n,
             "counts": counts,
@@ -300,7 +215,7 @@ def run_rendered(n_frames: int, repeats: int, *, with_tetra3: bool) -> dict:
         return rots, out
 
     rots, lists = brightest(2026, n_frames)
-    t3dbs = _t3_databases(with_tetra3)
+    t3dbs = t3_databases(with_tetra3)
     tuned = None
     if t3dbs:
         # Tuned on other frames of the same kind.
@@ -310,11 +225,11 @@ def run_rendered(n_frames: int, repeats: int, *, with_tetra3: bool) -> dict:
              boresight_icrs(t_rots[i]))
             for i, st in enumerate(t_lists)
         ]  # fmt: skip
-        tuned = _tune_t3(t3dbs, samples, cam, 60.0)
+        tuned = tune_t3(t3dbs, samples, cam, 60.0)
     solvers = ["ours"] + (["t3_default", "t3_tuned"] if t3dbs else [])
     times = {s: [] for s in solvers}
     ok = dict.fromkeys(solvers, 0)
-    model = _t3_model(cam) if t3dbs else None
+    model = t3_model(cam) if t3dbs else None
     for i, st in enumerate(lists):
         xyf = np.column_stack([st["x_px"], st["y_px"], st["flux"]]).astype(np.float64)
         truth_b = boresight_icrs(rots[i])
@@ -327,15 +242,15 @@ def run_rendered(n_frames: int, repeats: int, *, with_tetra3: bool) -> dict:
                 times["ours"].append(ms)
             elif res.identified:
                 b = boresight_icrs(res.attitude)
-                ok["ours"] += _angle_arcsec(b, truth_b) <= 60.0
+                ok["ours"] += angle_arcsec(b, truth_b) <= 60.0
             for s, (dbk, settings) in (
                 (("t3_default", (0.001, {})), ("t3_tuned", tuned)) if t3dbs else ()
             ):
-                b, ms = _t3_solve(t3dbs[dbk][0], xyf, cam, model, None, settings)
+                b, ms = t3_solve(t3dbs[dbk][0], xyf, cam, model, None, settings)
                 if rep:
                     times[s].append(ms)
                 elif b is not None:
-                    ok[s] += _angle_arcsec(b, truth_b) <= 60.0
+                    ok[s] += angle_arcsec(b, truth_b) <= 60.0
     return {
         "n_frames": n_frames,
         "correct": ok,
