@@ -15,6 +15,14 @@ from startrack.identify.numerics import stable_argsort
 __all__ = ["CentroidField", "centroid_columns"]
 
 _EMPTY = np.zeros(0)
+_F64 = np.dtype(np.float64)
+
+
+def _float_column(col) -> NDArray[np.float64]:
+    """A column as a float64 array (a view when it is one already: no copy, no cast)."""
+    arr = np.asarray(col)
+    # np.asarray(col, dtype=float64) costs twice this on the per-frame path.
+    return arr if arr.dtype is _F64 else arr.astype(np.float64)
 
 
 @njit(cache=True, nogil=True)
@@ -72,19 +80,20 @@ def centroid_columns(centroids) -> tuple[NDArray, NDArray, NDArray | None, NDArr
         cols = centroids
     else:
         cols = getattr(centroids, "columns", None)
-        if not isinstance(cols, Mapping):
+        # A Table's columns are a dict subclass: the C check first, the ABC after.
+        if not isinstance(cols, dict) and not isinstance(cols, Mapping):
             cols = centroids if isinstance(centroids, Mapping) else None
     if cols is not None:
         if "x_px" not in cols or "y_px" not in cols:
             raise IdentificationError(
                 f"centroids need columns x_px and y_px; found {', '.join(map(str, cols))}"
             )
-        x = np.asarray(cols["x_px"], dtype=np.float64)
-        y = np.asarray(cols["y_px"], dtype=np.float64)
+        x = _float_column(cols["x_px"])
+        y = _float_column(cols["y_px"])
         if "sigma_px" in cols:
-            sigma = np.asarray(cols["sigma_px"], dtype=np.float64)
+            sigma = _float_column(cols["sigma_px"])
         if "flux" in cols:
-            flux = np.asarray(cols["flux"], dtype=np.float64)
+            flux = _float_column(cols["flux"])
     else:
         arr = np.asarray(centroids, dtype=np.float64)
         if arr.ndim != 2 or arr.shape[1] not in (2, 3):
