@@ -163,3 +163,26 @@ def test_tracking_catalog_layout_cone_queries_match_brute_force(seed_db):
         n = cone_query(grid, vec, c[0], c[1], c[2], np.radians(r_deg), buf)
         brute = np.flatnonzero(vectors @ c >= np.cos(np.radians(r_deg)))
         assert np.array_equal(np.sort(buf[:n]), brute), r_deg
+
+
+def test_centroid_columns_any_numeric_dtype_reads_as_float64():
+    """Integer, float32 and big-endian table columns read as the same float64 values."""
+    from astropy.table import Table
+
+    from startrack.identify.centroid_field import centroid_columns
+
+    ref = np.array([3.0, 400.25, 1023.5])
+    table = Table(
+        {
+            "x_px": ref.astype(">f8"),
+            "y_px": np.array([1, 2, 3], dtype=np.int32),
+            "sigma_px": ref.astype(np.float32),
+            "flux": ref,
+        }
+    )
+    x, y, sigma, flux = centroid_columns(table)
+    for got in (x, y, sigma, flux):
+        assert got.dtype == np.dtype(np.float64) and got.dtype.isnative
+    assert np.array_equal(x, ref) and np.array_equal(y, [1.0, 2.0, 3.0])
+    assert np.array_equal(sigma, ref.astype(np.float32).astype(np.float64))
+    assert np.shares_memory(flux, table["flux"])  # float64 input: a view, not a copy
