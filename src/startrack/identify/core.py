@@ -248,27 +248,30 @@ def _track(
     x, y, sigma, flux = cols
     params = track_params(geo, cfg, stage, on is not None)
     q_raw = _NO_Q if geo.inv_aff is not None else raw_ideal_pixels(camera, x, y, geo)
+    cat_f, cat_i = database.tracking_catalog
     code, f, ints = track_frame(
         x, y, _EMPTY_F if sigma is None else sigma, _EMPTY_F if flux is None else flux, q_raw,
-        params, prior_m, sigma_rad, cat if on is None else on[0],
-        cat[0] if on is None else on[1], database.hip,
+        params, prior_m, sigma_rad, cat[0] if on is None else on[0][0],
+        cat[0] if on is None else on[1], cat_f, cat_i,
     )  # fmt: skip
     if code != 1:
         return None, (f[:4] if code == 2 else None)
-    nm = int(f[8])
+    head = f[:_HEADER].tolist()  # Python floats in one call
+    nm = int(head[8])
     o = _HEADER + 4 * nm
     v = 3 * nm
     seen = None if on is None else sky[0]
     return identified(
-        m=f[9:18].reshape(3, 3), k=f[5], fmp=f[4], centroid_index=ints[:nm], hip=ints[nm:],
-        x_px=f[_HEADER : _HEADER + nm], y_px=f[_HEADER + nm : _HEADER + 2 * nm],
+        m=f[9:18].reshape(3, 3), k=head[5], fmp=head[4], centroid_index=ints[:nm],
+        hip=ints[nm:], x_px=f[_HEADER : _HEADER + nm], y_px=f[_HEADER + nm : _HEADER + 2 * nm],
         sigma_px=f[_HEADER + 2 * nm : o - nm], residual_arcsec=f[o - nm : o],
         icrs_vectors=f[o : o + v].reshape(nm, 3),
         cam_vectors=f[o + v : o + 2 * v].reshape(nm, 3) if on is None
         else f[o + 2 * v : o + 3 * v].reshape(nm, 3),
-        n_predicted=int(f[6]), n_centroids=int(f[7]), geo=geo, mode="tracking", t0=t0,
+        n_predicted=int(head[6]), n_centroids=int(head[7]), geo=geo, mode="tracking", t0=t0,
         apparent_vectors=None if on is None else f[o + v : o + 2 * v].reshape(nm, 3),
         observer=seen, observer_frame=None if on is None else sky[2],
+        radec_roll=(head[18], head[19], head[20]),
     ), None  # fmt: skip
 
 

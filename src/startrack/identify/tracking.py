@@ -36,7 +36,14 @@ from startrack.identify.verify import (
     with_grid,
 )
 
-__all__ = ["track_frame", "track_kernel", "track_solve", "tracking_params"]
+__all__ = [
+    "radec_roll_deg",
+    "track_frame",
+    "track_kernel",
+    "track_solve",
+    "tracking_catalog",
+    "tracking_params",
+]
 
 _N_BRIGHT = 20
 _RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
@@ -195,8 +202,8 @@ def _rows(a, idx):
 _P_INV_AFF, _P_AFF, _P_GEO, _P_STAGE, _P_CFG, _P_SETTINGS, _P_FLAGS = 0, 6, 12, 16, 20, 29, 33
 _N_PARAMS = 38
 #: Header of :func:`track_frame`'s ``floats``: state (4), fmp, k, n_predicted, n_centroids,
-#: n_matches, M (9, row major); the per-match arrays follow.
-_HEADER = 18
+#: n_matches, M (9, row major), ra, dec, roll (deg); the per-match arrays follow.
+_HEADER = 21
 
 
 def tracking_params(
@@ -220,6 +227,64 @@ def tracking_params(
 
 
 @njit(cache=True, nogil=True)
+def radec_roll_deg(m):
+    """Boresight ``(ra, dec, roll)`` of ``R_cam_from_icrs``, deg, compiled.
+
+    :func:`startrack.attitude.matrix_to_radec_roll` of one matrix, its
+    formulas in its order (the result's angles come with the solve instead of
+    a Python call on first read).
+    """
+    x0, x1, x2 = m[0, 0], m[0, 1], m[0, 2]
+    b0, b1, b2 = m[2, 0], m[2, 1], m[2, 2]
+    rxy = math.hypot(b0, b1)
+    dec = math.atan2(b2, rxy)
+    ra = 0.0 if rxy < 1e-12 else math.atan2(b1, b0)
+    sr, cr, sd, cd = math.sin(ra), math.cos(ra), math.sin(dec), math.cos(dec)
+    roll = math.degrees(math.atan2(-sd * cr * x0 - sd * sr * x1 + cd * x2, -sr * x0 + cr * x1))
+    if roll <= -180.0:
+        roll += 360.0
+    return math.degrees(ra) % 360.0, math.degrees(dec), roll
+
+
+def tracking_catalog(cat: tuple, hip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`track_frame`'s database arrays but the vectors: ``(floats, ints)``.
+
+    ``cat`` is a kernel catalog ``(vectors (S, 3), mag (S,), sky grid)`` and
+    ``hip`` its HIP numbers; ``floats = [mag, grid params]``, ``ints = [S,
+    sizes (3), cell_start, cell_star, band_offset, band_nra, hip]``.  Two
+    arrays unbox in a fraction of the time of a nested tuple of seven (whose
+    type numba's dispatcher works out in Python on every call).
+    """
+    vectors, mag, (cell_start, cell_star, band_offset, band_nra, grid_params) = cat
+    n_stars = vectors.shape[0]
+    if mag.shape != (n_stars,) or hip.shape != (n_stars,) or cell_star.shape != (n_stars,):
+        raise ValueError("tracking catalog: mag, hip and the grid must hold every star")
+    floats = np.concatenate([mag, grid_params]).astype(np.float64)
+    sizes = [n_stars, cell_start.shape[0], band_offset.shape[0], band_nra.shape[0]]
+    parts = [sizes, cell_start, cell_star, band_offset, band_nra, hip]
+    ints = np.concatenate([np.asarray(a, dtype=np.int64) for a in parts])
+    return floats, ints
+
+
+@njit(cache=True, nogil=True)
+def _unpack_catalog(vectors, cat_f, cat_i):
+    """The kernel catalog and HIP numbers of :func:`tracking_catalog`'s arrays (views)."""
+    n_stars, n_start, n_offset, n_nra = cat_i[0], cat_i[1], cat_i[2], cat_i[3]
+    o = 4
+    cell_start = cat_i[o : o + n_start]
+    o += n_start
+    cell_star = cat_i[o : o + n_stars]
+    o += n_stars
+    band_offset = cat_i[o : o + n_offset]
+    o += n_offset
+    band_nra = cat_i[o : o + n_nra]
+    o += n_nra
+    hip = cat_i[o : o + n_stars]
+    grid = (cell_start, cell_star, band_offset, band_nra, cat_f[n_stars : n_stars + 2])
+    return (vectors, cat_f[:n_stars], grid), hip
+
+
+@njit(cache=True, nogil=True)
 def _param_block(params, start, n):
     """``params[start:start + n]`` as a new C array."""
     out = np.empty(n)
@@ -229,7 +294,9 @@ def _param_block(params, start, n):
 
 
 @njit(cache=True, nogil=True)
-def track_frame(x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, cat, vectors, hip):
+def track_frame(
+    x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, directions, vectors, cat_f, cat_i
+):
     """One frame tracked from its raw centroid columns to the result's arrays, in one call.
 
     What :func:`startrack.identify.identify` does with a prior, compiled:
@@ -253,8 +320,11 @@ def track_frame(x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, cat, v
         :func:`tracking_params` of the camera, configuration and stage.
     prior : ndarray (3, 3)
         Prior ``R_cam_from_icrs``; ``prior_sigma_rad`` its uncertainty.
-    cat, vectors, hip : the kernel catalog matched against, the ICRS vectors and HIP
-        numbers of its stars.
+    directions, vectors : ndarray (S, 3)
+        Directions of the database stars matched against (catalog or
+        apparent) and their ICRS directions (the same array when catalog).
+    cat_f, cat_i : ndarray
+        The rest of the database (:func:`tracking_catalog`).
 
     Returns
     -------
@@ -263,11 +333,13 @@ def track_frame(x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, cat, v
         fewer than 3 centroids.  ``floats`` holds the header (:data:`_HEADER`
         values: the search state (4; after a failure, the hypotheses counted
         against lost-in-space's answer), fmp, k, n_predicted, n_centroids,
-        n_matches, ``M`` (9, row major)), then per match ``x_px, y_px,
+        n_matches, ``M`` (9, row major), its ``ra, dec, roll`` (deg,
+        :func:`radec_roll_deg`)), then per match ``x_px, y_px,
         sigma_px, residual_arcsec`` (M each), the ICRS, apparent (only with
         ``want_apparent``) and camera vectors ((M, 3) each, row major);
         ``ints`` the centroid indices and HIP numbers (M each).
     """
+    cat, hip = _unpack_catalog(directions, cat_f, cat_i)
     inv_aff = _param_block(params, _P_INV_AFF, 6).reshape((2, 3))
     aff = _param_block(params, _P_AFF, 6).reshape((2, 3))
     geo4 = _param_block(params, _P_GEO, 4)
@@ -331,6 +403,7 @@ def track_frame(x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, cat, v
     for r in range(3):
         for c in range(3):
             floats[9 + 3 * r + c] = m[r, c]
+    floats[18], floats[19], floats[20] = radec_roll_deg(m)
     o = _HEADER
     for t in range(nm):
         i, j = cen[t], stars[t]
