@@ -115,10 +115,16 @@ def _table_of_fresh_columns(columns: dict[str, NDArray]) -> Table:
     """A Table holding ``columns`` (fresh arrays, owned by nobody else) without copies.
 
     ``Table(columns, copy=False)`` costs ~1 ms for 13 columns (it converts and
-    verifies each one again); Columns made here and handed over unverified
-    cost half of that, on every frame.
+    verifies each one again); ``Column(v, copy=False)`` still runs the whole
+    constructor (~40 us a column).  A view cast (``v.view(Column)``, the way
+    astropy itself makes a column of an array) with its name set costs a
+    fraction of that, and the columns are handed over unverified.
     """
     table = Table()
-    cols = [Column(v, name=k, copy=False) for k, v in columns.items()]
+    cols = []
+    for name, values in columns.items():
+        col = values.view(Column)
+        col.info.name = name
+        cols.append(col)
     table._make_table_from_cols(table, cols, verify=False, names=list(columns))
     return table
