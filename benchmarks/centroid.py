@@ -291,7 +291,7 @@ PROFILE_STEPS = (
     ("core", "append_candidates", "residual stars: new candidates"),
     ("core", "undo_dropped", "residual stars: undo dropped"),
     ("core", "_add_residual_stars", "residual stars: the rest"),
-    ("uncertainty", "star_terms", "sigma: per-star terms (PRNU, residual, CRB)"),
+    ("uncertainty", "_terms_array", "sigma: per-star terms (PRNU, residual, CRB)"),
     ("uncertainty", "_local_reference", "sigma: companion reference (nearest stars)"),
     ("uncertainty", "combine_terms", "sigma: terms combined (residual, companion, floor)"),
     ("core", "honest_sigma", "sigma: the rest"),

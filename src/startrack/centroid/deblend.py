@@ -14,7 +14,6 @@ Two steps of :func:`~startrack.centroid.core.find_stars`:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -33,7 +32,7 @@ from startrack.centroid.deblend_kernels import (
 from startrack.centroid.detect import Detections
 from startrack.centroid.methods import MethodConfig
 from startrack.centroid.sharpness import neighbour_ratios
-from startrack.centroid.stamps import PIXEL_VAR, MethodResult, Stamps
+from startrack.centroid.stamps import PIXEL_VAR, RESULT_FIELDS, MethodResult, Stamps
 
 __all__ = [
     "append_candidates",
@@ -63,12 +62,13 @@ def close_pairs(stamps: Stamps, psf_sigma_px: float) -> NDArray[np.int64]:
 def _merge(out: MethodResult, targets: NDArray, again: MethodResult) -> MethodResult:
     """``out`` with the stars ``targets`` replaced by ``again`` (where ``again``
     failed and ``out`` had a position, the old values stay)."""
-    keep_old = ~np.isfinite(again.dx_px) & np.isfinite(out.dx_px[targets])
+    new = np.isfinite(again.dx_px) | ~np.isfinite(out.dx_px[targets])
+    into, rows = targets[new], np.flatnonzero(new)
     fields = {}
-    for f in dataclasses.fields(MethodResult):
-        arr = getattr(out, f.name).copy()
-        arr[targets] = np.where(keep_old, arr[targets], getattr(again, f.name))
-        fields[f.name] = arr
+    for name in RESULT_FIELDS:
+        arr = getattr(out, name).copy()
+        arr[into] = getattr(again, name)[rows]
+        fields[name] = arr
     return MethodResult(**fields)
 
 

@@ -23,6 +23,7 @@ from startrack.pixel_gaussian import pixel_fractions
 
 __all__ = [
     "PIXEL_VAR",
+    "RESULT_FIELDS",
     "MethodResult",
     "Stamps",
     "extract_stamps",
@@ -37,16 +38,12 @@ __all__ = [
 PIXEL_VAR = 1.0 / 12.0
 
 
-def _select_fields(obj, keep, changes: dict) -> dict:
-    """Every array field of a dataclass indexed by ``keep`` (``changes`` used as given)."""
-    out = {}
-    for f in dataclasses.fields(obj):
-        if f.name in changes:
-            continue
-        value = getattr(obj, f.name)
-        if isinstance(value, np.ndarray):
-            out[f.name] = value[keep]
-    return {**out, **changes}
+def _select_fields(obj, names: tuple[str, ...], keep, changes: dict) -> dict:
+    """The array fields ``names`` of a dataclass indexed by ``keep`` (``changes``
+    used as given)."""
+    out = {name: getattr(obj, name)[keep] for name in names if name not in changes}
+    out.update(changes)
+    return out
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -107,16 +104,16 @@ class Stamps:
 
     def select(self, keep: NDArray, **changes) -> Stamps:
         """The stamps ``keep`` (boolean mask or indices); ``changes`` replace fields as given."""
-        return dataclasses.replace(self, **_select_fields(self, keep, changes))
+        fields = {"half_px": self.half_px, "_image_shape": self._image_shape}
+        return Stamps(**fields, **_select_fields(self, _STAMP_ARRAYS, keep, changes))
 
     def concat(self, other: Stamps) -> Stamps:
         """These stamps followed by ``other``'s (same size and image)."""
         fields = {
-            f.name: np.concatenate([getattr(self, f.name), getattr(other, f.name)])
-            for f in dataclasses.fields(self)
-            if isinstance(getattr(self, f.name), np.ndarray)
+            name: np.concatenate([getattr(self, name), getattr(other, name)])
+            for name in _STAMP_ARRAYS
         }
-        return dataclasses.replace(self, **fields)
+        return Stamps(**fields, half_px=self.half_px, _image_shape=self._image_shape)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -153,16 +150,24 @@ class MethodResult:
 
     def select(self, keep: NDArray, **changes) -> MethodResult:
         """The stars ``keep`` (boolean mask or indices); ``changes`` replace fields as given."""
-        return MethodResult(**_select_fields(self, keep, changes))
+        return MethodResult(**_select_fields(self, RESULT_FIELDS, keep, changes))
 
     def concat(self, other: MethodResult) -> MethodResult:
         """This result followed by ``other``'s stars."""
         return MethodResult(
             **{
-                f.name: np.concatenate([getattr(self, f.name), getattr(other, f.name)])
-                for f in dataclasses.fields(self)
+                name: np.concatenate([getattr(self, name), getattr(other, name)])
+                for name in RESULT_FIELDS
             }
         )
+
+
+#: The per-star fields of :class:`MethodResult`, in order.
+RESULT_FIELDS = tuple(f.name for f in dataclasses.fields(MethodResult))
+# The per-star array fields of :class:`Stamps` (the others describe all of them).
+_STAMP_ARRAYS = tuple(
+    f.name for f in dataclasses.fields(Stamps) if f.name not in ("half_px", "_image_shape")
+)
 
 
 def per_star(value: NDArray | float, n: int) -> NDArray[np.float64]:
