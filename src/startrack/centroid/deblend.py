@@ -24,6 +24,7 @@ from startrack.centroid.deblend_kernels import (
     CONVERGED_PX,
     bare_passes,
     distinct_candidates,
+    neighbour_pairs,
     pairs_within,
     quantile_linear,
     residual_peaks,
@@ -113,27 +114,30 @@ def deblend_neighbours(
         pairs = close_pairs(stamps, psf_sigma_px)
     if pairs.size == 0:
         return res
-    a = np.concatenate([pairs[:, 0], pairs[:, 1]])  # stamp that receives the model
-    b = np.concatenate([pairs[:, 1], pairs[:, 0]])  # star that is subtracted
-    # Only neighbours that matter: their model somewhere in the stamp exceeds
-    # half the pixel noise (a faint star 7 px away changes nothing).
-    fb = np.where(np.isfinite(res.flux_adu[b]), np.maximum(res.flux_adu[b], 0.0), 0.0)
-    xb = np.where(np.isfinite(x[b]), x[b], stamps.x_px[b]) - stamps.x_px[a]
-    yb = np.where(np.isfinite(y[b]), y[b], stamps.y_px[b]) - stamps.y_px[a]
-    se = math.sqrt(psf_sigma_px**2 + PIXEL_VAR)
-    gap2 = (
-        np.maximum(np.abs(xb) - stamps.half_px, 0.0) ** 2
-        + np.maximum(np.abs(yb) - stamps.half_px, 0.0) ** 2
-    )
-    peak_in_stamp = fb / (2.0 * math.pi * se**2) * np.exp(-0.5 * gap2 / se**2)
+    # Only neighbours that matter (see :func:`neighbour_pairs`); a second
+    # round (``fresh``: the others were deblended already) only deblends
+    # pairs with a new candidate and affords more passes (few stars).
     is_new = np.zeros(res.dx_px.size, dtype=bool) if fresh is None else fresh
-    matter = (peak_in_stamp > 0.5 * stamps.noise_adu[a]) | is_new[a] | is_new[b]
+    a = np.empty(2 * len(pairs), np.int64)  # stamp that receives the model
+    b = np.empty(2 * len(pairs), np.int64)  # star that is subtracted
+    m = neighbour_pairs(
+        pairs,
+        stamps.x_px,
+        stamps.y_px,
+        res.dx_px,
+        res.dy_px,
+        res.flux_adu,
+        stamps.noise_adu,
+        float(stamps.half_px),
+        math.sqrt(psf_sigma_px**2 + PIXEL_VAR),
+        is_new,
+        fresh is not None,
+        a,
+        b,
+    )
     if fresh is not None:
-        # Second round: the others were deblended already; only pairs with a
-        # new candidate change (few stars: afford more passes).
-        matter &= is_new[a] | is_new[b]
         n_pass *= 2
-    a, b = a[matter], b[matter]
+    a, b = a[:m], b[:m]
     if a.size == 0:
         return res
     targets = np.unique(a)

@@ -6,6 +6,7 @@
   deblending with the bare IWCoG fixed point;
 * :func:`residual_peaks` -- per stamp, the most significant peak of the
   filtered residual (stamp minus every model) away from the star itself;
+* :func:`neighbour_pairs` -- the close pairs whose models matter to each other;
 * :func:`quantile_linear` -- numpy's default (linear) quantile of a sample;
 * :func:`pairs_within` -- the stamps close enough to reach each other (a
   sweep along x: a few hundred stars cost less than building a k-d tree).
@@ -26,6 +27,7 @@ __all__ = [
     "CONVERGED_PX",
     "bare_passes",
     "distinct_candidates",
+    "neighbour_pairs",
     "pairs_within",
     "quantile_linear",
     "residual_peaks",
@@ -145,6 +147,39 @@ def residual_peaks(
                 if z > out[0, k]:
                     out[0, k] = z
                     out[1, k] = i * (s - 2) + j
+
+
+@numba.njit(**_JIT)
+def neighbour_pairs(
+    pairs, x_img, y_img, dx, dy, flux, noise, half, se, is_new, second_round, a, b
+):  # pragma: no cover - compiled
+    """The directed pairs ``(a[k], b[k])`` of :func:`~startrack.centroid.deblend.close_pairs`
+    ``pairs`` whose star ``b`` matters to stamp ``a``; returns how many.
+
+    Star ``b`` (at ``x_img + dx``, ``y_img + dy`` with ``flux``; at its
+    stamp centre without a position) matters when its model's peak inside
+    stamp ``a`` (half-size ``half``, effective PSF sigma ``se``) exceeds half
+    the pixel noise (a faint star 7 px away changes nothing), or when either
+    star ``is_new``; with ``second_round``, only pairs with a new star.
+    The pairs ``(i, j)`` come first, then ``(j, i)``.
+    """
+    m = 0
+    norm = 2.0 * math.pi * se**2
+    for side in range(2):
+        for p in range(pairs.shape[0]):
+            i, j = pairs[p, side], pairs[p, 1 - side]
+            new = is_new[i] or is_new[j]
+            if second_round and not new:
+                continue
+            fb = max(flux[j], 0.0) if math.isfinite(flux[j]) else 0.0
+            xj, yj = x_img[j] + dx[j], y_img[j] + dy[j]
+            xb = (xj if math.isfinite(xj) else float(x_img[j])) - x_img[i]
+            yb = (yj if math.isfinite(yj) else float(y_img[j])) - y_img[i]
+            gap2 = max(abs(xb) - half, 0.0) ** 2 + max(abs(yb) - half, 0.0) ** 2
+            if new or fb / norm * math.exp(-0.5 * gap2 / se**2) > 0.5 * noise[i]:
+                a[m], b[m] = i, j
+                m += 1
+    return m
 
 
 @numba.njit(**_JIT)
