@@ -73,7 +73,7 @@ _MAD_TO_SIGMA = 1.4826
 def _one_star(
     d, v, sat, edges, u, x, y, psf, flux, n2, inv_gain, q2, bufs, out, k
 ):  # pragma: no cover
-    """The terms of one star into column ``k`` of ``out`` (see :func:`~startrack.centroid.uncertainty.star_terms`).
+    """The terms of one star into column ``k`` of ``out`` (rows :data:`TERM_ROWS`).
 
     One pass over the pixels: every sum that depends on a quantity known only
     at the end (the Fisher information in the leverage, the moments in their
@@ -215,7 +215,6 @@ def star_terms_kernel(
         )
 
 
-
 @numba.njit(cache=True, nogil=True)
 def _insert(best_d, best_i, n_best, d2, r):  # pragma: no cover - compiled
     """Insert ``(d2, r)`` into the ascending k-best lists; returns their new length."""
@@ -275,7 +274,6 @@ def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - comp
                     p -= 1
                 vals[p] = val
             out[row, g] = 0.5 * (vals[(k - 1) // 2] + vals[k // 2])
-
 
 
 @numba.njit(**_EXACT)
