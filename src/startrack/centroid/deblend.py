@@ -31,6 +31,7 @@ from startrack.centroid.deblend_kernels import (
     subtract_models,
 )
 from startrack.centroid.detect import Detections
+from startrack.centroid.iwcog import remeasure_iwcog
 from startrack.centroid.methods import MethodConfig
 from startrack.centroid.sharpness import neighbour_ratios
 from startrack.centroid.stamps import PIXEL_VAR, RESULT_FIELDS, MethodResult, Stamps
@@ -183,8 +184,11 @@ def _deblend_bare(res, stamps, config, a, b, targets, unsure, n_pass) -> MethodR
         data,
     )
     out = res.select(slice(None), dx_px=dx, dy_px=dy, flux_adu=flux)
-    sub = stamps.select(targets, data=data)
-    again = config.run(sub, out.select(targets) if config.method == "gauss" else None)
+    if config.method == "iwcog":
+        # Measured and merged in one compiled loop, straight into the result.
+        psf, gain = config.psf_sigma_px, config.gain_e_per_adu
+        return remeasure_iwcog(stamps, data, targets, out, psf_sigma_px=psf, gain_e_per_adu=gain)
+    again = config.run(stamps.select(targets, data=data), out.select(targets))
     return _merge(out, targets, again)
 
 

@@ -25,13 +25,23 @@ from numpy.typing import NDArray
 
 from startrack.centroid.flags import FLAG_FAILED, FLAG_NOT_CONVERGED
 from startrack.centroid.moments import _finite, width_from_moment
-from startrack.centroid.stamps import MethodResult, Stamps, finish_result, per_star
+from startrack.centroid.stamps import (
+    MethodResult,
+    Stamps,
+    finish_star,
+    per_star,
+    stamp_flags,
+)
 from startrack.pixel_gaussian import (
     fill_fractions_and_derivatives_tabulated,
     fill_fractions_tabulated,
 )
 
-__all__ = ["iwcog_positions", "measure_iwcog"]
+__all__ = ["iwcog_positions", "measure_iwcog", "remeasure_iwcog"]
+
+# measure_iwcog's defaults: iteration limit, convergence step (px), noise
+# weighting, sub-pixel-phase correction.
+_MAX_ITER, _TOL_PX = 12, 1e-4
 
 # Reassociation lets the per-pixel sums vectorise (results change by rounding only).
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"reassoc", "contract"}}
@@ -204,6 +214,82 @@ def _sandwich(d, v, edges, u, x, y, psf, n2, gain, flux, nw, bufs):  # pragma: n
 
 
 @numba.njit(**_JIT)
+def _measure_star(
+    d, v, vf, edges, u, psf, n2, gain, x0, y0, has_start, max_iter, tol, nw, full, phase, work
+):  # pragma: no cover - compiled
+    """IWCoG of one stamp ``d`` (valid pixels ``v``, as 0/1 in ``vf``, filled here).
+
+    Returns ``(dx, dy, flux, n_iter, bits, var_x, var_y, width)``: dx NaN
+    where failed, bits ``FLAG_NOT_CONVERGED``/``FLAG_FAILED``; the last three
+    NaN unless ``full``.  With ``phase`` the sub-pixel-phase bias is removed:
+    the same iteration runs (2 steps) on the noiseless model placed at the
+    result, and its offset is subtracted.  ``work``: the buffers of
+    :func:`_work_buffers`.
+    """
+    ex, ey, model, bufs = work
+    s = d.shape[0]
+    h = s // 2
+    inv_gain = 1.0 / gain
+    for i in range(s):
+        for j in range(s):
+            vf[i, j] = 1.0 if v[i, j] else 0.0
+    if has_start:
+        x0, y0 = _finite(x0), _finite(y0)
+    else:
+        x0, y0 = _start(d, h)
+    f0 = _matched_flux(d, v, edges, x0, y0, psf, ex, ey)
+    x, y, flux, n_iter, active, failed = _fixed_point(
+        d, vf, edges, u, x0, y0, psf, n2, inv_gain, nw, max_iter, tol, h - 0.5, f0, ex, ey, True
+    )
+    if full and phase:
+        f_model = max(_finite(flux), 0.0)
+        fill_fractions_tabulated(edges, x, psf, ex)
+        fill_fractions_tabulated(edges, y, psf, ey)
+        for i in range(s):
+            for j in range(s):
+                model[i, j] = f_model * ey[i] * ex[j] * vf[i, j]
+        mx, my, _, _, _, _ = _fixed_point(
+            model,
+            vf,
+            edges,
+            u,
+            x,
+            y,
+            psf,
+            n2,
+            inv_gain,
+            nw,
+            2,
+            1e-7,
+            h + 0.5,
+            f_model,
+            ex,
+            ey,
+            True,
+        )
+        x, y = 2.0 * x - mx, 2.0 * y - my
+    bits = FLAG_NOT_CONVERGED if active else 0
+    if failed:
+        bits |= FLAG_FAILED
+    var_x = var_y = width = np.nan
+    if full:
+        var_x, var_y, sws, m2 = _sandwich(d, vf, edges, u, x, y, psf, n2, gain, flux, nw, bufs)
+        if not (sws > 0 and flux > 0):
+            bits |= FLAG_FAILED
+        width = width_from_moment(m2, psf)
+    return (np.nan if failed else x), y, flux, n_iter, bits, var_x, var_y, width
+
+
+@numba.njit(**_JIT)
+def _work_buffers(s):  # pragma: no cover - compiled
+    """Work arrays of :func:`_measure_star` for stamps of size ``s``."""
+    e = np.empty((10, s))
+    ex, ey = np.empty(s), np.empty(s)
+    bufs = (ex, e[0], e[1], ey, e[2], e[3], e[4], e[5], e[6], e[7], e[8], e[9])
+    return ex, ey, np.empty((s, s)), bufs
+
+
+@numba.njit(**_JIT)
 def _measure_stars(
     data,
     valid,
@@ -220,94 +306,122 @@ def _measure_stars(
     phase,
     out,
 ):  # pragma: no cover - compiled
-    """IWCoG of every stamp of a stack into ``out`` (8, N).
+    """IWCoG of every stamp of a stack into ``out`` (8, N) (:func:`_measure_star`).
 
     Rows of ``out``: dx (NaN where failed), dy, flux, n_iter, flags
     (``FLAG_NOT_CONVERGED``, ``FLAG_FAILED``), var_x, var_y, width.
-    ``full`` False stops after the fixed point (rows 5-7 untouched).  With
-    ``phase`` the sub-pixel-phase bias is removed: the same iteration runs
-    (2 steps) on the noiseless model placed at the result, and its offset is
-    subtracted.
+    ``full`` False stops after the fixed point (rows 5-7 untouched).
     """
     n, s = data.shape[0], data.shape[1]
     h = s // 2
     u = np.arange(-h, h + 1).astype(np.float64)
     edges = np.arange(-h, h + 2).astype(np.float64) - 0.5
-    ex = np.empty(s)
-    ey = np.empty(s)
-    model = np.empty((s, s))
-    e = np.empty((10, s))
-    bufs = (ex, e[0], e[1], ey, e[2], e[3], e[4], e[5], e[6], e[7], e[8], e[9])
-    inv_gain = 1.0 / gain
+    work = _work_buffers(s)
     vf = np.empty((s, s))
     for k in range(n):
-        d, v = data[k], valid[k]
-        for i in range(s):
-            for j in range(s):
-                vf[i, j] = 1.0 if v[i, j] else 0.0
-        if has_start:
-            x0, y0 = _finite(start_x[k]), _finite(start_y[k])
-        else:
-            x0, y0 = _start(d, h)
-        f0 = _matched_flux(d, v, edges, x0, y0, psf[k], ex, ey)
-        x, y, flux, n_iter, active, failed = _fixed_point(
-            d,
+        x, y, flux, n_iter, bits, var_x, var_y, width = _measure_star(
+            data[k],
+            valid[k],
             vf,
             edges,
             u,
-            x0,
-            y0,
             psf[k],
             noise2[k],
-            inv_gain,
-            nw,
+            gain,
+            start_x[k],
+            start_y[k],
+            has_start,
             max_iter,
             tol,
-            h - 0.5,
-            f0,
-            ex,
-            ey,
-            True,
+            nw,
+            full,
+            phase,
+            work,
         )
-        if full and phase:
-            f_model = max(_finite(flux), 0.0)
-            fill_fractions_tabulated(edges, x, psf[k], ex)
-            fill_fractions_tabulated(edges, y, psf[k], ey)
-            for i in range(s):
-                for j in range(s):
-                    model[i, j] = f_model * ey[i] * ex[j] * vf[i, j]
-            mx, my, _, _, _, _ = _fixed_point(
-                model,
-                vf,
-                edges,
-                u,
-                x,
-                y,
-                psf[k],
-                noise2[k],
-                inv_gain,
-                nw,
-                2,
-                1e-7,
-                h + 0.5,
-                f_model,
-                ex,
-                ey,
-                True,
-            )
-            x, y = 2.0 * x - mx, 2.0 * y - my
-        bits = FLAG_NOT_CONVERGED if active else 0
-        if failed:
-            bits |= FLAG_FAILED
+        out[0, k], out[1, k], out[2, k], out[3, k], out[4, k] = x, y, flux, n_iter, bits
         if full:
-            var_x, var_y, sws, m2 = _sandwich(
-                d, vf, edges, u, x, y, psf[k], noise2[k], gain, flux, nw, bufs
-            )
-            if not (sws > 0 and flux > 0):
-                bits |= FLAG_FAILED
-            out[5, k], out[6, k], out[7, k] = var_x, var_y, width_from_moment(m2, psf[k])
-        out[0, k] = np.nan if failed else x
-        out[1, k], out[2, k], out[3, k], out[4, k] = y, flux, n_iter, bits
+            out[5, k], out[6, k], out[7, k] = var_x, var_y, width
+
+
+@numba.njit(**_JIT)
+def measure_into(
+    data,
+    valid,
+    saturated,
+    x_img,
+    y_img,
+    shape,
+    noise2,
+    psf,
+    gain,
+    start,
+    settings,
+    stamp_of,
+    merge,
+    res,
+    flags,
+    n_iter,
+):  # pragma: no cover - compiled
+    """:func:`measure_iwcog` of the stamps ``data`` (T, S, S), the whole ending
+    (stamp flags, failed stars blanked) included, written into result arrays.
+
+    ``data[t]`` is a version of stamp ``k = stamp_of[t]`` (valid and saturated
+    pixels, centre ``x_img, y_img`` in an image of ``shape``, ``noise2``,
+    ``psf``, start ``start[:, k]`` unless NaN: from the central 3 x 3) and
+    its result goes to star ``k``: ``res`` (7, N) rows dx, dy, flux, width,
+    sigma, sigma_x, sigma_y, ``flags`` (the stamp's own with the method's),
+    ``n_iter``.  ``settings``: (max_iter, tol_px, noise_weighted,
+    correct_phase).  With ``merge`` a failed star that had a position keeps
+    its old values (the deblending's re-measurement).
+    """
+    max_iter, tol, nw, phase = settings
+    s = data.shape[1]
+    h = s // 2
+    u = np.arange(-h, h + 1).astype(np.float64)
+    edges = np.arange(-h, h + 2).astype(np.float64) - 0.5
+    work = _work_buffers(s)
+    vf = np.empty((s, s))
+    for t in range(data.shape[0]):
+        k = stamp_of[t]
+        x0, y0 = start[0, k], start[1, k]
+        has_start = not math.isnan(x0)
+        x, y, flux, its, bits, var_x, var_y, width = _measure_star(
+            data[t],
+            valid[k],
+            vf,
+            edges,
+            u,
+            psf[k],
+            noise2[k],
+            gain,
+            x0,
+            y0,
+            has_start,
+            max_iter,
+            tol,
+            nw,
+            True,
+            phase,
+            work,
+        )
+        bad, x, y, flux, width, sigma, sx, sy = finish_star(h, x, y, flux, width, var_x, var_y)
+        if merge and not math.isfinite(x) and math.isfinite(res[0, k]):
+            continue
+        bits |= stamp_flags(valid[k], saturated[k], x_img[k], y_img[k], shape[0], shape[1])
+        flags[k] = bits | FLAG_FAILED if bad else bits
+        n_iter[k] = its
+        res[0, k], res[1, k], res[2, k], res[3, k] = x, y, flux, width
+        res[4, k], res[5, k], res[6, k] = sigma, sx, sy
+
+
+# The float rows of :func:`measure_into`'s result, as MethodResult fields.
+_RESULT_ROWS = ("dx_px", "dy_px", "flux_adu", "width_px", "sigma_px", "sigma_x_px", "sigma_y_px")
+
+
+def _result(rows: NDArray, background: NDArray, flags: NDArray, n_iter: NDArray) -> MethodResult:
+    """A MethodResult of :func:`measure_into`'s arrays."""
+    fields = dict(zip(_RESULT_ROWS, rows, strict=True))
+    return MethodResult(**fields, background_adu=background, flags=flags, n_iter=n_iter)
 
 
 def _run(
@@ -370,8 +484,8 @@ def measure_iwcog(
     psf_sigma_px: NDArray | float,
     start: tuple[NDArray, NDArray] | None = None,
     gain_e_per_adu: float = 1.0,
-    max_iter: int = 12,
-    tol_px: float = 1e-4,
+    max_iter: int = _MAX_ITER,
+    tol_px: float = _TOL_PX,
     noise_weighted: bool = True,
     correct_phase: bool = True,
 ) -> MethodResult:
@@ -390,17 +504,71 @@ def measure_iwcog(
     uncertainty is the implicit-differentiation (sandwich) variance of the
     fixed point under the variance model.
     """
-    out, _ = _run(
-        stamps,
-        psf_sigma_px,
-        start,
-        gain_e_per_adu,
-        max_iter,
-        tol_px,
-        noise_weighted,
+    n = len(stamps)
+    res = np.full((7, n), np.nan)
+    flags = np.zeros(n, np.int64)
+    n_iter = np.zeros(n, np.int64)
+    if n:
+        first = np.full((2, n), np.nan)
+        if start is not None:
+            # NaN in ``first`` means "from the central 3 x 3": a given start's
+            # non-finite values become finite (numpy.nan_to_num) first.
+            first[:] = np.nan_to_num(np.asarray(start, dtype=np.float64))
+        settings = (int(max_iter), float(tol_px), bool(noise_weighted), bool(correct_phase))
+        measure_into(
+            np.ascontiguousarray(stamps.data, dtype=np.float64),
+            np.ascontiguousarray(stamps.valid),
+            np.ascontiguousarray(stamps.saturated),
+            np.asarray(stamps.x_px, dtype=np.int64),
+            np.asarray(stamps.y_px, dtype=np.int64),
+            tuple(int(v) for v in stamps._image_shape),
+            np.asarray(stamps.noise_adu, dtype=np.float64) ** 2,
+            per_star(psf_sigma_px, n),
+            float(gain_e_per_adu),
+            first,
+            settings,
+            np.arange(n),
+            False,
+            res,
+            flags,
+            n_iter,
+        )
+    return _result(res, stamps.background_adu.copy(), flags, n_iter)
+
+
+def remeasure_iwcog(
+    stamps: Stamps,
+    data: NDArray[np.float64],
+    targets: NDArray[np.int64],
+    res: MethodResult,
+    *,
+    psf_sigma_px: float,
+    gain_e_per_adu: float,
+) -> MethodResult:
+    """``res`` with the stars ``targets`` measured again (:func:`measure_iwcog`,
+    its defaults) on ``data``, new versions of their stamps (the deblending's
+    neighbour-subtracted ones); a failed star that had a position keeps its
+    old values."""
+    n = len(stamps)
+    rows = np.vstack([getattr(res, name) for name in _RESULT_ROWS])
+    flags, n_iter = res.flags.astype(np.int64), res.n_iter.astype(np.int64)
+    measure_into(
+        np.ascontiguousarray(data, dtype=np.float64),
+        np.ascontiguousarray(stamps.valid),
+        np.ascontiguousarray(stamps.saturated),
+        np.asarray(stamps.x_px, dtype=np.int64),
+        np.asarray(stamps.y_px, dtype=np.int64),
+        tuple(int(v) for v in stamps._image_shape),
+        np.asarray(stamps.noise_adu, dtype=np.float64) ** 2,
+        per_star(psf_sigma_px, n),
+        float(gain_e_per_adu),
+        np.full((2, n), np.nan),
+        (_MAX_ITER, _TOL_PX, True, True),
+        np.asarray(targets, dtype=np.int64),
         True,
-        correct_phase,
+        rows,
+        flags,
+        n_iter,
     )
-    flags = stamps.base_flags() | out[4].astype(np.int64)
-    n_iter = out[3].astype(np.int64)
-    return finish_result(stamps, out[0], out[1], out[2], out[7], out[5], out[6], flags, n_iter)
+    background = res.background_adu.copy()
+    return _result(rows, background, flags, n_iter)

@@ -297,39 +297,57 @@ def finish_result(
 
 
 @numba.njit(cache=True, nogil=True)
+def finish_star(h, dx, dy, flux, width, var_x, var_y):  # pragma: no cover - compiled
+    """:func:`finish_result` of one star: ``(failed, dx, dy, flux, width, sigma,
+    sigma_x, sigma_y)``, the values NaN where it failed (off its stamp of
+    half-size ``h``, or no finite, positive variance)."""
+    bad = not (math.isfinite(dx) and math.isfinite(dy))
+    bad = bad or abs(dx) > h or abs(dy) > h
+    bad = bad or not (math.isfinite(var_x) and math.isfinite(var_y))
+    bad = bad or var_x <= 0 or var_y <= 0
+    if bad:
+        nan = math.nan
+        return True, nan, nan, nan, nan, nan, nan, nan
+    sx, sy = math.sqrt(var_x), math.sqrt(var_y)
+    return False, dx, dy, flux, width, math.sqrt(0.5 * (sx * sx + sy * sy)), sx, sy
+
+
+@numba.njit(cache=True, nogil=True)
 def _finish(h, dx, dy, flux, width, var_x, var_y, flags, out):  # pragma: no cover - compiled
     """:func:`finish_result` per star; rows of ``out``: dx, dy, flux, width, sigma,
     sigma_x, sigma_y."""
     for k in range(dx.size):
-        bad = not (math.isfinite(dx[k]) and math.isfinite(dy[k]))
-        bad = bad or abs(dx[k]) > h or abs(dy[k]) > h
-        bad = bad or not (math.isfinite(var_x[k]) and math.isfinite(var_y[k]))
-        bad = bad or var_x[k] <= 0 or var_y[k] <= 0
+        bad, x, y, f, w, sigma, sx, sy = finish_star(
+            h, dx[k], dy[k], flux[k], width[k], var_x[k], var_y[k]
+        )
         if bad:
             flags[k] |= FLAG_FAILED
-            out[:, k] = np.nan
-            continue
-        sx, sy = math.sqrt(var_x[k]), math.sqrt(var_y[k])
-        out[0, k], out[1, k], out[2, k], out[3, k] = dx[k], dy[k], flux[k], width[k]
-        out[4, k] = math.sqrt(0.5 * (sx * sx + sy * sy))
-        out[5, k], out[6, k] = sx, sy
+        out[0, k], out[1, k], out[2, k], out[3, k] = x, y, f, w
+        out[4, k], out[5, k], out[6, k] = sigma, sx, sy
+
+
+@numba.njit(cache=True, nogil=True)
+def stamp_flags(valid, saturated, x, y, rows, cols):  # pragma: no cover - compiled
+    """One stamp's (S, S) flags: saturated pixel, reaching the border of the
+    ``rows x cols`` image (centre ``x, y``), invalid pixel inside the image."""
+    s = valid.shape[0]
+    h = s // 2
+    f = 0
+    for i in range(s):
+        r = y + i - h
+        for j in range(s):
+            c = x + j - h
+            if saturated[i, j]:
+                f |= FLAG_SATURATED
+            if r < 0 or r >= rows or c < 0 or c >= cols:
+                f |= FLAG_EDGE
+            elif not valid[i, j]:
+                f |= FLAG_MASKED_PIXELS
+    return f
 
 
 @numba.njit(cache=True, nogil=True)
 def _base_flags(valid, saturated, x, y, rows, cols, out):  # pragma: no cover - compiled
     """Per stamp: saturated pixel, reaching the border, invalid pixel inside the image."""
-    s = valid.shape[1]
-    h = s // 2
     for k in range(x.size):
-        f = 0
-        for i in range(s):
-            r = y[k] + i - h
-            for j in range(s):
-                c = x[k] + j - h
-                if saturated[k, i, j]:
-                    f |= FLAG_SATURATED
-                if r < 0 or r >= rows or c < 0 or c >= cols:
-                    f |= FLAG_EDGE
-                elif not valid[k, i, j]:
-                    f |= FLAG_MASKED_PIXELS
-        out[k] = f
+        out[k] = stamp_flags(valid[k], saturated[k], x[k], y[k], rows, cols)
