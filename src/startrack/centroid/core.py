@@ -277,20 +277,9 @@ def _cut_stamps(pix: _Pixels, bkg: Background, cand: _Candidates, half_px: int) 
     return stamps
 
 
-def _measure(
-    config: MethodConfig, stamps: Stamps, prior: MethodResult | None = None
-) -> tuple[MethodResult, NDArray[np.bool_] | None]:
-    """Centroids of the stamps' stars; with ``prior`` (a previous pass over the
-    first stars), only the new stars are measured.
-
-    Returns the result and which stars are new (None without ``prior``).
-    """
-    if prior is None:
-        return config.run(stamps), None
-    # Keep the previous pass's results; measure only the new candidates (they
-    # start unsubtracted in the deblending).
-    fresh = np.arange(len(stamps)) >= prior.dx_px.size
-    return prior.concat(config.run(stamps.select(fresh))), fresh
+def _measure(config: MethodConfig, stamps: Stamps) -> MethodResult:
+    """Centroids of the stamps' stars (the configured method)."""
+    return config.run(stamps)
 
 
 def _add_residual_stars(
@@ -325,21 +314,27 @@ def _add_residual_stars(
         np.concatenate([extra, np.full(n_new, FLAG_BLENDED, dtype=np.int64)]),
         np.concatenate([cand.mask_peak, np.zeros(n_new, dtype=bool)]),
     )
-    fresh_cand = cand.select(np.arange(len(cand)) >= n_old)
-    stamps = stamps.concat(_cut_stamps(pix, bkg, fresh_cand, stamps.half_px))
+    # Only the new candidates are measured; the previous round's results stay
+    # (the new ones start unsubtracted in the deblending).
+    new_stamps = _cut_stamps(pix, bkg, cand.select(slice(n_old, None)), stamps.half_px)
+    first = res.concat(_measure(config, new_stamps))
+    stamps = stamps.concat(new_stamps)
+    fresh = np.arange(len(stamps)) >= n_old
     pairs = close_pairs(stamps, psf)
-    first, fresh = _measure(config, stamps, prior=res)
     res = deblend_neighbours(first, stamps, config, fresh=fresh, pairs=pairs)
-    det = cand.det
-    snr = optimal_snr(res.flux_adu, np.full(len(det), psf), stamps.noise_adu, gain)
-    peak_excess = det.peak_adu - stamps.background_adu
+    # The new candidates' verdicts (views of their rows only).
+    new = slice(n_old, None)
+    det, noise = cand.det.select(new), stamps.noise_adu[new]
+    snr = optimal_snr(res.flux_adu[new], np.full(n_new, psf), noise, gain)
+    peak_excess = det.peak_adu - stamps.background_adu[new]
     sharp = sharp_mask(det, psf, saturation_adu=pix.saturation_adu)
     significant = (
         (snr >= threshold_sigma)
-        & (np.hypot(res.dx_px, res.dy_px) <= 1.0)
-        & (peak_excess >= 2.0 * stamps.noise_adu)
+        & (np.hypot(res.dx_px[new], res.dy_px[new]) <= 1.0)
+        & (peak_excess >= 2.0 * noise)
     )
-    drop = fresh & (sharp | ~significant)
+    drop = np.zeros(len(stamps), dtype=bool)
+    drop[new] = sharp | ~significant
     if drop.any():
         res, pairs = undo_dropped(config, stamps, first, res, fresh, drop, pairs)
         keep = ~drop
@@ -495,7 +490,7 @@ def find_stars(
         cog_threshold_sigma=cog_threshold_sigma,
     )
     stamps = _cut_stamps(pix, bkg, cand, stamp_half_px(psf_sigma_px))
-    res, _ = _measure(config, stamps)
+    res = _measure(config, stamps)
     pairs = close_pairs(stamps, psf_sigma_px)
     res = deblend_neighbours(res, stamps, config, pairs=pairs)
     if deblend_residuals and max_stars is None:
