@@ -249,38 +249,23 @@ def residual_candidates(
         Indices of the stars in whose stamps they were found.
     """
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
-    n = stamps.data.shape[0]
-    x = stamps.x_px + res.dx_px
-    y = stamps.y_px + res.dy_px
-    ok = np.isfinite(x) & np.isfinite(y) & (res.flux_adu > 0)
-    if not ok.any():
-        return empty
     h = stamps.half_px
     if pairs is None:
         pairs = close_pairs(stamps, psf_sigma_px)
-    a = np.concatenate([np.arange(n), pairs[:, 0], pairs[:, 1]])
-    b = np.concatenate([np.arange(n), pairs[:, 1], pairs[:, 0]])
-    use = ok[b]
-    a, b = a[use], b[use]
-    # Each star's own measured width where it has one: a bright star's wings
-    # must not leave a ring of residual "stars" when the frame's PSF differs.
-    width = np.where(np.isfinite(res.width_px) & (res.width_px > 0.3), res.width_px, psf_sigma_px)
-    bad_star = ~ok | (stamps.saturated.reshape(n, -1).any(axis=1))
-    peaks = np.empty((2, n))
-    residual_peaks(
+    peaks = np.empty((2, len(stamps)))
+    ok = residual_peaks(
         stamps.data,
         stamps.valid,
-        bad_star,
+        stamps.saturated,
         stamps.noise_adu,
-        res.dx_px,
-        res.dy_px,
-        a,
         stamps.x_px.astype(np.float64),
         stamps.y_px.astype(np.float64),
-        x[b],
-        y[b],
-        res.flux_adu[b],
-        width[b],
+        res.dx_px,
+        res.dy_px,
+        res.flux_adu,
+        res.width_px,
+        float(psf_sigma_px),
+        pairs,
         float(gain),
         peaks,
     )
@@ -293,7 +278,9 @@ def residual_candidates(
     ny = stamps.y_px[hit] + iy + 1 - h
     # Drop duplicates (found from two stamps) and anything near a known star.
     order = np.argsort(-zmax[hit])
-    keep = distinct_candidates(nx[order], ny[order], x[ok], y[ok])
+    x = stamps.x_px[ok] + res.dx_px[ok]
+    y = stamps.y_px[ok] + res.dy_px[ok]
+    keep = distinct_candidates(nx[order], ny[order], x, y)
     keep = order[keep]
     return nx[keep].astype(np.int64), ny[keep].astype(np.int64), hit[keep]
 

@@ -85,19 +85,20 @@ def subtract_models(
 
 @numba.njit(**_JIT)
 def residual_peaks(
-    data, valid, bad_star, noise, dx, dy, a, x_img, y_img, x_b, y_b, flux_b, sigma_b, gain, out
+    data, valid, saturated, noise, x_img, y_img, dx, dy, flux, width, psf, pairs, gain, out
 ):  # pragma: no cover - compiled
     """The most significant residual peak of each stamp: ``out`` (2, N) = (z, flat index).
 
-    The models of the pairs ``(a[k], b)`` (star b at image ``x_b, y_b`` with
-    ``flux_b, sigma_b``, drawn on stamp ``a[k]``; a star's own model
-    included) are summed per stamp; the residual and the model are
+    The models of every measured star (finite position ``x_img + dx``,
+    ``y_img + dy``, positive ``flux``; its own ``width`` where finite and
+    above 0.3 px, else ``psf``) are summed on its own stamp and on those of
+    its close ``pairs`` (both ways); the residual and the model are
     binomial-filtered over the stamp's inside, and ``z = r_f / (6 sqrt(var))``
     with ``var = n^2 + model / g``.  Only where the model is well inside the
     stamp, away from the star's own centre (closer than 1.5 px is
     unresolved), and clearly above the model's own imperfections (10 % of
-    the local model); ``-inf`` (index -1) for stars in ``bad_star``.
-    Indices are flat over the ``(S - 2)^2`` inside.
+    the local model); ``-inf`` (index -1) for stars without a measurement
+    or with a saturated pixel.  Indices are flat over the ``(S - 2)^2`` inside.
     """
     n, s = data.shape[0], data.shape[1]
     h = s // 2
@@ -106,20 +107,20 @@ def residual_peaks(
     ey = np.empty(s)
     model = np.zeros((n, s, s))
     all_valid = np.ones((s, s), np.bool_)
-    for k in range(a.size):
-        i = a[k]
-        _add_model(
-            model[i],
-            edges,
-            x_b[k] - x_img[i],
-            y_b[k] - y_img[i],
-            flux_b[k],
-            sigma_b[k],
-            1.0,
-            all_valid,
-            ex,
-            ey,
-        )
+    ok = np.empty(n, np.bool_)
+    for k in range(n):
+        ok[k] = math.isfinite(x_img[k] + dx[k]) and math.isfinite(y_img[k] + dy[k])
+        ok[k] = ok[k] and flux[k] > 0
+    # A star's own model first, then the pairs one way, then the other.
+    for side in range(-1, 2):
+        for m in range(n if side < 0 else pairs.shape[0]):
+            i, j = (m, m) if side < 0 else (pairs[m, side], pairs[m, 1 - side])
+            if not ok[j]:
+                continue
+            w = width[j] if math.isfinite(width[j]) and width[j] > 0.3 else psf
+            cx = (x_img[j] + dx[j]) - x_img[i]
+            cy = (y_img[j] + dy[j]) - y_img[i]
+            _add_model(model[i], edges, cx, cy, flux[j], w, 1.0, all_valid, ex, ey)
     resid = np.empty((s, s))
     v = np.empty(s)
     rf = np.empty((s - 2, s - 2))
@@ -127,7 +128,11 @@ def residual_peaks(
     for k in range(n):
         out[0, k] = -np.inf
         out[1, k] = -1.0
-        if bad_star[k]:
+        bad = not ok[k]
+        for i in range(s):
+            for j in range(s):
+                bad = bad or saturated[k, i, j]
+        if bad:
             continue
         for i in range(s):
             for j in range(s):
@@ -147,6 +152,7 @@ def residual_peaks(
                 if z > out[0, k]:
                     out[0, k] = z
                     out[1, k] = i * (s - 2) + j
+    return ok
 
 
 @numba.njit(**_JIT)
