@@ -188,3 +188,63 @@ def test_neighbour_pairs_match_numpy(second):
     assert 0 < m < 2 * len(pairs)
     np.testing.assert_array_equal(a[:m], wa)
     np.testing.assert_array_equal(b[:m], wb)
+
+
+def test_faint_companion_found_in_the_residual_and_deblended(star_image):
+    """A star 40x fainter 3.4 px from a bright one (SNR ~30, no saddle of its
+    own): found by the residual search, and both positions within their
+    reported uncertainty (radial error / sigma is Rayleigh under honest
+    sigmas: beyond 4 with probability 3e-4 per star)."""
+    from startrack.centroid import FLAG_BLENDED, find_stars
+
+    xs, ys = np.array([40.2, 43.6]), np.array([40.7, 40.9])
+    found = 0
+    for seed in range(12):
+        img = star_image((80, 80), xs, ys, [60000.0, 1500.0], 1.0, rng=seed)
+        t = find_stars(img)
+        d = np.hypot(t["x_px"][:, None] - xs, t["y_px"][:, None] - ys)
+        j = d.argmin(axis=0)
+        if len(t) == 2 and d[j[1], 1] < 1.0:
+            found += 1
+            assert t.meta["n_residual_stars"] == 1
+            assert t["flags"][j[1]] & FLAG_BLENDED
+            assert np.all(d[j, [0, 1]] < 4.0 * t["sigma_px"][j])
+    assert found >= 8
+
+
+def test_remeasure_iwcog_on_clean_stamps_merges_into_result(star_image):
+    """The deblending's re-measurement: stamps contaminated by a neighbour are
+    measured (biased); their clean versions re-measured into the result give
+    the true positions (noiseless IWCoG with the phase correction: exact to
+    ~1e-3 px), the other stars stay as they were, and a stamp on which the
+    measurement fails keeps the star's old values."""
+    from startrack.centroid.iwcog import measure_iwcog, remeasure_iwcog
+    from startrack.centroid.stamps import extract_stamps
+
+    xs, ys = np.array([20.3, 50.7, 80.1]), np.array([30.6, 29.8, 31.4])
+    clean = star_image((60, 110), xs, ys, [9000.0, 7000.0, 8000.0], 1.0, noise=False)
+    dirty = clean + star_image((60, 110), xs + 2.5, ys, [4000.0] * 3, 1.0, noise=False)
+    dirty -= 20.0  # one background only
+    cut = {
+        name: extract_stamps(
+            img,
+            np.rint(xs),
+            np.rint(ys),
+            4,
+            background_adu=np.full(3, 20.0),
+            noise_adu=np.full(3, 5.0),
+        )
+        for name, img in (("clean", clean), ("dirty", dirty))
+    }
+    res = measure_iwcog(cut["dirty"], psf_sigma_px=1.0)
+    assert np.all(np.abs(res.dx_px - (xs - np.rint(xs))) > 0.05)  # pulled by the neighbour
+    data = cut["clean"].data[[0, 2]].copy()
+    data[1] = 0.0  # star 2: nothing left to measure, the measurement fails
+    out = remeasure_iwcog(
+        cut["dirty"], data, np.array([0, 2]), res, psf_sigma_px=1.0, gain_e_per_adu=1.0
+    )
+    assert out.dx_px[0] == pytest.approx(xs[0] - 20.0, abs=2e-3)
+    assert out.dy_px[0] == pytest.approx(ys[0] - 31.0, abs=2e-3)
+    for name in ("dx_px", "dy_px", "flux_adu", "sigma_px", "flags", "n_iter"):
+        np.testing.assert_array_equal(getattr(out, name)[1:], getattr(res, name)[1:])
+    assert out.flux_adu[0] == pytest.approx(9000.0, rel=1e-3)
