@@ -424,6 +424,26 @@ def _result(rows: NDArray, background: NDArray, flags: NDArray, n_iter: NDArray)
     return MethodResult(**fields, background_adu=background, flags=flags, n_iter=n_iter)
 
 
+def _measure_stamps(stamps, data, psf_sigma_px, gain_e_per_adu, start, settings, *into) -> None:
+    """:func:`measure_into` of the stamps' arrays (``data`` for their pixels);
+    ``into``: its ``(stamp_of, merge, res, flags, n_iter)``."""
+    n = len(stamps)
+    measure_into(
+        np.ascontiguousarray(data, dtype=np.float64),
+        np.ascontiguousarray(stamps.valid),
+        np.ascontiguousarray(stamps.saturated),
+        np.asarray(stamps.x_px, dtype=np.int64),
+        np.asarray(stamps.y_px, dtype=np.int64),
+        tuple(int(v) for v in stamps._image_shape),
+        np.asarray(stamps.noise_adu, dtype=np.float64) ** 2,
+        per_star(psf_sigma_px, n),
+        float(gain_e_per_adu),
+        start,
+        settings,
+        *into,
+    )
+
+
 def _run(
     stamps: Stamps,
     psf_sigma_px: NDArray | float,
@@ -515,24 +535,10 @@ def measure_iwcog(
             # non-finite values become finite (numpy.nan_to_num) first.
             first[:] = np.nan_to_num(np.asarray(start, dtype=np.float64))
         settings = (int(max_iter), float(tol_px), bool(noise_weighted), bool(correct_phase))
-        measure_into(
-            np.ascontiguousarray(stamps.data, dtype=np.float64),
-            np.ascontiguousarray(stamps.valid),
-            np.ascontiguousarray(stamps.saturated),
-            np.asarray(stamps.x_px, dtype=np.int64),
-            np.asarray(stamps.y_px, dtype=np.int64),
-            tuple(int(v) for v in stamps._image_shape),
-            np.asarray(stamps.noise_adu, dtype=np.float64) ** 2,
-            per_star(psf_sigma_px, n),
-            float(gain_e_per_adu),
-            first,
-            settings,
-            np.arange(n),
-            False,
-            res,
-            flags,
-            n_iter,
-        )
+        _measure_stamps(
+            stamps, stamps.data, psf_sigma_px, gain_e_per_adu, first, settings,
+            np.arange(n), False, res, flags, n_iter,
+        )  # fmt: skip
     return _result(res, stamps.background_adu.copy(), flags, n_iter)
 
 
@@ -552,23 +558,12 @@ def remeasure_iwcog(
     n = len(stamps)
     rows = np.vstack([getattr(res, name) for name in _RESULT_ROWS])
     flags, n_iter = res.flags.astype(np.int64), res.n_iter.astype(np.int64)
-    measure_into(
-        np.ascontiguousarray(data, dtype=np.float64),
-        np.ascontiguousarray(stamps.valid),
-        np.ascontiguousarray(stamps.saturated),
-        np.asarray(stamps.x_px, dtype=np.int64),
-        np.asarray(stamps.y_px, dtype=np.int64),
-        tuple(int(v) for v in stamps._image_shape),
-        np.asarray(stamps.noise_adu, dtype=np.float64) ** 2,
-        per_star(psf_sigma_px, n),
-        float(gain_e_per_adu),
-        np.full((2, n), np.nan),
-        (_MAX_ITER, _TOL_PX, True, True),
-        np.asarray(targets, dtype=np.int64),
-        True,
-        rows,
-        flags,
-        n_iter,
-    )
+    start = np.full((2, n), np.nan)
+    settings = (_MAX_ITER, _TOL_PX, True, True)
+    stamp_of = np.asarray(targets, dtype=np.int64)
+    _measure_stamps(
+        stamps, data, psf_sigma_px, gain_e_per_adu, start, settings,
+        stamp_of, True, rows, flags, n_iter,
+    )  # fmt: skip
     background = res.background_adu.copy()
     return _result(rows, background, flags, n_iter)
