@@ -12,7 +12,10 @@ from implicit differentiation of the fixed point (the sandwich variance)
 The kernels (numba, one star at a time, the separable profiles ``E(u)``
 from :func:`startrack.pixel_gaussian.fill_fractions_tabulated`): :func:`_fixed_point`
 the iteration, :func:`_sandwich` the variance and the width moment,
-:func:`_measure_stars` the whole measurement of a stack of stamps.
+:func:`_measure_star` the whole measurement of one star, :func:`measure_into`
+that of a stack of stamps with the method's ending (stamp flags, failed stars
+blanked) written straight into the result arrays (the deblending's
+re-measurement merges into them).
 """
 
 from __future__ import annotations
@@ -290,60 +293,6 @@ def _work_buffers(s):  # pragma: no cover - compiled
 
 
 @numba.njit(**_JIT)
-def _measure_stars(
-    data,
-    valid,
-    noise2,
-    psf,
-    gain,
-    start_x,
-    start_y,
-    has_start,
-    max_iter,
-    tol,
-    nw,
-    full,
-    phase,
-    out,
-):  # pragma: no cover - compiled
-    """IWCoG of every stamp of a stack into ``out`` (8, N) (:func:`_measure_star`).
-
-    Rows of ``out``: dx (NaN where failed), dy, flux, n_iter, flags
-    (``FLAG_NOT_CONVERGED``, ``FLAG_FAILED``), var_x, var_y, width.
-    ``full`` False stops after the fixed point (rows 5-7 untouched).
-    """
-    n, s = data.shape[0], data.shape[1]
-    h = s // 2
-    u = np.arange(-h, h + 1).astype(np.float64)
-    edges = np.arange(-h, h + 2).astype(np.float64) - 0.5
-    work = _work_buffers(s)
-    vf = np.empty((s, s))
-    for k in range(n):
-        x, y, flux, n_iter, bits, var_x, var_y, width = _measure_star(
-            data[k],
-            valid[k],
-            vf,
-            edges,
-            u,
-            psf[k],
-            noise2[k],
-            gain,
-            start_x[k],
-            start_y[k],
-            has_start,
-            max_iter,
-            tol,
-            nw,
-            full,
-            phase,
-            work,
-        )
-        out[0, k], out[1, k], out[2, k], out[3, k], out[4, k] = x, y, flux, n_iter, bits
-        if full:
-            out[5, k], out[6, k], out[7, k] = var_x, var_y, width
-
-
-@numba.njit(**_JIT)
 def measure_into(
     data,
     valid,
@@ -371,10 +320,12 @@ def measure_into(
     its result goes to star ``k``: ``res`` (7, N) rows dx, dy, flux, width,
     sigma, sigma_x, sigma_y, ``flags`` (the stamp's own with the method's),
     ``n_iter``.  ``settings``: (max_iter, tol_px, noise_weighted,
-    correct_phase).  With ``merge`` a failed star that had a position keeps
-    its old values (the deblending's re-measurement).
+    correct_phase, full); ``full`` False stops after the fixed point (dx NaN
+    where it failed, the uncertainty rows NaN, no ending).  With ``merge`` a
+    failed star that had a position keeps its old values (the deblending's
+    re-measurement).
     """
-    max_iter, tol, nw, phase = settings
+    max_iter, tol, nw, phase, full = settings
     s = data.shape[1]
     h = s // 2
     u = np.arange(-h, h + 1).astype(np.float64)
@@ -400,11 +351,13 @@ def measure_into(
             max_iter,
             tol,
             nw,
-            True,
+            full,
             phase,
             work,
         )
-        bad, x, y, flux, width, sigma, sx, sy = finish_star(h, x, y, flux, width, var_x, var_y)
+        bad, sigma, sx, sy = False, np.nan, np.nan, np.nan
+        if full:
+            bad, x, y, flux, width, sigma, sx, sy = finish_star(h, x, y, flux, width, var_x, var_y)
         if merge and not math.isfinite(x) and math.isfinite(res[0, k]):
             continue
         bits |= stamp_flags(valid[k], saturated[k], x_img[k], y_img[k], shape[0], shape[1])
@@ -444,45 +397,6 @@ def _measure_stamps(stamps, data, psf_sigma_px, gain_e_per_adu, start, settings,
     )
 
 
-def _run(
-    stamps: Stamps,
-    psf_sigma_px: NDArray | float,
-    start: tuple[NDArray, NDArray] | None,
-    gain_e_per_adu: float,
-    max_iter: int,
-    tol_px: float,
-    noise_weighted: bool,
-    full: bool,
-    correct_phase: bool = True,
-) -> tuple[NDArray, NDArray]:
-    """The compiled measurement of all stamps: ``(out (10, N), psf (N,))``."""
-    n = stamps.data.shape[0]
-    psf = per_star(psf_sigma_px, n)
-    out = np.zeros((8, n))
-    if n == 0:
-        return out, psf
-    has_start = start is not None
-    sx = np.asarray(start[0], dtype=float) if has_start else np.zeros(n)
-    sy = np.asarray(start[1], dtype=float) if has_start else np.zeros(n)
-    _measure_stars(
-        np.ascontiguousarray(stamps.data, dtype=np.float64),
-        np.ascontiguousarray(stamps.valid),
-        np.ascontiguousarray(stamps.noise_adu**2, dtype=np.float64),
-        psf,
-        float(gain_e_per_adu),
-        np.ascontiguousarray(sx),
-        np.ascontiguousarray(sy),
-        has_start,
-        int(max_iter),
-        float(tol_px),
-        bool(noise_weighted),
-        bool(full),
-        bool(correct_phase),
-        out,
-    )
-    return out, psf
-
-
 def iwcog_positions(
     stamps: Stamps, *, psf_sigma_px: NDArray | float, gain_e_per_adu: float, max_iter: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
@@ -492,7 +406,13 @@ def iwcog_positions(
     No sub-pixel-phase correction and no uncertainties: the cheap inner step
     of iterative deblending, where only the neighbours' model positions matter.
     """
-    out, _ = _run(stamps, psf_sigma_px, None, gain_e_per_adu, max_iter, 1e-4, True, False)
+    n = len(stamps)
+    out = np.full((7, n), np.nan)
+    settings = (int(max_iter), _TOL_PX, True, False, False)
+    _measure_stamps(
+        stamps, stamps.data, psf_sigma_px, gain_e_per_adu, np.full((2, n), np.nan), settings,
+        np.arange(n), False, out, np.zeros(n, np.int64), np.zeros(n, np.int64),
+    )  # fmt: skip
     dx, dy, flux = out[0], out[1], out[2]
     bad = ~np.isfinite(dx) | ~(flux > 0)
     return np.where(bad, np.nan, dx), np.where(bad, np.nan, dy), flux
@@ -534,7 +454,7 @@ def measure_iwcog(
             # NaN in ``first`` means "from the central 3 x 3": a given start's
             # non-finite values become finite (numpy.nan_to_num) first.
             first[:] = np.nan_to_num(np.asarray(start, dtype=np.float64))
-        settings = (int(max_iter), float(tol_px), bool(noise_weighted), bool(correct_phase))
+        settings = (int(max_iter), float(tol_px), bool(noise_weighted), bool(correct_phase), True)
         _measure_stamps(
             stamps, stamps.data, psf_sigma_px, gain_e_per_adu, first, settings,
             np.arange(n), False, res, flags, n_iter,
@@ -559,7 +479,7 @@ def remeasure_iwcog(
     rows = np.vstack([getattr(res, name) for name in _RESULT_ROWS])
     flags, n_iter = res.flags.astype(np.int64), res.n_iter.astype(np.int64)
     start = np.full((2, n), np.nan)
-    settings = (_MAX_ITER, _TOL_PX, True, True)
+    settings = (_MAX_ITER, _TOL_PX, True, True, True)
     stamp_of = np.asarray(targets, dtype=np.int64)
     _measure_stamps(
         stamps, data, psf_sigma_px, gain_e_per_adu, start, settings,
