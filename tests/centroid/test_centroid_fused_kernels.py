@@ -240,9 +240,7 @@ def test_remeasure_iwcog_on_clean_stamps_merges_into_result(star_image):
     assert np.all(np.abs(res.dx_px - (xs - np.rint(xs))) > 0.05)  # pulled by the neighbour
     data = cut["clean"].data[[0, 2]].copy()
     data[1] = 0.0  # star 2: nothing left to measure, the measurement fails
-    out = remeasure_iwcog(
-        cut["dirty"], data, np.array([0, 2]), res, psf_sigma_px=1.0, gain_e_per_adu=1.0
-    )
+    out = remeasure_iwcog(res, cut["dirty"], np.array([0, 2]), data, 1.0, 1.0)
     assert out.dx_px[0] == pytest.approx(xs[0] - 20.0, abs=2e-3)
     assert out.dy_px[0] == pytest.approx(ys[0] - 31.0, abs=2e-3)
     for name in ("dx_px", "dy_px", "flux_adu", "sigma_px", "flags", "n_iter"):

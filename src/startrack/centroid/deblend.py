@@ -187,7 +187,7 @@ def _deblend_bare(res, stamps, config, a, b, targets, unsure, n_pass) -> MethodR
     if config.method == "iwcog":
         # Measured and merged in one compiled loop, straight into the result.
         psf, gain = config.psf_sigma_px, config.gain_e_per_adu
-        return remeasure_iwcog(stamps, data, targets, out, psf_sigma_px=psf, gain_e_per_adu=gain)
+        return remeasure_iwcog(out, stamps, targets, data, psf, gain)
     again = config.run(stamps.select(targets, data=data), out.select(targets))
     return _merge(out, targets, again)
 

@@ -463,14 +463,9 @@ def measure_iwcog(
 
 
 def remeasure_iwcog(
-    stamps: Stamps,
-    data: NDArray[np.float64],
-    targets: NDArray[np.int64],
-    res: MethodResult,
-    *,
-    psf_sigma_px: float,
-    gain_e_per_adu: float,
-) -> MethodResult:
+    res: MethodResult, stamps: Stamps, targets: NDArray[np.int64], data: NDArray[np.float64], /,
+    psf_sigma_px: float, gain_e_per_adu: float,
+) -> MethodResult:  # fmt: skip
     """``res`` with the stars ``targets`` measured again (:func:`measure_iwcog`,
     its defaults) on ``data``, new versions of their stamps (the deblending's
     neighbour-subtracted ones); a failed star that had a position keeps its
