@@ -14,7 +14,6 @@ Two steps of :func:`~startrack.centroid.core.find_stars`:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -25,15 +24,17 @@ from startrack.centroid.deblend_kernels import (
     CONVERGED_PX,
     bare_passes,
     distinct_candidates,
+    neighbour_pairs,
     pairs_within,
     quantile_linear,
     residual_peaks,
     subtract_models,
 )
 from startrack.centroid.detect import Detections
+from startrack.centroid.iwcog import remeasure_iwcog
 from startrack.centroid.methods import MethodConfig
 from startrack.centroid.sharpness import neighbour_ratios
-from startrack.centroid.stamps import PIXEL_VAR, MethodResult, Stamps
+from startrack.centroid.stamps import PIXEL_VAR, RESULT_FIELDS, MethodResult, Stamps
 
 __all__ = [
     "append_candidates",
@@ -63,12 +64,13 @@ def close_pairs(stamps: Stamps, psf_sigma_px: float) -> NDArray[np.int64]:
 def _merge(out: MethodResult, targets: NDArray, again: MethodResult) -> MethodResult:
     """``out`` with the stars ``targets`` replaced by ``again`` (where ``again``
     failed and ``out`` had a position, the old values stay)."""
-    keep_old = ~np.isfinite(again.dx_px) & np.isfinite(out.dx_px[targets])
+    new = np.isfinite(again.dx_px) | ~np.isfinite(out.dx_px[targets])
+    into, rows = targets[new], np.flatnonzero(new)
     fields = {}
-    for f in dataclasses.fields(MethodResult):
-        arr = getattr(out, f.name).copy()
-        arr[targets] = np.where(keep_old, arr[targets], getattr(again, f.name))
-        fields[f.name] = arr
+    for name in RESULT_FIELDS:
+        arr = getattr(out, name).copy()
+        arr[into] = getattr(again, name)[rows]
+        fields[name] = arr
     return MethodResult(**fields)
 
 
@@ -113,27 +115,30 @@ def deblend_neighbours(
         pairs = close_pairs(stamps, psf_sigma_px)
     if pairs.size == 0:
         return res
-    a = np.concatenate([pairs[:, 0], pairs[:, 1]])  # stamp that receives the model
-    b = np.concatenate([pairs[:, 1], pairs[:, 0]])  # star that is subtracted
-    # Only neighbours that matter: their model somewhere in the stamp exceeds
-    # half the pixel noise (a faint star 7 px away changes nothing).
-    fb = np.where(np.isfinite(res.flux_adu[b]), np.maximum(res.flux_adu[b], 0.0), 0.0)
-    xb = np.where(np.isfinite(x[b]), x[b], stamps.x_px[b]) - stamps.x_px[a]
-    yb = np.where(np.isfinite(y[b]), y[b], stamps.y_px[b]) - stamps.y_px[a]
-    se = math.sqrt(psf_sigma_px**2 + PIXEL_VAR)
-    gap2 = (
-        np.maximum(np.abs(xb) - stamps.half_px, 0.0) ** 2
-        + np.maximum(np.abs(yb) - stamps.half_px, 0.0) ** 2
-    )
-    peak_in_stamp = fb / (2.0 * math.pi * se**2) * np.exp(-0.5 * gap2 / se**2)
+    # Only neighbours that matter (see :func:`neighbour_pairs`); a second
+    # round (``fresh``: the others were deblended already) only deblends
+    # pairs with a new candidate and affords more passes (few stars).
     is_new = np.zeros(res.dx_px.size, dtype=bool) if fresh is None else fresh
-    matter = (peak_in_stamp > 0.5 * stamps.noise_adu[a]) | is_new[a] | is_new[b]
+    a = np.empty(2 * len(pairs), np.int64)  # stamp that receives the model
+    b = np.empty(2 * len(pairs), np.int64)  # star that is subtracted
+    m = neighbour_pairs(
+        pairs,
+        stamps.x_px,
+        stamps.y_px,
+        res.dx_px,
+        res.dy_px,
+        res.flux_adu,
+        stamps.noise_adu,
+        float(stamps.half_px),
+        math.sqrt(psf_sigma_px**2 + PIXEL_VAR),
+        is_new,
+        fresh is not None,
+        a,
+        b,
+    )
     if fresh is not None:
-        # Second round: the others were deblended already; only pairs with a
-        # new candidate change (few stars: afford more passes).
-        matter &= is_new[a] | is_new[b]
         n_pass *= 2
-    a, b = a[matter], b[matter]
+    a, b = a[:m], b[:m]
     if a.size == 0:
         return res
     targets = np.unique(a)
@@ -179,8 +184,11 @@ def _deblend_bare(res, stamps, config, a, b, targets, unsure, n_pass) -> MethodR
         data,
     )
     out = res.select(slice(None), dx_px=dx, dy_px=dy, flux_adu=flux)
-    sub = stamps.select(targets, data=data)
-    again = config.run(sub, out.select(targets) if config.method == "gauss" else None)
+    if config.method == "iwcog":
+        # Measured and merged in one compiled loop, straight into the result.
+        psf, gain = config.psf_sigma_px, config.gain_e_per_adu
+        return remeasure_iwcog(out, stamps, targets, data, psf, gain)
+    again = config.run(stamps.select(targets, data=data), out.select(targets))
     return _merge(out, targets, again)
 
 
@@ -241,38 +249,23 @@ def residual_candidates(
         Indices of the stars in whose stamps they were found.
     """
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
-    n = stamps.data.shape[0]
-    x = stamps.x_px + res.dx_px
-    y = stamps.y_px + res.dy_px
-    ok = np.isfinite(x) & np.isfinite(y) & (res.flux_adu > 0)
-    if not ok.any():
-        return empty
     h = stamps.half_px
     if pairs is None:
         pairs = close_pairs(stamps, psf_sigma_px)
-    a = np.concatenate([np.arange(n), pairs[:, 0], pairs[:, 1]])
-    b = np.concatenate([np.arange(n), pairs[:, 1], pairs[:, 0]])
-    use = ok[b]
-    a, b = a[use], b[use]
-    # Each star's own measured width where it has one: a bright star's wings
-    # must not leave a ring of residual "stars" when the frame's PSF differs.
-    width = np.where(np.isfinite(res.width_px) & (res.width_px > 0.3), res.width_px, psf_sigma_px)
-    bad_star = ~ok | (stamps.saturated.reshape(n, -1).any(axis=1))
-    peaks = np.empty((2, n))
-    residual_peaks(
+    peaks = np.empty((2, len(stamps)))
+    ok = residual_peaks(
         stamps.data,
         stamps.valid,
-        bad_star,
+        stamps.saturated,
         stamps.noise_adu,
-        res.dx_px,
-        res.dy_px,
-        a,
         stamps.x_px.astype(np.float64),
         stamps.y_px.astype(np.float64),
-        x[b],
-        y[b],
-        res.flux_adu[b],
-        width[b],
+        res.dx_px,
+        res.dy_px,
+        res.flux_adu,
+        res.width_px,
+        float(psf_sigma_px),
+        pairs,
         float(gain),
         peaks,
     )
@@ -285,7 +278,9 @@ def residual_candidates(
     ny = stamps.y_px[hit] + iy + 1 - h
     # Drop duplicates (found from two stamps) and anything near a known star.
     order = np.argsort(-zmax[hit])
-    keep = distinct_candidates(nx[order], ny[order], x[ok], y[ok])
+    x = stamps.x_px[ok] + res.dx_px[ok]
+    y = stamps.y_px[ok] + res.dy_px[ok]
+    keep = distinct_candidates(nx[order], ny[order], x, y)
     keep = order[keep]
     return nx[keep].astype(np.int64), ny[keep].astype(np.int64), hit[keep]
 

@@ -6,6 +6,7 @@
   deblending with the bare IWCoG fixed point;
 * :func:`residual_peaks` -- per stamp, the most significant peak of the
   filtered residual (stamp minus every model) away from the star itself;
+* :func:`neighbour_pairs` -- the close pairs whose models matter to each other;
 * :func:`quantile_linear` -- numpy's default (linear) quantile of a sample;
 * :func:`pairs_within` -- the stamps close enough to reach each other (a
   sweep along x: a few hundred stars cost less than building a k-d tree).
@@ -26,6 +27,7 @@ __all__ = [
     "CONVERGED_PX",
     "bare_passes",
     "distinct_candidates",
+    "neighbour_pairs",
     "pairs_within",
     "quantile_linear",
     "residual_peaks",
@@ -83,19 +85,20 @@ def subtract_models(
 
 @numba.njit(**_JIT)
 def residual_peaks(
-    data, valid, bad_star, noise, dx, dy, a, x_img, y_img, x_b, y_b, flux_b, sigma_b, gain, out
+    data, valid, saturated, noise, x_img, y_img, dx, dy, flux, width, psf, pairs, gain, out
 ):  # pragma: no cover - compiled
     """The most significant residual peak of each stamp: ``out`` (2, N) = (z, flat index).
 
-    The models of the pairs ``(a[k], b)`` (star b at image ``x_b, y_b`` with
-    ``flux_b, sigma_b``, drawn on stamp ``a[k]``; a star's own model
-    included) are summed per stamp; the residual and the model are
+    The models of every measured star (finite position ``x_img + dx``,
+    ``y_img + dy``, positive ``flux``; its own ``width`` where finite and
+    above 0.3 px, else ``psf``) are summed on its own stamp and on those of
+    its close ``pairs`` (both ways); the residual and the model are
     binomial-filtered over the stamp's inside, and ``z = r_f / (6 sqrt(var))``
     with ``var = n^2 + model / g``.  Only where the model is well inside the
     stamp, away from the star's own centre (closer than 1.5 px is
     unresolved), and clearly above the model's own imperfections (10 % of
-    the local model); ``-inf`` (index -1) for stars in ``bad_star``.
-    Indices are flat over the ``(S - 2)^2`` inside.
+    the local model); ``-inf`` (index -1) for stars without a measurement
+    or with a saturated pixel.  Indices are flat over the ``(S - 2)^2`` inside.
     """
     n, s = data.shape[0], data.shape[1]
     h = s // 2
@@ -104,20 +107,20 @@ def residual_peaks(
     ey = np.empty(s)
     model = np.zeros((n, s, s))
     all_valid = np.ones((s, s), np.bool_)
-    for k in range(a.size):
-        i = a[k]
-        _add_model(
-            model[i],
-            edges,
-            x_b[k] - x_img[i],
-            y_b[k] - y_img[i],
-            flux_b[k],
-            sigma_b[k],
-            1.0,
-            all_valid,
-            ex,
-            ey,
-        )
+    ok = np.empty(n, np.bool_)
+    for k in range(n):
+        ok[k] = math.isfinite(x_img[k] + dx[k]) and math.isfinite(y_img[k] + dy[k])
+        ok[k] = ok[k] and flux[k] > 0
+    # A star's own model first, then the pairs one way, then the other.
+    for side in range(-1, 2):
+        for m in range(n if side < 0 else pairs.shape[0]):
+            i, j = (m, m) if side < 0 else (pairs[m, side], pairs[m, 1 - side])
+            if not ok[j]:
+                continue
+            w = width[j] if math.isfinite(width[j]) and width[j] > 0.3 else psf
+            cx = (x_img[j] + dx[j]) - x_img[i]
+            cy = (y_img[j] + dy[j]) - y_img[i]
+            _add_model(model[i], edges, cx, cy, flux[j], w, 1.0, all_valid, ex, ey)
     resid = np.empty((s, s))
     v = np.empty(s)
     rf = np.empty((s - 2, s - 2))
@@ -125,7 +128,11 @@ def residual_peaks(
     for k in range(n):
         out[0, k] = -np.inf
         out[1, k] = -1.0
-        if bad_star[k]:
+        bad = not ok[k]
+        for i in range(s):
+            for j in range(s):
+                bad = bad or saturated[k, i, j]
+        if bad:
             continue
         for i in range(s):
             for j in range(s):
@@ -145,6 +152,40 @@ def residual_peaks(
                 if z > out[0, k]:
                     out[0, k] = z
                     out[1, k] = i * (s - 2) + j
+    return ok
+
+
+@numba.njit(**_JIT)
+def neighbour_pairs(
+    pairs, x_img, y_img, dx, dy, flux, noise, half, se, is_new, second_round, a, b
+):  # pragma: no cover - compiled
+    """The directed pairs ``(a[k], b[k])`` of :func:`~startrack.centroid.deblend.close_pairs`
+    ``pairs`` whose star ``b`` matters to stamp ``a``; returns how many.
+
+    Star ``b`` (at ``x_img + dx``, ``y_img + dy`` with ``flux``; at its
+    stamp centre without a position) matters when its model's peak inside
+    stamp ``a`` (half-size ``half``, effective PSF sigma ``se``) exceeds half
+    the pixel noise (a faint star 7 px away changes nothing), or when either
+    star ``is_new``; with ``second_round``, only pairs with a new star.
+    The pairs ``(i, j)`` come first, then ``(j, i)``.
+    """
+    m = 0
+    norm = 2.0 * math.pi * se**2
+    for side in range(2):
+        for p in range(pairs.shape[0]):
+            i, j = pairs[p, side], pairs[p, 1 - side]
+            new = is_new[i] or is_new[j]
+            if second_round and not new:
+                continue
+            fb = max(flux[j], 0.0) if math.isfinite(flux[j]) else 0.0
+            xj, yj = x_img[j] + dx[j], y_img[j] + dy[j]
+            xb = (xj if math.isfinite(xj) else float(x_img[j])) - x_img[i]
+            yb = (yj if math.isfinite(yj) else float(y_img[j])) - y_img[i]
+            gap2 = max(abs(xb) - half, 0.0) ** 2 + max(abs(yb) - half, 0.0) ** 2
+            if new or fb / norm * math.exp(-0.5 * gap2 / se**2) > 0.5 * noise[i]:
+                a[m], b[m] = i, j
+                m += 1
+    return m
 
 
 @numba.njit(**_JIT)

@@ -23,6 +23,7 @@ from startrack.pixel_gaussian import pixel_fractions
 
 __all__ = [
     "PIXEL_VAR",
+    "RESULT_FIELDS",
     "MethodResult",
     "Stamps",
     "extract_stamps",
@@ -37,16 +38,12 @@ __all__ = [
 PIXEL_VAR = 1.0 / 12.0
 
 
-def _select_fields(obj, keep, changes: dict) -> dict:
-    """Every array field of a dataclass indexed by ``keep`` (``changes`` used as given)."""
-    out = {}
-    for f in dataclasses.fields(obj):
-        if f.name in changes:
-            continue
-        value = getattr(obj, f.name)
-        if isinstance(value, np.ndarray):
-            out[f.name] = value[keep]
-    return {**out, **changes}
+def _select_fields(obj, names: tuple[str, ...], keep, changes: dict) -> dict:
+    """The array fields ``names`` of a dataclass indexed by ``keep`` (``changes``
+    used as given)."""
+    out = {name: getattr(obj, name)[keep] for name in names if name not in changes}
+    out.update(changes)
+    return out
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -107,16 +104,16 @@ class Stamps:
 
     def select(self, keep: NDArray, **changes) -> Stamps:
         """The stamps ``keep`` (boolean mask or indices); ``changes`` replace fields as given."""
-        return dataclasses.replace(self, **_select_fields(self, keep, changes))
+        fields = {"half_px": self.half_px, "_image_shape": self._image_shape}
+        return Stamps(**fields, **_select_fields(self, _STAMP_ARRAYS, keep, changes))
 
     def concat(self, other: Stamps) -> Stamps:
         """These stamps followed by ``other``'s (same size and image)."""
         fields = {
-            f.name: np.concatenate([getattr(self, f.name), getattr(other, f.name)])
-            for f in dataclasses.fields(self)
-            if isinstance(getattr(self, f.name), np.ndarray)
+            name: np.concatenate([getattr(self, name), getattr(other, name)])
+            for name in _STAMP_ARRAYS
         }
-        return dataclasses.replace(self, **fields)
+        return Stamps(**fields, half_px=self.half_px, _image_shape=self._image_shape)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -153,16 +150,24 @@ class MethodResult:
 
     def select(self, keep: NDArray, **changes) -> MethodResult:
         """The stars ``keep`` (boolean mask or indices); ``changes`` replace fields as given."""
-        return MethodResult(**_select_fields(self, keep, changes))
+        return MethodResult(**_select_fields(self, RESULT_FIELDS, keep, changes))
 
     def concat(self, other: MethodResult) -> MethodResult:
         """This result followed by ``other``'s stars."""
         return MethodResult(
             **{
-                f.name: np.concatenate([getattr(self, f.name), getattr(other, f.name)])
-                for f in dataclasses.fields(self)
+                name: np.concatenate([getattr(self, name), getattr(other, name)])
+                for name in RESULT_FIELDS
             }
         )
+
+
+#: The per-star fields of :class:`MethodResult`, in order.
+RESULT_FIELDS = tuple(f.name for f in dataclasses.fields(MethodResult))
+# The per-star array fields of :class:`Stamps` (the others describe all of them).
+_STAMP_ARRAYS = tuple(
+    f.name for f in dataclasses.fields(Stamps) if f.name not in ("half_px", "_image_shape")
+)
 
 
 def per_star(value: NDArray | float, n: int) -> NDArray[np.float64]:
@@ -292,39 +297,57 @@ def finish_result(
 
 
 @numba.njit(cache=True, nogil=True)
+def finish_star(h, dx, dy, flux, width, var_x, var_y):  # pragma: no cover - compiled
+    """:func:`finish_result` of one star: ``(failed, dx, dy, flux, width, sigma,
+    sigma_x, sigma_y)``, the values NaN where it failed (off its stamp of
+    half-size ``h``, or no finite, positive variance)."""
+    bad = not (math.isfinite(dx) and math.isfinite(dy))
+    bad = bad or abs(dx) > h or abs(dy) > h
+    bad = bad or not (math.isfinite(var_x) and math.isfinite(var_y))
+    bad = bad or var_x <= 0 or var_y <= 0
+    if bad:
+        nan = math.nan
+        return True, nan, nan, nan, nan, nan, nan, nan
+    sx, sy = math.sqrt(var_x), math.sqrt(var_y)
+    return False, dx, dy, flux, width, math.sqrt(0.5 * (sx * sx + sy * sy)), sx, sy
+
+
+@numba.njit(cache=True, nogil=True)
 def _finish(h, dx, dy, flux, width, var_x, var_y, flags, out):  # pragma: no cover - compiled
     """:func:`finish_result` per star; rows of ``out``: dx, dy, flux, width, sigma,
     sigma_x, sigma_y."""
     for k in range(dx.size):
-        bad = not (math.isfinite(dx[k]) and math.isfinite(dy[k]))
-        bad = bad or abs(dx[k]) > h or abs(dy[k]) > h
-        bad = bad or not (math.isfinite(var_x[k]) and math.isfinite(var_y[k]))
-        bad = bad or var_x[k] <= 0 or var_y[k] <= 0
+        bad, x, y, f, w, sigma, sx, sy = finish_star(
+            h, dx[k], dy[k], flux[k], width[k], var_x[k], var_y[k]
+        )
         if bad:
             flags[k] |= FLAG_FAILED
-            out[:, k] = np.nan
-            continue
-        sx, sy = math.sqrt(var_x[k]), math.sqrt(var_y[k])
-        out[0, k], out[1, k], out[2, k], out[3, k] = dx[k], dy[k], flux[k], width[k]
-        out[4, k] = math.sqrt(0.5 * (sx * sx + sy * sy))
-        out[5, k], out[6, k] = sx, sy
+        out[0, k], out[1, k], out[2, k], out[3, k] = x, y, f, w
+        out[4, k], out[5, k], out[6, k] = sigma, sx, sy
+
+
+@numba.njit(cache=True, nogil=True)
+def stamp_flags(valid, saturated, x, y, rows, cols):  # pragma: no cover - compiled
+    """One stamp's (S, S) flags: saturated pixel, reaching the border of the
+    ``rows x cols`` image (centre ``x, y``), invalid pixel inside the image."""
+    s = valid.shape[0]
+    h = s // 2
+    f = 0
+    for i in range(s):
+        r = y + i - h
+        for j in range(s):
+            c = x + j - h
+            if saturated[i, j]:
+                f |= FLAG_SATURATED
+            if r < 0 or r >= rows or c < 0 or c >= cols:
+                f |= FLAG_EDGE
+            elif not valid[i, j]:
+                f |= FLAG_MASKED_PIXELS
+    return f
 
 
 @numba.njit(cache=True, nogil=True)
 def _base_flags(valid, saturated, x, y, rows, cols, out):  # pragma: no cover - compiled
     """Per stamp: saturated pixel, reaching the border, invalid pixel inside the image."""
-    s = valid.shape[1]
-    h = s // 2
     for k in range(x.size):
-        f = 0
-        for i in range(s):
-            r = y[k] + i - h
-            for j in range(s):
-                c = x[k] + j - h
-                if saturated[k, i, j]:
-                    f |= FLAG_SATURATED
-                if r < 0 or r >= rows or c < 0 or c >= cols:
-                    f |= FLAG_EDGE
-                elif not valid[k, i, j]:
-                    f |= FLAG_MASKED_PIXELS
-        out[k] = f
+        out[k] = stamp_flags(valid[k], saturated[k], x[k], y[k], rows, cols)
