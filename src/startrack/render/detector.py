@@ -9,7 +9,12 @@ Per pixel, in this order (Janesick, *Photon Transfer*, ch. 2 and 5):
    ``1 + dsnu_rms * N(0, 1)`` (clipped at 0), with a fraction of hot pixels at
    ``hot_pixel_dark_e_per_s``;
 3. charge ``Q = Poisson(S) + Poisson(D)`` (each term deterministic when its
-   shot noise is off), plus cosmic-ray deposits, clipped at the full well;
+   shot noise is off), plus cosmic-ray deposits, held by the well
+   (:meth:`Detector.collect_charge`): clipped at the full well, or with
+   ``bloom_fraction > 0`` that fraction of the charge above it spilling
+   along the column (CCD blooming), and with ``nonlinearity_at_full_well = b``
+   the quadratic response ``Q (1 - b Q / FW)`` (``b`` the fractional deficit
+   at the full well ``FW``);
 4. read-out ``Q + N(0, read_noise_e^2)`` (the read noise optionally varying
    across the frame, ``read_noise_gradient``) plus the read-out pattern: a
    fixed offset per column (``column_noise_e``, from ``sensor_seed``) and a
@@ -37,6 +42,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -78,6 +84,46 @@ def _with_gradient(
     fx = gx * (np.arange(w, dtype=np.float32) - (w - 1) / 2) / w
     fy = gy * (np.arange(h, dtype=np.float32) - (h - 1) / 2) / h
     return (np.float32(value) * (1.0 + fy[:, None] + fx[None, :])).clip(0).astype(np.float32)
+
+
+@numba.njit(cache=True)
+def _spill(q, r, c, step, charge_e, full_e):  # pragma: no cover (compiled)
+    """Top up the pixels of column ``c`` from row ``r + step`` on; the charge left, e-."""
+    j = r + step
+    while charge_e > 0.0 and 0 <= j < q.shape[0]:
+        room = full_e - q[j, c]
+        if room > 0.0:
+            take = min(room, charge_e)
+            q[j, c] += take
+            charge_e -= take
+        j += step
+    return charge_e
+
+
+@numba.njit(cache=True)
+def _bloom_columns(q: NDArray[np.float64], full_e: float, fraction: float) -> float:
+    """Spill ``fraction`` of each pixel's charge above ``full_e`` along its column, in place.
+
+    Column by column, top to bottom: a pixel above the full well keeps
+    ``full_e``; ``fraction`` of its excess is split in halves that walk up and
+    down the column, each topping up every pixel below the full well in turn
+    (a CCD's charge overflowing into its column neighbours: the barrier
+    between the pixels of a column is lower than between columns); the rest
+    (an anti-blooming drain's share) and whatever walks off the column's ends
+    are lost.  Returns the charge lost off the ends, e-.
+    """
+    h, w = q.shape
+    lost = 0.0
+    for c in range(w):
+        for r in range(h):
+            excess = q[r, c] - full_e
+            if excess <= 0.0:
+                continue
+            q[r, c] = full_e
+            up = 0.5 * fraction * excess
+            down = fraction * excess - up
+            lost += _spill(q, r, c, -1, up, full_e) + _spill(q, r, c, 1, down, full_e)
+    return lost
 
 
 @dataclass(frozen=True)
@@ -159,6 +205,17 @@ class Detector:
     exact_threshold_e : float
         Pixels where a star contributes more than this (e-) are drawn exactly
         (Poisson + normal) even when the background is Gaussian (default 0.5).
+    bloom_fraction : float
+        Fraction of the charge above the full well that spills into the
+        pixels above and below in the column (CCD blooming: 1 keeps all the
+        charge until the column's ends; default 0: off, all of it drained,
+        as an anti-blooming drain does, i.e. the plain clip).  Needs
+        ``full_well_e``.
+    nonlinearity_at_full_well : float
+        Fractional response deficit at the full well ``b``: a pixel of charge
+        ``Q`` reads ``Q (1 - b Q / full_well_e)`` (the quadratic
+        non-linearity of a photon-transfer curve; 0-0.5, the response stays
+        monotonic; default 0: linear).  Needs ``full_well_e``.
     fast_normals : bool
         Draw the per-pixel normals by the compiled ziggurat inside the fused
         read-out (:mod:`~startrack.render.ziggurat`, default True, about 4x
@@ -190,6 +247,8 @@ class Detector:
     vignetting: tuple[float, ...] = ()
     gaussian_max_skew: float = 0.1
     exact_threshold_e: float = 0.5
+    bloom_fraction: float = 0.0
+    nonlinearity_at_full_well: float = 0.0
     fast_normals: bool = True
 
     def __post_init__(self) -> None:
@@ -251,6 +310,13 @@ class Detector:
         if not all(math.isfinite(a) for a in vig):
             raise ConfigError(f"vignetting must be finite coefficients, got {self.vignetting!r}")
         set_("vignetting", vig)
+        for name, high in (("bloom_fraction", 1.0), ("nonlinearity_at_full_well", 0.5)):
+            value = _check(name, getattr(self, name))
+            if value > high:
+                raise ConfigError(f"{name} must be within [0, {high:g}], got {value!r}")
+            if value > 0 and self.full_well_e is None:
+                raise ConfigError(f"{name} > 0 needs a full well (full_well_e), got None")
+            set_(name, value)
 
     # ------------------------------------------------------------- presets
     def replace(self, **changes: Any) -> Detector:
@@ -307,8 +373,53 @@ class Detector:
         if self.full_well_e is not None:
             limits.append(self.full_well_e)
         if self.max_adu is not None:
-            limits.append((self.max_adu + 0.5 - self.bias_adu) * self.gain_e_per_adu)
+            top_e = (self.max_adu + 0.5 - self.bias_adu) * self.gain_e_per_adu
+            b = self.nonlinearity_at_full_well
+            if b > 0:
+                # The charge whose response Q (1 - b Q / FW) reaches the ADC's top.
+                full = self.full_well_e
+                disc = 1.0 - 4.0 * b * top_e / full
+                top_e = math.inf if disc < 0 else full * (1 - math.sqrt(disc)) / (2 * b)
+            limits.append(top_e)
         return min(limits) if limits else math.inf
+
+    @property
+    def well_model(self) -> bool:
+        """Whether blooming or the non-linear response is on (the read-out is then exact)."""
+        return self.bloom_fraction > 0 or self.nonlinearity_at_full_well > 0
+
+    def collect_charge(
+        self, charge_e: NDArray[np.float64], shape: tuple[int, int] | None = None
+    ) -> NDArray[np.float64]:
+        """The charge the wells hold and read (e-): the full-well clip, blooming, non-linearity.
+
+        Parameters
+        ----------
+        charge_e : ndarray of float64
+            Collected charge per pixel, e- (flat).
+        shape : (int, int), optional
+            The frame's shape when ``charge_e`` is the whole frame (row-major);
+            blooming needs it (the columns).
+
+        Returns
+        -------
+        ndarray of float64
+            ``min(Q, FW)`` by default; with ``bloom_fraction`` the spilled
+            charge (:func:`_bloom_columns`); then ``Q (1 - b Q / FW)``.
+        """
+        full = self.full_well_e
+        if full is None:
+            return charge_e
+        if self.bloom_fraction > 0:
+            if shape is None or charge_e.size != shape[0] * shape[1]:
+                raise ValueError("blooming needs the whole frame's charge and its shape")
+            q = np.array(charge_e, np.float64).reshape(shape)
+            _bloom_columns(q, float(full), self.bloom_fraction)
+            q = q.ravel()
+        else:
+            q = np.minimum(charge_e, full)
+        b = self.nonlinearity_at_full_well
+        return q * (1.0 - (b / full) * q) if b > 0 else q
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -388,7 +499,9 @@ class Detector:
         adc = AdcTransfer.of(self)
         noisy = self.shot_noise or self.dark_shot_noise or self.read_noise_e > 0
         mode = bg.mode if noisy else "noiseless"
-        if mode == "exact":
+        if mode == "exact" or self.well_model:
+            # Blooming needs every pixel's charge before the read noise: the
+            # exact path forms it (the fused Gaussian kernel never does).
             offsets = None
             if rows_e is not None or cols_e is not None:
                 r = np.zeros(shape[0], np.float32) if rows_e is None else rows_e
@@ -428,11 +541,19 @@ class Detector:
         """Poisson charge, normal read noise, pixel by pixel over the frame."""
         flat = signal.ravel().astype(np.float64)
         read_n = rng.standard_normal(flat.shape) if self.read_noise_e > 0 else None
-        vals = exact_charge(self, bg, np.arange(flat.size), flat, read_n, rng)
+        extra = None
+        if cosmic and self.well_model:
+            # Deposits join the charge before the well: they bloom and read non-linearly.
+            idx = np.concatenate([c["_idx"] for c in cosmic])
+            weights = np.concatenate([c["_e"] for c in cosmic])
+            extra = np.bincount(idx, weights=weights, minlength=flat.size)
+        vals = exact_charge(
+            self, bg, np.arange(flat.size), flat, read_n, rng, extra_e=extra, shape=signal.shape
+        )
         if offsets_e is not None:
             vals = vals + offsets_e.ravel()
         out = (vals * adc.scale + adc.offset).astype(np.float32).reshape(signal.shape)
-        if cosmic:
+        if cosmic and extra is None:
             # Deposits add charge (already random); they saturate at the full well.
             top = adc.level(self.full_well_e)
             flat_out = out.ravel()

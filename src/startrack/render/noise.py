@@ -135,7 +135,8 @@ def background_model(det: Detector, shape: tuple[int, int], exposure_s: float) -
     var_max = _extreme(var_e, np.max)
     below_well = det.full_well_e is None or mean_max + 8 * math.sqrt(var_max) < det.full_well_e
     limit = det.gaussian_max_skew
-    if limit > 0 and below_well and skew_bg <= limit:
+    # Blooming and the non-linear response need the exact charge (Detector.read_out).
+    if limit > 0 and below_well and skew_bg <= limit and not det.well_model:
         mode = "gaussian" if skew_all <= limit else "gaussian-background"
     else:
         mode = "exact"
@@ -176,12 +177,16 @@ def exact_charge(
     rng: np.random.Generator,
     *,
     extra_e: NDArray | None = None,
+    shape: tuple[int, int] | None = None,
 ) -> NDArray[np.float64]:
     """Charge + read noise (e-) of the pixels ``idx`` (flat indices), drawn exactly.
 
     Poisson photo-charge (stars ``star_e`` + sky, through the PRNU) and dark
-    charge, clipped at the full well, plus the read noise (``bg.read_e``) times ``read_n``;
-    ``extra_e`` is charge added without shot noise (cosmic-ray deposits).
+    charge, held by the well (:meth:`~startrack.render.detector.Detector.collect_charge`:
+    the full-well clip, blooming along the columns when ``idx`` is the whole
+    frame of ``shape``, the non-linear response), plus the read noise
+    (``bg.read_e``) times ``read_n``; ``extra_e`` is charge added without shot
+    noise (cosmic-ray deposits).
     """
     fp = bg.pattern
     sky = bg.sky_e
@@ -198,8 +203,7 @@ def exact_charge(
         q = q + (rng.poisson(dark_i) if det.dark_shot_noise else dark_i)
     if extra_e is not None:
         q = q + extra_e
-    if det.full_well_e is not None:
-        q = np.minimum(q, det.full_well_e)
+    q = det.collect_charge(q, shape)
     if det.read_noise_e > 0 and read_n is not None:
         read = bg.read_e.ravel()[idx] if np.ndim(bg.read_e) else bg.read_e
         q = q + read * read_n
