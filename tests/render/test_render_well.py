@@ -122,15 +122,9 @@ def test_photon_transfer_curve_of_the_nonlinear_response(beta):
     # at 2 e-/ADU): mean and variance against the response and the delta method;
     # linear (beta 0) the PTC's slope is 1 / gain.
     gain, read, full = 2.0, 5.0, 20000.0
-    det = Detector.ideal().replace(
-        full_well_e=full,
-        shot_noise=True,
-        read_noise_e=read,
-        gain_e_per_adu=gain,
-        adc_bits=16,
-        bias_adu=200.0,
-        nonlinearity_at_full_well=beta,
-    )
+    sensor = {"full_well_e": full, "shot_noise": True, "read_noise_e": read}
+    adc = {"gain_e_per_adu": gain, "adc_bits": 16, "bias_adu": 200.0}
+    det = Detector.ideal().replace(**sensor, **adc, nonlinearity_at_full_well=beta)
     levels = np.array([1000.0, 5000.0, 10000.0, 16000.0])
     side = 256
     signal = np.repeat(levels, side)[:, None] * np.ones((1, side))
