@@ -161,25 +161,19 @@ def test_fitted_psf_sums_to_one_at_every_pixel_phase(frame_files):
     assert np.ptp(sums) <= 1e-4 and np.mean(sums) == pytest.approx(1.0, abs=1e-4)
 
 
+#: Frames per recovery fit: ~3000 isolated stars of SNR >= 30.  The pixel-phase
+#: warp (an exact degeneracy of the ePSF and the positions) is removed from the
+#: stars' phase distribution, whose sampling noise leaves ~1 / (pi sqrt(n)) px:
+#: 0.011 px with the ~800 stars of 8 frames (2.7-3.5 % of the optical spot's peak
+#: at its steep rim), 0.006 px with 32 frames (empirical.py's docstring).
+RECOVERY_FRAMES = 32
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [11, 21])
-@pytest.mark.parametrize(
-    "name",
-    [
-        "gaussian",
-        "moffat",
-        # Measured 3.3 % registered on both seeds (docs/render.md): the curvature penalty
-        # (chosen by cross-validation) flattens the sharp-edged spot's rim and
-        # interior ripple; not a translation (the best shift is < 0.002 px).
-        # Strict: a fix that reaches 2 % must say so.
-        pytest.param(
-            "optical",
-            marks=pytest.mark.xfail(strict=True, reason="3.3 % > 2 % (docs/render.md)"),
-        ),
-    ],
-)
+@pytest.mark.parametrize("name", ["gaussian", "moffat", "optical"])
 def test_empirical_psf_recovers_the_rendering_psf(seed_camera, name, seed):
-    # 8 frames of the default detector (full noise, PRNU, hot pixels): 290-850
+    # 32 frames of the default detector (full noise, PRNU, hot pixels): 1200-3100
     # isolated stars of SNR >= 30.  The issue's bound: the fitted effective PSF
     # within 2 % of the peak of the rendering one everywhere within 5 px, up to
     # the ePSF's conventions (origin and flux scale: _registered_max_residual).
@@ -189,10 +183,10 @@ def test_empirical_psf_recovers_the_rendering_psf(seed_camera, name, seed):
     # as photutils' EPSFBuilder normalises within its norm_radius.
     psf = RECOVERY_PSFS[name]
     renderer = Renderer(seed_camera, RenderConfig(psf=psf, exposure_s=0.2))
-    attitudes = random_attitudes(8, rng=seed)
-    frames = [renderer.render(attitudes[i], rng=seed + i) for i in range(8)]
+    attitudes = random_attitudes(RECOVERY_FRAMES, rng=seed)
+    frames = [renderer.render(attitudes[i], rng=seed + i) for i in range(RECOVERY_FRAMES)]
     result = fit_empirical_psf(frames)
-    assert result.n_stars.sum() >= 200
+    assert result.n_stars.sum() >= 1000
     radius = (result.size_px - 1) / 2.0
     g = np.arange(-radius, radius + 0.01, 0.1)
     gx, gy = np.meshgrid(g, g)

@@ -28,31 +28,44 @@ detector pixels.  Two builders (Anderson & King 2000's effective PSF):
   (1e2 of the data's weight) to weak (1e-2) over the passes: with a weak one
   from the start the PSF absorbs part of every star's initial position
   error and the alternation stalls (noiseless stars with 0.05 px start
-  errors: 2 % of the peak off, against 0.1 % annealed).  The last solve
-  uses the penalty two-fold cross-validation over the stars prefers (a
-  smooth PSF wants a strong one, a sharp-edged spot a weak one).  Shot
-  noise is weighted from the model, not the data.  Pixels off the model by
-  more than 5 sigma (cosmic rays, hot pixels) and stars fitting far worse
-  than the rest (unseen blends) are dropped, once the penalty is weak.
+  errors: 2 % of the peak off, against 0.1 % annealed).  Shot noise is
+  weighted from the model, not the data.  Pixels off the model by more
+  than 5 sigma (cosmic rays, hot pixels) and stars fitting far worse than
+  the rest (unseen blends) are dropped, once the penalty is weak.  Then the
+  pixel-phase warp is removed (:func:`_unwarp_phases`: the data cannot see
+  it, the stars' uniform sub-pixel phases can), twice alternating with the
+  star fits, and the last solve uses the penalty two-fold cross-validation
+  over the stars prefers (a smooth PSF wants a strong one, a sharp-edged
+  spot a weak one).
 * ``"epsfbuilder"`` -- photutils' ``EPSFBuilder`` (iterative stacking of the
   stars' residuals, each deposited at the nearest oversampled sample, with
   a smoothing kernel); slower, and no better here.
 
-Measured on 8 rendered frames of the default detector (largest difference
+The pixel-phase warp: an ePSF ``psi(u + w(frac u))`` warped periodically in
+the pixel phase, with every star moved to ``x + eps(frac x)`` to match,
+gives exactly the same pixels, so the fit cannot tell the two apart; the
+stars' first positions (``find_stars``' centroids, biased in the phase for
+a non-Gaussian spot) leave such a warp in, and the weak late penalty barely
+moves it (16 passes instead of 8: unchanged).  On the defocused spot it was
+the residual's floor: the fitted positions' error against the truth ran
++-0.015 px over the phase (808 stars), which the spot's steep rim (a
+gradient of ~1.5 peak/px) turns into 2.3 % of the peak, in a pattern with
+the pixel grid's 4-fold symmetry, and it did not fall with more stars
+(2.26 % with 3096 stars, 2.4 % at the penalty forced to 1e-3).  What fixes
+it is physics, not tuning: the stars' true phases are uniform, so the
+warp's first harmonic is the fitted phases' circular moment (shrunk by
+Wiener's factor against its sampling noise ``1/n``).  Its noise is
+``~1 / (pi sqrt(n))`` px, so it needs stars: 800 (8 frames) leave 0.011 px
+(no better than the warp itself), 3000 (32 frames) 0.006 px.
+
+Measured on rendered frames of the default detector (largest difference
 from the rendering effective PSF within 5 px, in units of its peak, at the
 best sub-pixel shift and flux scale: the ePSF's origin and scale are
 conventions the stars' positions and fluxes absorb; ``docs/render.md``): a
 Gaussian of sigma 1.2 px, a Moffat (FWHM 3 px, beta 4) and the default
-defocused optical PSF, seeds 11 and 21: the optical spot 3.3 % on both, above
-the issue's 2 %.  It is not a translation (the best shift is < 0.005 px),
-nor chiefly the positions' warp: with the true positions held, 3.9 % at
-the cross-validated penalty, 2.9 % / 1.9 % with the final penalty forced to
-1e-3 (noise then dominates: the two seeds' residual maps
-correlate at 0.35, against 0.94 with the cross-validated penalty).  What is
-left is the curvature penalty, which flattens the spot's sharp rim and
-interior ripple (the free fit with the final penalty forced to 1e-3: 2.8 %,
-seed 11), and the 4/px spline's own limit (0.9 % for the best fit of the
-spot); cross-validation prefers the stronger penalty.
+defocused optical PSF, seeds 11 and 21, 32 frames: the optical spot
+1.73 % / 1.58 % (3.28 % on both with 8 frames before the un-warping; 2.26 %
+with 32 frames and no un-warping), within the issue's 2 %.
 
 The result is a :class:`~startrack.render.psf.sampled.SampledPSF` (written by
 :func:`~startrack.render.psf.grid_file.write_psf_fits`, read back like any
@@ -68,13 +81,18 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.sparse
-import scipy.sparse.linalg
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from startrack.errors import ConfigError
-from startrack.render.psf.kernels import bspline3_weights
+from startrack.render.psf.epsf_solver import (
+    SplineSolver,
+    Stars,
+    evaluate_stars,
+    fit_stars,
+    knot_samples,
+    shift_coefficients,
+    star_model,
+)
 from startrack.render.psf.sampled import SampledPSF, half_max_width_px
 
 __all__ = ["BUILDERS", "EmpiricalPSF", "fit_empirical_psf", "select_psf_stars"]
@@ -83,6 +101,10 @@ __all__ = ["BUILDERS", "EmpiricalPSF", "fit_empirical_psf", "select_psf_stars"]
 BUILDERS = ("lsq", "epsfbuilder")
 _PASSES = 8
 _CLIP_SIGMA = 5.0
+# Pixel-phase un-warping (``_unwarp_phases``): rounds of un-warp, solve and star fits
+# before the final solve, and the harmonics of the warp it removes.
+_UNWARP_ROUNDS = 2
+_UNWARP_HARMONICS = 1
 # Outliers are clipped only once the penalty is this weak (``_fit_zone``).
 _CLIP_MAX_SMOOTHING = 0.1
 # Reference-point window, in units of the PSF's half-max-equivalent sigma.
@@ -141,22 +163,6 @@ def select_psf_stars(table: Any, *, size_px: int, min_snr: float, shape: tuple[i
     return np.flatnonzero(ok)
 
 
-@dataclass
-class _Stars:
-    """Cutouts of one zone: data and variance (N, S, S), pixel origins, fits."""
-
-    data: NDArray
-    var: NDArray
-    x0: NDArray  # cutout pixel [0, 0] in frame pixels
-    y0: NDArray
-    x: NDArray  # star centre relative to the cutout's pixel [0, 0]
-    y: NDArray
-    flux: NDArray
-    bkg: NDArray
-    noise2: NDArray  # background variance (N, S, S)
-    gain: NDArray  # (N,) e- per unit: the shot noise of a signal s is s / gain
-
-
 def _cutouts(prepared, size_px: int, min_snr: float, shape, n_zones: int) -> list[list]:
     zones: list[list] = [[] for _ in range(n_zones * n_zones)]
     h, w = shape
@@ -175,82 +181,16 @@ def _cutouts(prepared, size_px: int, min_snr: float, shape, n_zones: int) -> lis
     return zones
 
 
-def _spline_rows(x, y, size_px, oversampling, centre, m):
-    """Sparse design rows: every cutout pixel of every star as 16 B-spline taps.
-
-    Returns (rows, cols, weights) of the taps and a (N, S, S) validity mask
-    (False where the 4-tap support leaves the coefficient grid).
-    """
-    n = x.size
-    p = np.arange(size_px, dtype=float)
-    gx = (p[None, :] - x[:, None]) * oversampling + centre  # (N, S)
-    gy = (p[None, :] - y[:, None]) * oversampling + centre
-    fx, fy = np.floor(gx), np.floor(gy)
-    wx = np.stack(bspline3_weights_np(gx - fx), axis=-1)  # (N, S, 4)
-    wy = np.stack(bspline3_weights_np(gy - fy), axis=-1)
-    bx = fx.astype(np.int64) - 1
-    by = fy.astype(np.int64) - 1
-    okx = (bx >= 0) & (bx + 3 < m)
-    oky = (by >= 0) & (by + 3 < m)
-    valid = oky[:, :, None] & okx[:, None, :]  # (N, S_y, S_x)
-    taps = np.arange(4)
-    col = (by[:, :, None, None, None] + taps[None, None, None, :, None]) * m + (
-        bx[:, None, :, None, None] + taps[None, None, None, None, :]
-    )  # (N, Sy, Sx, 4, 4)
-    wt = wy[:, :, None, :, None] * wx[:, None, :, None, :]
-    return col.reshape(n, size_px, size_px, 16), wt.reshape(n, size_px, size_px, 16), valid
-
-
-def bspline3_weights_np(t: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-    """:func:`~startrack.render.psf.kernels.bspline3_weights` on arrays."""
-    return bspline3_weights.py_func(t)
-
-
-def _smoothness(m: int, free: NDArray) -> scipy.sparse.csr_matrix:
-    """Second differences of the coefficient grid along both axes (free coefficients)."""
-    d1 = scipy.sparse.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(m - 2, m))
-    eye = scipy.sparse.identity(m)
-    d = scipy.sparse.vstack([scipy.sparse.kron(eye, d1), scipy.sparse.kron(d1, eye)]).tocsc()
-    return d[:, free].tocsc()
-
-
-def _phase_sums(m: int, oversampling: int, free: NDArray) -> scipy.sparse.csr_matrix:
-    """Constraints ``G c = 0``: every pixel phase's lattice sum of coefficients equal.
-
-    The lattice sum ``sum_k E(k - phi)`` of a spline effective PSF is
-    ``sum_r C_r P_r(phi)`` with ``C_r`` the sum of the coefficients of residue
-    class ``r = (ix mod o, iy mod o)`` and ``sum_r P_r = 1``: all ``C_r``
-    equal makes it the same at every phase.  Rows: class ``r`` minus class 0.
-    """
-    o = oversampling
-    iy, ix = np.divmod(free, m)
-    cls = (iy % o) * o + (ix % o)
-    n_cls = o * o
-    if n_cls == 1:
-        return scipy.sparse.csr_matrix((0, free.size))
-    rows, cols, vals = [], [], []
-    j = np.arange(free.size)
-    for r in range(1, n_cls):
-        sel = cls == r
-        rows += [np.full(sel.sum(), r - 1), np.full((cls == 0).sum(), r - 1)]
-        cols += [j[sel], j[cls == 0]]
-        vals += [np.ones(sel.sum()), -np.ones((cls == 0).sum())]
-    return scipy.sparse.csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-        shape=(n_cls - 1, free.size),
-    )
-
-
-def _fit_zone(st: _Stars, size_px: int, oversampling: int) -> tuple[NDArray, NDArray, float]:
+def _fit_zone(st: Stars, size_px: int, oversampling: int) -> tuple[NDArray, NDArray, float]:
     """Least-squares effective PSF of one zone: (samples (M, M), kept-star mask, chi2)."""
-    solve = _Solver(size_px, oversampling)
+    solve = SplineSolver(size_px, oversampling)
     keep = np.ones(st.x.size, bool)
     pix_ok = np.ones(st.data.shape, bool)
     chi2 = math.nan
     for smoothing in _SMOOTHING:
         grid = _recentre(solve(st, pix_ok & keep[:, None, None], smoothing), st, solve)
-        _fit_stars(st, grid, size_px, oversampling, solve.centre, pix_ok & keep[:, None, None])
-        model = _model(st, grid, size_px, oversampling, solve.centre)
+        fit_stars(st, grid, size_px, oversampling, solve.centre, pix_ok & keep[:, None, None])
+        model = star_model(st, grid, size_px, oversampling, solve.centre)
         # Shot noise from the model, not the data: weights from the data favour
         # the pixels that fluctuate low (a Moffat's core 0.9 % of its peak high
         # against its wings, 8 frames).
@@ -267,67 +207,47 @@ def _fit_zone(st: _Stars, size_px: int, oversampling: int) -> tuple[NDArray, NDA
             keep &= per_star <= 3.0 * med + 1.0
         chi2 = float(z2[pix_ok & keep[:, None, None]].mean())
     use = pix_ok & keep[:, None, None]
+    for _ in range(_UNWARP_ROUNDS):
+        _unwarp_phases(st, keep)
+        grid = _recentre(solve(st, use, _SMOOTHING[-1]), st, solve)
+        fit_stars(st, grid, size_px, oversampling, solve.centre, use)
+    if _UNWARP_ROUNDS:
+        _unwarp_phases(st, keep)
     grid = _recentre(solve(st, use, _cross_validated_smoothing(st, use, solve)), st, solve)
-    return _samples(grid), keep, chi2
+    return knot_samples(grid), keep, chi2
 
 
-class _Solver:
-    """Weighted linear least-squares B-spline coefficients of one zone's stars.
+def _unwarp_phases(st: Stars, keep: NDArray) -> None:
+    """Remove the pixel-phase warp from the stars' positions: their phases made uniform.
 
-    The PSF vanishes outside the cutout's inscribed circle (free coefficients
-    inside it only); a curvature penalty (second differences along both
-    axes) relative to the data's weight fills what the stars constrain badly.
+    The ePSF and the positions are degenerate under any warp periodic in the
+    pixel phase (a star's position ``x + eps(frac x)`` and an ePSF
+    ``psi(u + w(frac u))`` give the same pixels), so the data cannot fix it;
+    what does is that the stars' true sub-pixel phases are uniform.  A warp
+    ``phi' = phi + eps(phi)`` makes ``<exp(2 pi i m phi')> = 2 pi i m
+    conj(eps_m)`` (first order), so its lowest harmonics are read off the
+    phases' circular moments and removed, per axis.
     """
-
-    def __init__(self, size_px: int, oversampling: int):
-        m = size_px * oversampling + 1
-        self.m, self.size_px, self.oversampling = m, size_px, oversampling
-        self.centre = (m - 1) / 2.0
-        self.gg = (np.arange(m) - self.centre) / oversampling  # px from the grid's centre
-        radius = (size_px - 1) / 2.0
-        free = (np.hypot(self.gg[:, None], self.gg[None, :]) <= radius).ravel()
-        self.free_idx = np.flatnonzero(free)
-        self.remap = np.full(m * m, -1, np.int64)
-        self.remap[self.free_idx] = np.arange(self.free_idx.size)
-        smooth = _smoothness(m, free)
-        self.reg = (smooth.T @ smooth).tocsc()
-        self.phase_sums = _phase_sums(m, oversampling, self.free_idx)
-
-    def __call__(self, st: _Stars, use: NDArray, smoothing: float) -> NDArray:
-        """Unit-flux coefficient grid (M, M) from the stars' pixels ``use``."""
-        m, o = self.m, self.oversampling
-        col, wt, valid = _spline_rows(st.x, st.y, self.size_px, o, self.centre, m)
-        use = valid & use
-        sig = np.sqrt(st.var)
-        rhs = ((st.data - st.bkg[:, None, None]) / sig)[use]
-        c = self.remap[col[use]]  # (R, 16); -1 outside the free disc
-        v = wt[use] * (st.flux[:, None, None, None] / sig[..., None])[use]
-        v[c < 0] = 0.0
-        rows = np.repeat(np.arange(rhs.size), 16)
-        a = scipy.sparse.csr_matrix(
-            (v.ravel(), (rows, np.maximum(c, 0).ravel())), shape=(rhs.size, self.free_idx.size)
-        )
-        # Normal equations (sparse, banded: a coefficient meets its 7x7 neighbours).
-        ata = (a.T @ a).tocsc()
-        lam2 = smoothing * ata.diagonal().mean() / max(self.reg.diagonal().mean(), 1e-300)
-        h = (ata + lam2 * self.reg).tocsc()
-        g = self.phase_sums * math.sqrt(h.diagonal().mean())  # scaled like h: a stable pivot
-        n_c = g.shape[0]
-        kkt = scipy.sparse.bmat([[h, g.T], [g, None]], format="csc")
-        rhs_kkt = np.concatenate([a.T @ rhs, np.zeros(n_c)])
-        sol = scipy.sparse.linalg.spsolve(kkt, rhs_kkt)[: self.free_idx.size]
-        coef = np.zeros(m * m)
-        coef[self.free_idx] = sol
-        grid = coef.reshape(m, m)
-        return grid / (_samples(grid).sum() / o**2)  # unit flux
+    n = int(keep.sum())
+    for pos in (st.x, st.y):
+        phase = pos[keep] - np.floor(pos[keep])
+        corr = np.zeros(pos.size)
+        for m in range(1, _UNWARP_HARMONICS + 1):
+            c_m = np.mean(np.exp(2j * np.pi * m * phase))
+            # Uniform phases leave |c_m|^2 ~ 1/n of sampling noise: shrunk by
+            # Wiener's factor, a warp below the noise is left alone.
+            c_m *= max(0.0, 1.0 - 1.0 / (n * abs(c_m) ** 2 + 1e-300))
+            eps_m = np.conj(c_m / (2j * np.pi * m))
+            corr += 2.0 * np.real(eps_m * np.exp(2j * np.pi * m * (pos - np.floor(pos))))
+        pos -= corr
 
 
-def _recentre(grid: NDArray, st: _Stars, solve: _Solver) -> NDArray:
+def _recentre(grid: NDArray, st: Stars, solve: SplineSolver) -> NDArray:
     """The grid moved so that its reference point is the centre; the stars moved with it."""
-    sx, sy = _reference_point(_samples(grid), solve.gg, solve.oversampling)
+    sx, sy = _reference_point(knot_samples(grid), solve.gg, solve.oversampling)
     st.x += sx
     st.y += sy
-    return _shift(grid, sx * solve.oversampling, sy * solve.oversampling)
+    return shift_coefficients(grid, sx * solve.oversampling, sy * solve.oversampling)
 
 
 def _reference_point(samples: NDArray, gg: NDArray, oversampling: int) -> tuple[float, float]:
@@ -354,7 +274,7 @@ def _reference_point(samples: NDArray, gg: NDArray, oversampling: int) -> tuple[
     return cx, cy
 
 
-def _cross_validated_smoothing(st: _Stars, use: NDArray, solve: _Solver) -> float:
+def _cross_validated_smoothing(st: Stars, use: NDArray, solve: SplineSolver) -> float:
     """The final curvature weight: the candidate whose PSF best predicts held-out stars.
 
     Two-fold over the stars: the PSF of one half (each candidate weight)
@@ -374,7 +294,7 @@ def _cross_validated_smoothing(st: _Stars, use: NDArray, solve: _Solver) -> floa
         for k in (0, 1):
             held = folds == k
             grid = solve(st, use & ~held[:, None, None], smoothing)
-            e = _evaluate(grid, st, solve.size_px, solve.oversampling, solve.centre)[held]
+            e = evaluate_stars(grid, st, solve.size_px, solve.oversampling, solve.centre)[held]
             d, w = st.data[held], use[held] / st.var[held]
             s_ee, s_e1, s_11 = (w * e * e).sum((1, 2)), (w * e).sum((1, 2)), w.sum((1, 2))
             s_de, s_d1 = (w * d * e).sum((1, 2)), (w * d).sum((1, 2))
@@ -385,63 +305,6 @@ def _cross_validated_smoothing(st: _Stars, use: NDArray, solve: _Solver) -> floa
         if chi2 < best_chi2:
             best, best_chi2 = smoothing, chi2
     return best
-
-
-def _samples(coef: NDArray) -> NDArray:
-    """Values of a cubic B-spline at its knots: ``(c[-1] + 4 c + c[+1]) / 6`` per axis."""
-    k = np.array([1.0, 4.0, 1.0]) / 6.0
-    out = ndimage.convolve1d(coef, k, axis=0, mode="constant")
-    return ndimage.convolve1d(out, k, axis=1, mode="constant")
-
-
-def _shift(coef: NDArray, dx: float, dy: float) -> NDArray:
-    """Coefficients of the spline moved by ``(-dx, -dy)`` samples (its point ``(dx, dy)`` to 0)."""
-    m = coef.shape[0]
-    yy, xx = np.mgrid[0:m, 0:m].astype(float)
-    vals = ndimage.map_coordinates(
-        coef, [yy + dy, xx + dx], order=3, prefilter=False, mode="constant"
-    )
-    return ndimage.spline_filter(vals, order=3, mode="mirror")
-
-
-def _evaluate(coef, st: _Stars, size_px, oversampling, centre, dx=0.0, dy=0.0) -> NDArray:
-    p = np.arange(size_px, dtype=float)
-    gx = (p[None, None, :] - st.x[:, None, None] - dx) * oversampling + centre
-    gy = (p[None, :, None] - st.y[:, None, None] - dy) * oversampling + centre
-    gx, gy = np.broadcast_arrays(gx, gy)
-    return ndimage.map_coordinates(coef, [gy, gx], order=3, prefilter=False, mode="constant")
-
-
-def _model(st: _Stars, coef, size_px, oversampling, centre) -> NDArray:
-    e = _evaluate(coef, st, size_px, oversampling, centre)
-    return st.flux[:, None, None] * e + st.bkg[:, None, None]
-
-
-def _fit_stars(st: _Stars, coef, size_px, oversampling, centre, use) -> None:
-    """Gauss-Newton steps for every star's (x, y, flux, background) at once."""
-    eps = 1e-3  # px: central differences of a C2 spline
-    w = use / st.var
-    for _ in range(3):
-        e = _evaluate(coef, st, size_px, oversampling, centre)
-        ex = (
-            _evaluate(coef, st, size_px, oversampling, centre, dx=eps)
-            - _evaluate(coef, st, size_px, oversampling, centre, dx=-eps)
-        ) / (2 * eps)
-        ey = (
-            _evaluate(coef, st, size_px, oversampling, centre, dy=eps)
-            - _evaluate(coef, st, size_px, oversampling, centre, dy=-eps)
-        ) / (2 * eps)
-        f = st.flux[:, None, None]
-        jac = np.stack([f * ex, f * ey, e, np.ones_like(e)], axis=-1)  # d model / d(x, y, F, b)
-        r = st.data - (f * e + st.bkg[:, None, None])
-        jtw = jac * w[..., None]
-        normal = np.einsum("nyxi,nyxj->nij", jtw, jac) + 1e-12 * np.eye(4)
-        step = np.linalg.solve(normal, np.einsum("nyxi,nyx->ni", jtw, r)[..., None])[..., 0]
-        step[:, :2] = np.clip(step[:, :2], -0.5, 0.5)
-        st.x += step[:, 0]
-        st.y += step[:, 1]
-        st.flux += step[:, 2]
-        st.bkg += step[:, 3]
 
 
 def _epsfbuilder(zone, size_px: int, oversampling: int, max_iters: int) -> NDArray:
@@ -565,7 +428,7 @@ def fit_empirical_psf(
                 np.asarray(v, float) for v in zip(*zone, strict=True)
             )
             flux = np.maximum(flux, 1e-9)
-            st = _Stars(cut, var, x0, y0, x, y, flux, np.zeros(x.size), n2, gain)
+            st = Stars(cut, var, x0, y0, x, y, flux, np.zeros(x.size), n2, gain)
             samples, keep, chi2[k] = _fit_zone(st, size_px, oversampling)
             counts[k] = int(keep.sum())
         cube[k] = samples / samples.sum() * oversampling**2  # the stamp holds all the flux
