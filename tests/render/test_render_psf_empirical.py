@@ -164,8 +164,8 @@ def test_fitted_psf_sums_to_one_at_every_pixel_phase(frame_files):
 #: Frames per recovery fit: ~3000 isolated stars of SNR >= 30.  The pixel-phase
 #: warp (an exact degeneracy of the ePSF and the positions) is removed from the
 #: stars' phase distribution, whose sampling noise leaves ~1 / (pi sqrt(n)) px:
-#: 0.011 px with the ~800 stars of 8 frames (2.7-3.5 % of the optical spot's peak
-#: at its steep rim), 0.006 px with 32 frames (empirical.py's docstring).
+#: 0.011 px with the ~800 stars of 8 frames (the optical spot 3.35 % off, seed 11,
+#: no better than without), 0.006 px with 32 frames (empirical.py's docstring).
 RECOVERY_FRAMES = 32
 
 

@@ -63,9 +63,10 @@ from the rendering effective PSF within 5 px, in units of its peak, at the
 best sub-pixel shift and flux scale: the ePSF's origin and scale are
 conventions the stars' positions and fluxes absorb; ``docs/render.md``): a
 Gaussian of sigma 1.2 px, a Moffat (FWHM 3 px, beta 4) and the default
-defocused optical PSF, seeds 11 and 21, 32 frames: the optical spot
-1.73 % / 1.58 % (3.28 % on both with 8 frames before the un-warping; 2.26 %
-with 32 frames and no un-warping), within the issue's 2 %.
+defocused optical PSF, seeds 11 / 21, 32 frames: 0.40 % / 0.52 %, 0.72 % /
+0.62 % and 1.73 % / 1.58 % (8 frames before the un-warping: 0.50 % / 0.80 %,
+1.41 % / 1.59 %, 3.28 % / 3.28 %; the spot on 32 frames without it: 2.26 %,
+seed 11), within the issue's 2 %.
 
 The result is a :class:`~startrack.render.psf.sampled.SampledPSF` (written by
 :func:`~startrack.render.psf.grid_file.write_psf_fits`, read back like any
