@@ -113,44 +113,56 @@ _HIST_LEVELS = 4096
 
 
 @numba.njit(cache=True, nogil=True)
-def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no cover
-    """:func:`_box_stats` of integer pixels, from a histogram of each box's sample.
+def _gather_box(flat, w, j, i, sy, sx, step, sample):  # pragma: no cover - compiled
+    """Box ``(j, i)``'s sample of a C-contiguous image (flattened, ``w`` wide) into
+    ``sample``; returns its minimum."""
+    lo = flat[(j * sy * step) * w + i * sx * step]
+    for a in range(sy):
+        base = ((j * sy + a) * step) * w + i * sx * step
+        src = flat[base : base + sx * step : step]
+        out = sample[a * sx : (a + 1) * sx]
+        for b in range(sx):
+            out[b] = src[b]
+            lo = min(lo, src[b])
+    return lo
 
-    Exact order statistics without a sort: one pass for the box minimum, one
-    to count the levels above it (the last bin collects everything beyond
-    :data:`_HIST_LEVELS`), then the levels up to the clip range only.  The
-    histogram is cleared level by level, or sample by sample when the
-    sample spans more levels than it has values (a star in a filtered
-    image).  A box whose 84.13 % point or clip range reaches the overflow
-    bin is sorted instead.
+
+@numba.njit(cache=True, nogil=True)
+def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no cover
+    """:func:`_box_stats` of integer pixels (C-contiguous), from a histogram of each
+    box's sample.
+
+    Exact order statistics without a sort: the sample gathered with its
+    minimum, each value's level above it counted (the last bin collects
+    everything beyond :data:`_HIST_LEVELS`), then the levels up to the clip
+    range only.  The histogram is cleared level by level, or sample by
+    sample when the sample spans more levels than it has values (a star in
+    a filtered image).  A box whose 84.13 % point or clip range reaches the
+    overflow bin is sorted instead.
     """
     n = sy * sx
     k16, k50, k84 = _ranks(n)
     top = _HIST_LEVELS
+    w = image.shape[1]
+    flat = image.reshape(-1)
     buf = np.empty(n, np.float64)
     sample = np.empty(n, np.int64)
-    sub = np.zeros((4, top + 1), np.int64)
+    sub = np.zeros((4, top + 1), np.int32)
     for j in range(ny):
         for i in range(nx):
-            k = 0
-            for a in range(sy):
-                row = image[(j * sy + a) * step, i * sx * step :]
-                for b in range(sx):
-                    sample[k] = row[b * step]
-                    k += 1
-            lo = sample.min()
+            lo = _gather_box(flat, w, j, i, sy, sx, step, sample)
             hi = 0
+            for k in range(n):
+                v = min(sample[k] - lo, top)
+                sample[k] = v
+                hi = max(hi, v)
             # Four interleaved histograms: background values fall in a few
             # levels, and one counter incremented back to back waits for itself.
             for k in range(0, n - 3, 4):
                 for q in range(4):
-                    v = min(sample[k + q] - lo, top)
-                    sub[q, v] += 1
-                    hi = max(hi, v)
+                    sub[q, sample[k + q]] += 1
             for k in range(n - n % 4, n):
-                v = min(sample[k] - lo, top)
-                sub[0, v] += 1
-                hi = max(hi, v)
+                sub[0, sample[k]] += 1
             c = 0
             p16 = p50 = p84 = -1
             for v in range(top + 1):
@@ -171,7 +183,7 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
             if last < top:
                 for v in range(first, last + 1):
                     d = float(v - p50)
-                    cv = sub[0, v] + sub[1, v] + sub[2, v] + sub[3, v]
+                    cv = float(sub[0, v] + sub[1, v] + sub[2, v] + sub[3, v])
                     m0 += cv
                     m1 += cv * d
                     m2 += cv * d * d
@@ -179,7 +191,7 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
                 sub[:, : hi + 1] = 0
             else:
                 for k in range(n):
-                    v = min(sample[k] - lo, top)
+                    v = sample[k]
                     sub[0, v] = sub[1, v] = sub[2, v] = sub[3, v] = 0
             if last >= top:
                 k = 0
@@ -280,7 +292,7 @@ def _box_stats(
     mean = np.empty((ny, nx))
     std = np.empty((ny, nx))
     if np.issubdtype(image.dtype, np.integer):
-        _integer_box_stats(image, ny, nx, sy, sx, step, mean, std)
+        _integer_box_stats(np.ascontiguousarray(image), ny, nx, sy, sx, step, mean, std)
         return mean, std
     sub = image[: ny * sy * step : step, : nx * sx * step : step]
     blocks = (sub.reshape(ny, sy, nx, sx).transpose(0, 2, 1, 3).reshape(ny, nx, sy * sx)).astype(
