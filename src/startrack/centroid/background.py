@@ -188,7 +188,8 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
                     m1 += cv * d
                     m2 += cv * d * d
             if hi < n:
-                sub[:, : hi + 1] = 0
+                for q in range(4):
+                    sub[q, : hi + 1] = 0
             else:
                 for k in range(n):
                     v = sample[k]
