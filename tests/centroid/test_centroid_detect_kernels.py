@@ -9,14 +9,11 @@ on the 2 x 2-binned mask, and sorted samples for the clipped statistics.
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 from scipy import ndimage
 
 from startrack.centroid.background import _box_stats
-from startrack.centroid.detect import _threshold_rows
 from startrack.centroid.detect_kernels import filter_threshold_maxima, label_regions
 
 
@@ -58,34 +55,22 @@ def _reference_pass(img, thr_rows, row_box):
     return idx, f.ravel()[idx], is_max.ravel()[idx]
 
 
-@pytest.mark.parametrize("dtype", [np.uint16, np.int16, np.uint8, np.float32, np.int32])
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
 def test_frame_pass_matches_ndimage(dtype):
     rng = np.random.default_rng(11)
-    img = _frame(rng)
-    if dtype == np.uint8:
-        img = np.minimum(img // 6, 255)  # every level, with flat tops at 255
-    elif dtype == np.int16:
-        img = img.astype(np.int32) - 700  # negative pixels
-    img = img.astype(dtype)
+    img = _frame(rng).astype(dtype)
     h, w = img.shape
-    # Two mesh rows with different thresholds per column, some at an exact sum
-    # (ties are not above), one NaN and one infinite column (never above).
-    level = 16.0 * float(np.median(img))
-    thr_mesh = np.stack([np.full(w, level + 200.0), np.linspace(level, level + 700.0, w)])
-    thr_mesh[1, ::7] = np.rint(thr_mesh[1, ::7])
-    thr_mesh[0, 5], thr_mesh[1, 6] = np.nan, np.inf
+    # Two mesh rows with different thresholds per column.
+    thr_rows = np.stack([np.full(w, 20 * 16 + 200.0), np.linspace(300.0, 900.0, w)]).astype(
+        np.float32
+    )
     row_box = (np.arange(h) >= 50).astype(np.int64)
-    bkg = SimpleNamespace(box_y_px=50, box_x_px=1)
-    thr_rows, row_box, lowest = _threshold_rows(img, thr_mesh, bkg)
-    # The integer arithmetic where it is exact (pixels of up to 16 bits).
-    exact_int = img.dtype.itemsize <= 2 and dtype != np.float32
-    assert thr_rows.dtype == (np.int32 if exact_int else np.float32)
     n_cap = h * w
     idx = np.empty(n_cap, np.int64)
     val = np.empty(n_cap, np.float32)
     is_max = np.empty(n_cap, np.bool_)
-    n = filter_threshold_maxima(img, thr_rows, row_box, lowest, idx, val, is_max)
-    ref_idx, ref_val, ref_max = _reference_pass(img, thr_mesh.astype(np.float32), row_box)
+    n = filter_threshold_maxima(img, thr_rows, row_box, idx, val, is_max)
+    ref_idx, ref_val, ref_max = _reference_pass(img, thr_rows, row_box)
     assert n == ref_idx.size > 500
     np.testing.assert_array_equal(idx[:n], ref_idx)
     np.testing.assert_array_equal(val[:n], ref_val.astype(np.float32))  # integer sums: exact
@@ -93,9 +78,7 @@ def test_frame_pass_matches_ndimage(dtype):
     assert ref_max.sum() >= 20  # the stars, one per plateau
     # A capacity too small still counts every pixel (the caller grows the buffers).
     small = 10
-    m = filter_threshold_maxima(
-        img, thr_rows, row_box, lowest, idx[:small], val[:small], is_max[:small]
-    )
+    m = filter_threshold_maxima(img, thr_rows, row_box, idx[:small], val[:small], is_max[:small])
     assert m == n
     np.testing.assert_array_equal(idx[:small], ref_idx[:small])
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numba
 import numpy as np
@@ -30,10 +31,30 @@ from scipy import ndimage
 from startrack.centroid.medians import median
 from startrack.errors import ConfigError, FrameFormatError
 
-__all__ = ["Background", "apply_dark_flat", "estimate_background"]
+__all__ = ["Background", "apply_dark_flat", "axis_geometry", "estimate_background"]
 
 # Standard deviation of a unit normal truncated at +-3 sigma.
 _TRUNCATED_STD_3SIGMA = 0.986_5
+
+
+@lru_cache(maxsize=16)
+def axis_geometry(n: int, box: int, boxes: int) -> tuple[NDArray, ...]:
+    """The mesh along one axis of ``n`` pixels and ``boxes`` boxes of ``box`` px.
+
+    Returns, per pixel, read-only: the lower and upper mesh index and the
+    weight of the upper one in a bilinear interpolation between box centres
+    (float64 and float32; :meth:`Background.at`'s), and the box holding it.
+    The same for every frame of a camera: computed once.
+    """
+    f = np.clip((np.arange(n) + 0.5) / box - 0.5, 0.0, boxes - 1.0)
+    i0 = np.floor(f).astype(np.int64)
+    i1 = np.minimum(i0 + 1, boxes - 1)
+    t = f - i0
+    box_of = np.minimum(np.arange(n) // box, boxes - 1)
+    out = (i0, i1, t, t.astype(np.float32), box_of)
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 @dataclass(frozen=True, kw_only=True)

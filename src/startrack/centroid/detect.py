@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from startrack.centroid.background import Background, _box_stats
+from startrack.centroid.background import Background, _box_stats, axis_geometry
 from startrack.centroid.binomial import WHITE_NOISE_RATIO, _binomial_stack
 from startrack.centroid.detect_kernels import (
     filter_threshold_maxima,
@@ -172,45 +172,21 @@ def _filtered_background(
     )
 
 
-#: Integer thresholds are clipped to +-2**29 and the outside of the image is
-#: -2**30: beyond every 16x sum of 16-bit pixels (|sum| < 2**21), no overflow.
-_INT_THRESHOLD_BOUND = 2**29
-
-
-def _threshold_rows(
-    image: NDArray, thr_mesh: NDArray, bkg: Background
-) -> tuple[NDArray, NDArray[np.int64], np.generic]:
-    """Per mesh row, the threshold of every column; each image row's mesh row;
-    and the value outside the image, in the frame pass's arithmetic.
-
-    Integer pixels of up to 16 bits are summed in int32 (exact, as float32
-    is): ``sum > t`` is ``sum > floor(t)`` for an integer sum.
-    """
-    h, w = image.shape
-    ny, nx = thr_mesh.shape
-    col_box = np.minimum(np.arange(w) // bkg.box_x_px, nx - 1)
-    thr_rows = np.ascontiguousarray(thr_mesh[:, col_box], dtype=np.float32)
-    row_box = np.minimum(np.arange(h) // bkg.box_y_px, ny - 1)
-    if np.issubdtype(image.dtype, np.integer) and image.dtype.itemsize <= 2:
-        bound = _INT_THRESHOLD_BOUND
-        floor = np.floor(thr_rows.astype(np.float64))
-        floor = np.where(np.isnan(floor), bound, np.clip(floor, -bound, bound))
-        return floor.astype(np.int32), row_box, np.int32(-2 * bound)
-    return thr_rows, row_box, np.float32(-np.inf)
-
-
 def _detected_pixels(
     image: NDArray, thr_mesh: NDArray, bkg: Background
 ) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.bool_]]:
     """Flat index, 16x binomial sum and local-maximum flag of the pixels above threshold."""
     h, w = image.shape
-    thr_rows, row_box, lowest = _threshold_rows(image, thr_mesh, bkg)
+    ny, nx = thr_mesh.shape
+    col_box = axis_geometry(w, bkg.box_x_px, nx)[4]
+    thr_rows = np.ascontiguousarray(thr_mesh[:, col_box], dtype=np.float32)
+    row_box = axis_geometry(h, bkg.box_y_px, ny)[4]
     capacity = max(1024, h * w // 64)
     while True:
         idx = np.empty(capacity, np.int64)
         val = np.empty(capacity, np.float32)
         is_max = np.empty(capacity, np.bool_)
-        n = filter_threshold_maxima(image, thr_rows, row_box, lowest, idx, val, is_max)
+        n = filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max)
         if n <= capacity:
             return idx[:n], val[:n], is_max[:n]
         capacity = n

@@ -25,28 +25,21 @@ __all__ = ["filter_threshold_maxima", "label_regions", "split_blends"]
 
 @numba.njit(cache=True, nogil=True)
 def _filtered_row(image, r, v, out):  # pragma: no cover - compiled
-    """Row ``r`` of the 16x binomial sum into ``out`` (border columns left alone)."""
+    """Row ``r`` of the 16x binomial sum into ``out`` (border columns -inf)."""
     w = image.shape[1]
     vertical_sums(image, r, 0, 1, v)
     horizontal_sums(v, 1, out[1 : w - 1])
 
 
 @numba.njit(cache=True, nogil=True)
-def filter_threshold_maxima(
-    image, thr_rows, row_box, lowest, idx, val, is_max
-):  # pragma: no cover - compiled
+def filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max):  # pragma: no cover
     """Pixels whose 16x binomial sum exceeds the threshold, and which are 3 x 3 maxima.
 
     Parameters
     ----------
     image : (H, W) array, H, W >= 3
-    thr_rows : (ny, W) float32 or int32
-        Threshold of every column, per mesh row; its type is the arithmetic's
-        (int32 for integer pixels of up to 16 bits: the sums are exact either
-        way, and integer rows are cheaper).
-    lowest : scalar of ``thr_rows``'s type
-        Below every threshold and every sum (-inf for float32): the value of
-        the rows and columns outside the image.
+    thr_rows : (ny, W) float32
+        Threshold of every column, per mesh row.
     row_box : (H,) int
         Mesh row of each image row.
     idx, val, is_max : (capacity,) int64, float32, bool
@@ -58,16 +51,16 @@ def filter_threshold_maxima(
     int
         Number of pixels above threshold (only the first ``capacity`` are stored).
 
-    The outermost rows and columns are never detected and count as ``lowest``.
+    The outermost rows and columns are never detected and count as ``-inf``.
     A maximum is strict against earlier neighbours and non-strict against
     later ones: one maximum per plateau (saturated tops are flat).
     """
     h, w = image.shape
-    neg = lowest
-    prev = np.full(w, neg, thr_rows.dtype)
-    cur = np.full(w, neg, thr_rows.dtype)
-    nxt = np.full(w, neg, thr_rows.dtype)
-    v = np.empty(w, thr_rows.dtype)
+    neg = np.float32(-np.inf)
+    prev = np.full(w, neg, np.float32)
+    cur = np.full(w, neg, np.float32)
+    nxt = np.full(w, neg, np.float32)
+    v = np.empty(w, np.float32)
     hot = np.empty(33, np.int64)
     _filtered_row(image, 1, v, cur)
     n = 0

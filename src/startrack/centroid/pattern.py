@@ -24,7 +24,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from startrack.centroid.background import Background
+from startrack.centroid.background import Background, axis_geometry
 
 __all__ = ["ReadoutPattern", "remove_pattern", "row_column_pattern"]
 
@@ -50,14 +50,6 @@ class ReadoutPattern:
             0.0 if a is None else float(np.sqrt(np.mean(a**2)))
             for a in (self.row_adu, self.column_adu)
         )
-
-
-def _interp_index(n: int, box: int, boxes: int) -> tuple[NDArray, NDArray, NDArray]:
-    """Lower mesh index, upper index and weight of every pixel along one axis."""
-    f = np.clip((np.arange(n) + 0.5) / box - 0.5, 0.0, boxes - 1.0)
-    i0 = np.floor(f).astype(np.int64)
-    i1 = np.minimum(i0 + 1, boxes - 1)
-    return i0, i1, f - i0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -142,30 +134,19 @@ def row_column_pattern(image: NDArray, background: Background) -> ReadoutPattern
     level = np.ascontiguousarray(background.mesh_level_adu, dtype=np.float64)
     noise = np.ascontiguousarray(background.mesh_noise_adu, dtype=np.float64)
     ny, nx = level.shape
-    ry0, ry1, ty = _interp_index(h, background.box_y_px, ny)
-    cx0, cx1, tx = _interp_index(w, background.box_x_px, nx)
+    ry0, ry1, _, ty32, row_box = axis_geometry(h, background.box_y_px, ny)
+    cx0, cx1, tx, _, col_box = axis_geometry(w, background.box_x_px, nx)
     rows = np.zeros((2, h), np.float32)
     cols = np.zeros((2, w), np.float32)
     levx = np.empty((ny, w), np.float32)
     cutx = np.empty((ny, w), np.float32)
     _mesh_along_columns(level, noise, cx0, cx1, tx, _CLIP_SIGMA, levx, cutx)
     _line_sums(
-        np.ascontiguousarray(image),
-        levx,
-        cutx,
-        ry0,
-        ry1,
-        ty.astype(np.float32),
-        rows[0],
-        rows[1],
-        cols[0],
-        cols[1],
+        np.ascontiguousarray(image), levx, cutx, ry0, ry1, ty32, rows[0], rows[1], cols[0], cols[1]
     )
     rows, cols = rows.astype(np.float64), cols.astype(np.float64)
     # The noise variance along each line, from the mesh boxes it crosses.
     var = noise**2
-    row_box = np.minimum(np.arange(h) // background.box_y_px, ny - 1)
-    col_box = np.minimum(np.arange(w) // background.box_x_px, nx - 1)
     row_var = var.mean(axis=1)[row_box]
     col_var = var.mean(axis=0)[col_box]
     return ReadoutPattern(_significant(rows, row_var), _significant(cols, col_var))
