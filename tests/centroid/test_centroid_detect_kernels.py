@@ -14,7 +14,7 @@ import pytest
 from scipy import ndimage
 
 from startrack.centroid.background import _box_stats
-from startrack.centroid.detect_kernels import filter_threshold_maxima, label_regions
+from startrack.centroid.detect_kernels import filter_threshold_maxima, label_regions, raw_peaks
 
 
 def _frame(rng, shape=(96, 130)):
@@ -131,3 +131,23 @@ def test_box_statistics_match_sorted_reference(dtype):
             assert mean[j, i] == pytest.approx(m_ref, rel=1e-9)
             assert std[j, i] == pytest.approx(s_ref, rel=1e-9)
     assert mean[0, 1] == pytest.approx(450.0, abs=1.5)  # 7 / sqrt(1024) * 5 sigma
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+def test_raw_peaks_match_numpy_argmax(dtype):
+    """The brightest of the 3 x 3 pixels, the first in raster order on a tie."""
+    rng = np.random.default_rng(3)
+    h, w = 23, 31  # odd sizes
+    img = rng.integers(0, 4, size=(h, w)).astype(dtype)  # few levels: many ties
+    img[5:8, 5:8] = 3  # an all-equal block
+    ys, xs = np.mgrid[1 : h - 1, 1 : w - 1]
+    mi = (ys * w + xs).ravel()
+    offs = np.array([-w - 1, -w, -w + 1, -1, 0, 1, w - 1, w, w + 1])
+    nb = mi[:, None] + offs[None, :]
+    vals = img.ravel()[nb].astype(np.float64)
+    best = np.argmax(vals, axis=1)  # numpy: the first maximum
+    pi = np.empty(mi.size, np.int64)
+    peak = np.empty(mi.size, np.float64)
+    raw_peaks(img, mi, pi, peak)
+    np.testing.assert_array_equal(pi, nb[np.arange(mi.size), best])
+    np.testing.assert_array_equal(peak, vals[np.arange(mi.size), best])

@@ -40,6 +40,7 @@ from startrack.centroid.binomial import WHITE_NOISE_RATIO, _binomial_stack
 from startrack.centroid.detect_kernels import (
     filter_threshold_maxima,
     label_regions,
+    raw_peaks,
     split_blends,
 )
 from startrack.centroid.medians import median
@@ -194,13 +195,10 @@ def _detected_pixels(
 
 def _raw_peaks(img: NDArray, mi: NDArray) -> tuple[NDArray, NDArray]:
     """Flat index and value of the brightest raw pixel in the 3 x 3 around each ``mi``."""
-    w = img.shape[1]
-    offs = np.array([-w - 1, -w, -w + 1, -1, 0, 1, w - 1, w, w + 1])
-    nb = mi[:, None] + offs[None, :]
-    vals = img.ravel()[nb].astype(np.float64)
-    best = np.argmax(vals, axis=1)
-    pi = nb[np.arange(mi.size), best]
-    return pi, vals[np.arange(mi.size), best].astype(np.float64)
+    pi = np.empty(mi.size, np.int64)
+    peak = np.empty(mi.size, np.float64)
+    raw_peaks(img, mi, pi, peak)
+    return pi, peak
 
 
 def detect_sources(

@@ -7,6 +7,7 @@
   frame-sized output).
 * :func:`label_regions` -- 8-connected regions of the 2 x 2-binned detected
   pixels by union-find over the occupied cells only.
+* :func:`raw_peaks` -- the brightest raw pixel next to each maximum.
 * :func:`split_blends` -- which maxima of a region are separate stars (the
   saddle on the straight path to every brighter kept maximum).
 """
@@ -20,7 +21,7 @@ import numpy as np
 
 from startrack.centroid.binomial import binomial16_at, horizontal_sums, vertical_sums
 
-__all__ = ["filter_threshold_maxima", "label_regions", "split_blends"]
+__all__ = ["filter_threshold_maxima", "label_regions", "raw_peaks", "split_blends"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -195,6 +196,25 @@ def label_regions(idx, h, w):  # pragma: no cover - compiled
         lab[k] = label_of_root[root[pixel_node[k]]]
         area[lab[k]] += 1
     return lab, area
+
+
+@numba.njit(cache=True, nogil=True)
+def raw_peaks(image, mi, pi, peak):  # pragma: no cover - compiled
+    """Flat index ``pi`` and value ``peak`` (float64) of the brightest pixel in the
+    3 x 3 around each flat index ``mi`` (not on the border); the first in raster
+    order on a tie."""
+    w = image.shape[1]
+    flat = image.reshape(-1)
+    for k in range(mi.size):
+        best = mi[k] - w - 1
+        val = float(flat[best])
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                q = mi[k] + dy * w + dx
+                if float(flat[q]) > val:
+                    best, val = q, float(flat[q])
+        pi[k] = best
+        peak[k] = val
 
 
 @numba.njit(cache=True, nogil=True)
