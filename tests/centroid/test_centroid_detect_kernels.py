@@ -151,3 +151,31 @@ def test_raw_peaks_match_numpy_argmax(dtype):
     raw_peaks(img, mi, pi, peak)
     np.testing.assert_array_equal(pi, nb[np.arange(mi.size), best])
     np.testing.assert_array_equal(peak, vals[np.arange(mi.size), best])
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.uint16])
+def test_integer_box_statistics_on_adversarial_frames(dtype):
+    """Odd sizes (remainder rows), all-equal boxes, a cold pixel far below the
+    rest, a view that is not contiguous: the histogram against sorted samples."""
+    rng = np.random.default_rng(8)
+    h, w, box, step = 101, 141, 32, 2
+    base = rng.poisson(40.0, size=(h, w + 7)).astype(np.int64)
+    base[:32, :32] = 17  # all equal
+    base[40, 50] = 0  # cold pixel: the box's minimum far below its median
+    base[70:73, 90:93] = 250  # a star
+    if dtype == np.int16:
+        base -= 60  # negative pixels
+    full = base.astype(dtype)
+    img = full[:, 3 : 3 + w]  # not contiguous
+    ny, nx = h // box, w // box
+    by, bx = h // ny, w // nx
+    mean, std = _box_stats(img, ny, nx, by, bx, step)
+    sy = -(-ny * by // step) // ny
+    sx = -(-nx * bx // step) // nx
+    for j in range(ny):
+        for i in range(nx):
+            rows = slice(j * sy * step, (j + 1) * sy * step, step)
+            cols = slice(i * sx * step, (i + 1) * sx * step, step)
+            m_ref, s_ref = _reference_clipped(img[rows, cols].astype(np.float32))
+            assert mean[j, i] == pytest.approx(m_ref, rel=1e-9, abs=1e-12)
+            assert std[j, i] == pytest.approx(s_ref, rel=1e-9, abs=1e-12)
