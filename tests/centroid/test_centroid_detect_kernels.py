@@ -14,7 +14,13 @@ import pytest
 from scipy import ndimage
 
 from startrack.centroid.background import _box_stats
-from startrack.centroid.detect_kernels import filter_threshold_maxima, label_regions, raw_peaks
+from startrack.centroid.detect_kernels import (
+    brightest_first,
+    filter_threshold_maxima,
+    label_regions,
+    raw_peaks,
+    region_maxima,
+)
 
 
 def _frame(rng, shape=(96, 130)):
@@ -179,3 +185,32 @@ def test_integer_box_statistics_on_adversarial_frames(dtype):
             m_ref, s_ref = _reference_clipped(img[rows, cols].astype(np.float32))
             assert mean[j, i] == pytest.approx(m_ref, rel=1e-9, abs=1e-12)
             assert std[j, i] == pytest.approx(s_ref, rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("max_area", [-1, 6])
+def test_candidate_orders_match_numpy_lexsort_and_argsort(max_area):
+    """Selection by area and the two stable orders, with many tied values."""
+    rng = np.random.default_rng(4)
+    n = 3000
+    idx = np.sort(rng.choice(10**6, n, replace=False)).astype(np.int64)
+    val = rng.integers(0, 12, n).astype(np.float32)  # ties
+    is_max = rng.random(n) < 0.4
+    lab = rng.integers(1, 80, n).astype(np.int64)
+    area = rng.integers(1, 10, 80).astype(np.int64)
+    area[0] = 0
+    mi, ml, mv = region_maxima(idx, val, is_max, lab, area, 2, max_area)
+    good = is_max & (area[lab] >= 2)
+    if max_area >= 0:
+        good &= area[lab] <= max_area
+    ri, rl, rv = idx[good], lab[good], val[good]
+    order = np.lexsort((-rv, rl))
+    np.testing.assert_array_equal(mi, ri[order])
+    np.testing.assert_array_equal(ml, rl[order])
+    np.testing.assert_array_equal(mv, rv[order])
+    keep = rng.random(mi.size) < 0.7
+    blended = rng.random(mi.size) < 0.3
+    out = brightest_first(mi, ml, mv, blended, keep, 50)
+    sel = [a[keep] for a in (mi, ml, mv, blended)]
+    order = np.argsort(-sel[2], kind="stable")[:50]
+    for got, ref in zip(out, sel, strict=True):
+        np.testing.assert_array_equal(got, ref[order])

@@ -38,9 +38,11 @@ from numpy.typing import NDArray
 from startrack.centroid.background import Background, _box_stats, axis_geometry
 from startrack.centroid.binomial import WHITE_NOISE_RATIO, _binomial_stack
 from startrack.centroid.detect_kernels import (
+    brightest_first,
     filter_threshold_maxima,
     label_regions,
     raw_peaks,
+    region_maxima,
     split_blends,
 )
 from startrack.centroid.medians import median
@@ -256,15 +258,11 @@ def detect_sources(
     if idx.size == 0:
         return Detections.empty(fbkg)
     lab, area = label_regions(idx, h, w)
-    mi, ml, mv = idx[is_max], lab[is_max], val[is_max]
-    good_area = area[ml] >= min_area_px
-    if max_area_px is not None:
-        good_area &= area[ml] <= max_area_px
-    mi, ml, mv = mi[good_area], ml[good_area], mv[good_area]
+    mi, ml, mv = region_maxima(
+        idx, val, is_max, lab, area, min_area_px, -1 if max_area_px is None else max_area_px
+    )
     if mi.size == 0:
         return Detections.empty(fbkg)
-    order = np.lexsort((-mv, ml))
-    mi, ml, mv = mi[order], ml[order], mv[order]
     keep = np.zeros(mi.size, dtype=bool)
     blended = np.zeros(mi.size, dtype=bool)
     split_blends(
@@ -281,10 +279,8 @@ def detect_sources(
         keep,
         blended,
     )
-    mi, ml, mv, blended = mi[keep], ml[keep], mv[keep], blended[keep]
     # Brightest first; cap the number of candidates.
-    order = np.argsort(-mv, kind="stable")[:max_regions]
-    mi, ml, mv, blended = mi[order], ml[order], mv[order], blended[order]
+    mi, ml, mv, blended = brightest_first(mi, ml, mv, blended, keep, max_regions)
     my, mx = np.divmod(mi, w)
     pi, peak = _raw_peaks(img, mi)
     py, px = np.divmod(pi, w)

@@ -7,6 +7,8 @@
   frame-sized output).
 * :func:`label_regions` -- 8-connected regions of the 2 x 2-binned detected
   pixels by union-find over the occupied cells only.
+* :func:`region_maxima` and :func:`brightest_first` -- the candidates:
+  selection and orders (stable sorts, as numpy's ``lexsort``, ``argsort``).
 * :func:`raw_peaks` -- the brightest raw pixel next to each maximum.
 * :func:`split_blends` -- which maxima of a region are separate stars (the
   saddle on the straight path to every brighter kept maximum).
@@ -21,7 +23,14 @@ import numpy as np
 
 from startrack.centroid.binomial import binomial16_at, horizontal_sums, vertical_sums
 
-__all__ = ["filter_threshold_maxima", "label_regions", "raw_peaks", "split_blends"]
+__all__ = [
+    "brightest_first",
+    "filter_threshold_maxima",
+    "label_regions",
+    "raw_peaks",
+    "region_maxima",
+    "split_blends",
+]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -196,6 +205,39 @@ def label_regions(idx, h, w):  # pragma: no cover - compiled
         lab[k] = label_of_root[root[pixel_node[k]]]
         area[lab[k]] += 1
     return lab, area
+
+
+@numba.njit(cache=True, nogil=True)
+def region_maxima(idx, val, is_max, lab, area, min_area, max_area):  # pragma: no cover
+    """The local maxima in regions of ``min_area``..``max_area`` pixels (no upper
+    limit if ``max_area < 0``), sorted by region, brightest first in each
+    (raster order on a tie): flat index, region label and filtered value."""
+    n = 0
+    for k in range(idx.size):
+        if is_max[k]:
+            a = area[lab[k]]
+            n += (a >= min_area) & ((max_area < 0) | (a <= max_area))
+    mi = np.empty(n, np.int64)
+    ml = np.empty(n, np.int64)
+    mv = np.empty(n, val.dtype)
+    m = 0
+    for k in range(idx.size):
+        if is_max[k]:
+            a = area[lab[k]]
+            if (a >= min_area) & ((max_area < 0) | (a <= max_area)):
+                mi[m], ml[m], mv[m] = idx[k], lab[k], val[k]
+                m += 1
+    by_value = np.argsort(-mv, kind="mergesort")
+    order = by_value[np.argsort(ml[by_value], kind="mergesort")]
+    return mi[order], ml[order], mv[order]
+
+
+@numba.njit(cache=True, nogil=True)
+def brightest_first(mi, ml, mv, blended, keep, max_regions):  # pragma: no cover - compiled
+    """The kept maxima, brightest first (stable), at most ``max_regions``."""
+    sel = np.flatnonzero(keep)
+    order = sel[np.argsort(-mv[sel], kind="mergesort")][:max_regions]
+    return mi[order], ml[order], mv[order], blended[order]
 
 
 @numba.njit(cache=True, nogil=True)
