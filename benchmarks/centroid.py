@@ -299,10 +299,6 @@ PROFILE_STEPS = (
 )
 
 
-#: The detection front end (issue 16): every step up to the detected candidate list.
-FRONT_END_STEPS = tuple(label for _, _, label in PROFILE_STEPS[:10])
-
-
 def profile_steps(n_frames: int, repeat: int = 5) -> tuple[float, list[tuple[str, float]]]:
     """Per-step CPU ms of ``find_stars`` (threads pinned by the caller).
 
@@ -374,12 +370,6 @@ def profile_main(args) -> int:
         "|---|---:|---:|",
     ]
     lines += [f"| {label} | {ms:.2f} | {ms / total:.0%} |" for label, ms in rows]
-    # Issue 16's front-end target: the steps up to the candidate list.
-    front = sum(ms for label, ms in rows if label in FRONT_END_STEPS)
-    lines.append(
-        f"| detection front end (the steps up to the candidates) | {front:.2f} | "
-        f"{front / total:.0%} |"
-    )
     lines.append(f"| **find_stars total** | **{total:.2f}** | 100% |")
     text = "\n".join(lines) + "\n"
     print(text)
