@@ -14,7 +14,13 @@ import pytest
 from scipy import ndimage
 
 from startrack.centroid.background import _box_stats
-from startrack.centroid.detect_kernels import filter_threshold_maxima, label_regions
+from startrack.centroid.detect_kernels import (
+    brightest_first,
+    filter_threshold_maxima,
+    label_regions,
+    raw_peaks,
+    region_maxima,
+)
 
 
 def _frame(rng, shape=(96, 130)):
@@ -131,3 +137,80 @@ def test_box_statistics_match_sorted_reference(dtype):
             assert mean[j, i] == pytest.approx(m_ref, rel=1e-9)
             assert std[j, i] == pytest.approx(s_ref, rel=1e-9)
     assert mean[0, 1] == pytest.approx(450.0, abs=1.5)  # 7 / sqrt(1024) * 5 sigma
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+def test_raw_peaks_match_numpy_argmax(dtype):
+    """The brightest of the 3 x 3 pixels, the first in raster order on a tie."""
+    rng = np.random.default_rng(3)
+    h, w = 23, 31  # odd sizes
+    img = rng.integers(0, 4, size=(h, w)).astype(dtype)  # few levels: many ties
+    img[5:8, 5:8] = 3  # an all-equal block
+    ys, xs = np.mgrid[1 : h - 1, 1 : w - 1]
+    mi = (ys * w + xs).ravel()
+    offs = np.array([-w - 1, -w, -w + 1, -1, 0, 1, w - 1, w, w + 1])
+    nb = mi[:, None] + offs[None, :]
+    vals = img.ravel()[nb].astype(np.float64)
+    best = np.argmax(vals, axis=1)  # numpy: the first maximum
+    pi = np.empty(mi.size, np.int64)
+    peak = np.empty(mi.size, np.float64)
+    raw_peaks(img, mi, pi, peak)
+    np.testing.assert_array_equal(pi, nb[np.arange(mi.size), best])
+    np.testing.assert_array_equal(peak, vals[np.arange(mi.size), best])
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.uint16])
+def test_integer_box_statistics_on_adversarial_frames(dtype):
+    """Odd sizes (remainder rows), all-equal boxes, a cold pixel far below the
+    rest, a view that is not contiguous: the histogram against sorted samples."""
+    rng = np.random.default_rng(8)
+    h, w, box, step = 101, 141, 32, 2
+    base = rng.poisson(40.0, size=(h, w + 7)).astype(np.int64)
+    base[:32, :32] = 17  # all equal
+    base[40, 50] = 0  # cold pixel: the box's minimum far below its median
+    base[70:73, 90:93] = 250  # a star
+    if dtype == np.int16:
+        base -= 60  # negative pixels
+    full = base.astype(dtype)
+    img = full[:, 3 : 3 + w]  # not contiguous
+    ny, nx = h // box, w // box
+    by, bx = h // ny, w // nx
+    mean, std = _box_stats(img, ny, nx, by, bx, step)
+    sy = -(-ny * by // step) // ny
+    sx = -(-nx * bx // step) // nx
+    for j in range(ny):
+        for i in range(nx):
+            rows = slice(j * sy * step, (j + 1) * sy * step, step)
+            cols = slice(i * sx * step, (i + 1) * sx * step, step)
+            m_ref, s_ref = _reference_clipped(img[rows, cols].astype(np.float32))
+            assert mean[j, i] == pytest.approx(m_ref, rel=1e-9, abs=1e-12)
+            assert std[j, i] == pytest.approx(s_ref, rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("max_area", [-1, 6])
+def test_candidate_orders_match_numpy_lexsort_and_argsort(max_area):
+    """Selection by area and the two stable orders, with many tied values."""
+    rng = np.random.default_rng(4)
+    n = 3000
+    idx = np.sort(rng.choice(10**6, n, replace=False)).astype(np.int64)
+    val = rng.integers(0, 12, n).astype(np.float32)  # ties
+    is_max = rng.random(n) < 0.4
+    lab = rng.integers(1, 80, n).astype(np.int64)
+    area = rng.integers(1, 10, 80).astype(np.int64)
+    area[0] = 0
+    mi, ml, mv = region_maxima(idx, val, is_max, lab, area, 2, max_area)
+    good = is_max & (area[lab] >= 2)
+    if max_area >= 0:
+        good &= area[lab] <= max_area
+    ri, rl, rv = idx[good], lab[good], val[good]
+    order = np.lexsort((-rv, rl))
+    np.testing.assert_array_equal(mi, ri[order])
+    np.testing.assert_array_equal(ml, rl[order])
+    np.testing.assert_array_equal(mv, rv[order])
+    keep = rng.random(mi.size) < 0.7
+    blended = rng.random(mi.size) < 0.3
+    out = brightest_first(mi, ml, mv, blended, keep, 50)
+    sel = [a[keep] for a in (mi, ml, mv, blended)]
+    order = np.argsort(-sel[2], kind="stable")[:50]
+    for got, ref in zip(out, sel, strict=True):
+        np.testing.assert_array_equal(got, ref[order])

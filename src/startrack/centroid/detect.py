@@ -35,11 +35,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from startrack.centroid.background import Background, _box_stats
+from startrack.centroid.background import Background, _box_stats, axis_geometry
 from startrack.centroid.binomial import WHITE_NOISE_RATIO, _binomial_stack
 from startrack.centroid.detect_kernels import (
+    brightest_first,
     filter_threshold_maxima,
     label_regions,
+    raw_peaks,
+    region_maxima,
     split_blends,
 )
 from startrack.centroid.medians import median
@@ -148,7 +151,9 @@ def _filtered_background(
     ny, nx = background.mesh_level_adu.shape
     step = max(1, min(4, (h - 2) // (4 * ny), (w - 2) // (4 * nx)))
     rows, cols = (h - 2) // step, (w - 2) // step
-    sub_type = np.int64 if np.issubdtype(image.dtype, np.integer) else np.float32
+    sub_type = np.float32
+    if np.issubdtype(image.dtype, np.integer):  # exact sums; int32 holds 16-bit pixels' sums
+        sub_type = np.int32 if image.dtype.itemsize <= 2 else np.int64
     sub = np.empty((1, rows, cols), sub_type)
     _binomial_stack(image[None], step, sub)
     by, bx = max(1, rows // ny), max(1, cols // nx)
@@ -176,9 +181,9 @@ def _detected_pixels(
     """Flat index, 16x binomial sum and local-maximum flag of the pixels above threshold."""
     h, w = image.shape
     ny, nx = thr_mesh.shape
-    col_box = np.minimum(np.arange(w) // bkg.box_x_px, nx - 1)
+    col_box = axis_geometry(w, bkg.box_x_px, nx)[4]
     thr_rows = np.ascontiguousarray(thr_mesh[:, col_box], dtype=np.float32)
-    row_box = np.minimum(np.arange(h) // bkg.box_y_px, ny - 1)
+    row_box = axis_geometry(h, bkg.box_y_px, ny)[4]
     capacity = max(1024, h * w // 64)
     while True:
         idx = np.empty(capacity, np.int64)
@@ -192,13 +197,10 @@ def _detected_pixels(
 
 def _raw_peaks(img: NDArray, mi: NDArray) -> tuple[NDArray, NDArray]:
     """Flat index and value of the brightest raw pixel in the 3 x 3 around each ``mi``."""
-    w = img.shape[1]
-    offs = np.array([-w - 1, -w, -w + 1, -1, 0, 1, w - 1, w, w + 1])
-    nb = mi[:, None] + offs[None, :]
-    vals = img.ravel()[nb].astype(np.float64)
-    best = np.argmax(vals, axis=1)
-    pi = nb[np.arange(mi.size), best]
-    return pi, vals[np.arange(mi.size), best].astype(np.float64)
+    pi = np.empty(mi.size, np.int64)
+    peak = np.empty(mi.size, np.float64)
+    raw_peaks(img, mi, pi, peak)
+    return pi, peak
 
 
 def detect_sources(
@@ -256,15 +258,11 @@ def detect_sources(
     if idx.size == 0:
         return Detections.empty(fbkg)
     lab, area = label_regions(idx, h, w)
-    mi, ml, mv = idx[is_max], lab[is_max], val[is_max]
-    good_area = area[ml] >= min_area_px
-    if max_area_px is not None:
-        good_area &= area[ml] <= max_area_px
-    mi, ml, mv = mi[good_area], ml[good_area], mv[good_area]
+    mi, ml, mv = region_maxima(
+        idx, val, is_max, lab, area, min_area_px, -1 if max_area_px is None else max_area_px
+    )
     if mi.size == 0:
         return Detections.empty(fbkg)
-    order = np.lexsort((-mv, ml))
-    mi, ml, mv = mi[order], ml[order], mv[order]
     keep = np.zeros(mi.size, dtype=bool)
     blended = np.zeros(mi.size, dtype=bool)
     split_blends(
@@ -281,10 +279,8 @@ def detect_sources(
         keep,
         blended,
     )
-    mi, ml, mv, blended = mi[keep], ml[keep], mv[keep], blended[keep]
     # Brightest first; cap the number of candidates.
-    order = np.argsort(-mv, kind="stable")[:max_regions]
-    mi, ml, mv, blended = mi[order], ml[order], mv[order], blended[order]
+    mi, ml, mv, blended = brightest_first(mi, ml, mv, blended, keep, max_regions)
     my, mx = np.divmod(mi, w)
     pi, peak = _raw_peaks(img, mi)
     py, px = np.divmod(pi, w)
