@@ -172,6 +172,24 @@ def test_find_stars_flags_a_bloomed_star_saturated(seed_camera, attitude, place_
     assert d[i] < 5.0 and int(table["flags"][i]) & FLAG_SATURATED
 
 
+def test_find_stars_flags_a_star_saturated_below_the_nonlinear_full_well(
+    seed_camera, attitude, place_stars
+):
+    # 20 ke- well, 20 % deficit: a full pixel reads 16 ke- / gain + bias, well
+    # below the ADC top, so the saturation level must come from the response.
+    det = Detector(full_well_e=20000.0, nonlinearity_at_full_well=0.2)
+    cat = place_stars(seed_camera, attitude, [(300.0, 400.0)], [-1.0])
+    frame = render_frame(
+        seed_camera, attitude, catalog=cat, detector=det, epoch_jyear=2026.0, rng=4
+    )
+    full_adu = 20000.0 * (1 - 0.2) / det.gain_e_per_adu + det.bias_adu
+    assert full_adu < det.max_adu and np.max(frame.image) >= full_adu - 0.5
+    table = find_stars(frame)
+    d = np.hypot(np.asarray(table["x_px"]) - 300.0, np.asarray(table["y_px"]) - 400.0)
+    i = int(np.argmin(d))
+    assert d[i] < 2.0 and int(table["flags"][i]) & FLAG_SATURATED
+
+
 def test_well_settings_are_checked():
     with pytest.raises(ConfigError, match="bloom_fraction"):
         Detector(bloom_fraction=1.5)

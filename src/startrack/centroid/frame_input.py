@@ -48,7 +48,10 @@ def _detector_saturation_adu(det: dict[str, Any], units: str) -> float | None:
         bias = float(det.get("bias_adu") or 0.0)
         limits = []
         if det.get("full_well_e") is not None:
-            full = float(det["full_well_e"])
+            # A full well reads FW (1 - b) under the quadratic non-linearity.
+            full = float(det["full_well_e"]) * (
+                1.0 - float(det.get("nonlinearity_at_full_well") or 0.0)
+            )
             limits.append(full / gain + bias if units == "adu" else full)
         bits = det.get("adc_bits")
         if bits is not None and units == "adu":
