@@ -5,9 +5,9 @@
   interpolation's error bound: cubic Hermite on nodes 1/128 sigma apart errs
   by at most ``h^4 / 384 max |Phi''''|`` = 5.3e-12 on the value and
   ``sqrt(3) h^3 / 216 max |Phi''''|`` = 2.1e-9 on the slope (the density);
-* the compiled medians against ``numpy.median`` (the values they promise);
-* the Gaussian fit through ``scipy.optimize.leastsq`` against
-  ``scipy.optimize.least_squares(method="lm")`` on the same residuals.
+* the compiled medians against ``numpy.median`` (the values they promise).
+
+The Gaussian fit has its own tests (``test_centroid_gaussfit.py``).
 """
 
 from __future__ import annotations
@@ -17,9 +17,7 @@ import math
 import numpy as np
 import pytest
 from scipy import integrate
-from scipy.optimize import least_squares
 
-from startrack.centroid.gaussfit import _gauss_one
 from startrack.centroid.medians import median, row_medians
 from startrack.pixel_gaussian import (
     fill_fractions_and_derivatives_tabulated,
@@ -79,30 +77,3 @@ def test_medians_equal_numpy(n):
     a[1, n // 2] = np.nan
     assert math.isnan(row_medians(a)[1])
     assert math.isnan(median(np.zeros(0)))
-
-
-def test_gauss_fit_equals_least_squares_lm():
-    """Same MINPACK routine, same settings: the same fit to the last bit."""
-    rng = np.random.default_rng(5)
-    u = np.arange(-4.0, 5.0)
-    for _ in range(5):
-        x0, y0, s0 = rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0.7, 1.3)
-        model = 800.0 * np.outer(pixel_fractions(u, y0, s0), pixel_fractions(u, x0, s0))
-        data = model + rng.normal(0.0, 2.0, model.shape) + 1.0
-        inv = np.full(model.shape, 0.5)
-        inv[0, 0] = 0.0  # a masked pixel
-        p0 = np.array([0.0, 0.0, 700.0, 1.0, 0.0])
-        p, fisher, ok, nfev = _gauss_one(data, inv, u, p0, 60)
-        iy, ix = np.nonzero(inv)
-
-        def fun(q, iy=iy, ix=ix, data=data):
-            s = abs(q[3]) + 1e-9
-            m = q[2] * np.outer(pixel_fractions(u, q[1], s), pixel_fractions(u, q[0], s))
-            return (m[iy, ix] + q[4] - data[iy, ix]) * 0.5
-
-        ref = least_squares(fun, p0, method="lm", xtol=1e-8, ftol=1e-10, max_nfev=600)
-        assert ok and ref.status > 0
-        # Finite-difference Jacobian in the reference: equal within the tolerance.
-        np.testing.assert_allclose(p, ref.x, rtol=1e-6, atol=1e-6)
-        assert abs(p[0] - x0) < 0.1 and abs(p[1] - y0) < 0.1
-        assert fisher.shape == (5, 5) and 1 <= nfev <= 60
