@@ -70,6 +70,26 @@ def test_noiseless_stars_recovered_exactly(star_image):
     assert np.all(res.n_iter < 30)
 
 
+def test_far_start_converges_within_the_budget(star_image):
+    """1.5 px off, the width doubled, a third of the flux: the damping must grow
+    for the first steps, then relax to Gauss-Newton's quadratic convergence
+    (zero residual): well inside the fit's 60 evaluations."""
+    u = np.arange(-4.0, 5.0)
+    gen = np.random.default_rng(4)
+    for _ in range(8):
+        x, y = gen.uniform(-0.5, 0.5, 2)
+        sigma, flux = gen.uniform(0.7, 1.5), gen.uniform(1000.0, 10000.0)
+        img = star_image((_SIDE, _SIDE), 12 + x, 12 + y, flux, sigma, noise=False)
+        data = img[8:17, 8:17] - _BKG_E
+        p0 = np.array([x + gen.choice([-1.5, 1.5]), y - 1.2, 0.3 * flux, 2.0, 5.0])
+        p, _, status, nfev = fit_stamps(
+            data[None], np.ones((1, 9, 9)), pixel_edges(u), p0[None], np.ones(1, bool), 60,
+            1e-10, 1e-8, 1e-8,
+        )  # fmt: skip
+        assert status[0] == 1 and nfev[0] <= 40
+        assert abs(p[0, 0] - x) < 1e-9 and abs(p[0, 1] - y) < 1e-9
+
+
 @pytest.mark.parametrize(("sigma", "flux"), [(0.8, 1500.0), (1.3, 6000.0)])
 def test_noisy_scatter_at_the_crb(star_image, sigma, flux):
     n = 400
