@@ -5,6 +5,8 @@ local PSF reference of the companion term (the median over the nearest
 reference stars) and the background mesh's median filter are checked
 against numpy/scipy written out in the test: a full distance matrix, a
 per-star sort of the distances with ``np.median``, ``ndimage.median_filter``.
+Residual candidates are checked on noiseless erf-integrated stars (where the
+residual peaks is known) and on a rendered frame (no two rows at one position).
 """
 
 from __future__ import annotations
@@ -15,9 +17,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from startrack.centroid import find_stars
 from startrack.centroid.background import _median_filter
-from startrack.centroid.deblend import close_pairs
-from startrack.centroid.stamps import PIXEL_VAR
+from startrack.centroid.deblend import close_pairs, residual_candidates
+from startrack.centroid.stamps import PIXEL_VAR, MethodResult, extract_stamps
 from startrack.centroid.uncertainty import _local_reference
 
 
@@ -81,3 +84,46 @@ def test_mesh_median_filter_matches_ndimage(shape, size):
     mesh.ravel()[::3] = 100.0  # ties
     expected = ndimage.median_filter(mesh, size=size, mode="nearest")
     np.testing.assert_array_equal(_median_filter(mesh, size), expected)
+
+
+def _point_result(dx_px, flux_adu):
+    """A MethodResult of stars measured at ``dx_px`` (dy 0) with ``flux_adu``."""
+    one = np.ones(len(dx_px))
+    return MethodResult(
+        dx_px=np.asarray(dx_px, float), dy_px=0 * one, flux_adu=np.asarray(flux_adu, float),
+        width_px=one, sigma_px=0.01 * one, sigma_x_px=0.01 * one, sigma_y_px=0.01 * one,
+        background_adu=0 * one, flags=np.zeros(one.size, np.int64), n_iter=one.astype(np.int64),
+    )  # fmt: skip
+
+
+def test_residual_candidate_never_on_a_stamp_centre(star_image):
+    """A star measured 1.9 px off its detection pixel leaves its residual on that
+    pixel: a candidate there would get the same stamp and duplicate the star
+    (find_stars returned two rows at one position).  A real companion is found.
+    """
+    # Noiseless pixel-integrated Gaussians (erf differences, the conftest's builder).
+    img = star_image(
+        (41, 61), [20.0, 48.0], [20.0, 20.0], [3000.0, 1500.0], 1.0,
+        background_e=0.0, noise=False,
+    )  # fmt: skip
+    stamps = extract_stamps(
+        img, np.array([20, 45]), np.array([20, 20]), 4,
+        background_adu=np.zeros(2), noise_adu=np.ones(2),
+    )  # fmt: skip
+    # Star 0 "measured" 1.9 px left of its stamp centre (faint model): the
+    # residual peaks on the centre pixel, 1.9 px from the measured position.
+    # Star 1 measured on its centre; the companion 3 px right is in no model.
+    res = _point_result([-1.9, 0.0], [1.0, 1.0])
+    nx, ny, parents = residual_candidates(stamps, res, 1.0, 1.0, 5.0)
+    assert (nx.tolist(), ny.tolist(), parents.tolist()) == ([48], [20], [1])
+
+
+def test_find_stars_rows_are_distinct(render_frames):
+    """No two rows of a table at one position (frame 0 of the centroid
+    benchmark's seed had a residual candidate duplicating its parent)."""
+    (frame,) = render_frames(1, seed=2026)
+    tab = find_stars(frame, method="cog")
+    xy = np.column_stack([tab["x_px"], tab["y_px"]])
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    assert len(xy) > 300
+    assert len(np.unique(xy, axis=0)) == len(xy)

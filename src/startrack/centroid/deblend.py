@@ -276,6 +276,15 @@ def residual_candidates(
     iy, ix = np.divmod(k[hit], stamps.data.shape[2] - 2)
     nx = stamps.x_px[hit] + ix + 1 - h
     ny = stamps.y_px[hit] + iy + 1 - h
+    # Not on a stamp's own centre pixel: a star measured more than 1.5 px
+    # from its detection pixel leaves a residual there, and a candidate there
+    # would get the same stamp, be measured to the same star and duplicate it.
+    rows, cols = stamps._image_shape
+    key = np.clip(ny, 1, rows - 2) * cols + np.clip(nx, 1, cols - 2)  # as appended
+    free = ~np.isin(key, stamps.y_px * cols + stamps.x_px)
+    hit, nx, ny = hit[free], nx[free], ny[free]
+    if hit.size == 0:
+        return empty
     # Drop duplicates (found from two stamps) and anything near a known star.
     order = np.argsort(-zmax[hit])
     x = stamps.x_px[ok] + res.dx_px[ok]
