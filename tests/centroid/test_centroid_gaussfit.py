@@ -19,8 +19,13 @@ import pytest
 from scipy.optimize import least_squares
 from scipy.special import erf
 
-from startrack.centroid import crb_position
-from startrack.centroid.flags import FLAG_FAILED, FLAG_MASKED_PIXELS, FLAG_NOT_CONVERGED
+from startrack.centroid import crb_position, find_stars
+from startrack.centroid.flags import (
+    FLAG_FAILED,
+    FLAG_MASKED_PIXELS,
+    FLAG_NOT_CONVERGED,
+    FLAG_SHARP,
+)
 from startrack.centroid.gaussfit_kernels import FIT_FAILED, fit_stamps
 from startrack.centroid.methods import extract_stamps, measure_gauss
 from startrack.pixel_gaussian import pixel_edges
@@ -182,3 +187,34 @@ def test_kernel_fails_cleanly_on_non_finite_pixels():
     )
     assert list(status) == [FIT_FAILED, FIT_FAILED]
     assert np.isnan(p).all() and np.isnan(fisher).all()
+
+
+def test_hot_pixel_fits_are_flagged_sharp(star_image):
+    """Single hot pixels (the truth: placed by hand) fitted as Gaussians come out
+    far narrower than the PSF: each one measured is flagged FLAG_SHARP, no star is."""
+    rng = np.random.default_rng(5)
+    stars_x, stars_y = np.array([15.3, 40.6, 20.8]), np.array([20.2, 44.7, 50.1])
+    img = star_image((64, 64), stars_x, stars_y, [6000.0, 3000.0, 1500.0], 1.0, rng=rng)
+    hot = [(10, 50, 600.0), (50, 12, 900.0), (30, 30, 1500.0), (56, 40, 3000.0)]
+    for y, x, amplitude in hot:
+        img[y, x] += amplitude
+    tab = find_stars(img, method="gauss", reject_sharp=False, psf_sigma_px=1.0)
+    flags = np.asarray(tab["flags"])
+    xy = np.column_stack([tab["x_px"], tab["y_px"]])
+
+    def row_at(x, y):
+        d = np.hypot(xy[:, 0] - x, xy[:, 1] - y)
+        return int(np.nanargmin(d)) if np.nanmin(d) < 1.0 else None
+
+    n_flagged = 0
+    for y, x, _ in hot:
+        k = row_at(x, y)
+        if k is None or flags[k] & FLAG_FAILED:
+            continue  # not detected or not fitted: nothing to flag
+        assert flags[k] & FLAG_SHARP, (x, y, tab["width_px"][k])
+        n_flagged += 1
+    assert n_flagged >= 2
+    for x, y in zip(stars_x, stars_y, strict=True):
+        k = row_at(x, y)
+        assert k is not None and not flags[k] & FLAG_SHARP
+        assert abs(tab["width_px"][k] - 1.0) < 0.1

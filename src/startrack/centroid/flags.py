@@ -32,7 +32,8 @@ FLAG_FAILED = 8
 FLAG_NOT_CONVERGED = 16
 #: The stamp contains invalid (NaN/inf) pixels, ignored in the measurement.
 FLAG_MASKED_PIXELS = 32
-#: Sharper than the PSF (hot pixel or cosmic-ray hit); only reported when asked.
+#: Sharper than the PSF (hot pixel or cosmic-ray hit): a candidate kept with
+#: ``keep_sharp``, or a Gaussian fit narrower than 0.2 px (``gauss`` method).
 FLAG_SHARP = 64
 #: The measured signal-to-noise ratio is below 3 (a marginal detection).
 FLAG_LOW_SNR = 128

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from startrack.centroid.flags import FLAG_FAILED, FLAG_NOT_CONVERGED
+from startrack.centroid.flags import FLAG_FAILED, FLAG_NOT_CONVERGED, FLAG_SHARP
 from startrack.centroid.gaussfit_kernels import FIT_FAILED, FIT_NOT_CONVERGED, fit_stamps
 from startrack.centroid.iwcog import measure_iwcog
 from startrack.centroid.stamps import (
@@ -34,7 +34,12 @@ from startrack.centroid.stamps import (
 )
 from startrack.pixel_gaussian import pixel_edges
 
-__all__ = ["measure_gauss"]
+__all__ = ["HOT_PIXEL_WIDTH_PX", "measure_gauss"]
+
+#: A fitted width (px) below this, and below half the PSF's, is a hot pixel or
+#: a cosmic-ray hit, not a star (a pixel-integrated Gaussian of sigma 0.2 px
+#: puts ~95 % of its flux in one pixel): flagged ``FLAG_SHARP``.
+HOT_PIXEL_WIDTH_PX = 0.2
 
 #: MINPACK's stopping tolerances, as the fit used them through ``leastsq``.
 _FTOL, _XTOL, _GTOL = 1e-10, 1e-8, 1e-8
@@ -48,7 +53,11 @@ def measure_gauss(
     gain_e_per_adu: float = 1.0,
     max_nfev: int = 60,
 ) -> MethodResult:
-    """2-D pixel-integrated Gaussian least-squares fit (x, y, flux, sigma, background)."""
+    """2-D pixel-integrated Gaussian least-squares fit (x, y, flux, sigma, background).
+
+    A fit narrower than :data:`HOT_PIXEL_WIDTH_PX` (and half the PSF) is
+    flagged ``FLAG_SHARP``; one narrower than 0.05 px, ``FLAG_FAILED``.
+    """
     n = stamps.data.shape[0]
     psf = per_star(psf_sigma_px, n)
     if start is None:
@@ -86,6 +95,9 @@ def measure_gauss(
     with np.errstate(invalid="ignore"):
         implausible = ~((out[:, 2] > 0) & (out[:, 3] > 0.05) & (out[:, 3] < stamps.half_px))
     flags[fitted & implausible] |= FLAG_FAILED
+    with np.errstate(invalid="ignore"):
+        sharp = out[:, 3] < np.minimum(HOT_PIXEL_WIDTH_PX, 0.5 * psf)
+    flags[fitted & ~implausible & sharp] |= FLAG_SHARP
     # Covariances (J^T J)^-1 of all stars in one batched inversion.
     good = np.isfinite(fisher).all(axis=(1, 2))
     if good.any():
