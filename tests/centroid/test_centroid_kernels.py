@@ -16,7 +16,7 @@ from scipy import integrate, ndimage
 from startrack.centroid.binomial import binomial_filter, binomial_sum
 from startrack.centroid.flags import FLAG_FAILED
 from startrack.centroid.methods import measure_cog
-from startrack.centroid.stamps import Stamps
+from startrack.centroid.stamps import Stamps, extract_stamps
 from startrack.pixel_gaussian import (
     pixel_fractions,
     pixel_fractions_and_derivatives,
@@ -109,3 +109,34 @@ def test_cog_with_one_column_above_threshold_fails_whatever_the_rounding():
     res = measure_cog(stamps, threshold_sigma=3.0)
     assert res.flags[0] & FLAG_FAILED
     assert np.isnan(res.dx_px[0]) and np.isnan(res.sigma_px[0])
+
+
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
+@pytest.mark.parametrize("masked", [False, True])
+def test_extract_stamps_match_padded_numpy_cutouts(dtype, masked):
+    """Stamps (interior ones on the fast path, edge ones on the general) against
+    cut-outs of the image padded with invalid pixels, written out in numpy."""
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 4096, size=(40, 50)).astype(dtype)
+    invalid = np.zeros(img.shape, bool)
+    if dtype == np.float32:
+        img[7, 9] = np.nan  # inside the stamp of the star at (10, 8)
+        invalid[7, 9] = True
+    if masked:
+        invalid[20, 30] = True
+    x = np.array([10, 0, 49, 25, 30, 3])
+    y = np.array([8, 0, 39, 20, 20, 38])
+    bkg = rng.uniform(90, 110, x.size)
+    h, sat = 4, 4000.0
+    st = extract_stamps(
+        img, x, y, h, background_adu=bkg, noise_adu=np.ones(x.size),
+        invalid=invalid if masked else None, saturation_adu=sat,
+    )  # fmt: skip
+    pad = np.full((img.shape[0] + 2 * h, img.shape[1] + 2 * h), np.nan)
+    pad[h:-h, h:-h] = np.where(invalid, np.nan, img.astype(np.float64))
+    for k in range(x.size):
+        cut = pad[y[k] : y[k] + 2 * h + 1, x[k] : x[k] + 2 * h + 1]
+        ok = np.isfinite(cut)
+        np.testing.assert_array_equal(st.valid[k], ok)
+        np.testing.assert_array_equal(st.data[k], np.where(ok, cut - bkg[k], 0.0))
+        np.testing.assert_array_equal(st.saturated[k], ok & (np.nan_to_num(cut) >= sat))

@@ -191,8 +191,23 @@ def _cut(image, xi, yi, h, bkg, invalid, sat, data, valid, saturated):  # pragma
     rows_img, cols_img = image.shape
     use_mask = invalid.shape[0] > 0
     use_sat = not math.isnan(sat)
+    finite_type = image.dtype.kind in "iub"  # numba: resolved at compile time
     s = 2 * h + 1
     for k in range(xi.size):
+        x0, y0 = xi[k] - h, yi[k] - h
+        inside = x0 >= 0 and y0 >= 0 and x0 + s <= cols_img and y0 + s <= rows_img
+        if inside and not use_mask:
+            # The common case, branch-free: every pixel in the image and valid
+            # unless non-finite (never for integer pixels).
+            b = bkg[k]
+            for i in range(s):
+                for j in range(s):
+                    raw = float(image[y0 + i, x0 + j])
+                    ok = finite_type or math.isfinite(raw)
+                    valid[k, i, j] = ok
+                    saturated[k, i, j] = ok and use_sat and raw >= sat
+                    data[k, i, j] = raw - b if ok else 0.0
+            continue
         for i in range(s):
             r = yi[k] + i - h
             for j in range(s):
