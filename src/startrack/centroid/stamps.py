@@ -41,7 +41,13 @@ PIXEL_VAR = 1.0 / 12.0
 def _select_fields(obj, names: tuple[str, ...], keep, changes: dict) -> dict:
     """The array fields ``names`` of a dataclass indexed by ``keep`` (``changes``
     used as given)."""
-    out = {name: getattr(obj, name)[keep] for name in names if name not in changes}
+    if isinstance(keep, slice):
+        out = {name: getattr(obj, name)[keep] for name in names if name not in changes}
+    else:
+        # ``take`` on the star axis is twice as fast as fancy indexing of stacks.
+        keep = np.asarray(keep)
+        idx = np.flatnonzero(keep) if keep.dtype == np.bool_ else keep
+        out = {name: getattr(obj, name).take(idx, axis=0) for name in names if name not in changes}
     out.update(changes)
     return out
 

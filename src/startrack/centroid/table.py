@@ -11,11 +11,12 @@ import math
 from typing import Any
 
 import numpy as np
-from astropy.table import Column, Table
+from astropy.table import Table
 from numpy.typing import NDArray
 
 from startrack.centroid.flags import FLAG_LOW_SNR
 from startrack.centroid.stamps import PIXEL_VAR, MethodResult, Stamps
+from startrack.column_tables import table_of_columns
 
 __all__ = ["COLUMNS", "MIN_SNR", "empty_table", "final_flags_and_snr", "optimal_snr", "star_table"]
 
@@ -41,11 +42,12 @@ MIN_SNR = 3.0
 
 def empty_table(reason: str = "", **meta: Any) -> Table:
     """A centroid table with no rows (``meta['reason']`` says why)."""
-    t = Table(
+    t = table_of_columns(
         {
             name: np.zeros(0, dtype=np.int64 if name in _INTEGER else float)
             for name in COLUMNS + _EXTRA
-        }
+        },
+        copy=False,
     )
     t.meta.update(meta)
     t.meta["reason"] = reason
@@ -108,23 +110,4 @@ def star_table(
         columns = {k: v[order] for k, v in columns.items()}
     else:
         columns = {k: np.array(v) for k, v in columns.items()}  # own copies
-    return _table_of_fresh_columns(columns)
-
-
-def _table_of_fresh_columns(columns: dict[str, NDArray]) -> Table:
-    """A Table holding ``columns`` (fresh arrays, owned by nobody else) without copies.
-
-    ``Table(columns, copy=False)`` costs ~1 ms for 13 columns (it converts and
-    verifies each one again); ``Column(v, copy=False)`` still runs the whole
-    constructor (~40 us a column).  A view cast (``v.view(Column)``, the way
-    astropy itself makes a column of an array) with its name set costs a
-    fraction of that, and the columns are handed over unverified.
-    """
-    table = Table()
-    cols = []
-    for name, values in columns.items():
-        col = values.view(Column)
-        col.info.name = name
-        cols.append(col)
-    table._make_table_from_cols(table, cols, verify=False, names=list(columns))
-    return table
+    return table_of_columns(columns, copy=False)

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from startrack.camera import CAMERA_MODELS, CameraModel, is_camera
 from startrack.checks import check_choice
+from startrack.column_tables import LazyTable
 from startrack.errors import FrameFormatError
 
 __all__ = ["STAR_COLUMNS", "UNITS", "Frame"]
@@ -28,29 +29,9 @@ STAR_COLUMNS = ("hip", "mag", "x_px", "y_px", "electrons", "in_frame", "saturate
 UNITS = ("adu", "electron")
 
 
-class _StarTable:
-    """The :attr:`Frame.stars` field: a Table, or a mapping of columns made into one on first use.
-
-    A renderer's truth has a dozen columns, and an astropy Table of them costs
-    more than centroiding needs (~1.5 ms); most frames of a run are only ever
-    read column by column (:attr:`Frame.star_columns`).
-    """
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self._key = f"_{name}"
-
-    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
-        if obj is None:
-            return None  # the dataclass default
-        value = obj.__dict__.get(self._key)
-        if value is not None and not hasattr(value, "colnames"):
-            from astropy.table import Table
-
-            value = obj.__dict__[self._key] = Table(dict(value))
-        return value
-
-    def __set__(self, obj: Any, value: Any) -> None:
-        obj.__dict__[self._key] = value
+# The :attr:`Frame.stars` field: a renderer's truth has a dozen columns, and
+# most frames of a run are only ever read column by column (:attr:`Frame.star_columns`).
+_STARS = LazyTable()
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -96,7 +77,7 @@ class Frame:
     epoch_jyear: float | None = None
     camera: CameraModel | None = None
     attitude: Rotation | None = None
-    stars: Any = _StarTable()
+    stars: Any = _STARS
     gain_e_per_adu: float | None = None
     bias_adu: float | None = None
     meta: dict = field(default_factory=dict)
@@ -152,10 +133,7 @@ class Frame:
     @property
     def star_columns(self) -> Mapping[str, Any] | None:
         """The truth stars' columns by name (None without truth), no Table made."""
-        value = self.__dict__.get("_stars")
-        if value is None or not hasattr(value, "colnames"):
-            return value
-        return value.columns
+        return _STARS.columns_of(self)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -172,7 +150,7 @@ class Frame:
 
     def replace(self, **changes: Any) -> Frame:
         """A copy with some fields changed (``dataclasses.replace``)."""
-        changes.setdefault("stars", self.__dict__.get("_stars"))  # columns stay columns
+        changes.setdefault("stars", _STARS.raw(self))  # columns stay columns
         return dataclasses.replace(self, **changes)
 
     def electrons(self) -> NDArray[np.float32]:

@@ -1,0 +1,55 @@
+"""Tables of column arrays (:mod:`startrack.column_tables`): made on first use, once.
+
+References: astropy's own Table of the same columns, numpy equality, and the
+frame's field state (columns stay columns until the Table is asked for).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from astropy.table import Table
+
+from startrack.column_tables import table_of_columns
+from startrack.frames import Frame
+
+
+def _truth(n=5):
+    rng = np.random.default_rng(0)
+    return {
+        "hip": np.arange(n),
+        "mag": rng.uniform(2, 8, n),
+        "x_px": rng.uniform(0, 64, n),
+        "y_px": rng.uniform(0, 48, n),
+        "electrons": rng.uniform(1e3, 1e5, n),
+        "in_frame": np.ones(n, bool),
+        "saturated": np.zeros(n, bool),
+    }
+
+
+def test_table_of_columns_keeps_order_values_and_copy_semantics():
+    cols = _truth()
+    ref = Table(cols)
+    for copy in (True, False):
+        t = table_of_columns(cols, copy=copy)
+        assert t.colnames == list(cols)
+        for name in cols:
+            np.testing.assert_array_equal(t[name], ref[name])
+        t["mag"][0] = -99.0
+        assert bool(cols["mag"][0] == -99.0) == (not copy)  # shared only without a copy
+        cols["mag"][0] = ref["mag"][0]
+
+
+def test_frame_stars_made_into_a_table_on_first_use_only():
+    cols = _truth()
+    fr = Frame(image=np.zeros((48, 64), np.uint16), stars=cols)
+    # Column reads make no Table: the field still holds the mapping.
+    assert fr.star_columns is cols
+    assert not hasattr(fr.__dict__["_stars"], "colnames")
+    first = fr.stars
+    assert isinstance(first, Table) and fr.stars is first  # made once, then kept
+    np.testing.assert_array_equal(first["x_px"], cols["x_px"])
+    first["x_px"][0] = -1.0
+    assert cols["x_px"][0] != -1.0  # a copy: the caller's arrays are untouched
+    # After the Table exists, star_columns reads its columns; replace keeps them.
+    np.testing.assert_array_equal(fr.star_columns["x_px"], first["x_px"])
+    assert fr.replace(units="electron").stars is first
