@@ -17,7 +17,14 @@ import numpy as np
 from startrack.centroid import find_stars
 from startrack.fileio import atomic_write_text
 
-__all__ = ["PROFILE_STEPS", "profile_main", "profile_steps"]
+__all__ = [
+    "BACK_END_FROM",
+    "BACK_END_TARGET_MS",
+    "PROFILE_STEPS",
+    "back_end_ms",
+    "profile_main",
+    "profile_steps",
+]
 
 # (module under startrack.centroid, function, label): the named steps of find_stars,
 # each timed exclusive of the steps it calls.
@@ -50,6 +57,19 @@ PROFILE_STEPS = (
     ("core", "final_flags_and_snr", "flags and SNR"),
     ("core", "star_table", "astropy Table"),
 )
+
+
+# The per-star back end: from the candidate list to the returned table (the
+# steps from this label on), and its target (CPU ms per frame, one thread).
+BACK_END_FROM, BACK_END_TARGET_MS = "stamp extraction", 3.0
+
+
+def back_end_ms(rows: list[tuple[str, float]]) -> float:
+    """The back end's share of :func:`profile_steps` rows: the steps from
+    :data:`BACK_END_FROM` to the table (the find_stars body left out)."""
+    labels = [label for label, _ in rows]
+    first = labels.index(BACK_END_FROM)
+    return sum(ms for label, ms in rows[first:] if not label.startswith("find_stars body"))
 
 
 def profile_steps(frames: list, repeat: int = 5) -> tuple[float, list[tuple[str, float]]]:
@@ -124,6 +144,13 @@ def profile_main(args, frames: list) -> int:
     ]
     lines += [f"| {label} | {ms:.2f} | {ms / total:.0%} |" for label, ms in rows]
     lines.append(f"| **find_stars total** | **{total:.2f}** | 100% |")
+    back = back_end_ms(rows)
+    met = "met" if back <= BACK_END_TARGET_MS else "not met"
+    lines.append(
+        f"\nPer-star back end (stamps to the table, the rows from {BACK_END_FROM!r} "
+        f"on): **{back:.2f} ms** CPU per frame; target <= {BACK_END_TARGET_MS:g} ms "
+        f"(issue 16): {met}."
+    )
     text = "\n".join(lines) + "\n"
     print(text)
     out = atomic_write_text(Path(args.out).with_name("centroid_profile.md"), text, mkdir=True)

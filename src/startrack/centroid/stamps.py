@@ -46,7 +46,12 @@ def _select_fields(obj, names: tuple[str, ...], keep, changes: dict) -> dict:
     else:
         # ``take`` on the star axis is twice as fast as fancy indexing of stacks.
         keep = np.asarray(keep)
-        idx = np.flatnonzero(keep) if keep.dtype == np.bool_ else keep
+        idx = keep
+        if keep.dtype == np.bool_:
+            n = len(getattr(obj, names[0]))
+            if keep.shape != (n,):
+                raise IndexError(f"boolean selection of shape {keep.shape} for {n} stars")
+            idx = np.flatnonzero(keep)
         out = {name: getattr(obj, name).take(idx, axis=0) for name in names if name not in changes}
     out.update(changes)
     return out
