@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from startrack.render.adc import AdcTransfer
+from startrack.render.background_kernel import background_maps
 from startrack.render.fixed_pattern import FixedPattern
 
 if TYPE_CHECKING:
@@ -88,9 +89,10 @@ def _frozen(a: Any) -> Any:
 
 
 def _frozen_map(a: Any, shape: tuple[int, int]) -> NDArray[np.float32]:
-    arr = np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float32), shape))
-    if arr.base is not None or not arr.flags.owndata:
-        arr = arr.copy()
+    arr = np.asarray(a, np.float32)
+    if arr.shape != shape or not arr.flags.c_contiguous or not arr.flags.owndata:
+        # Numbers and views become a map of their own (the read-out reads it per pixel).
+        arr = np.broadcast_to(arr, shape).copy()
     arr.flags.writeable = False
     return arr
 
@@ -99,22 +101,111 @@ def _extreme(a: Any, fn: Any) -> float:
     return float(fn(a)) if np.ndim(a) else float(a)
 
 
+@dataclass(frozen=True)
+class _SensorPart:
+    """What a background model takes from the sensor alone (not the sky): cached."""
+
+    pattern: FixedPattern
+    dark_e: Any
+    read_e: Any
+    read_min_e: float
+    read_max_e: float
+    prnu_max: float
+    prnu_scaled: NDArray[np.float32]
+
+
 @functools.lru_cache(maxsize=8)
-def background_model(det: Detector, shape: tuple[int, int], exposure_s: float) -> BackgroundModel:
-    """Background mean and variance per pixel in output units, and the noise mode (cached)."""
+def _sensor_part(det: Detector, shape: tuple[int, int], exposure_s: float) -> _SensorPart:
+    # Keyed by a detector whose sky is neutral: frames whose sky changes (stray
+    # light, the Earth) share the dark, read-noise and PRNU maps.
     fp = det.fixed_pattern(shape)
-    sky = det.sky_e(shape, exposure_s)
-    photo = sky if fp.prnu is None else (np.float32(sky) * fp.prnu).astype(np.float32)
     if fp.dark_e_per_s is None:
         dark = det.dark_current_e_per_s * exposure_s
     else:
-        dark = (fp.dark_e_per_s * np.float32(exposure_s)).astype(np.float32)
-    mean_e = photo + dark
-    shot = (photo if det.shot_noise else 0.0) + (dark if det.dark_shot_noise else 0.0)
+        dark = _frozen(fp.dark_e_per_s * np.float32(exposure_s))
     read_e = det.read_noise_map_e(shape)
-    var_e = shot + np.square(read_e)
+    scale = AdcTransfer.of(det).scale
+    return _SensorPart(
+        pattern=fp,
+        dark_e=dark,
+        read_e=read_e if np.ndim(read_e) == 0 else _frozen(read_e),
+        read_min_e=_extreme(read_e, np.min),
+        read_max_e=_extreme(read_e, np.max),
+        prnu_max=1.0 if fp.prnu is None else float(np.max(fp.prnu)),
+        prnu_scaled=_frozen_map(scale if fp.prnu is None else fp.prnu * scale, shape),
+    )
+
+
+def _as_map(a: Any, shape: tuple[int, int]) -> NDArray[np.float32]:
+    """A float32 (H, W) view of a map or a number (zero strides: no copy)."""
+    return np.broadcast_to(np.asarray(a, np.float32), shape)
+
+
+def _background_charge(
+    det: Detector, part: _SensorPart, sky: Any, shape: tuple[int, int], adc: AdcTransfer
+) -> tuple[Any, Any, Any, tuple[float, float, float, float]]:
+    """``mean_e``, ``mean_out``, ``var_out`` and the extremes ``(shot lo, shot hi,
+    mean max, var max)`` of a background (sky e- per pixel, a number or a map)."""
+    fp, dark, read_e = part.pattern, part.dark_e, part.read_e
+    if fp.prnu is None and np.ndim(sky) == 0 and np.ndim(dark) == 0:
+        # Uniform mean (numbers, float64); only the read noise may vary.
+        mean_e = sky + dark
+        shot = (sky if det.shot_noise else 0.0) + (dark if det.dark_shot_noise else 0.0)
+        var_e = shot + np.square(read_e)
+        extremes = (float(shot), float(shot), float(mean_e), _extreme(var_e, np.max))
+        return mean_e, mean_e * adc.scale + adc.offset, var_e * adc.scale * adc.scale, extremes
+    empty = np.zeros((0, 0), np.float32)
+
+    def as_map(a: Any) -> NDArray[np.float32]:
+        return np.ascontiguousarray(a, np.float32) if np.ndim(a) else empty
+
+    photo_map, dark_map = fp.prnu is not None or np.ndim(sky) > 0, np.ndim(dark) > 0
+    shot_value = math.nan  # a map, unless no noisy charge is one (then a float64 number)
+    if not ((det.shot_noise and photo_map) or (det.dark_shot_noise and dark_map)):
+        shot_value = (sky if det.shot_noise else 0.0) + (dark if det.dark_shot_noise else 0.0)
+    # The shot variance is the mean when both charges are noisy (no map of its own).
+    shot_is_mean = math.isnan(shot_value) and det.shot_noise and det.dark_shot_noise
+    read_is_map = np.ndim(read_e) > 0
+    mean_e, mean_out, var_out = (np.empty(shape, np.float32) for _ in range(3))
+    shot = empty if shot_is_mean or not math.isnan(shot_value) else np.empty(shape, np.float32)
+    var_e = np.empty(shape, np.float32) if read_is_map else empty
+    background_maps(
+        as_map(sky), np.float32(0.0 if np.ndim(sky) else sky),
+        empty if fp.prnu is None else fp.prnu,
+        as_map(dark), np.float32(0.0 if np.ndim(dark) else dark),
+        as_map(read_e), 0.0 if read_is_map else float(np.square(read_e)),
+        bool(det.shot_noise), bool(det.dark_shot_noise), float(shot_value),
+        float(adc.scale), float(adc.offset), mean_e, mean_out, var_out, shot, var_e,
+    )  # fmt: skip
+    mean_e.flags.writeable = False
+    if not math.isnan(shot_value):
+        lo = hi = float(shot_value)
+    else:
+        shot_map = mean_e if shot_is_mean else shot
+        lo, hi = _extreme(shot_map, np.min), _extreme(shot_map, np.max)
+    # float64(x) + c rounds monotonically: the largest variance is that of the largest shot.
+    var_max = _extreme(var_e, np.max) if read_is_map else float(hi + np.square(read_e))
+    return mean_e, mean_out, var_out, (lo, hi, _extreme(mean_e, np.max), var_max)
+
+
+@functools.lru_cache(maxsize=8)
+def background_model(det: Detector, shape: tuple[int, int], exposure_s: float) -> BackgroundModel:
+    """Background mean and variance per pixel in output units, and the noise mode (cached).
+
+    The sensor's own maps (dark, read noise, PRNU) are cached apart from the
+    sky, so a frame with another sky level costs one compiled pass
+    (:func:`~startrack.render.background_kernel.background_maps`).
+    """
+    part = _sensor_part(
+        det.replace(sky_e_per_px_per_s=0.0, sky_gradient=(0.0, 0.0)), shape, exposure_s
+    )
+    sky = det.sky_e(shape, exposure_s)
+    adc = AdcTransfer.of(det)
+    mean_e, mean_out, var_out, (lo, hi, mean_max, var_max) = _background_charge(
+        det, part, sky, shape, adc
+    )
     # The skewness is largest where the read noise is smallest.
-    r2 = _extreme(read_e, np.min) ** 2
+    r2 = part.read_min_e**2
 
     # Skewness of Poisson(lam) + N(0, r^2) is lam / (lam + r^2)^1.5; it peaks at
     # lam = 2 r^2 (value 2 / (3 sqrt(3) r)) and falls off on both sides.
@@ -122,7 +213,6 @@ def background_model(det: Detector, shape: tuple[int, int], exposure_s: float) -
         candidates = [lo, hi] + ([2 * r2] if lo < 2 * r2 < hi else [])
         return max((c / (c + r2) ** 1.5 for c in candidates if 0 < c < math.inf), default=0.0)
 
-    lo, hi = _extreme(shot, np.min), _extreme(shot, np.max)
     skew_bg = max_skew(lo, hi)
     # Star pixels add Poisson signal on top of the background: lam in [lo, inf).
     if not det.shot_noise:
@@ -131,8 +221,6 @@ def background_model(det: Detector, shape: tuple[int, int], exposure_s: float) -
         skew_all = math.inf if lo <= 0 else 1 / math.sqrt(lo)
     else:
         skew_all = max_skew(lo, math.inf)
-    mean_max = _extreme(mean_e, np.max)
-    var_max = _extreme(var_e, np.max)
     below_well = det.full_well_e is None or mean_max + 8 * math.sqrt(var_max) < det.full_well_e
     limit = det.gaussian_max_skew
     # Blooming and the non-linear response need the exact charge (Detector.read_out).
@@ -141,30 +229,27 @@ def background_model(det: Detector, shape: tuple[int, int], exposure_s: float) -
     else:
         mode = "exact"
     # Star pixels that may reach the full well are drawn exactly (and clipped).
-    prnu_max = 1.0 if fp.prnu is None else float(np.max(fp.prnu))
     if det.full_well_e is None:
         exact_above_e = math.inf
     else:
         fw = det.full_well_e
-        r2_max = _extreme(read_e, np.max) ** 2
         exact_above_e = max(
-            0.0, (fw - 6 * math.sqrt(fw + r2_max) - mean_max) / max(prnu_max, 1e-6)
+            0.0,
+            (fw - 6 * math.sqrt(fw + part.read_max_e**2) - mean_max) / max(part.prnu_max, 1e-6),
         )
-    adc = AdcTransfer.of(det)
-    scale, offset = adc.scale, adc.offset
     return BackgroundModel(
-        pattern=fp,
+        pattern=part.pattern,
         sky_e=sky,
-        dark_e=dark,
+        dark_e=part.dark_e,
         mean_e=mean_e,
         mode=mode,
         skew_background=skew_bg,
         skew_all=skew_all,
         exact_above_e=exact_above_e,
-        read_e=read_e if np.ndim(read_e) == 0 else _frozen(read_e),
-        mean_out=_frozen_map(mean_e * scale + offset, shape),
-        var_out=_frozen_map(var_e * scale * scale, shape),
-        prnu_scaled=_frozen_map(scale if fp.prnu is None else fp.prnu * scale, shape),
+        read_e=part.read_e,
+        mean_out=_frozen_map(mean_out, shape),
+        var_out=_frozen_map(var_out, shape),
+        prnu_scaled=part.prnu_scaled,
     )
 
 
