@@ -57,6 +57,7 @@ for _var in PINNED_THREADS:
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import pickle  # noqa: E402
 import platform  # noqa: E402
 import shutil  # noqa: E402
 import tempfile  # noqa: E402
@@ -124,12 +125,15 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
     if workers == 1:
         res = run_pipeline(cfg, workers=1, progress=False, on_frame=stamp)
         cluster_s = 0.0
+        split = {}
         cpu_all_ms = 1e3 * (loop.get("cpu1", 0.0) - loop.get("cpu0", 0.0))
     else:
         # The cluster is opened here so that every process's CPU time can be read
         # around the run: the workers' (client.run) and this one's (client and
         # scheduler).  Each worker renders and processes frame 0 first (catalogs,
         # database), then run_pipeline warms it once more (one frame each).
+        from distributed import get_task_stream
+
         from startrack.pipeline._cluster import dask_client
         from startrack.pipeline.run.driver import simulated_source
         from startrack.pipeline.run.workers import warm_worker
@@ -137,10 +141,19 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
         with dask_client(workers=workers) as client:
             client.run(warm_worker, simulated_source(cfg), None, 0)
             cluster_s = time.perf_counter() - t0
+            idle = _idle_cpu(client)
             w0, c0 = sum(client.run(time.process_time).values()), time.process_time()
-            res = run_pipeline(cfg, client=client, progress=False, on_frame=stamp)
+            with get_task_stream(client) as stream:
+                res = run_pipeline(cfg, client=client, progress=False, on_frame=stamp)
             w1, c1 = sum(client.run(time.process_time).values()), time.process_time()
         cpu_all_ms = 1e3 * ((w1 - w0) + (c1 - c0)) * n_frames / (n_frames + workers)
+        split = {
+            "driver_ms": 1e3 * (c1 - c0) / n_frames,
+            "workers_ms": 1e3 * (w1 - w0) / n_frames,
+            "idle": idle,
+            "busy": _busy_fractions(stream.data, res.wall_s),
+            "result_kb": len(pickle.dumps(res.frames)) / 1e3 / len(res.frames),
+        }
     total = time.perf_counter() - t0
     s = res.summary()
     span = loop["t1"] - loop["t0"]
@@ -156,7 +169,30 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
         "identified": s["identified"],
         "frames": s["frames"],
         "stage_ms": {k: v["median_ms"] for k, v in s["stage_ms"].items()},
+        "split": split,
     }
+
+
+def _idle_cpu(client, seconds: float = 2.0) -> dict:
+    """CPU ms per second of the idle cluster: this process (client, scheduler), each worker."""
+    w0, c0, t0 = client.run(time.process_time), time.process_time(), time.perf_counter()
+    time.sleep(seconds)
+    w1, c1 = client.run(time.process_time), time.process_time()
+    dt = time.perf_counter() - t0
+    return {
+        "driver_ms_per_s": 1e3 * (c1 - c0) / dt,
+        "worker_ms_per_s": 1e3 * sum(w1[k] - w0[k] for k in w1) / dt / max(1, len(w1)),
+    }
+
+
+def _busy_fractions(tasks: list[dict], loop_s: float) -> dict[str, float]:
+    """Per worker: the fraction of the frame loop spent computing its tasks."""
+    busy: dict[str, float] = {}
+    for task in tasks:
+        for ss in task["startstops"]:
+            if ss["action"] == "compute":
+                busy[task["worker"]] = busy.get(task["worker"], 0.0) + ss["stop"] - ss["start"]
+    return {w: v / loop_s for w, v in sorted(busy.items())}
 
 
 def bench_dataset(n_frames: int, workers: int, seed: int, fmt: str) -> dict:
@@ -199,11 +235,55 @@ def bench_two_processes(n_frames: int) -> float:
     return sum(json.loads(p.communicate()[0].strip().splitlines()[-1])["fps"] for p in procs)
 
 
+def _scaling_lines(runs: dict) -> list[str]:
+    """Where the 2-worker run's CPU goes, per frame, against the 1-worker loop's."""
+    r1, r2 = runs[1], runs[2]
+    sp = r2["split"]
+    n_w = max(1, len(sp["busy"]))
+    standing_ms = sp["idle"]["worker_ms_per_s"] * n_w * r2["wall_s"] / r2["frames"]
+    in_task = sp["workers_ms"] - standing_ms
+    base = r1["cpu_ms_per_frame"]
+    total = sp["workers_ms"] + sp["driver_ms"]
+    busy = ", ".join(f"{v:.2f}" for v in sp["busy"].values())
+    rows = [
+        ("1-worker loop (in this process)", base),
+        ("2 workers: the frames' own work (in the worker tasks)", in_task),
+        (
+            "  of which more than the 1-worker loop (both cores busy: shared L3 "
+            "and memory; results pickled)",
+            in_task - base,
+        ),
+        ("2 workers: the workers' standing cost (event loops, heartbeats)", standing_ms),
+        ("2 workers: this process (client and scheduler; results unpickled)", sp["driver_ms"]),
+        ("2 workers: all processes", total),
+    ]
+    return [
+        "### Where the scaling goes (CPU ms per frame, every process)",
+        "",
+        "| item | CPU ms per frame | share of the 2-worker total |",
+        "|---|---|---|",
+        *(f"| {name} | {v:.2f} | {100 * v / total:.0f} % |" for name, v in rows),
+        "",
+        f"Idle cluster: this process {sp['idle']['driver_ms_per_s']:.1f} ms of CPU per second, "
+        f"each worker {sp['idle']['worker_ms_per_s']:.1f}. Worker busy fraction over the "
+        f"frame loop (computing / loop wall): {busy} (1.00 = no idling at the start or the "
+        f"end). Results travel back at {sp['result_kb']:.0f} kB per frame (pickled). "
+        f"CPU-bound ceiling of the scaling: {100 * base / total:.0f} % "
+        "(1-worker CPU per frame over the 2-worker run's, every process).",
+    ]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short run (24 frames)")
     parser.add_argument("--frames", type=int, default=None, help="frames per configuration")
     parser.add_argument("--solo", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--run-only",
+        action="store_true",
+        help="only the end-to-end runs (1 and 2 workers) and where the scaling goes; "
+        "printed, no results file (A/B runs)",
+    )
     parser.add_argument("--seed", type=int, default=300, help=argparse.SUPPRESS)
     parser.add_argument(
         "--batch", type=int, default=None, help="most frames per worker task (default: 8)"
@@ -227,6 +307,16 @@ def main() -> None:
         f"threads pinned to 1: {', '.join(PINNED_THREADS)}"
     )
 
+    if args.run_only:
+        runs = {w: bench_run(n, w, seed=100) for w in (1, 2)}
+        for w, r in runs.items():
+            print(
+                f"{w} worker(s): {r['fps']:.1f} frames/s, CPU per frame (every process) "
+                f"{r['cpu_all_ms_per_frame']:.1f} ms, start-up {r['startup_s']:.2f} s"
+            )
+        print(f"scaling {100 * runs[2]['fps'] / (2 * runs[1]['fps']):.0f} % (target >= 85 %)")
+        print("\n".join(_scaling_lines(runs)))
+        return
     stages = bench_stages(max(12, n // 4), seed=100)
     runs = {w: bench_run(n, w, seed=100) for w in (1, 2)}
     two_solo = bench_two_processes(max(16, n // 2))
@@ -297,6 +387,8 @@ def main() -> None:
         f"scheduler): CPU efficiency {100 * cpu_eff:.0f} %, the scaling Dask's own CPU cost "
         "allows on cores nothing else uses (a CPU-time ratio: it holds on a loaded machine, "
         "where the wall-clock scaling does not).",
+        "",
+        *_scaling_lines(runs),
         "",
         f"Scaling 1 -> 2 workers against the pinned 1-core baseline: {100 * scale_run:.0f} % "
         f"(target >= 85 %: {'PASS' if scale_run >= 0.85 else 'FAIL'}); "

@@ -4,7 +4,7 @@ Run:  .venv/bin/python benchmarks/scenario.py [--quick] [--repeat N] [--skip-day
 
 Fixed seeds; every thread pool pinned to one thread (``OMP_NUM_THREADS``,
 ``OPENBLAS_NUM_THREADS``, ``MKL_NUM_THREADS``, ``STARTRACK_RENDER_THREADS``)
-so one worker is one core.  The machine is shared: each case reports the
+so one worker is one core (``NUMBA_NUM_THREADS`` too).  The machine is shared: each case reports the
 median over repeats of the wall time *and* of the process CPU time (the
 rate one free core would give), and ratios are between cases timed
 interleaved in the same run.
@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import os
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 os.environ.setdefault("STARTRACK_RENDER_THREADS", "1")
 
@@ -148,25 +148,42 @@ def image_level(n_frames: int, repeat: int) -> list[list[str]]:
     import json
 
     from startrack.cli.main import main
+    from startrack.pipeline.run import RunConfig, run_pipeline
 
     sc = scenario()
     run_scenario(sc, level="image", n_frames=3, progress=False)  # warm
-    img, run = [], []
+    img, run, img_cpu, run_cpu = [], [], [], []
     tmp = Path(tempfile.mkdtemp(prefix="bench-scenario-"))
     argv = ["run", "--source", "sim", "--frames", str(n_frames), "--no-progress", "--json"]
     for k in range(repeat):
-        res = run_scenario(sc, level="image", n_frames=n_frames, progress=False)
+        res, _, cpu = timed(
+            lambda: run_scenario(sc, level="image", n_frames=n_frames, progress=False)
+        )
         img.append(res.summary()["timing"]["frames_per_s"])
+        img_cpu.append(1e3 * cpu / n_frames)
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
             main([*argv, "--out", str(tmp / f"run{k}")])
         run.append(json.loads(buf.getvalue())["summary"]["frames_per_s"])
-    base = statistics.median(run)
+        # CPU: the run's own call (warm-up frame included; not the CLI's report and plots).
+        _, _, cpu = timed(lambda: run_pipeline(RunConfig(n_frames=n_frames), progress=False))
+        run_cpu.append(1e3 * cpu / n_frames)
+    base, base_cpu = statistics.median(run), statistics.median(run_cpu)
     return [
-        [name, f"{statistics.median(v):.2f}", f"{statistics.median(v) / base:.2f}x"]
-        for name, v in (
-            ("scenario, image level (render, centroid, tracking identification)", img),
-            ("startrack run --source sim (render, centroid, lost-in-space; baseline)", run),
+        [
+            name,
+            f"{statistics.median(v):.2f}",
+            f"{statistics.median(v) / base:.2f}x",
+            f"{statistics.median(c):.1f}",
+            f"{base_cpu / statistics.median(c):.2f}x",
+        ]
+        for name, v, c in (
+            ("scenario, image level (render, centroid, tracking identification)", img, img_cpu),
+            (
+                "startrack run --source sim (render, centroid, lost-in-space; baseline)",
+                run,
+                run_cpu,
+            ),
         )
     ]
 
@@ -185,6 +202,11 @@ def main() -> None:
         "--point-frames", type=int, default=3000, help="frames of the point-level case"
     )
     ap.add_argument("--skip-day", action="store_true", help="skip the 24-hour run")
+    ap.add_argument(
+        "--image-only",
+        action="store_true",
+        help="only the image-level case, printed; no results file (A/B runs)",
+    )
     ap.add_argument(
         "--day-only",
         action="store_true",
@@ -211,6 +233,10 @@ def main() -> None:
             f"tracking / LIS {day['tracking']} / {day['lis']}, wrong stars {day['wrong']}; "
             f"load {0.5 * (load0 + os.getloadavg()[0]):.1f}"
         )
+        return
+    if args.image_only:
+        header = ["case", "frames/s (wall)", "ratio", "CPU ms per frame", "ratio (CPU)"]
+        print("\n".join(table(header, image_level(n_image, max(1, args.repeat - 1)))))
         return
     rows, info = point_level(n_point, args.repeat)
     print("point level:", info)
@@ -294,7 +320,16 @@ def main() -> None:
     lines += [
         f"## Image level, one core: {n_image} frames",
         "",
-        *table(["case", "frames/s (wall, frame loop)", "ratio to baseline"], img_rows),
+        *table(
+            [
+                "case",
+                "frames/s (wall, frame loop)",
+                "ratio to baseline",
+                "CPU ms per frame (the whole call: truth or warm-up frame included)",
+                "rate ratio to baseline (CPU)",
+            ],
+            img_rows,
+        ),
         "",
     ]
     RESULTS.write_text("\n".join(lines))

@@ -47,11 +47,18 @@ def _probe(address: str) -> None:
 # client (this process): no statistical profiler sampling each task's stack
 # every 10 ms, and the event loops' latency tick and system monitor at 1 s and
 # 5 s instead of 20 ms and 0.5 s (measured: this process idles at 1.5 % of a
-# core instead of 6 %).  Neither feeds anything startrack reads.
+# core instead of 6 %).  No work stealing (the scheduler's balancing pass; the
+# run's tasks are already sized to finish together, ``batch_bounds``) and the
+# memory monitors at 1 s instead of 0.1 s: the idle cluster's CPU, this
+# process and the two workers each, about halves (measured: 22 -> 10-13 ms of
+# CPU per second here, 22 -> 10-14 in the workers).  None of it feeds
+# anything startrack reads; the memory limits still hold, checked each second.
 _QUIET_CLUSTER = {
     "distributed.worker.profile.enabled": False,
     "distributed.admin.tick.interval": "1s",
     "distributed.admin.system-monitor.interval": "5s",
+    "distributed.scheduler.work-stealing": False,
+    "distributed.worker.memory.monitor-interval": "1s",
 }
 
 
