@@ -148,8 +148,9 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
             w1, c1 = sum(client.run(time.process_time).values()), time.process_time()
         cpu_all_ms = 1e3 * ((w1 - w0) + (c1 - c0)) * n_frames / (n_frames + workers)
         split = {
-            "driver_ms": 1e3 * (c1 - c0) / n_frames,
-            "workers_ms": 1e3 * (w1 - w0) / n_frames,
+            # Per frame, the workers' warm-up frame (one each) counted as the others.
+            "driver_ms": 1e3 * (c1 - c0) / (n_frames + workers),
+            "workers_ms": 1e3 * (w1 - w0) / (n_frames + workers),
             "idle": idle,
             "busy": _busy_fractions(stream.data, res.wall_s),
             "result_kb": len(pickle.dumps(res.frames)) / 1e3 / len(res.frames),
