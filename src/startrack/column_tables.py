@@ -14,6 +14,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 __all__ = ["LazyTable", "table_of_columns"]
 
 
@@ -32,7 +34,43 @@ def table_of_columns(columns: Mapping[str, Any], *, copy: bool = True) -> Any:
     """
     from astropy.table import Table  # astropy's import is slow: only when a Table is made
 
+    if not copy:
+        table = _shared_table(columns)
+        if table is not None:
+            return table
     return Table(dict(columns), copy=copy)
+
+
+def _shared_table(columns: Mapping[str, Any]) -> Any:
+    """The Table of fresh 1-D arrays without astropy re-checking each one, or None.
+
+    ``Table(columns, copy=False)`` costs about 1 ms for a centroid list's 13
+    columns, as much as measuring its stars; it converts and verifies every
+    column again. A view cast (``v.view(Column)``, the way astropy makes a
+    column of an array) handed to the Table's own column installer costs a
+    fraction of that. That installer is private astropy API, so this is the one
+    place that uses it, for plain 1-D arrays only; without it (a future astropy)
+    the public constructor serves, and a test checks both give the same Table.
+    """
+    from astropy.table import Column, Table
+
+    make = getattr(Table, "_make_table_from_cols", None)
+    values = list(columns.values())
+    if make is None or not all(
+        type(v) is np.ndarray and v.ndim == 1 and len(v) == len(values[0]) for v in values
+    ):
+        return None
+    cols = []
+    for name, v in columns.items():
+        col = v.view(Column)
+        col.info.name = name
+        cols.append(col)
+    table = Table()
+    try:
+        make(table, cols, verify=False, names=list(columns))
+    except TypeError:  # the private signature changed: the public constructor serves
+        return None
+    return table
 
 
 class LazyTable:

@@ -53,3 +53,23 @@ def test_frame_stars_made_into_a_table_on_first_use_only():
     # After the Table exists, star_columns reads its columns; replace keeps them.
     np.testing.assert_array_equal(fr.star_columns["x_px"], first["x_px"])
     assert fr.replace(units="electron").stars is first
+
+
+def test_shared_table_is_the_public_constructors_table():
+    """The no-copy fast path and astropy's public constructor give the same Table."""
+    cols = _truth(7)
+    fast = table_of_columns({k: v.copy() for k, v in cols.items()}, copy=False)
+    public = Table({k: v.copy() for k, v in cols.items()}, copy=False)
+    assert type(fast) is Table
+    for t in (fast, public):
+        assert t.colnames == list(cols) and len(t) == 7
+        assert [t[k].dtype for k in cols] == [v.dtype for v in cols.values()]
+        for name in cols:
+            np.testing.assert_array_equal(t[name], cols[name])
+        # The Table behaves as a Table: row selection, sorting and a new column.
+        sub = t[t["mag"] > 4]
+        np.testing.assert_array_equal(sub["hip"], cols["hip"][cols["mag"] > 4])
+        t.sort("x_px")
+        assert np.all(np.diff(t["x_px"]) >= 0)
+        t["snr"] = np.ones(7)
+        assert t.colnames[-1] == "snr"
