@@ -4,8 +4,8 @@ Results that most callers read column by column (a frame's truth stars, a
 centroid list) keep their rows as a mapping of 1-D arrays; an astropy Table
 of a dozen columns costs about a millisecond to make (astropy builds and
 checks each column), more than many of the computations that fill them.
-:func:`table_of_columns` is the one way the project makes such a Table (the
-public constructor), and :class:`LazyTable` is the dataclass field that
+:func:`table_of_columns` is the one way the project makes such a Table (for
+fresh arrays without re-checking them), and :class:`LazyTable` is the dataclass field that
 holds either a Table or the columns, made into one on first access.
 """
 
