@@ -1,53 +1,14 @@
-"""Medians of small float samples, compiled: ``numpy.median``'s values without its overhead.
+"""The compiled medians of the centroid stage: :mod:`startrack.medians`, re-exported.
 
-``numpy.median`` of a few hundred numbers costs 60-190 us in numpy 2.4 (a
-partition behind several Python layers), against a few microseconds for a
-compiled sort; :func:`find_stars` takes seven of them per frame (mesh levels
-and noise, the filter's noise ratio, the PSF width, the companion test's
-spread).  The value is numpy's to the bit: the middle element, or the mean
-``(a + b) / 2`` of the two middle ones, NaN when the sample holds a NaN.
+The one implementation lives below both the centroiders and identification
+(which also uses it); this module keeps the names the centroid code imports.
 """
 
 from __future__ import annotations
 
-import math
+from startrack.medians import median, median_of_sorted, row_medians
 
-import numba
-import numpy as np
-from numpy.typing import ArrayLike, NDArray
+# The kernel's former private name (``centroid.uncertainty_kernels`` imports it).
+_median_of_sorted = median_of_sorted
 
 __all__ = ["median", "row_medians"]
-
-
-@numba.njit(cache=True, nogil=True)
-def _median_of_sorted(srt):  # pragma: no cover - compiled
-    """Median of an ascending sample (NaNs sort last: any NaN gives NaN)."""
-    n = srt.size
-    if n == 0 or math.isnan(srt[n - 1]):
-        return math.nan
-    m = n // 2
-    if n % 2:
-        return srt[m]
-    return (srt[m - 1] + srt[m]) / 2.0
-
-
-@numba.njit(cache=True, nogil=True)
-def _row_medians(a, out):  # pragma: no cover - compiled
-    for r in range(a.shape[0]):
-        out[r] = _median_of_sorted(np.sort(a[r]))
-
-
-def row_medians(values: ArrayLike) -> NDArray[np.float64]:
-    """``numpy.median(values, axis=-1)`` of float64 rows, shape ``values.shape[:-1]``."""
-    a = np.asarray(values, dtype=np.float64)
-    if a.shape[-1] == 0:
-        return np.full(a.shape[:-1], np.nan)
-    flat = np.ascontiguousarray(a.reshape(-1, a.shape[-1]))
-    out = np.empty(flat.shape[0])
-    _row_medians(flat, out)
-    return out.reshape(a.shape[:-1])
-
-
-def median(values: ArrayLike) -> float:
-    """``numpy.median`` of a float64 sample (any shape, flattened); NaN if empty."""
-    return float(row_medians(np.asarray(values, dtype=np.float64).reshape(1, -1))[0])

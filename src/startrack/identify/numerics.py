@@ -1,4 +1,4 @@
-"""Compiled numerical primitives of identification: Wahba's problem, binomial tail, median.
+"""Compiled numerical primitives of identification: Wahba's problem, binomial tail, sorts.
 
 Every function here is ``numba.njit(cache=True)`` and takes plain arrays, so
 the search kernels (:mod:`startrack.identify.triangle`, ``patterns_search``,
@@ -19,6 +19,9 @@ import math
 
 import numpy as np
 from numba import njit
+
+# The one compiled median lives below every stage; the kernels here import it from this module.
+from startrack.medians import median_of
 
 __all__ = [
     "angle_between",
@@ -278,17 +281,6 @@ def stable_argsort(keys: np.ndarray) -> np.ndarray:
         src = dst
         width *= 2
     return buf[src].copy()
-
-
-@njit(cache=True, nogil=True)
-def median_of(a: np.ndarray) -> float:
-    """Median of a non-empty 1-D float64 array."""
-    idx = stable_argsort(a)
-    n = a.shape[0]
-    h = n // 2
-    if n % 2:
-        return float(a[idx[h]])
-    return 0.5 * float(a[idx[h - 1]] + a[idx[h]])
 
 
 @njit(cache=True, nogil=True)

@@ -1,0 +1,64 @@
+"""Medians of small float samples, compiled: ``numpy.median``'s values without its overhead.
+
+One implementation below every stage (numpy and numba only, like
+:mod:`startrack.pixel_gaussian`): the centroiders' mesh levels, noise ratios
+and PSF widths (:mod:`startrack.centroid.medians` re-exports it) and the
+identification kernels' residual and magnitude medians
+(:mod:`startrack.identify.numerics` re-exports :func:`median_of`) call it.
+
+``numpy.median`` of a few hundred numbers costs 60-190 us in numpy 2.4 (a
+partition behind several Python layers), against a few microseconds for a
+compiled sort; :func:`find_stars` takes seven of them per frame.  The value
+is numpy's to the bit: the middle element, or the mean ``(a + b) / 2`` of
+the two middle ones, NaN when the sample holds a NaN or is empty.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["median", "median_of", "median_of_sorted", "row_medians"]
+
+
+@numba.njit(cache=True, nogil=True)
+def median_of_sorted(srt):  # pragma: no cover - compiled
+    """Median of an ascending 1-D sample (NaNs sort last: any NaN gives NaN; empty: NaN)."""
+    n = srt.size
+    if n == 0 or math.isnan(srt[n - 1]):
+        return math.nan
+    m = n // 2
+    if n % 2:
+        return srt[m]
+    return (srt[m - 1] + srt[m]) / 2.0
+
+
+@numba.njit(cache=True, nogil=True)
+def median_of(values):  # pragma: no cover - compiled
+    """Median of a 1-D float sample in any order (the input is not modified)."""
+    return median_of_sorted(np.sort(values))
+
+
+@numba.njit(cache=True, nogil=True)
+def _row_medians(a, out):  # pragma: no cover - compiled
+    for r in range(a.shape[0]):
+        out[r] = median_of(a[r])
+
+
+def row_medians(values: ArrayLike) -> NDArray[np.float64]:
+    """``numpy.median(values, axis=-1)`` of float64 rows, shape ``values.shape[:-1]``."""
+    a = np.asarray(values, dtype=np.float64)
+    if a.shape[-1] == 0:
+        return np.full(a.shape[:-1], np.nan)
+    flat = np.ascontiguousarray(a.reshape(-1, a.shape[-1]))
+    out = np.empty(flat.shape[0])
+    _row_medians(flat, out)
+    return out.reshape(a.shape[:-1])
+
+
+def median(values: ArrayLike) -> float:
+    """``numpy.median`` of a float64 sample (any shape, flattened); NaN if empty."""
+    return float(row_medians(np.asarray(values, dtype=np.float64).reshape(1, -1))[0])
