@@ -10,6 +10,7 @@ from startrack.sky.apparent_place import (
     C_KM_S,
     SCHWARZSCHILD_RADIUS_SUN_AU,
     ObserverState,
+    aberrate,
     aberration,
     apparent_place,
     catalog_place,
@@ -94,6 +95,43 @@ def test_aberration_matches_relativistic_closed_form():
     assert np.allclose(_angle(out, apex), expected, atol=1e-13)
     # Toward the apex, in the plane of apex and star.
     assert np.allclose(np.sum(np.cross(p, out) * np.cross(p, apex), -1) > 0, True)
+
+
+@pytest.mark.parametrize("path", ["aberrate", "aberration", "apparent_place"])
+def test_every_aberration_path_is_the_exact_lorentz_formula(path):
+    """``tan(theta'/2) = sqrt((1 - b) / (1 + b)) tan(theta/2)``, theta from the apex.
+
+    The exact special-relativistic aberration (the Sun's time-dilation term
+    switched off by a far Sun), for a fast 37.5 km/s observer: its
+    second-order term ``b^2 sin(2 theta) / 4`` reaches 3.9e-9 rad, so the
+    5e-15 rad tolerance (a few roundings of unit vectors) holds only for the
+    full closed form.  ``aberrate`` is the one compiled implementation the
+    stars' and bodies' kernels call; ``aberration`` and ``apparent_place``
+    (no parallax, no deflection) must be it too.
+    """
+    v = np.array([-4.0, -33.5, -16.4])  # Earth's 30 km/s plus a low orbit's 7.5, aligned
+    b = np.linalg.norm(v) / C_KM_S
+    apex = v / np.linalg.norm(v)
+    theta = np.radians(np.concatenate([[1e-3, 0.5], np.linspace(1.0, 179.0, 61), [179.5]]))
+    perp = np.cross(apex, [0.3, -0.2, 0.9])
+    perp /= np.linalg.norm(perp)
+    p = np.cos(theta)[:, None] * apex + np.sin(theta)[:, None] * perp
+    if path == "aberrate":
+        out = np.array([aberrate(*pk, *(v / C_KM_S), 0.0) for pk in p])
+    elif path == "aberration":
+        out = aberration(p, v, sun_distance_au=1e30)
+    else:
+        far_sun = ObserverState(
+            position_bcrs_au=[0.0, 0.0, 0.0],
+            velocity_bcrs_km_s=v,
+            heliocentric_position_au=[1e30, 0.0, 0.0],
+        )
+        out = apparent_place(p, observer=far_sun, deflection=False)
+    expected = 2.0 * np.arctan(np.sqrt((1.0 - b) / (1.0 + b)) * np.tan(theta / 2.0))
+    assert np.max(np.abs(_angle(out, apex) - expected)) < 5e-15
+    # Each star moves toward the apex, in the plane of apex and star.
+    assert np.allclose(out @ np.cross(apex, perp), 0.0, atol=1e-15)
+    assert np.all(_angle(out, apex) < theta)
 
 
 def test_light_deflection_matches_cot_half_elongation():

@@ -50,6 +50,7 @@ __all__ = [
     "C_KM_S",
     "SCHWARZSCHILD_RADIUS_SUN_AU",
     "ObserverState",
+    "aberrate",
     "aberration",
     "angle_between_rad",
     "apparent_place",
@@ -213,7 +214,8 @@ def aberration(
     """Relativistic stellar aberration for an observer moving at ``velocity_km_s``.
 
     The closed form of ERFA ``eraAb`` (Klioner 2003), including its small
-    gravitational time-dilation term ``R_s / e_m``.
+    gravitational time-dilation term ``R_s / e_m``: :func:`aberrate` on each
+    element, the same code as the apparent places of stars and bodies.
 
     Parameters
     ----------
@@ -234,10 +236,42 @@ def aberration(
     em = np.asarray(sun_distance_au, dtype=np.float64)
     if em.ndim == 0 or em.shape[-1:] != (1,):
         em = em[..., None]
-    g = np.sqrt(1.0 - _dot(b, b))
-    pdv = _dot(p, b)
-    w2 = SCHWARZSCHILD_RADIUS_SUN_AU / em
-    return _normalize(g * p + (1.0 + pdv / (1.0 + g)) * b + w2 * (b - pdv * p))
+    shape = np.broadcast_shapes(p.shape, b.shape, (*em.shape[:-1], 3))
+    flat = [np.ascontiguousarray(np.broadcast_to(a, shape).reshape(-1, 3)) for a in (p, b)]
+    srs_em = np.ascontiguousarray(
+        np.broadcast_to(SCHWARZSCHILD_RADIUS_SUN_AU / em, (*shape[:-1], 1)).reshape(-1)
+    )
+    out = np.empty_like(flat[0])
+    _aberration_rows(flat[0], flat[1], srs_em, out)
+    return out.reshape(shape)
+
+
+@numba.njit(cache=True, nogil=True)
+def aberrate(p0, p1, p2, b0, b1, b2, srs_em):  # pragma: no cover - compiled
+    """The aberration of one direction: the closed form of :func:`aberration`, compiled.
+
+    ``p`` the natural unit direction, ``b = v / c``, ``srs_em = R_s / e_m``;
+    returns the proper unit direction's three components.  The one
+    implementation of the formula: the stars' kernel, the solar-system
+    bodies' kernel (:mod:`startrack.sky.ephemeris`) and :func:`aberration`
+    all call it.
+    """
+    g = math.sqrt(1.0 - (b0 * b0 + b1 * b1 + b2 * b2))
+    pdv = p0 * b0 + p1 * b1 + p2 * b2
+    w1 = 1.0 + pdv / (1.0 + g)
+    r0 = g * p0 + w1 * b0 + srs_em * (b0 - pdv * p0)
+    r1 = g * p1 + w1 * b1 + srs_em * (b1 - pdv * p1)
+    r2 = g * p2 + w1 * b2 + srs_em * (b2 - pdv * p2)
+    n = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    return r0 / n, r1 / n, r2 / n
+
+
+@numba.njit(cache=True, nogil=True)
+def _aberration_rows(p, b, srs_em, out):  # pragma: no cover - compiled
+    for i in range(p.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = aberrate(
+            p[i, 0], p[i, 1], p[i, 2], b[i, 0], b[i, 1], b[i, 2], srs_em[i]
+        )
 
 
 @numba.njit(cache=True, nogil=True)
@@ -275,17 +309,9 @@ def _apparent_kernel(u, plx_rad, eb, e, beta, em, rows, deflect, out):  # pragma
             inv = 1.0 / math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
             p0, p1, p2 = p0 * inv, p1 * inv, p2 * inv
         # 3. aberration
-        b0, b1, b2 = beta[j, 0], beta[j, 1], beta[j, 2]
-        g = math.sqrt(1.0 - (b0 * b0 + b1 * b1 + b2 * b2))
-        pdv = p0 * b0 + p1 * b1 + p2 * b2
-        w1 = 1.0 + pdv / (1.0 + g)
-        r0 = g * p0 + w1 * b0 + srs_em * (b0 - pdv * p0)
-        r1 = g * p1 + w1 * b1 + srs_em * (b1 - pdv * p1)
-        r2 = g * p2 + w1 * b2 + srs_em * (b2 - pdv * p2)
-        inv = 1.0 / math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-        out[i, 0] = r0 * inv
-        out[i, 1] = r1 * inv
-        out[i, 2] = r2 * inv
+        out[i, 0], out[i, 1], out[i, 2] = aberrate(
+            p0, p1, p2, beta[j, 0], beta[j, 1], beta[j, 2], srs_em
+        )
 
 
 _NO_ROWS = np.zeros(0, dtype=np.intp)

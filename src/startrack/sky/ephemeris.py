@@ -52,6 +52,7 @@ from startrack.sky.apparent_place import (
     C_KM_S,
     SCHWARZSCHILD_RADIUS_SUN_AU,
     ObserverState,
+    aberrate,
 )
 from startrack.sky.chebyshev import SegmentArrays, SegmentTable, chain_posvel
 from startrack.sky.timescale import tdb_jd
@@ -351,11 +352,12 @@ def _bodies_kernel(
 
     ``p_all``, ``v_all``: (2 + B, T, 3) barycentric states (row 0 the Earth,
     row 1 the Sun); ``obs_p``, ``obs_v``: (T, 3) the observer's; outputs
-    (B, T, 3) and (B, T).  Deflection and aberration are the formulas of
-    :func:`~startrack.sky.apparent_place.light_deflection` and
-    :func:`~startrack.sky.apparent_place.aberration` with ``q`` from the Sun
-    to the body at light emission, evaluated one element at a time in the
-    rounding order of those numpy functions (results equal to the bit).
+    (B, T, 3) and (B, T).  Deflection is the formula of
+    :func:`~startrack.sky.apparent_place.light_deflection` with ``q`` from the
+    Sun to the body at light emission, evaluated one element at a time in the
+    rounding order of that numpy function (results equal to the bit);
+    aberration is the stars' own compiled
+    :func:`~startrack.sky.apparent_place.aberrate`.
     """
     for t in range(obs_p.shape[0]):
         o0, o1, o2 = obs_p[t, 0], obs_p[t, 1], obs_p[t, 2]
@@ -365,7 +367,6 @@ def _bodies_kernel(
         e0, e1, e2 = h0 / h, h1 / h, h2 / h
         srs_em = SCHWARZSCHILD_RADIUS_SUN_AU / (h / AU_KM)
         b0, b1, b2 = obs_v[t, 0] / C_KM_S, obs_v[t, 1] / C_KM_S, obs_v[t, 2] / C_KM_S
-        g = math.sqrt(1.0 - _dot(b0, b1, b2, b0, b1, b2))
         for k in range(apparent.shape[0]):
             x0, x1, x2 = p_all[k + 2, t, 0], p_all[k + 2, t, 1], p_all[k + 2, t, 2]
             w0, w1, w2 = v_all[k + 2, t, 0], v_all[k + 2, t, 1], v_all[k + 2, t, 2]
@@ -419,14 +420,10 @@ def _bodies_kernel(
                 n0, n1, n2 = -f0 / f + (-d0 / dk), -f1 / f + (-d1 / dk), -f2 / f + (-d2 / dk)
                 sm = math.sqrt(_dot(m0, m1, m2, m0, m1, m2))
                 phase[k, t] = 2.0 * math.atan2(sm, math.sqrt(_dot(n0, n1, n2, n0, n1, n2)))
-            # Aberration (Klioner 2003, ERFA eraAb).
-            pdv = _dot(u0, u1, u2, b0, b1, b2)
-            wa = 1.0 + pdv / (1.0 + g)
-            r0 = g * u0 + wa * b0 + srs_em * (b0 - pdv * u0)
-            r1 = g * u1 + wa * b1 + srs_em * (b1 - pdv * u1)
-            r2 = g * u2 + wa * b2 + srs_em * (b2 - pdv * u2)
-            rn = math.sqrt(_dot(r0, r1, r2, r0, r1, r2))
-            apparent[k, t, 0], apparent[k, t, 1], apparent[k, t, 2] = r0 / rn, r1 / rn, r2 / rn
+            # Aberration (Klioner 2003, ERFA eraAb): the stars' formula.
+            apparent[k, t, 0], apparent[k, t, 1], apparent[k, t, 2] = aberrate(
+                u0, u1, u2, b0, b1, b2, srs_em
+            )
 
 
 def solar_system(
