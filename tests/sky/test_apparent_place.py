@@ -14,6 +14,7 @@ from startrack.sky.apparent_place import (
     aberration,
     apparent_place,
     catalog_place,
+    deflect,
     light_deflection,
     parallax_shift,
 )
@@ -146,6 +147,41 @@ def test_light_deflection_matches_cot_half_elongation():
     assert _angle(out, p)[0] / MAS / 1000 == pytest.approx(1.75 / 0.983, rel=0.01)
     # Away from the Sun: elongation grows.
     assert np.all(_angle(out, -e) > psi)
+
+
+@pytest.mark.parametrize("path", ["deflect", "light_deflection", "apparent_place"])
+def test_every_deflection_path_is_the_closed_form(path):
+    """A star at elongation psi from the Sun turns away from it by ``atan(R_s / e_m cot(psi/2))``.
+
+    With ``q = p`` the displacement ``w (e - p (p.e))`` is perpendicular to
+    ``p`` and of length ``R_s / e_m sin(psi) / (1 - cos psi)``, so the angle
+    is exact (no series): 1e-15 rad holds only for the right formula (the
+    deflection is 1.8e-11 rad to 8.5e-6 rad here; a 1e-6 relative error
+    fails).  ``deflect`` is the one compiled implementation the stars' and
+    bodies' kernels call.
+    """
+    em = 0.983
+    e = np.array([0.6, -0.7, 0.3])
+    e /= np.linalg.norm(e)
+    other = np.cross(e, [0.0, 0.0, 1.0])
+    other /= np.linalg.norm(other)
+    psi = np.radians([0.27, 0.5, 1.0, 10.0, 45.0, 90.0, 150.0, 179.9])
+    p = -np.cos(psi)[:, None] * e + np.sin(psi)[:, None] * other
+    if path == "deflect":
+        srs_em = SCHWARZSCHILD_RADIUS_SUN_AU / em
+        out = np.array([deflect(*pk, *pk, *e, srs_em) for pk in p])
+    elif path == "light_deflection":
+        out = light_deflection(p, p, e, em)
+    else:
+        at_rest = ObserverState(
+            position_bcrs_au=em * e,
+            velocity_bcrs_km_s=[0.0, 0.0, 0.0],
+            heliocentric_position_au=em * e,
+        )
+        out = apparent_place(p, observer=at_rest)
+    expected = np.arctan(SCHWARZSCHILD_RADIUS_SUN_AU / em / np.tan(psi / 2))
+    assert np.max(np.abs(_angle(out, p) - expected)) < 1e-15
+    assert np.all(_angle(out, -e) > psi)  # away from the Sun
 
 
 def test_parallax_shift_is_one_arcsec_at_one_parsec():

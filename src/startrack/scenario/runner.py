@@ -198,8 +198,32 @@ def run_scenarios(
 ) -> list[ScenarioResult]:
     """Run several scenarios on one cluster, all their chunks at once (sweeps).
 
-    Parameters are those of :func:`run_scenario`; ``on_result(k, result)`` is
-    called as scenario ``k`` completes.  Results come back in input order.
+    Parameters
+    ----------
+    scenarios : list of Scenario
+    level : {"point", "image"}, optional
+        Truth centroids plus noise (fast) or rendered frames through the
+        pipeline; default the scenario's ``level`` (``point``).
+    calibrate : str, optional
+        On-orbit calibration after the frames: a name of
+        :data:`startrack.calibrate.onorbit.ESTIMATORS` (``ekf``, ``batch``).
+    workers : int
+        1: in this process; K > 1: a local Dask cluster of K single-threaded workers.
+    scheduler : str, optional
+        Address of a running Dask scheduler instead.
+    client : distributed.Client, optional
+        An open client (overrides ``workers`` and ``scheduler``).
+    n_frames : int, optional
+        Only the first frames (a quick look); default all.
+    progress : bool, optional
+        tqdm bar (default: when stderr is a terminal).
+    on_result : callable, optional
+        ``on_result(k, result)``, called as scenario ``k`` completes.
+
+    Returns
+    -------
+    list of ScenarioResult
+        In input order.
     """
     from tqdm import tqdm
 
@@ -325,50 +349,18 @@ def _finish(scenario, level, timeline, parts, calibrate, timeline_s, frames_s, w
     )
 
 
-def run_scenario(
-    scenario: Any,
-    *,
-    level: str | None = None,
-    calibrate: str | None = None,
-    workers: int = 1,
-    scheduler: str | None = None,
-    client: Any = None,
-    n_frames: int | None = None,
-    progress: bool | None = None,
-) -> ScenarioResult:
+def run_scenario(scenario: Any, **options: Any) -> ScenarioResult:
     """Run a scenario and measure the star tracker's performance.
 
     Parameters
     ----------
     scenario : Scenario
-    level : {"point", "image"}, optional
-        Truth centroids plus noise (fast) or rendered frames through the
-        pipeline; default the scenario's ``level`` (``point``).
-    calibrate : str, optional
-        On-orbit calibration after the frames: a name of
-        :data:`startrack.calibrate.onorbit.ESTIMATORS` (``ekf``, ``batch``).
-    workers : int
-        1: in this process; K > 1: a local Dask cluster of K single-threaded workers.
-    scheduler : str, optional
-        Address of a running Dask scheduler instead.
-    client : distributed.Client, optional
-        An open client (overrides ``workers`` and ``scheduler``).
-    n_frames : int, optional
-        Only the first frames (a quick look); default all.
-    progress : bool, optional
-        tqdm bar (default: when stderr is a terminal).
+    **options
+        The keywords of :func:`run_scenarios` (``level``, ``calibrate``,
+        ``workers``, ``scheduler``, ``client``, ``n_frames``, ``progress``).
 
     Returns
     -------
     ScenarioResult
     """
-    return run_scenarios(
-        [scenario],
-        level=level,
-        calibrate=calibrate,
-        workers=workers,
-        scheduler=scheduler,
-        client=client,
-        n_frames=n_frames,
-        progress=progress,
-    )[0]
+    return run_scenarios([scenario], **options)[0]

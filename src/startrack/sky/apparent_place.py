@@ -25,6 +25,11 @@ Not included (each below 1 mas for a star tracker): deflection by Earth
 (0.6 mas at a ground observer's limb, less in orbit) and the planets (Jupiter:
 16 mas at its limb, < 1 mas beyond 90 arcsec of it).
 
+Steps 2 and 3 are written once each, as the compiled :func:`deflect` and
+:func:`aberrate`: the stars' kernel here, the solar-system bodies' kernel
+(:mod:`startrack.sky.ephemeris`) and the array functions
+:func:`light_deflection` and :func:`aberration` all call them.
+
 The inverse :func:`catalog_place` (apparent -> catalog, to correct measured
 directions) iterates the forward transform to full double precision.
 
@@ -55,6 +60,7 @@ __all__ = [
     "angle_between_rad",
     "apparent_place",
     "catalog_place",
+    "deflect",
     "light_deflection",
     "parallax_shift",
 ]
@@ -200,12 +206,52 @@ def light_deflection(
         Deflected unit vectors (the "natural" direction).
     """
     p, q, e = (np.asarray(a, dtype=np.float64) for a in (p, q, e))
+    return _rows(_deflection_rows, (p, q, e), sun_distance_au)
+
+
+def _rows(kernel, vectors, sun_distance_au):
+    """``kernel`` over broadcast ``(..., 3)`` vectors and ``R_s / e_m`` of ``sun_distance_au``."""
     em = np.asarray(sun_distance_au, dtype=np.float64)
     if em.ndim == 0 or em.shape[-1:] != (1,):
         em = em[..., None]
-    w = SCHWARZSCHILD_RADIUS_SUN_AU / em / np.maximum(1.0 + _dot(q, e), _DEFLECTION_FLOOR)
+    shape = np.broadcast_shapes(*(v.shape for v in vectors), (*em.shape[:-1], 3))
+    flat = [np.ascontiguousarray(np.broadcast_to(v, shape).reshape(-1, 3)) for v in vectors]
+    srs_em = np.ascontiguousarray(
+        np.broadcast_to(SCHWARZSCHILD_RADIUS_SUN_AU / em, (*shape[:-1], 1)).reshape(-1)
+    )
+    out = np.empty_like(flat[0])
+    kernel(*flat, srs_em, out)
+    return out.reshape(shape)
+
+
+@numba.njit(cache=True, nogil=True)
+def deflect(p0, p1, p2, q0, q1, q2, e0, e1, e2, srs_em):  # pragma: no cover - compiled
+    """The Sun's deflection of one direction: the formula of :func:`light_deflection`, compiled.
+
+    ``p`` the unit direction to the source, ``q`` the unit vector from the
+    Sun to the source, ``e`` from the Sun to the observer, ``srs_em = R_s /
+    e_m``; returns the deflected unit direction's three components.  The one
+    implementation: the stars' kernel, the bodies' kernel
+    (:mod:`startrack.sky.ephemeris`) and :func:`light_deflection` call it.
+    """
+    w = srs_em / max(1.0 + (q0 * e0 + q1 * e1 + q2 * e2), _DEFLECTION_FLOOR)
     # p x (e x q) = e (p.q) - q (p.e): no cross products.
-    return _normalize(p + w * (e * _dot(p, q) - q * _dot(p, e)))
+    pq = p0 * q0 + p1 * q1 + p2 * q2
+    pe = p0 * e0 + p1 * e1 + p2 * e2
+    r0 = p0 + w * (e0 * pq - q0 * pe)
+    r1 = p1 + w * (e1 * pq - q1 * pe)
+    r2 = p2 + w * (e2 * pq - q2 * pe)
+    n = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    return r0 / n, r1 / n, r2 / n
+
+
+@numba.njit(cache=True, nogil=True)
+def _deflection_rows(p, q, e, srs_em, out):  # pragma: no cover - compiled
+    for i in range(p.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = deflect(
+            p[i, 0], p[i, 1], p[i, 2], q[i, 0], q[i, 1], q[i, 2], e[i, 0], e[i, 1], e[i, 2],
+            srs_em[i],
+        )  # fmt: skip
 
 
 def aberration(
@@ -233,17 +279,7 @@ def aberration(
     """
     p = np.asarray(p, dtype=np.float64)
     b = np.asarray(velocity_km_s, dtype=np.float64) / C_KM_S
-    em = np.asarray(sun_distance_au, dtype=np.float64)
-    if em.ndim == 0 or em.shape[-1:] != (1,):
-        em = em[..., None]
-    shape = np.broadcast_shapes(p.shape, b.shape, (*em.shape[:-1], 3))
-    flat = [np.ascontiguousarray(np.broadcast_to(a, shape).reshape(-1, 3)) for a in (p, b)]
-    srs_em = np.ascontiguousarray(
-        np.broadcast_to(SCHWARZSCHILD_RADIUS_SUN_AU / em, (*shape[:-1], 1)).reshape(-1)
-    )
-    out = np.empty_like(flat[0])
-    _aberration_rows(flat[0], flat[1], srs_em, out)
-    return out.reshape(shape)
+    return _rows(_aberration_rows, (p, b), sun_distance_au)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -275,7 +311,7 @@ def _aberration_rows(p, b, srs_em, out):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _apparent_kernel(u, plx_rad, eb, e, beta, em, rows, deflect, out):  # pragma: no cover
+def _apparent_kernel(u, plx_rad, eb, e, beta, em, rows, deflection, out):  # pragma: no cover
     """The three steps of the module docstring, one star at a time (compiled).
 
     ``u``, ``out``: (M, 3); ``plx_rad``: (M,); the state arrays ``eb``, ``e``
@@ -294,20 +330,12 @@ def _apparent_kernel(u, plx_rad, eb, e, beta, em, rows, deflect, out):  # pragma
         p0, p1, p2 = p0 * inv, p1 * inv, p2 * inv
         e0, e1, e2 = e[j, 0], e[j, 1], e[j, 2]
         srs_em = SCHWARZSCHILD_RADIUS_SUN_AU / em[j]
-        # 2. light deflection, p x (e x q) = e (p.q) - q (p.e)
-        if deflect:
+        # 2. light deflection, q from the Sun to the star
+        if deflection:
             k = s * em[j]
             q0, q1, q2 = p0 + k * e0, p1 + k * e1, p2 + k * e2
             inv = 1.0 / math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-            q0, q1, q2 = q0 * inv, q1 * inv, q2 * inv
-            w = srs_em / max(1.0 + q0 * e0 + q1 * e1 + q2 * e2, _DEFLECTION_FLOOR)
-            pq = p0 * q0 + p1 * q1 + p2 * q2
-            pe = p0 * e0 + p1 * e1 + p2 * e2
-            p0 += w * (e0 * pq - q0 * pe)
-            p1 += w * (e1 * pq - q1 * pe)
-            p2 += w * (e2 * pq - q2 * pe)
-            inv = 1.0 / math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
-            p0, p1, p2 = p0 * inv, p1 * inv, p2 * inv
+            p0, p1, p2 = deflect(p0, p1, p2, q0 * inv, q1 * inv, q2 * inv, e0, e1, e2, srs_em)
         # 3. aberration
         out[i, 0], out[i, 1], out[i, 2] = aberrate(
             p0, p1, p2, beta[j, 0], beta[j, 1], beta[j, 2], srs_em

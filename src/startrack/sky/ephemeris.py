@@ -47,12 +47,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from startrack.errors import ConfigError
 from startrack.sky.apparent_place import (
-    _DEFLECTION_FLOOR,
     AU_KM,
     C_KM_S,
     SCHWARZSCHILD_RADIUS_SUN_AU,
     ObserverState,
     aberrate,
+    deflect,
 )
 from startrack.sky.chebyshev import SegmentArrays, SegmentTable, chain_posvel
 from startrack.sky.timescale import tdb_jd
@@ -352,11 +352,9 @@ def _bodies_kernel(
 
     ``p_all``, ``v_all``: (2 + B, T, 3) barycentric states (row 0 the Earth,
     row 1 the Sun); ``obs_p``, ``obs_v``: (T, 3) the observer's; outputs
-    (B, T, 3) and (B, T).  Deflection is the formula of
-    :func:`~startrack.sky.apparent_place.light_deflection` with ``q`` from the
-    Sun to the body at light emission, evaluated one element at a time in the
-    rounding order of that numpy function (results equal to the bit);
-    aberration is the stars' own compiled
+    (B, T, 3) and (B, T).  Deflection and aberration are the stars' own
+    compiled :func:`~startrack.sky.apparent_place.deflect` (``q`` from the Sun
+    to the body at light emission) and
     :func:`~startrack.sky.apparent_place.aberrate`.
     """
     for t in range(obs_p.shape[0]):
@@ -406,14 +404,7 @@ def _bodies_kernel(
                 c0, c1, c2 = q0 - s0, q1 - s1, q2 - s2
                 c = math.sqrt(_dot(c0, c1, c2, c0, c1, c2))
                 c0, c1, c2 = c0 / c, c1 / c, c2 / c
-                wd = srs_em / max(1.0 + _dot(c0, c1, c2, e0, e1, e2), _DEFLECTION_FLOOR)
-                pq = _dot(u0, u1, u2, c0, c1, c2)
-                pe = _dot(u0, u1, u2, e0, e1, e2)
-                u0 = u0 + wd * (e0 * pq - c0 * pe)
-                u1 = u1 + wd * (e1 * pq - c1 * pe)
-                u2 = u2 + wd * (e2 * pq - c2 * pe)
-                un = math.sqrt(_dot(u0, u1, u2, u0, u1, u2))
-                u0, u1, u2 = u0 / un, u1 / un, u2 / un
+                u0, u1, u2 = deflect(u0, u1, u2, c0, c1, c2, e0, e1, e2, srs_em)
                 # Phase: the angle between body -> Sun and body -> observer.
                 f = math.sqrt(_dot(f0, f1, f2, f0, f1, f2))
                 m0, m1, m2 = -f0 / f - (-d0 / dk), -f1 / f - (-d1 / dk), -f2 / f - (-d2 / dk)
