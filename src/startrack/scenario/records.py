@@ -12,12 +12,13 @@ y axes, z the roll about the boresight (the sign of
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from startrack.columns import RowColumns
 from startrack.identify.numerics import matrix_quat
 
 __all__ = ["CAUSES", "MODE_NAMES", "FrameRecords", "attitude_errors_rad"]
@@ -83,8 +84,10 @@ def _frame_stats(m, bounds, hip, truth, x, y, sigma):
 
 
 @dataclass(frozen=True, eq=False)
-class FrameRecords:
+class FrameRecords(RowColumns):
     """Per-frame outcome of a scenario run (arrays of length N, in frame order).
+
+    ``len()``, row selection and joins: :class:`startrack.columns.RowColumns`.
 
     Attributes
     ----------
@@ -127,9 +130,6 @@ class FrameRecords:
     sigma_px: NDArray[np.float64]
     spread_px: NDArray[np.float64]
 
-    def __len__(self) -> int:
-        return int(self.index.shape[0])
-
     @classmethod
     def empty(cls, index: NDArray, t_s: NDArray) -> FrameRecords:
         n = len(index)
@@ -153,9 +153,8 @@ class FrameRecords:
         """Join chunks, sorted by frame index."""
         if not parts:
             return cls.empty(np.zeros(0, np.int64), np.zeros(0))
-        joined = {f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)}
-        order = np.argsort(joined["index"], kind="stable")
-        return cls(**{k: v[order] for k, v in joined.items()})
+        joined = super().concat(parts)
+        return joined[np.argsort(joined.index, kind="stable")]
 
     def set_cause(self, i: int, name: str) -> None:
         self.cause[i] = CAUSES.index(name)

@@ -18,12 +18,14 @@ per-frame streams of centroid and pixel noise are ``(2, i)`` and ``(3, i)``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
+
+from startrack.columns import RowColumns
 
 __all__ = ["EXCLUSION_BITS", "Timeline", "build_timeline", "frame_rng"]
 
@@ -38,8 +40,11 @@ def frame_rng(seed: int, stream: int, index: int) -> np.random.Generator:
 
 
 @dataclass(frozen=True, eq=False)
-class Timeline:
+class Timeline(RowColumns):
     """Per-frame truth of a scenario (parallel arrays on a leading frame axis).
+
+    ``timeline[lo:hi]`` (or an index array, a mask) is those frames
+    (:class:`startrack.columns.RowColumns`).
 
     Attributes
     ----------
@@ -100,13 +105,6 @@ class Timeline:
     f_mm: NDArray[np.float64]
     x0_mm: NDArray[np.float64]
     y0_mm: NDArray[np.float64]
-
-    def __len__(self) -> int:
-        return int(self.t_s.shape[0])
-
-    def __getitem__(self, rows: Any) -> Timeline:
-        """The frames ``rows`` (a slice, index array or mask)."""
-        return Timeline(**{f.name: getattr(self, f.name)[rows] for f in fields(self)})
 
     @property
     def attitude_true(self) -> Rotation:

@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from startrack.catalog import Catalog, vectors_to_radec
+from startrack.columns import RowColumns
 from startrack.errors import ConfigError
 from startrack.sky.apparent import apparent_directions
 from startrack.sky.observer import Observer
@@ -61,11 +62,13 @@ class _CameraModel(Protocol):
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
-class ProjectedStars:
+class ProjectedStars(RowColumns):
     """Catalog stars projected into one or many frames (parallel arrays of length N).
 
     Rows are grouped by frame (ascending); within a frame they are brightest
-    first (ties in catalog order).
+    first (ties in catalog order).  ``len(stars)``, ``stars[rows]`` (an index
+    array or a boolean mask) and ``ProjectedStars.concat`` act on the rows
+    (:class:`startrack.columns.RowColumns`).
 
     Attributes
     ----------
@@ -108,15 +111,6 @@ class ProjectedStars:
     n_frames: int
     epoch_jyear: float
 
-    def __len__(self) -> int:
-        return int(self.index.shape[0])
-
-    def __getitem__(self, rows: ArrayLike) -> ProjectedStars:
-        """The rows selected by an integer index array or boolean mask (same order)."""
-        r = np.asarray(rows)
-        columns = {k: getattr(self, k)[r] for k in _ROW_FIELDS}
-        return ProjectedStars(**columns, n_frames=self.n_frames, epoch_jyear=self.epoch_jyear)
-
     @functools.cached_property
     def _radec_rad(self) -> tuple[NDArray, NDArray]:
         return vectors_to_radec(self.u_icrs)
@@ -137,21 +131,6 @@ class ProjectedStars:
         s = self.s_cam
         norm = np.linalg.norm(s, axis=1)
         return np.degrees(np.arccos(np.clip(s[:, 2] / np.where(norm > 0, norm, 1.0), -1.0, 1.0)))
-
-
-_ROW_FIELDS = (
-    "frame",
-    "index",
-    "hip",
-    "mag",
-    "bv_mag",
-    "u_icrs",
-    "u_app",
-    "s_cam",
-    "x_px",
-    "y_px",
-    "in_frame",
-)
 
 
 def field_radius_rad(camera: _CameraModel, *, margin_px: float = 0.0) -> float:
