@@ -10,9 +10,11 @@ from startrack.sky.apparent_place import (
     C_KM_S,
     SCHWARZSCHILD_RADIUS_SUN_AU,
     ObserverState,
+    aberrate,
     aberration,
     apparent_place,
     catalog_place,
+    deflect,
     light_deflection,
     parallax_shift,
 )
@@ -96,6 +98,43 @@ def test_aberration_matches_relativistic_closed_form():
     assert np.allclose(np.sum(np.cross(p, out) * np.cross(p, apex), -1) > 0, True)
 
 
+@pytest.mark.parametrize("path", ["aberrate", "aberration", "apparent_place"])
+def test_every_aberration_path_is_the_exact_lorentz_formula(path):
+    """``tan(theta'/2) = sqrt((1 - b) / (1 + b)) tan(theta/2)``, theta from the apex.
+
+    The exact special-relativistic aberration (the Sun's time-dilation term
+    switched off by a far Sun), for a fast 37.5 km/s observer: its
+    second-order term ``b^2 sin(2 theta) / 4`` reaches 3.9e-9 rad, so the
+    5e-15 rad tolerance (a few roundings of unit vectors) holds only for the
+    full closed form.  ``aberrate`` is the one compiled implementation the
+    stars' and bodies' kernels call; ``aberration`` and ``apparent_place``
+    (no parallax, no deflection) must be it too.
+    """
+    v = np.array([-4.0, -33.5, -16.4])  # Earth's 30 km/s plus a low orbit's 7.5, aligned
+    b = np.linalg.norm(v) / C_KM_S
+    apex = v / np.linalg.norm(v)
+    theta = np.radians(np.concatenate([[1e-3, 0.5], np.linspace(1.0, 179.0, 61), [179.5]]))
+    perp = np.cross(apex, [0.3, -0.2, 0.9])
+    perp /= np.linalg.norm(perp)
+    p = np.cos(theta)[:, None] * apex + np.sin(theta)[:, None] * perp
+    if path == "aberrate":
+        out = np.array([aberrate(*pk, *(v / C_KM_S), 0.0) for pk in p])
+    elif path == "aberration":
+        out = aberration(p, v, sun_distance_au=1e30)
+    else:
+        far_sun = ObserverState(
+            position_bcrs_au=[0.0, 0.0, 0.0],
+            velocity_bcrs_km_s=v,
+            heliocentric_position_au=[1e30, 0.0, 0.0],
+        )
+        out = apparent_place(p, observer=far_sun, deflection=False)
+    expected = 2.0 * np.arctan(np.sqrt((1.0 - b) / (1.0 + b)) * np.tan(theta / 2.0))
+    assert np.max(np.abs(_angle(out, apex) - expected)) < 5e-15
+    # Each star moves toward the apex, in the plane of apex and star.
+    assert np.allclose(out @ np.cross(apex, perp), 0.0, atol=1e-15)
+    assert np.all(_angle(out, apex) < theta)
+
+
 def test_light_deflection_matches_cot_half_elongation():
     """Deflection of starlight = (2GM/c^2 r) cot(psi/2): 1.75 arcsec at the limb, 4 mas at 90."""
     em = 0.983
@@ -108,6 +147,41 @@ def test_light_deflection_matches_cot_half_elongation():
     assert _angle(out, p)[0] / MAS / 1000 == pytest.approx(1.75 / 0.983, rel=0.01)
     # Away from the Sun: elongation grows.
     assert np.all(_angle(out, -e) > psi)
+
+
+@pytest.mark.parametrize("path", ["deflect", "light_deflection", "apparent_place"])
+def test_every_deflection_path_is_the_closed_form(path):
+    """A star at elongation psi from the Sun turns away from it by ``atan(R_s / e_m cot(psi/2))``.
+
+    With ``q = p`` the displacement ``w (e - p (p.e))`` is perpendicular to
+    ``p`` and of length ``R_s / e_m sin(psi) / (1 - cos psi)``, so the angle
+    is exact (no series): 1e-15 rad holds only for the right formula (the
+    deflection is 1.8e-11 rad to 8.5e-6 rad here; a 1e-6 relative error
+    fails).  ``deflect`` is the one compiled implementation the stars' and
+    bodies' kernels call.
+    """
+    em = 0.983
+    e = np.array([0.6, -0.7, 0.3])
+    e /= np.linalg.norm(e)
+    other = np.cross(e, [0.0, 0.0, 1.0])
+    other /= np.linalg.norm(other)
+    psi = np.radians([0.27, 0.5, 1.0, 10.0, 45.0, 90.0, 150.0, 179.9])
+    p = -np.cos(psi)[:, None] * e + np.sin(psi)[:, None] * other
+    if path == "deflect":
+        srs_em = SCHWARZSCHILD_RADIUS_SUN_AU / em
+        out = np.array([deflect(*pk, *pk, *e, srs_em) for pk in p])
+    elif path == "light_deflection":
+        out = light_deflection(p, p, e, em)
+    else:
+        at_rest = ObserverState(
+            position_bcrs_au=em * e,
+            velocity_bcrs_km_s=[0.0, 0.0, 0.0],
+            heliocentric_position_au=em * e,
+        )
+        out = apparent_place(p, observer=at_rest)
+    expected = np.arctan(SCHWARZSCHILD_RADIUS_SUN_AU / em / np.tan(psi / 2))
+    assert np.max(np.abs(_angle(out, p) - expected)) < 1e-15
+    assert np.all(_angle(out, -e) > psi)  # away from the Sun
 
 
 def test_parallax_shift_is_one_arcsec_at_one_parsec():
