@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from startrack.centroid.flags import FLAG_LOW_SNR
 from startrack.centroid.stamps import PIXEL_VAR, MethodResult, Stamps
-from startrack.column_tables import table_of_columns
+from startrack.columns import table_of_columns
 
 __all__ = ["COLUMNS", "MIN_SNR", "empty_table", "final_flags_and_snr", "optimal_snr", "star_table"]
 

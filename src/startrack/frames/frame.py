@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from startrack.camera import CAMERA_MODELS, CameraModel, is_camera
 from startrack.checks import check_choice
-from startrack.column_tables import LazyTable
+from startrack.columns import LazyTable
 from startrack.errors import FrameFormatError
 
 __all__ = ["STAR_COLUMNS", "UNITS", "Frame"]

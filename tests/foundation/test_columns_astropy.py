@@ -1,4 +1,4 @@
-"""Tables of column arrays (:mod:`startrack.column_tables`): made on first use, once.
+"""Tables of column arrays (:mod:`startrack.columns`): made on first use, once.
 
 References: astropy's own Table of the same columns, numpy equality, and the
 frame's field state (columns stay columns until the Table is asked for).
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from astropy.table import Table
 
-from startrack.column_tables import table_of_columns
+from startrack.columns import table_of_columns
 from startrack.frames import Frame
 
 
