@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,6 +40,7 @@ from startrack.calibrate.ground.equipment import ARCSEC_PER_RAD, Measure
 from startrack.camera import Camera
 from startrack.catalog import Catalog
 from startrack.errors import CalibrationError, ConfigError
+from startrack.identified import IdentifiedStars, per_star
 
 __all__ = [
     "EARTH_ROTATION_RAD_PER_S",
@@ -125,8 +127,8 @@ class FieldSite:
         return float(a), float(b)
 
 
-@dataclass(frozen=True)
-class FieldObservation:
+@dataclass(frozen=True, kw_only=True)
+class FieldObservation(IdentifiedStars):
     """Centroids of stars drifting through a fixed zenith-pointing sensor.
 
     Attributes
@@ -135,24 +137,34 @@ class FieldObservation:
     hip : ndarray of int
     x_px, y_px : ndarray
         Measured centroids.
+    sigma_px : ndarray
+        Expected per-axis centroid error, px (NaN if unknown, the default).
     t_true_s, t_recorded_s : ndarray
         True and recorded time of each frame since the start epoch, s (per star).
     enu_start : ndarray, shape (N, 3)
         Apparent (vacuum) East-North-Up direction at the start epoch.
     start_time : str
         ISO start epoch (UTC).
+    site : FieldSite
+    mounting : Rotation
+        The sensor's true orientation in the local ENU frame.
+
+    The table type and its validation are
+    :class:`startrack.identified.IdentifiedStars`'s.
     """
 
-    frame: NDArray[np.int64]
-    hip: NDArray[np.int64]
-    x_px: NDArray[np.float64]
-    y_px: NDArray[np.float64]
-    t_true_s: NDArray[np.float64]
-    t_recorded_s: NDArray[np.float64]
-    enu_start: NDArray[np.float64]
+    sigma_px: NDArray[np.float64] = field(default=math.nan, metadata=per_star("sigma"))
+    t_true_s: NDArray[np.float64] = field(metadata=per_star("float"))
+    t_recorded_s: NDArray[np.float64] = field(metadata=per_star("float"))
+    enu_start: NDArray[np.float64] = field(
+        metadata=per_star("unit", columns=("east_start", "north_start", "up_start"))
+    )
     start_time: str
     site: FieldSite
     mounting: Rotation = field(default_factory=Rotation.identity)
+
+    what: ClassVar[str] = "field observation"
+    sigma_weights: ClassVar[bool] = False
 
 
 def _altaz_enu(coords, times, site: FieldSite, *, refraction: bool) -> NDArray:
@@ -339,6 +351,7 @@ def observe_field(
         hip=cat["hip"].astype(np.int64),
         x_px=cat["x"],
         y_px=cat["y"],
+        sigma_px=getattr(measure, "sigma_px", math.nan),
         t_true_s=cat["tt"],
         t_recorded_s=cat["tr"],
         enu_start=cat["e0"],

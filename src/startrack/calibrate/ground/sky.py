@@ -10,8 +10,9 @@ ux_icrs, uy_icrs, uz_icrs`` (``frame`` is the pointing index).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import combinations
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,13 +21,14 @@ from startrack.attitude import from_radec_roll
 from startrack.calibrate.ground.equipment import Measure
 from startrack.catalog import Catalog
 from startrack.errors import CalibrationError, ConfigError
+from startrack.identified import ICRS_COLUMNS, IdentifiedStars, per_star
 from startrack.sky import project_stars
 
 __all__ = ["SkyObservations", "lsq_sigmas", "observe_night_sky", "star_pairs"]
 
 
-@dataclass(frozen=True)
-class SkyObservations:
+@dataclass(frozen=True, kw_only=True)
+class SkyObservations(IdentifiedStars):
     """Averaged centroids of catalog stars over several pointings.
 
     Attributes
@@ -45,26 +47,18 @@ class SkyObservations:
         Catalog magnitude.
     n_frames : int
         Frames averaged per pointing.
+
+    The table type and its validation are
+    :class:`startrack.identified.IdentifiedStars`'s; :meth:`to_table` gives
+    the project's matches columns (``ux_icrs, uy_icrs, uz_icrs``) and ``mag``.
     """
 
-    frame: NDArray[np.int64]
-    hip: NDArray[np.int64]
-    x_px: NDArray[np.float64]
-    y_px: NDArray[np.float64]
-    sigma_px: NDArray[np.float64]
-    vectors_icrs: NDArray[np.float64]
-    mag: NDArray[np.float64]
+    vectors_icrs: NDArray[np.float64] = field(metadata=per_star("unit", columns=ICRS_COLUMNS))
+    mag: NDArray[np.float64] = field(metadata=per_star("float"))
     n_frames: int
 
-    def __len__(self) -> int:
-        return int(self.frame.size)
-
-    def to_table(self):
-        """The observations as the project's matches table (astropy Table)."""
-        from startrack.calibrate.onorbit.matches import Matches
-
-        shared = {k: getattr(self, k) for k in ("frame", "hip", "x_px", "y_px", "sigma_px")}
-        return Matches(**shared, u_icrs=self.vectors_icrs).to_table()
+    what: ClassVar[str] = "night-sky observations"
+    sigma_weights: ClassVar[bool] = False
 
 
 def observe_night_sky(

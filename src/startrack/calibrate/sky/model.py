@@ -28,16 +28,17 @@ it: the second is below a millipixel on the ESA frames, whose stars have a
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from startrack.camera import Camera
+from startrack.identified import IdentifiedStars, per_star
 
 __all__ = [
     "CAMERA_PARAMETERS",
@@ -55,8 +56,8 @@ CAMERA_PARAMETERS = {
 }
 
 
-@dataclass(frozen=True)
-class SkyStars:
+@dataclass(frozen=True, kw_only=True)
+class SkyStars(IdentifiedStars):
     """Identified stars of several frames (flat arrays of length N).
 
     Attributes
@@ -78,25 +79,19 @@ class SkyStars:
         position; None: the measured one.  Evaluating the bias at the
         measured position would attenuate it by ``exp(-2 pi^2 sigma^2)``
         (0.8 at 0.1 px of noise), since noise scrambles the phase.
+
+    The table type and its validation are
+    :class:`startrack.identified.IdentifiedStars`'s.
     """
 
-    frame: NDArray[np.int64]
-    x_px: NDArray[np.float64]
-    y_px: NDArray[np.float64]
-    sigma_px: NDArray[np.float64]
-    world: NDArray[np.float64]
-    mag: NDArray[np.float64]
-    hip: NDArray[np.int64]
-    phase_x_px: NDArray[np.float64] | None = None
-    phase_y_px: NDArray[np.float64] | None = None
+    world: NDArray[np.float64] = field(
+        metadata=per_star("unit", columns=("ux_world", "uy_world", "uz_world"))
+    )
+    mag: NDArray[np.float64] = field(metadata=per_star("float"))
+    phase_x_px: NDArray[np.float64] | None = field(default=None, metadata=per_star("float"))
+    phase_y_px: NDArray[np.float64] | None = field(default=None, metadata=per_star("float"))
 
-    def __len__(self) -> int:
-        return int(self.frame.size)
-
-    def __getitem__(self, index) -> SkyStars:
-        # Every field is a per-star array (or None).
-        rows = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return SkyStars(**{k: None if v is None else v[index] for k, v in rows.items()})
+    what: ClassVar[str] = "sky stars"
 
     def phase_bias(self, amplitude_px: Sequence[float]) -> tuple[NDArray, NDArray]:
         """The pixel-phase bias of every star for amplitudes ``(a_x, a_y)``, px."""
