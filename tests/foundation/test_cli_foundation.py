@@ -84,7 +84,7 @@ def test_catalog_cone_json_matches_library():
         ),
         (
             ("catalog", "cone", "--ra-deg", "x", "--dec-deg", "0", "--radius-deg", "1"),
-            "not a number",
+            "must be a number",
         ),
         (("camera", "show", "--camera", "/nonexistent/cam.toml"), "camera file not found"),
         (("frobnicate",), "invalid choice"),

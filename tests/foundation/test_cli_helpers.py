@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 
 import pytest
 
 from startrack.centroid import METHODS
 from startrack.cli._common import (
-    CENTROID_METHODS,
     add_centroid_method,
     add_epoch_argument,
     add_output_flags,
@@ -43,7 +44,7 @@ def test_vector_argument_takes_one_finite_float_per_name(capsys):
         with pytest.raises(SystemExit) as info:
             p.parse_args(bad)
         assert info.value.code == 2
-    assert "must be finite: 'nan'" in capsys.readouterr().err
+    assert "must be finite, got 'nan'" in capsys.readouterr().err
 
 
 def test_epoch_argument_is_one_finite_julian_year_in_every_command(capsys):
@@ -61,7 +62,7 @@ def test_epoch_argument_is_one_finite_julian_year_in_every_command(capsys):
         with pytest.raises(SystemExit) as info:
             top.parse_args([*argv, "--epoch-jyear", "nan"])
         assert info.value.code == 2
-        assert "must be finite: 'nan'" in capsys.readouterr().err
+        assert "must be finite, got 'nan'" in capsys.readouterr().err
 
 
 def test_actions_are_required_and_land_in_name_command(capsys):
@@ -93,13 +94,81 @@ def test_a_command_runs_its_handler_and_shows_the_handler_docstring_as_descripti
     assert "one line" in top.format_help()
 
 
-def test_centroid_method_choices_are_the_library_methods():
-    assert set(CENTROID_METHODS) == set(METHODS)
+def test_centroid_method_choices_are_the_library_methods(capsys):
     p = _parser()
     add_centroid_method(p, "--method", help=None)
     assert p.parse_args([]).method == "iwcog"
-    with pytest.raises(SystemExit):
+    for method in METHODS:  # every method of the centroid package, and no other
+        assert p.parse_args(["--method", method]).method == method
+    with pytest.raises(SystemExit) as info:
         p.parse_args(["--method", "median"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert all(repr(m) in err for m in METHODS)
+    assert "one of: " + ", ".join(METHODS) in " ".join(p.format_help().split())
+
+
+def test_building_the_parser_does_not_import_the_centroid_package():
+    # The choices are the centroid package's list, looked up only when needed.
+    code = (
+        "import sys; from startrack.cli.main import build_parser; build_parser(); "
+        "print('startrack.centroid' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (["matches", "id.json", "--out", "m.ecsv"], "--sigma-px"),
+        (["catalog", "cone", "--ra-deg", "0", "--dec-deg", "0"], "--radius-deg"),
+        (["centroid", "f.fits"], "--threshold-sigma"),
+        (
+            ["render", "--ra-deg", "0", "--dec-deg", "0", "--roll-deg", "0", "--out", "x.fits"],
+            "--exposure-s",
+        ),
+        (
+            ["render", "--ra-deg", "0", "--dec-deg", "0", "--roll-deg", "0", "--out", "x.fits"],
+            "--psf-sigma-px",
+        ),
+        (["calibrate", "ground", "coefficient"], "--fov-deg"),
+        (["calibrate", "ground", "coefficient"], "--cone-angle-deg"),
+        (
+            ["calibrate", "sky", "f.tif", "--camera", "c.toml", "--out", "o.toml"],
+            "--wavelength-um",
+        ),
+    ],
+)
+@pytest.mark.parametrize("value", ["nan", "0", "-1", "inf"])
+def test_positive_float_flags_refuse_nan_and_non_positive_in_one_line(capsys, argv, flag, value):
+    top = build_parser()
+    with pytest.raises(SystemExit) as info:
+        top.parse_args([*argv, f"{flag}={value}"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1
+    assert f"argument {flag}: value must be finite and > 0, got '{value}'" in err
+    assert top.parse_args([*argv, f"{flag}=0.25"]) is not None  # a positive value parses
+
+
+def test_relative_humidity_is_a_probability(capsys):
+    top = build_parser()
+    argv = [
+        "calibrate",
+        "sky",
+        "f.tif",
+        "--camera",
+        "c.toml",
+        "--out",
+        "o.toml",
+        "--relative-humidity",
+    ]
+    for bad in ("nan", "-0.1", "1.5"):
+        with pytest.raises(SystemExit) as info:
+            top.parse_args([*argv, bad])
+        assert info.value.code == 2
+    assert top.parse_args([*argv, "1"]).relative_humidity == 1.0
 
 
 def test_args_for_picks_the_named_flags():

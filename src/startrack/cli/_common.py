@@ -3,18 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import inspect
-import math
 import sys
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from startrack.checks import check_finite
 from startrack.fileio import dumps_json
 
 __all__ = [
-    "CENTROID_METHODS",
     "ArgumentParser",
     "Commands",
+    "LazyChoices",
     "add_centroid_method",
     "add_cluster_arguments",
     "add_epoch_argument",
@@ -35,8 +36,35 @@ __all__ = [
     "require_pinhole",
 ]
 
-#: ``--method`` / ``--centroid-method`` choices (:func:`startrack.centroid.find_stars`).
-CENTROID_METHODS = ("cog", "wcog", "iwcog", "gauss")
+
+class LazyChoices:
+    """A library's list of names as argparse ``choices``, imported when first needed.
+
+    argparse only iterates ``choices`` (help, an invalid choice) and tests
+    ``in`` (a given value), so a parser of every command can be built without
+    importing the packages that own the lists (``startrack.centroid`` takes
+    seconds to import): each name lives once, in its library.
+    """
+
+    def __init__(self, module: str, name: str) -> None:
+        self.module, self.name = module, name
+
+    def names(self) -> tuple[str, ...]:
+        """The list itself (``module.name``)."""
+        return tuple(getattr(importlib.import_module(self.module), self.name))
+
+    def __iter__(self):
+        return iter(self.names())
+
+    def __contains__(self, value: object) -> bool:
+        return value in self.names()
+
+    def __len__(self) -> int:
+        return len(self.names())
+
+
+#: ``--method`` / ``--centroid-method`` choices: :data:`startrack.centroid.METHODS`.
+_CENTROID_CHOICES = LazyChoices("startrack.centroid.methods", "METHODS")
 
 
 def print_json(obj: Any) -> None:
@@ -46,13 +74,12 @@ def print_json(obj: Any) -> None:
 
 def finite_float(text: str) -> float:
     """argparse type: a finite float."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite: {text!r}")
-    return value
+    return _float_at_least(text)
+
+
+def _float_at_least(text: str, low: float | None = None, *, strict: bool = False) -> float:
+    # The library's one number check, with argparse's error class (exit 2, one line).
+    return check_finite("value", text, low=low, strict=strict, error=argparse.ArgumentTypeError)
 
 
 def _int_at_least(text: str, low: int) -> int:
@@ -77,24 +104,18 @@ def non_negative_int(text: str) -> int:
 
 def non_negative_float(text: str) -> float:
     """argparse type: a finite float >= 0."""
-    value = finite_float(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
+    return _float_at_least(text, 0.0)
 
 
 def positive_float(text: str) -> float:
     """argparse type: a finite float > 0."""
-    value = finite_float(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return value
+    return _float_at_least(text, 0.0, strict=True)
 
 
 def probability(text: str) -> float:
     """argparse type: a probability in [0, 1]."""
-    value = finite_float(text)
-    if not 0.0 <= value <= 1.0:
+    value = _float_at_least(text, 0.0)
+    if value > 1.0:
         raise argparse.ArgumentTypeError(f"must be a probability in [0, 1], got {text!r}")
     return value
 
@@ -191,8 +212,17 @@ def add_vector_argument(
 
 
 def add_centroid_method(p: argparse.ArgumentParser, flag: str, *, help: str | None) -> None:
-    """``--method`` / ``--centroid-method``: one of :data:`CENTROID_METHODS`, default iwcog."""
-    p.add_argument(flag, choices=CENTROID_METHODS, default="iwcog", help=help)
+    """``--method`` / ``--centroid-method``: one of :data:`startrack.centroid.METHODS`, default
+    iwcog."""
+    # A metavar, so that building the parser does not list (import) the choices.
+    help = f"{help}; " if help else ""
+    p.add_argument(
+        flag,
+        choices=_CENTROID_CHOICES,
+        default="iwcog",
+        metavar="METHOD",
+        help=f"{help}one of: %(choices)s (default: %(default)s)",
+    )
 
 
 def add_epoch_argument(p: argparse.ArgumentParser, *, default: str) -> None:

@@ -17,6 +17,7 @@ from startrack.cli._common import (
     args_for,
     finite_float,
     non_negative_float,
+    positive_float,
     positive_int,
     print_json,
 )
@@ -62,7 +63,7 @@ def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--cone-angle-deg",
-        type=finite_float,
+        type=positive_float,
         nargs="+",
         default=None,
         help="star-simulator angle(s) from the roll axis for the circle fit, deg "
@@ -88,7 +89,7 @@ def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--fov-deg",
-        type=finite_float,
+        type=positive_float,
         default=None,
         help="set the truth camera's horizontal field of view (changes f only), deg",
     )

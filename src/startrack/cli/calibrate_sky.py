@@ -17,8 +17,10 @@ from startrack.cli._common import (
     args_for,
     finite_float,
     non_negative_float,
+    positive_float,
     positive_int,
     print_json,
+    probability,
 )
 
 __all__ = ["register_sky"]
@@ -58,9 +60,9 @@ def register_sky(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
     p.add_argument(
         "--temperature-c", type=finite_float, default=10.0, help="air temperature, C (10)"
     )
-    p.add_argument("--relative-humidity", type=finite_float, default=0.5, help="0-1 (0.5)")
+    p.add_argument("--relative-humidity", type=probability, default=0.5, help="0-1 (0.5)")
     p.add_argument(
-        "--wavelength-um", type=finite_float, default=0.6, help="effective wavelength (0.6)"
+        "--wavelength-um", type=positive_float, default=0.6, help="effective wavelength (0.6)"
     )
     p.add_argument(
         "--refraction",
@@ -94,7 +96,7 @@ def register_sky(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
     add_centroid_method(
         p,
         "--centroid-method",
-        help="centroid method (default iwcog; gauss is slower, better on undersampled stars)",
+        help="centroid method (gauss is slower, better on undersampled stars)",
     )
     p.add_argument("--passes", type=positive_int, default=1, help="fit -> re-match passes (1)")
     p.add_argument("--wcs-out", metavar="DIR", help="write each frame's TAN-SIP WCS header here")

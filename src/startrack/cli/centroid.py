@@ -8,7 +8,7 @@ from startrack.cli._common import (
     Commands,
     add_centroid_method,
     add_output_flags,
-    finite_float,
+    positive_float,
     print_json,
 )
 
@@ -20,10 +20,10 @@ def register(sub: Commands) -> None:
         "centroid", _run, help="detect stars in a frame and measure sub-pixel centroids"
     )
     p.add_argument("frame", metavar="FRAME", help="image file")
-    add_centroid_method(p, "--method", help="centroid method (default: iwcog)")
+    add_centroid_method(p, "--method", help="centroid method")
     p.add_argument(
         "--threshold-sigma",
-        type=finite_float,
+        type=positive_float,
         default=5.0,
         metavar="K",
         help="detection threshold in noise units of the filtered image (default: 5)",

@@ -15,6 +15,7 @@ from startrack.cli._common import (
     add_output_flags,
     non_negative_int,
     observer_from_args,
+    positive_float,
     positive_int,
     print_json,
     progress_option,
@@ -140,7 +141,7 @@ def register(sub: Commands) -> None:
         help="the stars file of each identification (same order) for sigma_px",
     )
     mt.add_argument(
-        "--sigma-px", type=float, default=0.1, help="sigma_px without stars files (0.1)"
+        "--sigma-px", type=positive_float, default=0.1, help="sigma_px without stars files (0.1)"
     )
     add_epoch_argument(mt, default="the frames' time, else J2026.0")
     mt.add_argument(

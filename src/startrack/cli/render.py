@@ -14,6 +14,7 @@ from startrack.cli._common import (
     finite_float,
     load_camera,
     observer_from_args,
+    positive_float,
     print_json,
 )
 
@@ -32,7 +33,7 @@ def register(sub: Commands) -> None:
     p.add_argument(
         "--camera", metavar="FILE.toml", help="camera TOML (default: the seed paper's sensor)"
     )
-    p.add_argument("--exposure-s", type=finite_float, default=0.1, help="exposure, s (0.1)")
+    p.add_argument("--exposure-s", type=positive_float, default=0.1, help="exposure, s (0.1)")
     add_vector_argument(
         p,
         "--rate-deg-per-s",
@@ -59,7 +60,7 @@ def register(sub: Commands) -> None:
     )
     p.add_argument(
         "--psf-sigma-px",
-        type=finite_float,
+        type=positive_float,
         default=1.0,
         help="Gaussian PSF sigma, px (1.0); a Moffat gets the FWHM of that Gaussian",
     )
