@@ -108,14 +108,46 @@ def test_centroid_method_choices_are_the_library_methods(capsys):
     assert "one of: " + ", ".join(METHODS) in " ".join(p.format_help().split())
 
 
-def test_building_the_parser_does_not_import_the_centroid_package():
-    # The choices are the centroid package's list, looked up only when needed.
+def test_building_the_parser_does_not_import_the_packages_that_own_the_choices():
+    # The choices are the libraries' own lists, looked up only when needed.
     code = (
         "import sys; from startrack.cli.main import build_parser; build_parser(); "
-        "print('startrack.centroid' in sys.modules)"
+        "print('startrack.centroid' in sys.modules, 'startrack.calibrate' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    assert out.stdout.strip() == "False False"
+
+
+def test_ground_methods_are_the_library_procedures(capsys):
+    from startrack.calibrate.ground.sequence import METHODS as GROUND_METHODS
+
+    top = build_parser()
+    for method in GROUND_METHODS:
+        assert top.parse_args(["calibrate", "ground", method]).method == method
+    with pytest.raises(SystemExit) as info:
+        top.parse_args(["calibrate", "ground", "wobble"])
+    assert info.value.code == 2
+    assert "invalid choice: 'wobble'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["calibrate", "reproduce-paper"],
+        ["calibrate", "ground", "tilt"],
+        ["demo"],
+        ["hardware", "emulate", "--pty"],
+        ["render", "--ra-deg", "0", "--dec-deg", "0", "--roll-deg", "0", "--out", "x.fits"],
+    ],
+)
+def test_seeds_are_non_negative_integers(capsys, argv):
+    # numpy refuses a negative seed with a traceback: the flag refuses it in one line.
+    top = build_parser()
+    assert top.parse_args([*argv, "--seed", "7"]).seed == 7
+    with pytest.raises(SystemExit) as info:
+        top.parse_args([*argv, "--seed", "-1"])
+    assert info.value.code == 2
+    assert "argument --seed: must be >= 0, got -1" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

@@ -16,6 +16,7 @@ from startrack.cli._common import (
     add_output_flags,
     load_camera,
     non_negative_float,
+    non_negative_int,
     positive_int,
     print_json,
     require_pinhole,
@@ -104,7 +105,7 @@ def register(sub: Commands) -> None:
         default="point",
         help="point: projected stars + noise; image: render -> centroid -> identify",
     )
-    rep.add_argument("--seed", type=int, default=0, help="master random seed (0)")
+    rep.add_argument("--seed", type=non_negative_int, default=0, help="master random seed (0)")
     rep.add_argument("--out", metavar="DIR", help="write reproduce.json, table.md, PNG plots")
     rep.add_argument(
         "--methods",

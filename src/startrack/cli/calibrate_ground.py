@@ -13,10 +13,12 @@ from typing import Any
 
 from startrack.cli._common import (
     Commands,
+    LazyChoices,
     add_output_flags,
     args_for,
     finite_float,
     non_negative_float,
+    non_negative_int,
     positive_float,
     positive_int,
     print_json,
@@ -24,7 +26,8 @@ from startrack.cli._common import (
 
 __all__ = ["register_ground"]
 
-_METHODS = ("coefficient", "principal-point", "focal-length", "tilt", "distortion", "field", "all")
+#: The procedures: :data:`startrack.calibrate.ground.sequence.METHODS`.
+_METHODS = LazyChoices("startrack.calibrate.ground.sequence", "METHODS")
 
 
 def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
@@ -34,9 +37,7 @@ def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
         _ground,
         help="simulate ground calibration (turntable, star simulator, night sky)",
     )
-    p.add_argument(
-        "method", metavar="METHOD", choices=_METHODS, help="one of: " + ", ".join(_METHODS)
-    )
+    p.add_argument("method", metavar="METHOD", choices=_METHODS, help="one of: %(choices)s")
     p.add_argument(
         "--truth-camera",
         metavar="F.toml",
@@ -128,7 +129,7 @@ def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
         action="store_true",
         help="render and centroid frames instead of point-level centroid noise",
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="write camera.toml, report.md, steps.json, PNGs")
     add_output_flags(p, progress=True)
     return p

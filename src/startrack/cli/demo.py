@@ -7,6 +7,7 @@ import argparse
 from startrack.cli._common import (
     Commands,
     add_output_flags,
+    non_negative_int,
     positive_int,
     print_json,
     progress_option,
@@ -22,7 +23,7 @@ def register(sub: Commands) -> None:
         help="the seed paper's on-orbit calibration end to end (what 'make demo' runs)",
     )
     p.add_argument("--frames", type=positive_int, default=300, help="frames (default 300)")
-    p.add_argument("--seed", type=int, default=2026, help="seed (default 2026)")
+    p.add_argument("--seed", type=non_negative_int, default=2026, help="seed (default 2026)")
     p.add_argument(
         "--workers", type=positive_int, default=None, help="worker processes (default 2)"
     )

@@ -163,7 +163,9 @@ def register(sub: Commands) -> None:
     emu.add_argument(
         "--link", metavar="PATH", help="keep a symlink at PATH pointing at the current pty"
     )
-    emu.add_argument("--seed", type=int, default=None, help="seed of the faults and sim source")
+    emu.add_argument(
+        "--seed", type=non_negative_int, default=None, help="seed of the faults and sim source"
+    )
 
     info = hsub.add_command("info", _info, help="ask a serial camera what it is")
     _add_link_options(info)

@@ -13,6 +13,7 @@ from startrack.cli._common import (
     add_vector_argument,
     finite_float,
     load_camera,
+    non_negative_int,
     observer_from_args,
     positive_float,
     print_json,
@@ -40,8 +41,15 @@ def register(sub: Commands) -> None:
         metavar=("WX", "WY", "WZ"),
         help="camera angular rate in the camera frame, deg/s (motion smear)",
     )
-    p.add_argument("--seed", type=int, default=None, help="noise seed (default: random)")
-    p.add_argument("--sensor-seed", type=int, default=0, help="fixed-pattern (PRNU/DSNU) seed (0)")
+    p.add_argument(
+        "--seed", type=non_negative_int, default=None, help="noise seed (default: random)"
+    )
+    p.add_argument(
+        "--sensor-seed",
+        type=non_negative_int,
+        default=0,
+        help="fixed-pattern (PRNU/DSNU) seed (0)",
+    )
     p.add_argument("--noiseless", action="store_true", help="no noise and no fixed pattern")
     p.add_argument(
         "--mag-limit", type=finite_float, default=8.0, help="faintest magnitude drawn (8.0)"
