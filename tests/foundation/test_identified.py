@@ -136,9 +136,9 @@ def test_ground_observations_are_a_matches_table():
     np.testing.assert_array_equal(back.hip, obs.hip[order])
     np.testing.assert_allclose(back.u_icrs, U[order], rtol=0, atol=1e-15)
     np.testing.assert_allclose(back.sigma_px, obs.sigma_px[order], rtol=0, atol=0)
+    assert table.colnames == list(MATCH_COLUMNS)  # the contract, no more
     again = SkyObservations.from_table(table, n_frames=10)
-    np.testing.assert_allclose(again.mag, obs.mag)
-    assert again.n_frames == 10
+    assert np.all(np.isnan(again.mag)) and again.n_frames == 10
 
 
 @pytest.mark.parametrize("kind", ["matches", "sky", "ground", "field"])
@@ -153,7 +153,9 @@ def test_table_round_trip_and_per_table_fields(kind, tmp_path):
 
     back = table.__class__.from_table(Table.read(path), **extra)
     for name, value in table.columns().items():
-        if value is None:
+        if kind == "ground" and name == "mag":  # the matches contract has no magnitudes
+            assert np.all(np.isnan(getattr(back, name)))
+        elif value is None:
             assert getattr(back, name) is None
         else:
             np.testing.assert_array_equal(getattr(back, name), value)

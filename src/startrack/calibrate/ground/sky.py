@@ -44,21 +44,27 @@ class SkyObservations(IdentifiedStars):
     vectors_icrs : ndarray, shape (N, 3)
         Catalog unit vectors.
     mag : ndarray
-        Catalog magnitude.
+        Catalog magnitude (NaN when unknown, the default).
     n_frames : int
         Frames averaged per pointing.
 
     The table type and its validation are
     :class:`startrack.identified.IdentifiedStars`'s; :meth:`to_table` gives
-    the project's matches columns (``ux_icrs, uy_icrs, uz_icrs``) and ``mag``.
+    the project's matches columns (``ux_icrs, uy_icrs, uz_icrs``).
     """
 
     vectors_icrs: NDArray[np.float64] = field(metadata=per_star("unit", columns=ICRS_COLUMNS))
-    mag: NDArray[np.float64] = field(metadata=per_star("float"))
+    mag: NDArray[np.float64] = field(default=math.nan, metadata=per_star("float"))
     n_frames: int
 
     what: ClassVar[str] = "night-sky observations"
     sigma_weights: ClassVar[bool] = False
+
+    def to_table(self):
+        """The observations as the project's matches table (astropy Table, without ``mag``)."""
+        table = super().to_table()
+        table.remove_column("mag")
+        return table
 
 
 def observe_night_sky(
