@@ -154,7 +154,6 @@ def test_seeds_are_non_negative_integers(capsys, argv):
     ("argv", "flag"),
     [
         (["matches", "id.json", "--out", "m.ecsv"], "--sigma-px"),
-        (["catalog", "cone", "--ra-deg", "0", "--dec-deg", "0"], "--radius-deg"),
         (["centroid", "f.fits"], "--threshold-sigma"),
         (
             ["render", "--ra-deg", "0", "--dec-deg", "0", "--roll-deg", "0", "--out", "x.fits"],

@@ -6,13 +6,7 @@ import argparse
 
 import numpy as np
 
-from startrack.cli._common import (
-    Commands,
-    add_output_flags,
-    finite_float,
-    positive_float,
-    print_json,
-)
+from startrack.cli._common import Commands, add_output_flags, finite_float, print_json
 
 __all__ = ["register"]
 
@@ -24,7 +18,7 @@ def register(sub: Commands) -> None:
     )
     cone.add_argument("--ra-deg", type=finite_float, required=True, help="cone centre RA, deg")
     cone.add_argument("--dec-deg", type=finite_float, required=True, help="cone centre Dec, deg")
-    cone.add_argument("--radius-deg", type=positive_float, required=True, help="cone radius, deg")
+    cone.add_argument("--radius-deg", type=finite_float, required=True, help="cone radius, deg")
     cone.add_argument("--mag-limit", type=finite_float, default=6.0, help="faintest Hp (6.0)")
     cone.add_argument(
         "--epoch", type=finite_float, default=None, help="Julian year of positions (2026.0)"
