@@ -137,9 +137,7 @@ class _Fitter:
             raise CalibrationError(
                 f"no frame has {_MIN_FRAME_STARS} identified stars: nothing to calibrate"
             )
-        fields = ("frame", "x_px", "y_px", "sigma_px", "world", "mag", "hip")
-        cat = {k: np.concatenate([getattr(p, k) for p in parts]) for k in fields}
-        return SkyStars(**cat), order, to_icrs, np.concatenate(icrs)
+        return SkyStars.concatenate(parts), order, to_icrs, np.concatenate(icrs)
 
     @property
     def epoch(self) -> float:
