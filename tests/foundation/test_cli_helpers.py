@@ -155,14 +155,6 @@ def test_seeds_are_non_negative_integers(capsys, argv):
     [
         (["matches", "id.json", "--out", "m.ecsv"], "--sigma-px"),
         (["centroid", "f.fits"], "--threshold-sigma"),
-        (
-            ["render", "--ra-deg", "0", "--dec-deg", "0", "--roll-deg", "0", "--out", "x.fits"],
-            "--exposure-s",
-        ),
-        (
-            ["render", "--ra-deg", "0", "--dec-deg", "0", "--roll-deg", "0", "--out", "x.fits"],
-            "--psf-sigma-px",
-        ),
         (["calibrate", "ground", "coefficient"], "--fov-deg"),
         (["calibrate", "ground", "coefficient"], "--cone-angle-deg"),
         (

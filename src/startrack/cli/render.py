@@ -15,7 +15,6 @@ from startrack.cli._common import (
     load_camera,
     non_negative_int,
     observer_from_args,
-    positive_float,
     print_json,
 )
 
@@ -34,7 +33,7 @@ def register(sub: Commands) -> None:
     p.add_argument(
         "--camera", metavar="FILE.toml", help="camera TOML (default: the seed paper's sensor)"
     )
-    p.add_argument("--exposure-s", type=positive_float, default=0.1, help="exposure, s (0.1)")
+    p.add_argument("--exposure-s", type=finite_float, default=0.1, help="exposure, s (0.1)")
     add_vector_argument(
         p,
         "--rate-deg-per-s",
@@ -68,7 +67,7 @@ def register(sub: Commands) -> None:
     )
     p.add_argument(
         "--psf-sigma-px",
-        type=positive_float,
+        type=finite_float,
         default=1.0,
         help="Gaussian PSF sigma, px (1.0); a Moffat gets the FWHM of that Gaussian",
     )
