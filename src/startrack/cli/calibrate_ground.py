@@ -13,17 +13,21 @@ from typing import Any
 
 from startrack.cli._common import (
     Commands,
+    LazyChoices,
     add_output_flags,
     args_for,
     finite_float,
     non_negative_float,
+    non_negative_int,
+    positive_float,
     positive_int,
     print_json,
 )
 
 __all__ = ["register_ground"]
 
-_METHODS = ("coefficient", "principal-point", "focal-length", "tilt", "distortion", "field", "all")
+#: The procedures: :data:`startrack.calibrate.ground.sequence.METHODS`.
+_METHODS = LazyChoices("startrack.calibrate.ground.sequence", "METHODS")
 
 
 def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
@@ -33,9 +37,7 @@ def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
         _ground,
         help="simulate ground calibration (turntable, star simulator, night sky)",
     )
-    p.add_argument(
-        "method", metavar="METHOD", choices=_METHODS, help="one of: " + ", ".join(_METHODS)
-    )
+    p.add_argument("method", metavar="METHOD", choices=_METHODS, help="one of: %(choices)s")
     p.add_argument(
         "--truth-camera",
         metavar="F.toml",
@@ -62,7 +64,7 @@ def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--cone-angle-deg",
-        type=finite_float,
+        type=positive_float,
         nargs="+",
         default=None,
         help="star-simulator angle(s) from the roll axis for the circle fit, deg "
@@ -88,7 +90,7 @@ def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--fov-deg",
-        type=finite_float,
+        type=positive_float,
         default=None,
         help="set the truth camera's horizontal field of view (changes f only), deg",
     )
@@ -127,7 +129,7 @@ def register_ground(calibrate_subparsers: Commands) -> argparse.ArgumentParser:
         action="store_true",
         help="render and centroid frames instead of point-level centroid noise",
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="write camera.toml, report.md, steps.json, PNGs")
     add_output_flags(p, progress=True)
     return p
