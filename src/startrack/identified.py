@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from startrack.checks import check_finite
+from startrack.columns import RowColumns
 from startrack.errors import CalibrationError
 
 __all__ = ["ICRS_COLUMNS", "IdentifiedStars", "per_star"]
@@ -67,7 +68,7 @@ def _kind(f: dataclasses.Field) -> str | None:
 
 
 @dataclass(frozen=True, kw_only=True)
-class IdentifiedStars:
+class IdentifiedStars(RowColumns):
     """Identified stars of one or more frames, as flat per-star arrays.
 
     Parameters
@@ -152,8 +153,10 @@ class IdentifiedStars:
         """The per-star fields (with :func:`per_star` metadata), in table order."""
         return tuple(f for f in dataclasses.fields(cls) if _kind(f) is not None)
 
-    def __len__(self) -> int:
-        return int(self.frame.size)
+    def _columns(self) -> list[str]:
+        # The row mechanism (len, selection, joins) works on the per-star
+        # fields present; per-table arrays, if a subclass has any, are kept.
+        return [f.name for f in self.per_star_fields() if getattr(self, f.name) is not None]
 
     @property
     def frame_ids(self) -> NDArray[np.int64]:
@@ -167,12 +170,6 @@ class IdentifiedStars:
     def columns(self) -> dict[str, NDArray | None]:
         """Every per-star array by field name (None for an absent optional one)."""
         return {f.name: getattr(self, f.name) for f in self.per_star_fields()}
-
-    def __getitem__(self, index: ArrayLike):
-        """The rows ``index`` (a mask, indices or a slice); per-table fields are kept."""
-        idx = index if isinstance(index, slice) else np.asarray(index)
-        rows = {k: None if v is None else v[idx] for k, v in self.columns().items()}
-        return dataclasses.replace(self, **rows)
 
     # ------------------------------------------------------------------ builders
     @classmethod
@@ -207,14 +204,10 @@ class IdentifiedStars:
         parts = list(parts)
         if not parts:
             raise cls.error(f"no {cls.what} to concatenate")
-        columns = [p.columns() for p in parts]
-        rows = {}
-        for name in columns[0]:
-            present = {c[name] is not None for c in columns}
-            if len(present) > 1:
+        for name in parts[0].columns():
+            if len({getattr(p, name) is None for p in parts}) > 1:
                 raise cls.error(f"some {cls.what} have {name} and some do not: give all or none")
-            rows[name] = np.concatenate([c[name] for c in columns]) if present == {True} else None
-        return dataclasses.replace(parts[0], **rows)
+        return cls.concat(parts)
 
     # ------------------------------------------------------------------ tables
     @classmethod
