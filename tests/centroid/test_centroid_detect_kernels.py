@@ -14,6 +14,7 @@ import pytest
 from scipy import ndimage
 
 from startrack.centroid.background import _box_stats
+from startrack.centroid.detect import _arithmetic
 from startrack.centroid.detect_kernels import (
     brightest_first,
     filter_threshold_maxima,
@@ -61,32 +62,74 @@ def _reference_pass(img, thr_rows, row_box):
     return idx, f.ravel()[idx], is_max.ravel()[idx]
 
 
-@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
-def test_frame_pass_matches_ndimage(dtype):
+def _run_pass(img, thr_rows, row_box, capacity=None):
+    """The detection pass in the arithmetic ``_arithmetic`` picks for ``img``."""
+    h, w = img.shape
+    cap = h * w if capacity is None else capacity
+    idx = np.empty(cap, np.int64)
+    val = np.empty(cap, np.float32)
+    is_max = np.empty(cap, np.bool_)
+    thr, lowest = _arithmetic(img, thr_rows.astype(np.float32))
+    n = filter_threshold_maxima(img, thr, lowest, row_box, idx, val, is_max)
+    return n, idx, val, is_max, thr.dtype
+
+
+# (dtype, offset added to the frame, threshold offset, arithmetic expected).  The
+# thresholds are whole numbers (a sum equal to one is not above it) or halves.
+_PASS_CASES = [
+    (np.uint16, 0, 0.0, np.uint16),  # 12-bit pixels: exact uint16 sums
+    (np.uint16, 0, 0.5, np.uint16),
+    (np.uint16, 3000, 0.0, np.int32),  # 16x sums beyond uint16
+    (np.uint16, 0, -1000.5, np.int32),  # a negative threshold: not unsigned
+    (np.uint8, 0, 0.0, np.uint16),  # clipped to 0..255 below: flat tops
+    (np.int16, -1200, 0.5, np.int32),  # negative pixels
+    (np.float32, 0, 0.0, np.float32),
+    (np.float64, 0, 0.25, np.float32),
+]
+
+
+@pytest.mark.parametrize(("dtype", "offset", "thr_offset", "arith"), _PASS_CASES)
+def test_frame_pass_matches_ndimage(dtype, offset, thr_offset, arith):
     rng = np.random.default_rng(11)
-    img = _frame(rng).astype(dtype)
+    img = _frame(rng).astype(np.float64) + offset
+    if dtype == np.uint8:
+        img = np.clip(img, 0, 255)
+    img = img.astype(dtype)
     h, w = img.shape
     # Two mesh rows with different thresholds per column.
-    thr_rows = np.stack([np.full(w, 20 * 16 + 200.0), np.linspace(300.0, 900.0, w)]).astype(
-        np.float32
-    )
+    base = 20 * 16 + 200.0 + 16 * offset if dtype != np.uint8 else 700.0
+    thr_rows = np.stack([np.full(w, base), np.rint(np.linspace(base, base + 600.0, w))])
+    thr_rows += thr_offset
     row_box = (np.arange(h) >= 50).astype(np.int64)
-    n_cap = h * w
-    idx = np.empty(n_cap, np.int64)
-    val = np.empty(n_cap, np.float32)
-    is_max = np.empty(n_cap, np.bool_)
-    n = filter_threshold_maxima(img, thr_rows, row_box, idx, val, is_max)
-    ref_idx, ref_val, ref_max = _reference_pass(img, thr_rows, row_box)
-    assert n == ref_idx.size > 500
+    n, idx, val, is_max, got_arith = _run_pass(img, thr_rows, row_box)
+    assert got_arith == arith
+    ref_idx, ref_val, ref_max = _reference_pass(img, thr_rows.astype(np.float32), row_box)
+    assert n == ref_idx.size > 100
     np.testing.assert_array_equal(idx[:n], ref_idx)
     np.testing.assert_array_equal(val[:n], ref_val.astype(np.float32))  # integer sums: exact
     np.testing.assert_array_equal(is_max[:n], ref_max)
-    assert ref_max.sum() >= 20  # the stars, one per plateau
+    assert ref_max.sum() >= 10  # the stars, one per plateau
     # A capacity too small still counts every pixel (the caller grows the buffers).
     small = 10
-    m = filter_threshold_maxima(img, thr_rows, row_box, idx[:small], val[:small], is_max[:small])
+    m, idx_s, *_ = _run_pass(img, thr_rows, row_box, capacity=small)
     assert m == n
-    np.testing.assert_array_equal(idx[:small], ref_idx[:small])
+    np.testing.assert_array_equal(idx_s, ref_idx[:small])
+
+
+def test_frame_pass_thresholds_on_the_sums():
+    """Sums equal to a whole-number threshold are not above it; one more is."""
+    img = np.full((9, 12), 10, np.uint16)
+    img[4, 5] = 11  # 16x sums: 164 there, 162 on its axes, 161 on its diagonals
+    thr_rows = np.full((1, 12), 163.0)
+    row_box = np.zeros(9, np.int64)
+    n, idx, _, is_max, arith = _run_pass(img, thr_rows, row_box)
+    assert arith == np.uint16
+    assert n == 1 and idx[0] == 4 * 12 + 5 and is_max[0]
+    for thr, expected in ((164.0, 0), (162.0, 1), (161.5, 5), (161.0, 5), (160.0, 9)):
+        thr_rows[:] = thr
+        assert _run_pass(img, thr_rows, row_box)[0] == expected, thr
+    thr_rows[:] = np.nan  # never exceeded
+    assert _run_pass(img, thr_rows, row_box)[0] == 0
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

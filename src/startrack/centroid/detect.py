@@ -175,6 +175,25 @@ def _filtered_background(
     )
 
 
+def _arithmetic(image: NDArray, thr: NDArray[np.float32]) -> tuple[NDArray, object]:
+    """The thresholds in the type of the filter's arithmetic, and the border value.
+
+    Integer images get exact integer sums (an integer exceeds a threshold iff
+    it exceeds its floor): uint16 when the 16x sums fit in it (pixels of up to
+    12 bits) and no threshold is negative, int32 for other pixels of up to 16
+    bits; other images float32.
+    """
+    if not (np.issubdtype(image.dtype, np.integer) and image.dtype.itemsize <= 2):
+        return thr, np.float32(-np.inf)
+    floor = np.floor(thr.astype(np.float64))
+    unsigned = image.dtype.kind == "u" and not (floor < 0).any()
+    if unsigned and (image.dtype.itemsize == 1 or int(image.max()) <= 0xFFFF // 16):
+        return np.clip(np.nan_to_num(floor, nan=0xFFFF), 0, 0xFFFF).astype(np.uint16), np.uint16(0)
+    lo, hi = np.iinfo(np.int32).min, np.iinfo(np.int32).max
+    out = np.clip(np.nan_to_num(floor, nan=hi), lo + 1, hi).astype(np.int32)
+    return out, np.int32(lo)
+
+
 def _detected_pixels(
     image: NDArray, thr_mesh: NDArray, bkg: Background
 ) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.bool_]]:
@@ -182,14 +201,16 @@ def _detected_pixels(
     h, w = image.shape
     ny, nx = thr_mesh.shape
     col_box = axis_geometry(w, bkg.box_x_px, nx)[4]
-    thr_rows = np.ascontiguousarray(thr_mesh[:, col_box], dtype=np.float32)
+    thr_rows, lowest = _arithmetic(
+        image, np.ascontiguousarray(thr_mesh[:, col_box], dtype=np.float32)
+    )
     row_box = axis_geometry(h, bkg.box_y_px, ny)[4]
     capacity = max(1024, h * w // 64)
     while True:
         idx = np.empty(capacity, np.int64)
         val = np.empty(capacity, np.float32)
         is_max = np.empty(capacity, np.bool_)
-        n = filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max)
+        n = filter_threshold_maxima(image, thr_rows, lowest, row_box, idx, val, is_max)
         if n <= capacity:
             return idx[:n], val[:n], is_max[:n]
         capacity = n

@@ -34,22 +34,31 @@ __all__ = [
 
 
 @numba.njit(cache=True, nogil=True)
-def _filtered_row(image, r, v, out):  # pragma: no cover - compiled
-    """Row ``r`` of the 16x binomial sum into ``out`` (border columns -inf)."""
+def _filtered_row(image, r, t, v, out, above):  # pragma: no cover - compiled
+    """Row ``r`` of the 16x binomial sum into ``out`` (border columns stay at their
+    sentinel) and ``above`` (1 where it exceeds the threshold row ``t``)."""
     w = image.shape[1]
     vertical_sums(image, r, 0, 1, v)
     horizontal_sums(v, 1, out[1 : w - 1])
+    for j in range(w):  # apart from the sums: both loops vectorise
+        above[j] = out[j] > t[j]
 
 
 @numba.njit(cache=True, nogil=True)
-def filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max):  # pragma: no cover
+def filter_threshold_maxima(
+    image, thr_rows, lowest, row_box, idx, val, is_max
+):  # pragma: no cover - compiled
     """Pixels whose 16x binomial sum exceeds the threshold, and which are 3 x 3 maxima.
 
     Parameters
     ----------
     image : (H, W) array, H, W >= 3
-    thr_rows : (ny, W) float32
-        Threshold of every column, per mesh row.
+    thr_rows : (ny, W) float32, int32 or uint16
+        Threshold of every column, per mesh row, in the type of the arithmetic
+        (each pixel cast to it before the additions): float32, or the floor of
+        the threshold in an integer type that holds the sums exactly.
+    lowest : scalar of ``thr_rows``' type
+        The border's value: below every threshold (``-inf`` for floats).
     row_box : (H,) int
         Mesh row of each image row.
     idx, val, is_max : (capacity,) int64, float32, bool
@@ -61,51 +70,45 @@ def filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max):  # prag
     int
         Number of pixels above threshold (only the first ``capacity`` are stored).
 
-    The outermost rows and columns are never detected and count as ``-inf``.
+    The outermost rows and columns are never detected and count as ``lowest``.
     A maximum is strict against earlier neighbours and non-strict against
     later ones: one maximum per plateau (saturated tops are flat).
     """
     h, w = image.shape
-    neg = np.float32(-np.inf)
-    prev = np.full(w, neg, np.float32)
-    cur = np.full(w, neg, np.float32)
-    nxt = np.full(w, neg, np.float32)
-    v = np.empty(w, np.float32)
-    hot = np.empty(33, np.int64)
-    _filtered_row(image, 1, v, cur)
+    neg = thr_rows.dtype.type(lowest)
+    prev = np.full(w, neg, thr_rows.dtype)
+    cur = np.full(w, neg, thr_rows.dtype)
+    nxt = np.full(w, neg, thr_rows.dtype)
+    v = np.empty(w, thr_rows.dtype)
+    # Above-threshold flags of the current and next rows, 8 columns to a word
+    # (padded), so a word of 8 quiet pixels is skipped at once.
+    words = (w + 7) // 8
+    above = np.zeros(8 * words, np.uint8)
+    above_next = np.zeros(8 * words, np.uint8)
+    hot = np.empty(8, np.int64)
+    _filtered_row(image, 1, thr_rows[row_box[1]], v, cur, above)
     n = 0
     for r in range(1, h - 1):
         if r + 1 < h - 1:
-            _filtered_row(image, r + 1, v, nxt)
+            _filtered_row(image, r + 1, thr_rows[row_box[r + 1]], v, nxt, above_next)
         else:
             nxt[:] = neg
-        t = thr_rows[row_box[r]]
-        # Chunks of 32 columns are counted at once (a vectorised comparison);
-        # only chunks with a pixel above threshold are looked at, their
-        # columns above it gathered without a branch (which the noise would
-        # mispredict), then tested one by one.  The border columns are -inf:
-        # never above.
-        for c0 in range(0, w, 32):
-            c1 = min(c0 + 32, w)
-            k = 0
-            if c1 - c0 == 32:
-                for q in range(32):
-                    k += cur[c0 + q] > t[c0 + q]
-            else:
-                for c in range(c0, c1):
-                    k += cur[c] > t[c]
-            if k == 0:
+        packed = above.view(np.uint64)
+        for q in range(words):
+            if packed[q] == 0:
                 continue
+            # The word's columns above threshold gathered without a branch
+            # (which the noise would mispredict), then tested one by one.
             m = 0
-            for c in range(c0, c1):
+            for c in range(8 * q, 8 * q + 8):
                 hot[m] = c
-                m += cur[c] > t[c]
-            for q in range(m):
-                c = hot[q]
+                m += above[c]
+            for k in range(m):
+                c = hot[k]
                 f = cur[c]
                 if n < idx.size:
                     idx[n] = r * w + c
-                    val[n] = f
+                    val[n] = np.float32(f)
                     is_max[n] = (
                         (f > prev[c - 1])
                         & (f > prev[c])
@@ -118,6 +121,7 @@ def filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max):  # prag
                     )
                 n += 1
         prev, cur, nxt = cur, nxt, prev
+        above, above_next = above_next, above
     return n
 
 
