@@ -14,7 +14,8 @@ import pytest
 from scipy import ndimage
 
 from startrack.centroid.background import _box_stats
-from startrack.centroid.detect import _arithmetic
+from startrack.centroid.binomial import _binomial_stack
+from startrack.centroid.detect import _arithmetic, _small_integers
 from startrack.centroid.detect_kernels import (
     brightest_first,
     filter_threshold_maxima,
@@ -69,7 +70,7 @@ def _run_pass(img, thr_rows, row_box, capacity=None):
     idx = np.empty(cap, np.int64)
     val = np.empty(cap, np.float32)
     is_max = np.empty(cap, np.bool_)
-    thr, lowest = _arithmetic(img, thr_rows.astype(np.float32))
+    thr, lowest = _arithmetic(img, thr_rows.astype(np.float32), _small_integers(img))
     n = filter_threshold_maxima(img, thr, lowest, row_box, idx, val, is_max)
     return n, idx, val, is_max, thr.dtype
 
@@ -257,3 +258,19 @@ def test_candidate_orders_match_numpy_lexsort_and_argsort(max_area):
     order = np.argsort(-sel[2], kind="stable")[:50]
     for got, ref in zip(out, sel, strict=True):
         np.testing.assert_array_equal(got, ref[order])
+
+
+def test_subgrid_sums_in_uint16_are_exact_up_to_12_bits():
+    """The noise ratio's sub-grid sums in uint16 arithmetic, against ndimage, at full scale."""
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 4096, size=(40, 53)).astype(np.uint16)
+    img[9:15, 19:25] = 4095  # a saturated patch: the largest sum, 16 * 4095
+    assert _small_integers(img)
+    assert not _small_integers(np.where(img == 4095, 4096, img).astype(np.uint16))
+    assert not _small_integers(img.astype(np.int16))  # signed: int32 sums
+    k = np.outer([1, 2, 1], [1, 2, 1])
+    ref = ndimage.correlate(img.astype(np.int64), k, mode="constant")[1:-1:3, 1:-1:3]
+    out = np.empty((1, *ref.shape), np.int32)
+    _binomial_stack(img[None], 3, out, np.empty(img.shape[1], np.uint16))
+    np.testing.assert_array_equal(out[0], ref)
+    assert out.max() == 16 * 4095

@@ -68,10 +68,9 @@ def binomial16_at(a, r, c):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _binomial_stack(a, step, out):  # pragma: no cover - compiled
-    """16x sums of a stack ``a`` (N, H, W) at ``(1 + i step, 1 + j step)`` into ``out``."""
-    w = a.shape[2]
-    v = np.empty(w, out.dtype)
+def _binomial_stack(a, step, out, v):  # pragma: no cover - compiled
+    """16x sums of a stack ``a`` (N, H, W) at ``(1 + i step, 1 + j step)`` into ``out``,
+    in the arithmetic of the scratch row ``v`` (W,) (which must hold the sums)."""
     for k in range(a.shape[0]):
         for i in range(out.shape[1]):
             vertical_sums(a[k], 1 + i * step, 0, 1, v)
@@ -110,7 +109,7 @@ def binomial_sum(
     shape = (*a.shape[:-2], -(-(h - 2) // step), -(-(w - 2) // step))
     res = np.empty(shape, dt)
     stack = np.ascontiguousarray(a).reshape(-1, h, w)
-    _binomial_stack(stack, int(step), res.reshape(-1, *shape[-2:]))
+    _binomial_stack(stack, int(step), res.reshape(-1, *shape[-2:]), np.empty(w, dt))
     if out is None:
         return res
     out[...] = res

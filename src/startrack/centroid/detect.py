@@ -138,14 +138,15 @@ class Detections:
 
 
 def _filtered_background(
-    image: NDArray, background: Background, *, scale: float = 1.0
+    image: NDArray, background: Background, *, scale: float = 1.0, small: bool = False
 ) -> Background:
     """Background of the filtered image: the raw level, and the raw noise times
     the filter's noise ratio measured on the frame (0.375 for white noise;
     more for correlated noise such as JPEG's).
 
     The ratio comes from the filter evaluated on a sub-grid of pixels only
-    (integer sums for integer images: exact, and histogrammed).
+    (integer sums for integer images: exact, and histogrammed; uint16
+    arithmetic when ``small``: the pixels' 16x sums fit in it).
     """
     h, w = image.shape
     ny, nx = background.mesh_level_adu.shape
@@ -155,7 +156,7 @@ def _filtered_background(
     if np.issubdtype(image.dtype, np.integer):  # exact sums; int32 holds 16-bit pixels' sums
         sub_type = np.int32 if image.dtype.itemsize <= 2 else np.int64
     sub = np.empty((1, rows, cols), sub_type)
-    _binomial_stack(image[None], step, sub)
+    _binomial_stack(image[None], step, sub, np.empty(w, np.uint16 if small else sub_type))
     by, bx = max(1, rows // ny), max(1, cols // nx)
     _, fstd = _box_stats(sub[0], min(ny, rows), min(nx, cols), by, bx, 1)
     raw_noise = background.mesh_noise_adu
@@ -175,34 +176,42 @@ def _filtered_background(
     )
 
 
-def _arithmetic(image: NDArray, thr: NDArray[np.float32]) -> tuple[NDArray, object]:
+def _small_integers(image: NDArray) -> bool:
+    """Whether the 16x binomial sums of ``image`` fit in uint16 (pixels of 0..4095)."""
+    if image.dtype.kind != "u" or image.dtype.itemsize > 2:
+        return False
+    return image.dtype.itemsize == 1 or int(image.max()) <= 0xFFFF // 16
+
+
+def _arithmetic(
+    image: NDArray, thr: NDArray[np.float32], small: bool
+) -> tuple[NDArray, np.generic]:
     """The thresholds in the type of the filter's arithmetic, and the border value.
 
     Integer images get exact integer sums (an integer exceeds a threshold iff
-    it exceeds its floor): uint16 when the 16x sums fit in it (pixels of up to
-    12 bits) and no threshold is negative, int32 for other pixels of up to 16
-    bits; other images float32.
+    it exceeds its floor): uint16 when the 16x sums fit in it (``small``) and no
+    threshold is negative, int32 for other pixels of up to 16 bits; other
+    images float32.
     """
     if not (np.issubdtype(image.dtype, np.integer) and image.dtype.itemsize <= 2):
         return thr, np.float32(-np.inf)
     floor = np.floor(thr.astype(np.float64))
-    unsigned = image.dtype.kind == "u" and not (floor < 0).any()
-    if unsigned and (image.dtype.itemsize == 1 or int(image.max()) <= 0xFFFF // 16):
-        return np.clip(np.nan_to_num(floor, nan=0xFFFF), 0, 0xFFFF).astype(np.uint16), np.uint16(0)
+    if small and not (floor < 0).any():
+        return np.minimum(np.nan_to_num(floor, nan=0xFFFF), 0xFFFF).astype(np.uint16), np.uint16(0)
     lo, hi = np.iinfo(np.int32).min, np.iinfo(np.int32).max
     out = np.clip(np.nan_to_num(floor, nan=hi), lo + 1, hi).astype(np.int32)
     return out, np.int32(lo)
 
 
 def _detected_pixels(
-    image: NDArray, thr_mesh: NDArray, bkg: Background
+    image: NDArray, thr_mesh: NDArray, bkg: Background, small: bool
 ) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.bool_]]:
     """Flat index, 16x binomial sum and local-maximum flag of the pixels above threshold."""
     h, w = image.shape
     ny, nx = thr_mesh.shape
     col_box = axis_geometry(w, bkg.box_x_px, nx)[4]
     thr_rows, lowest = _arithmetic(
-        image, np.ascontiguousarray(thr_mesh[:, col_box], dtype=np.float32)
+        image, np.ascontiguousarray(thr_mesh[:, col_box], dtype=np.float32), small
     )
     row_box = axis_geometry(h, bkg.box_y_px, ny)[4]
     capacity = max(1024, h * w // 64)
@@ -273,9 +282,10 @@ def detect_sources(
     # The filtered image is the unnormalised sum (16x) to save a pass; its
     # background mesh is scaled to match.
     img = np.ascontiguousarray(img)
-    fbkg = _filtered_background(img, background, scale=16.0)
+    small = _small_integers(img)
+    fbkg = _filtered_background(img, background, scale=16.0, small=small)
     thr_mesh = fbkg.mesh_level_adu + threshold_sigma * fbkg.mesh_noise_adu
-    idx, val, is_max = _detected_pixels(img, thr_mesh, fbkg)
+    idx, val, is_max = _detected_pixels(img, thr_mesh, fbkg, small)
     if idx.size == 0:
         return Detections.empty(fbkg)
     lab, area = label_regions(idx, h, w)
