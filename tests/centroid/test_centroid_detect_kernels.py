@@ -151,6 +151,29 @@ def test_labelling_matches_ndimage_label_of_binned_mask(seed):
     np.testing.assert_array_equal(area, np.bincount(lab, minlength=n_ref + 1))
 
 
+@pytest.mark.parametrize(
+    "rows_cols",
+    [
+        [(60, 0), (60, 76)],  # the last row only, both ends
+        [(0, 5), (0, 6), (1, 7), (33, 40), (34, 41), (59, 3), (60, 2)],  # gaps of empty rows
+        [(5, 9)],  # one pixel
+    ],
+)
+def test_labelling_sparse_rows(rows_cols):
+    h, w = 61, 77
+    mask = np.zeros((h, w), bool)
+    for r, c in rows_cols:
+        mask[r, c] = True
+    idx = np.flatnonzero(mask)
+    lab, area = label_regions(idx, h, w)
+    coarse = np.zeros(((h + 1) // 2, (w + 1) // 2), bool)
+    ys, xs = np.divmod(idx, w)
+    coarse[ys // 2, xs // 2] = True
+    ref, n_ref = ndimage.label(coarse, structure=np.ones((3, 3), int))
+    np.testing.assert_array_equal(lab, ref[ys // 2, xs // 2])
+    np.testing.assert_array_equal(area, np.bincount(lab, minlength=n_ref + 1))
+
+
 def _reference_clipped(sample):
     """Mean and std after one 3-sigma clip around the median (sigma from the 16-84 % points)."""
     s = np.sort(sample.astype(np.float64).ravel())

@@ -164,11 +164,19 @@ def label_regions(idx, h, w):  # pragma: no cover - compiled
     prev = np.zeros(cw + 2, np.int64)
     prev_row, prev_first, prev_last = -2, 0, 0
     m = k = 0
+    # The pixels' rows followed in raster order: no integer division per pixel.
+    r = idx[0] // w if n else 0
     while k < n:
-        row = (idx[k] // w) >> 1
+        while idx[k] >= (r + 1) * w:
+            r += 1
+        row = r >> 1
         first = m
-        while k < n and (idx[k] // w) >> 1 == row:
-            cx = ((idx[k] % w) >> 1) + 1
+        while k < n:
+            while idx[k] >= (r + 1) * w:
+                r += 1
+            if r >> 1 != row:
+                break
+            cx = ((idx[k] - r * w) >> 1) + 1
             if cur[cx] == 0:
                 cell[m] = row * cw + cx - 1
                 parent[m] = m
