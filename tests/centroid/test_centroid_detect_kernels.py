@@ -15,7 +15,7 @@ from scipy import ndimage
 
 from startrack.centroid.background import _box_stats
 from startrack.centroid.binomial import _binomial_stack
-from startrack.centroid.detect import _arithmetic, _small_integers
+from startrack.centroid.detect import _column_thresholds, _small_integers
 from startrack.centroid.detect_kernels import (
     brightest_first,
     filter_threshold_maxima,
@@ -64,13 +64,14 @@ def _reference_pass(img, thr_rows, row_box):
 
 
 def _run_pass(img, thr_rows, row_box, capacity=None):
-    """The detection pass in the arithmetic ``_arithmetic`` picks for ``img``."""
+    """The detection pass in the arithmetic ``_column_thresholds`` picks for ``img``."""
     h, w = img.shape
     cap = h * w if capacity is None else capacity
     idx = np.empty(cap, np.int64)
     val = np.empty(cap, np.float32)
     is_max = np.empty(cap, np.bool_)
-    thr, lowest = _arithmetic(img, thr_rows.astype(np.float32), _small_integers(img))
+    columns = np.arange(w)  # one mesh column per image column
+    thr, lowest = _column_thresholds(img, thr_rows, columns, _small_integers(img))
     n = filter_threshold_maxima(img, thr, lowest, row_box, idx, val, is_max)
     return n, idx, val, is_max, thr.dtype
 

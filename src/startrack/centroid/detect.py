@@ -39,6 +39,7 @@ from startrack.centroid.background import Background, _box_stats, axis_geometry
 from startrack.centroid.binomial import WHITE_NOISE_RATIO, _binomial_stack
 from startrack.centroid.detect_kernels import (
     brightest_first,
+    column_thresholds,
     filter_threshold_maxima,
     label_regions,
     raw_peaks,
@@ -183,24 +184,28 @@ def _small_integers(image: NDArray) -> bool:
     return image.dtype.itemsize == 1 or int(image.max()) <= 0xFFFF // 16
 
 
-def _arithmetic(
-    image: NDArray, thr: NDArray[np.float32], small: bool
+def _column_thresholds(
+    image: NDArray, thr_mesh: NDArray, col_box: NDArray, small: bool
 ) -> tuple[NDArray, np.generic]:
-    """The thresholds in the type of the filter's arithmetic, and the border value.
+    """The threshold of every column per mesh row, in the type of the filter's
+    arithmetic, and the border value (below every threshold).
 
     Integer images get exact integer sums (an integer exceeds a threshold iff
     it exceeds its floor): uint16 when the 16x sums fit in it (``small``) and no
     threshold is negative, int32 for other pixels of up to 16 bits; other
-    images float32.
+    images float32 (each threshold rounded to float32 first, in every case).
     """
+    out_shape = (thr_mesh.shape[0], col_box.size)
     if not (np.issubdtype(image.dtype, np.integer) and image.dtype.itemsize <= 2):
-        return thr, np.float32(-np.inf)
-    floor = np.floor(thr.astype(np.float64))
-    if small and not (floor < 0).any():
-        return np.minimum(np.nan_to_num(floor, nan=0xFFFF), 0xFFFF).astype(np.uint16), np.uint16(0)
-    lo, hi = np.iinfo(np.int32).min, np.iinfo(np.int32).max
-    out = np.clip(np.nan_to_num(floor, nan=hi), lo + 1, hi).astype(np.int32)
-    return out, np.int32(lo)
+        lo, hi, lowest = -np.inf, np.inf, np.float32(-np.inf)
+    elif small and not (np.floor(thr_mesh.astype(np.float32)) < 0).any():
+        lo, hi, lowest = 0.0, float(0xFFFF), np.uint16(0)
+    else:
+        info = np.iinfo(np.int32)
+        lo, hi, lowest = info.min + 1.0, float(info.max), np.int32(info.min)
+    out = np.empty(out_shape, lowest.dtype)
+    column_thresholds(np.ascontiguousarray(thr_mesh, dtype=np.float64), col_box, lo, hi, out)
+    return out, lowest
 
 
 def _detected_pixels(
@@ -210,9 +215,7 @@ def _detected_pixels(
     h, w = image.shape
     ny, nx = thr_mesh.shape
     col_box = axis_geometry(w, bkg.box_x_px, nx)[4]
-    thr_rows, lowest = _arithmetic(
-        image, np.ascontiguousarray(thr_mesh[:, col_box], dtype=np.float32), small
-    )
+    thr_rows, lowest = _column_thresholds(image, thr_mesh, col_box, small)
     row_box = axis_geometry(h, bkg.box_y_px, ny)[4]
     capacity = max(1024, h * w // 64)
     while True:

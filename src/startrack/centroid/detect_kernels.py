@@ -25,12 +25,36 @@ from startrack.centroid.binomial import binomial16_at, horizontal_sums, vertical
 
 __all__ = [
     "brightest_first",
+    "column_thresholds",
     "filter_threshold_maxima",
     "label_regions",
     "raw_peaks",
     "region_maxima",
     "split_blends",
 ]
+
+
+@numba.njit(cache=True, nogil=True)
+def column_thresholds(thr_mesh, col_box, lo, hi, out):  # pragma: no cover - compiled
+    """Each mesh row's threshold at every column (``col_box``: the column's box),
+    rounded to float32, into ``out`` (ny, W): as float32, or, for an integer
+    ``out``, its floor clipped to ``lo..hi`` (NaN: ``hi``, never exceeded)."""
+    t = out.dtype.type
+    integer = t(0.5) == t(0)
+    ny, nx = thr_mesh.shape
+    cell = np.empty(nx, out.dtype)
+    for j in range(ny):
+        for i in range(nx):  # per box, then spread over its columns
+            x = np.float32(thr_mesh[j, i])
+            if not integer:
+                cell[i] = x
+            elif math.isnan(x):
+                cell[i] = t(hi)
+            else:
+                cell[i] = t(min(max(math.floor(float(x)), lo), hi))
+        row = out[j]
+        for c in range(out.shape[1]):
+            row[c] = cell[col_box[c]]
 
 
 @numba.njit(cache=True, nogil=True)
