@@ -10,8 +10,10 @@
    correlated noise (e.g. JPEG) sets its own threshold.
 2. :func:`_detected_pixels`: one pass over the frame (the filter row by row,
    fused with the threshold and the 3 x 3 local-maximum test); only the
-   pixels above threshold come out.  The outermost row and column are never
-   detected.
+   pixels above threshold come out.  Integer pixels are summed exactly in
+   integers (uint16 for pixels of up to 12 bits, which halves the work of
+   float32), so the threshold is its floor.  The outermost row and column
+   are never detected.
 3. :func:`~startrack.centroid.detect_kernels.label_regions`: those pixels
    grouped into 8-connected regions of the 2 x 2-binned mask (union-find
    over the occupied cells), with their areas.

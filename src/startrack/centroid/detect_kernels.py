@@ -1,10 +1,13 @@
 """Compiled kernels of the detection (numba): the frame pass, the regions, the blends.
 
+* :func:`column_thresholds` -- the threshold of every column per mesh row, in
+  the type of the pass's arithmetic.
 * :func:`filter_threshold_maxima` -- the one pass over the frame: per row,
   the 3 x 3 binomial sum (:mod:`startrack.centroid.binomial`) into a ring of
-  three float32 rows, the threshold, and the 3 x 3 local-maximum test of
-  every pixel above it.  Only the detected pixels leave the kernel (no
-  frame-sized output).
+  three rows (exact integer sums of integer pixels, else float32), the
+  threshold flags, and the 3 x 3 local-maximum test of every pixel above it
+  (8-pixel words without one are skipped at once).  Only the detected pixels
+  leave the kernel (no frame-sized output).
 * :func:`label_regions` -- 8-connected regions of the 2 x 2-binned detected
   pixels by union-find over the occupied cells only.
 * :func:`region_maxima` and :func:`brightest_first` -- the candidates:
