@@ -134,43 +134,32 @@ def test_frame_pass_thresholds_on_the_sums():
     assert _run_pass(img, thr_rows, row_box)[0] == 0
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_labelling_matches_ndimage_label_of_binned_mask(seed):
-    rng = np.random.default_rng(seed)
+_SPARSE_MASKS = {
+    "last row only, both ends": [(60, 0), (60, 76)],
+    "gaps of empty rows": [(0, 5), (0, 6), (1, 7), (33, 40), (34, 41), (59, 3), (60, 2)],
+    "one pixel": [(5, 9)],
+}
+
+
+@pytest.mark.parametrize("case", [0, 1, 2, *_SPARSE_MASKS])
+def test_labelling_matches_ndimage_label_of_binned_mask(case):
     h, w = 61, 77  # odd sizes: a partial last 2 x 2 cell
-    mask = ndimage.binary_dilation(rng.random((h, w)) < 0.02, iterations=int(rng.integers(1, 3)))
-    mask |= rng.random((h, w)) < 0.01  # isolated pixels
+    if isinstance(case, int):  # random blobs and isolated pixels
+        rng = np.random.default_rng(case)
+        seeds = rng.random((h, w)) < 0.02
+        mask = ndimage.binary_dilation(seeds, iterations=int(rng.integers(1, 3)))
+        mask |= rng.random((h, w)) < 0.01
+    else:
+        mask = np.zeros((h, w), bool)
+        mask[tuple(np.transpose(_SPARSE_MASKS[case]))] = True
     idx = np.flatnonzero(mask)
     lab, area = label_regions(idx, h, w)
     coarse = np.zeros(((h + 1) // 2, (w + 1) // 2), bool)
     ys, xs = np.divmod(idx, w)
     coarse[ys // 2, xs // 2] = True
     ref, n_ref = ndimage.label(coarse, structure=np.ones((3, 3), int))
-    assert n_ref > 10
+    assert n_ref > (10 if isinstance(case, int) else 0)
     # ndimage numbers regions in raster order of their first cell, as documented.
-    np.testing.assert_array_equal(lab, ref[ys // 2, xs // 2])
-    np.testing.assert_array_equal(area, np.bincount(lab, minlength=n_ref + 1))
-
-
-@pytest.mark.parametrize(
-    "rows_cols",
-    [
-        [(60, 0), (60, 76)],  # the last row only, both ends
-        [(0, 5), (0, 6), (1, 7), (33, 40), (34, 41), (59, 3), (60, 2)],  # gaps of empty rows
-        [(5, 9)],  # one pixel
-    ],
-)
-def test_labelling_sparse_rows(rows_cols):
-    h, w = 61, 77
-    mask = np.zeros((h, w), bool)
-    for r, c in rows_cols:
-        mask[r, c] = True
-    idx = np.flatnonzero(mask)
-    lab, area = label_regions(idx, h, w)
-    coarse = np.zeros(((h + 1) // 2, (w + 1) // 2), bool)
-    ys, xs = np.divmod(idx, w)
-    coarse[ys // 2, xs // 2] = True
-    ref, n_ref = ndimage.label(coarse, structure=np.ones((3, 3), int))
     np.testing.assert_array_equal(lab, ref[ys // 2, xs // 2])
     np.testing.assert_array_equal(area, np.bincount(lab, minlength=n_ref + 1))
 
