@@ -47,6 +47,7 @@ def _centroid() -> None:
     img = _synthetic_frame(np.random.default_rng(0))
     frames = [
         np.rint(img).astype(np.uint16),
+        np.rint(img * 16.0).astype(np.uint16),  # 16-bit pixels: int32 sums in the detection
         np.rint(img / 16.0).astype(np.uint8),
         img.astype(np.float32),
     ]
