@@ -10,8 +10,10 @@
    correlated noise (e.g. JPEG) sets its own threshold.
 2. :func:`_detected_pixels`: one pass over the frame (the filter row by row,
    fused with the threshold and the 3 x 3 local-maximum test); only the
-   pixels above threshold come out.  The outermost row and column are never
-   detected.
+   pixels above threshold come out.  Integer pixels are summed exactly in
+   integers (uint16 for pixels of up to 12 bits, which halves the work of
+   float32), so the threshold is its floor.  The outermost row and column
+   are never detected.
 3. :func:`~startrack.centroid.detect_kernels.label_regions`: those pixels
    grouped into 8-connected regions of the 2 x 2-binned mask (union-find
    over the occupied cells), with their areas.
@@ -39,6 +41,7 @@ from startrack.centroid.background import Background, _box_stats, axis_geometry
 from startrack.centroid.binomial import WHITE_NOISE_RATIO, _binomial_stack
 from startrack.centroid.detect_kernels import (
     brightest_first,
+    column_thresholds,
     filter_threshold_maxima,
     label_regions,
     raw_peaks,
@@ -138,14 +141,15 @@ class Detections:
 
 
 def _filtered_background(
-    image: NDArray, background: Background, *, scale: float = 1.0
+    image: NDArray, background: Background, *, scale: float = 1.0, small: bool = False
 ) -> Background:
     """Background of the filtered image: the raw level, and the raw noise times
     the filter's noise ratio measured on the frame (0.375 for white noise;
     more for correlated noise such as JPEG's).
 
     The ratio comes from the filter evaluated on a sub-grid of pixels only
-    (integer sums for integer images: exact, and histogrammed).
+    (integer sums for integer images: exact, and histogrammed; uint16
+    arithmetic when ``small``: the pixels' 16x sums fit in it).
     """
     h, w = image.shape
     ny, nx = background.mesh_level_adu.shape
@@ -155,7 +159,7 @@ def _filtered_background(
     if np.issubdtype(image.dtype, np.integer):  # exact sums; int32 holds 16-bit pixels' sums
         sub_type = np.int32 if image.dtype.itemsize <= 2 else np.int64
     sub = np.empty((1, rows, cols), sub_type)
-    _binomial_stack(image[None], step, sub)
+    _binomial_stack(image[None], step, sub, np.empty(w, np.uint16 if small else sub_type))
     by, bx = max(1, rows // ny), max(1, cols // nx)
     _, fstd = _box_stats(sub[0], min(ny, rows), min(nx, cols), by, bx, 1)
     raw_noise = background.mesh_noise_adu
@@ -175,21 +179,52 @@ def _filtered_background(
     )
 
 
+def _small_integers(image: NDArray) -> bool:
+    """Whether the 16x binomial sums of ``image`` fit in uint16 (pixels of 0..4095)."""
+    if image.dtype.kind != "u" or image.dtype.itemsize > 2:
+        return False
+    return image.dtype.itemsize == 1 or int(image.max()) <= 0xFFFF // 16
+
+
+def _column_thresholds(
+    image: NDArray, thr_mesh: NDArray, col_box: NDArray, small: bool
+) -> tuple[NDArray, np.generic]:
+    """The threshold of every column per mesh row, in the type of the filter's
+    arithmetic, and the border value (below every threshold).
+
+    Integer images get exact integer sums (an integer exceeds a threshold iff
+    it exceeds its floor): uint16 when the 16x sums fit in it (``small``) and no
+    threshold is negative, int32 for other pixels of up to 16 bits; other
+    images float32 (each threshold rounded to float32 first, in every case).
+    """
+    out_shape = (thr_mesh.shape[0], col_box.size)
+    if not (np.issubdtype(image.dtype, np.integer) and image.dtype.itemsize <= 2):
+        lo, hi, lowest = -np.inf, np.inf, np.float32(-np.inf)
+    elif small and not (np.floor(thr_mesh.astype(np.float32)) < 0).any():
+        lo, hi, lowest = 0.0, float(0xFFFF), np.uint16(0)
+    else:
+        info = np.iinfo(np.int32)
+        lo, hi, lowest = info.min + 1.0, float(info.max), np.int32(info.min)
+    out = np.empty(out_shape, lowest.dtype)
+    column_thresholds(np.ascontiguousarray(thr_mesh, dtype=np.float64), col_box, lo, hi, out)
+    return out, lowest
+
+
 def _detected_pixels(
-    image: NDArray, thr_mesh: NDArray, bkg: Background
+    image: NDArray, thr_mesh: NDArray, bkg: Background, small: bool
 ) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.bool_]]:
     """Flat index, 16x binomial sum and local-maximum flag of the pixels above threshold."""
     h, w = image.shape
     ny, nx = thr_mesh.shape
     col_box = axis_geometry(w, bkg.box_x_px, nx)[4]
-    thr_rows = np.ascontiguousarray(thr_mesh[:, col_box], dtype=np.float32)
+    thr_rows, lowest = _column_thresholds(image, thr_mesh, col_box, small)
     row_box = axis_geometry(h, bkg.box_y_px, ny)[4]
     capacity = max(1024, h * w // 64)
     while True:
         idx = np.empty(capacity, np.int64)
         val = np.empty(capacity, np.float32)
         is_max = np.empty(capacity, np.bool_)
-        n = filter_threshold_maxima(image, thr_rows, row_box, idx, val, is_max)
+        n = filter_threshold_maxima(image, thr_rows, lowest, row_box, idx, val, is_max)
         if n <= capacity:
             return idx[:n], val[:n], is_max[:n]
         capacity = n
@@ -252,9 +287,10 @@ def detect_sources(
     # The filtered image is the unnormalised sum (16x) to save a pass; its
     # background mesh is scaled to match.
     img = np.ascontiguousarray(img)
-    fbkg = _filtered_background(img, background, scale=16.0)
+    small = _small_integers(img)
+    fbkg = _filtered_background(img, background, scale=16.0, small=small)
     thr_mesh = fbkg.mesh_level_adu + threshold_sigma * fbkg.mesh_noise_adu
-    idx, val, is_max = _detected_pixels(img, thr_mesh, fbkg)
+    idx, val, is_max = _detected_pixels(img, thr_mesh, fbkg, small)
     if idx.size == 0:
         return Detections.empty(fbkg)
     lab, area = label_regions(idx, h, w)
