@@ -186,3 +186,47 @@ def test_centroid_columns_any_numeric_dtype_reads_as_float64():
     assert np.array_equal(x, ref) and np.array_equal(y, [1.0, 2.0, 3.0])
     assert np.array_equal(sigma, ref.astype(np.float32).astype(np.float64))
     assert np.shares_memory(flux, table["flux"])  # float64 input: a view, not a copy
+
+
+def test_centroid_columns_read_through_each_mappings_own_lookup():
+    """A Table's columns, a dict subclass that computes its values and a read-only mapping.
+
+    The Table's columns are the ones ``table[name]`` gives (astropy, the
+    reference); a dict subclass whose ``__getitem__`` converts stored values
+    (here from mm to px) must be read through its own lookup, not the dict's
+    storage; a missing ``flux``/``sigma_px`` reads as None, a missing ``y_px``
+    is the one-line error.
+    """
+    from types import MappingProxyType
+
+    from astropy.table import Table
+
+    from startrack.errors import IdentificationError
+    from startrack.identify.centroid_field import centroid_columns
+
+    rng = np.random.default_rng(4)
+    table = Table({k: rng.uniform(0, 1023, 7) for k in ("x_px", "y_px", "sigma_px", "flux")})
+    got = centroid_columns(table)
+    for name, col in zip(("x_px", "y_px", "sigma_px", "flux"), got, strict=True):
+        assert np.array_equal(col, np.asarray(table[name]))
+
+    class MillimetreColumns(dict):
+        """Stores mm, reads px (15 um pixels)."""
+
+        def __getitem__(self, key):
+            return np.asarray(dict.__getitem__(self, key)) / 0.015
+
+        def get(self, key, default=None):
+            try:
+                return self[key]
+            except KeyError:
+                return default
+
+    mm = MillimetreColumns(x_px=[1.5, 3.0], y_px=[0.15, 0.3])
+    x, y, sigma, flux = centroid_columns(mm)
+    assert np.allclose(x, [100.0, 200.0]) and np.allclose(y, [10.0, 20.0])
+    assert sigma is None and flux is None
+    x, _, _, flux = centroid_columns(MappingProxyType({"x_px": [1.0], "y_px": [2.0], "flux": [5]}))
+    assert np.array_equal(x, [1.0]) and np.array_equal(flux, [5.0])
+    with pytest.raises(IdentificationError, match="x_px and y_px"):
+        centroid_columns({"x_px": [1.0, 2.0]})

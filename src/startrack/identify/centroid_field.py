@@ -60,6 +60,19 @@ def _clean_sort(x, y, sigma, flux, has_sigma, has_flux, default_sigma):
     return idx, xs, ys, ss, fs
 
 
+def _column_getter(cols):
+    """``get(cols, name)`` of a mapping of columns (None for a missing name).
+
+    A dict's own C lookup for a dict and for astropy's ``TableColumns`` (whose
+    Python ``__getitem__`` only adds tuple keys: the same column, several
+    microseconds per frame cheaper); the mapping's ``get`` otherwise.
+    """
+    t = type(cols)
+    if t is dict or (t.__name__ == "TableColumns" and t.__module__ == "astropy.table.table"):
+        return dict.get
+    return t.get
+
+
 def centroid_columns(centroids) -> tuple[NDArray, NDArray, NDArray | None, NDArray | None]:
     """``(x_px, y_px, sigma_px or None, flux or None)`` float64 arrays of identification's input.
 
@@ -84,16 +97,18 @@ def centroid_columns(centroids) -> tuple[NDArray, NDArray, NDArray | None, NDArr
         if not isinstance(cols, dict) and not isinstance(cols, Mapping):
             cols = centroids if isinstance(centroids, Mapping) else None
     if cols is not None:
-        if "x_px" not in cols or "y_px" not in cols:
+        get = _column_getter(cols)
+        x, y = get(cols, "x_px"), get(cols, "y_px")
+        if x is None or y is None:
             raise IdentificationError(
                 f"centroids need columns x_px and y_px; found {', '.join(map(str, cols))}"
             )
-        x = _float_column(cols["x_px"])
-        y = _float_column(cols["y_px"])
-        if "sigma_px" in cols:
-            sigma = _float_column(cols["sigma_px"])
-        if "flux" in cols:
-            flux = _float_column(cols["flux"])
+        x, y = _float_column(x), _float_column(y)
+        sigma, flux = get(cols, "sigma_px"), get(cols, "flux")
+        if sigma is not None:
+            sigma = _float_column(sigma)
+        if flux is not None:
+            flux = _float_column(flux)
     else:
         arr = np.asarray(centroids, dtype=np.float64)
         if arr.ndim != 2 or arr.shape[1] not in (2, 3):

@@ -28,6 +28,7 @@ from startrack.identify.verify import (
     cam_vectors,
     empty_result,
     finalize_kernel,
+    finalize_on,
     match_kernel,
     no_hypothesis,
     project_kernel,
@@ -57,7 +58,12 @@ def track_kernel(cat, image, prior, prior_sigma_rad, stage, cfg, state, mag_cut)
     :func:`startrack.identify.triangle.triangle_search`; ``cfg[8]`` is the
     tracking gate in prior sigmas.
     """
-    img = with_grid(image)
+    return _track_on(cat, with_grid(image), prior, prior_sigma_rad, stage, cfg, state, mag_cut)
+
+
+@njit(cache=True, nogil=True)
+def _track_on(cat, img, prior, prior_sigma_rad, stage, cfg, state, mag_cut):
+    """:func:`track_kernel` on an image context that has its grid (:func:`with_grid`)."""
     vectors = cat[0]
     q = img[0]
     geom = img[5]
@@ -180,11 +186,13 @@ def track_solve(
     (``settings`` and ``fit_focal`` as there); ``ok`` is True for a verified,
     refined solution.
     """
-    code, hyp = track_kernel(cat, image, prior, prior_sigma_rad, stage, cfg, state, mag_cut)
+    # One plane grid of the centroids serves the search and the refinement.
+    img = with_grid(image)
+    code, hyp = _track_on(cat, img, prior, prior_sigma_rad, stage, cfg, state, mag_cut)
     if code != 1:
         return False, 1.0, empty_result()
     m, k, radius, p_star, p_cen, fmp = hyp
-    fin = finalize_kernel(cat, image, m, k, radius, p_star, p_cen, fit_focal, settings, mag_cut)
+    fin = finalize_on(cat, img, m, k, radius, p_star, p_cen, fit_focal, settings, mag_cut)
     return fin[0], fmp, fin
 
 

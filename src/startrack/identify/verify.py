@@ -38,6 +38,7 @@ __all__ = [
     "empty_result",
     "false_match_probability",
     "finalize_kernel",
+    "finalize_on",
     "match_kernel",
     "no_hypothesis",
     "project_kernel",
@@ -368,6 +369,18 @@ def finalize_kernel(
         ``(ok, M, k, cen, star, residual_rad, n_predicted, cam_vectors)``.
     """
     img = with_grid(image)
+    return finalize_on(
+        cat, img, m, k, radius_px, pairs_star, pairs_cen, fit_focal, settings, mag_cut
+    )
+
+
+@njit(cache=True, nogil=True)
+def finalize_on(cat, img, m, k, radius_px, pairs_star, pairs_cen, fit_focal, settings, mag_cut):
+    """:func:`finalize_kernel` on an image context that has its grid (:func:`with_grid`).
+
+    For a caller that built the grid already (tracking verifies and refines
+    on one image).
+    """
     vectors = cat[0]
     mag = cat[1]
     q, sigma, inst = img[0], img[1], img[2]
