@@ -136,11 +136,6 @@ def _sensor_part(det: Detector, shape: tuple[int, int], exposure_s: float) -> _S
     )
 
 
-def _as_map(a: Any, shape: tuple[int, int]) -> NDArray[np.float32]:
-    """A float32 (H, W) view of a map or a number (zero strides: no copy)."""
-    return np.broadcast_to(np.asarray(a, np.float32), shape)
-
-
 def _background_charge(
     det: Detector, part: _SensorPart, sky: Any, shape: tuple[int, int], adc: AdcTransfer
 ) -> tuple[Any, Any, Any, tuple[float, float, float, float]]:
