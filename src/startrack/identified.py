@@ -28,6 +28,7 @@ Other fields (a site, an epoch, a count) are per table: indexing keeps them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -149,6 +150,7 @@ class IdentifiedStars(RowColumns):
 
     # ------------------------------------------------------------------ basics
     @classmethod
+    @functools.cache  # a class's fields are fixed: len() and selections ask often
     def per_star_fields(cls) -> tuple[dataclasses.Field, ...]:
         """The per-star fields (with :func:`per_star` metadata), in table order."""
         return tuple(f for f in dataclasses.fields(cls) if _kind(f) is not None)

@@ -14,7 +14,7 @@ from startrack.calibrate.ground.field import FieldObservation, FieldSite
 from startrack.calibrate.onorbit import MATCH_COLUMNS, Matches
 from startrack.calibrate.sky import SkyStars
 from startrack.errors import CalibrationError
-from startrack.identified import ICRS_COLUMNS, IdentifiedStars
+from startrack.identified import IdentifiedStars
 
 RNG = np.random.default_rng(12)
 N = 7
@@ -129,8 +129,9 @@ def test_ground_observations_are_a_matches_table():
     """The night-sky observations write the matches contract, which the on-orbit side reads."""
     obs = _tables()["ground"]
     table = obs.to_table()
-    assert tuple(table.colnames[: len(MATCH_COLUMNS)]) == MATCH_COLUMNS
-    assert MATCH_COLUMNS[-3:] == ICRS_COLUMNS
+    # The contract written out (scripts outside the project read these names).
+    contract = ["frame", "hip", "x_px", "y_px", "sigma_px", "ux_icrs", "uy_icrs", "uz_icrs"]
+    assert list(MATCH_COLUMNS) == contract
     back = Matches.from_table(table)
     order = np.argsort(obs.frame, kind="stable")
     np.testing.assert_array_equal(back.hip, obs.hip[order])

@@ -26,6 +26,10 @@ def _inside_a_kernel(a):
     return identify_median_of(a[1:])
 
 
+def test_identification_uses_the_one_median():
+    assert identify_median_of is median_of
+
+
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 9, 10, 40, 41, 256, 257])
 def test_every_median_equals_numpy(n):
     rng = np.random.default_rng(100 + n)
@@ -33,7 +37,6 @@ def test_every_median_equals_numpy(n):
     a = 1e3 + rng.normal(scale=7.3, size=n)
     ref = float(np.median(a))
     assert median_of(a) == ref
-    assert identify_median_of(a) == ref
     assert median(a) == ref
     assert median_of_sorted(np.sort(a)) == ref
     b = np.concatenate([[np.inf], a])

@@ -13,7 +13,7 @@ steps, each a function of its own:
 3. detection -- :func:`~startrack.centroid.detect.detect_sources`;
 4. :func:`_psf_width` -- measured on bright isolated stars unless given;
 5. :func:`_reject_sharp` -- hot pixels and cosmic rays;
-6. per-star measurement -- :func:`_cut_stamps` and :func:`_measure`;
+6. per-star measurement -- :func:`_cut_stamps` and :meth:`MethodConfig.run`;
 7. deblending -- :func:`~startrack.centroid.deblend.deblend_neighbours`, then
    :func:`_add_residual_stars` (faint companions found in the residuals);
 8. flags and SNR -- :func:`~startrack.centroid.table.final_flags_and_snr`;
@@ -277,11 +277,6 @@ def _cut_stamps(pix: _Pixels, bkg: Background, cand: _Candidates, half_px: int) 
     return stamps
 
 
-def _measure(config: MethodConfig, stamps: Stamps) -> MethodResult:
-    """Centroids of the stamps' stars (the configured method)."""
-    return config.run(stamps)
-
-
 def _add_residual_stars(
     pix: _Pixels,
     bkg: Background,
@@ -317,7 +312,7 @@ def _add_residual_stars(
     # Only the new candidates are measured; the previous round's results stay
     # (the new ones start unsubtracted in the deblending).
     new_stamps = _cut_stamps(pix, bkg, cand.select(slice(n_old, None)), stamps.half_px)
-    first = res.concat(_measure(config, new_stamps))
+    first = res.concat(config.run(new_stamps))
     stamps = stamps.concat(new_stamps)
     fresh = np.arange(len(stamps)) >= n_old
     pairs = close_pairs(stamps, psf)
@@ -490,7 +485,7 @@ def find_stars(
         cog_threshold_sigma=cog_threshold_sigma,
     )
     stamps = _cut_stamps(pix, bkg, cand, stamp_half_px(psf_sigma_px))
-    res = _measure(config, stamps)
+    res = config.run(stamps)
     pairs = close_pairs(stamps, psf_sigma_px)
     res = deblend_neighbours(res, stamps, config, pairs=pairs)
     if deblend_residuals and max_stars is None:

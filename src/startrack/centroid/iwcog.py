@@ -42,8 +42,7 @@ from startrack.pixel_gaussian import (
 
 __all__ = ["iwcog_positions", "measure_iwcog", "remeasure_iwcog"]
 
-# measure_iwcog's defaults: iteration limit, convergence step (px), noise
-# weighting, sub-pixel-phase correction.
+# measure_iwcog's defaults: iteration limit, convergence step (px).
 _MAX_ITER, _TOL_PX = 12, 1e-4
 
 # Reassociation lets the per-pixel sums vectorise (results change by rounding only).

@@ -6,9 +6,6 @@ The one implementation lives below both the centroiders and identification
 
 from __future__ import annotations
 
-from startrack.medians import median, median_of_sorted, row_medians
-
-# The kernel's former private name (``centroid.uncertainty_kernels`` imports it).
-_median_of_sorted = median_of_sorted
+from startrack.medians import median, row_medians
 
 __all__ = ["median", "row_medians"]

@@ -59,6 +59,7 @@ from startrack.centroid.methods import MethodConfig
 from startrack.centroid.stamps import MethodResult, Stamps
 from startrack.centroid.uncertainty_kernels import (
     _REFERENCE_MIN,
+    _VALUE_ROWS,
     combine_terms,
     nearest_medians,
     reference_stars,
@@ -277,7 +278,7 @@ def honest_sigma(
         reference_stars(t, np.ascontiguousarray(everyone, dtype=np.bool_), ref)
         x = stamps.x_px + res.dx_px
         y = stamps.y_px + res.dy_px
-        local = _local_reference(x, y, t[[13, 8, 9]], ref)
+        local = _local_reference(x, y, t[list(_VALUE_ROWS)], ref)
     out = np.empty((3, n))
     combine_terms(
         t,

@@ -24,7 +24,7 @@ import math
 import numba
 import numpy as np
 
-from startrack.centroid.medians import _median_of_sorted
+from startrack.medians import median_of_sorted
 from startrack.pixel_gaussian import fill_fractions_and_derivatives_tabulated
 
 __all__ = [
@@ -373,8 +373,8 @@ def _reference_spread(t, local, ref):  # pragma: no cover - compiled
                 dev[c] = abs(t[_VALUE_ROWS[q], k] - local[q, k])
                 noise2[c] = t[_NOISE_ROWS[q], k] ** 2
                 c += 1
-        mad = _MAD_TO_SIGMA * _median_of_sorted(np.sort(dev))
-        excess = mad * mad - _median_of_sorted(np.sort(noise2))
+        mad = _MAD_TO_SIGMA * median_of_sorted(np.sort(dev))
+        excess = mad * mad - median_of_sorted(np.sort(noise2))
         spread[q] = math.sqrt(0.0 if excess < 0.0 else excess)
     return spread
 

@@ -59,9 +59,6 @@ class LazyChoices:
     def __contains__(self, value: object) -> bool:
         return value in self.names()
 
-    def __len__(self) -> int:
-        return len(self.names())
-
 
 #: ``--method`` / ``--centroid-method`` choices: :data:`startrack.centroid.METHODS`.
 _CENTROID_CHOICES = LazyChoices("startrack.centroid.methods", "METHODS")
