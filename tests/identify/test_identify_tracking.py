@@ -216,12 +216,6 @@ def test_centroid_columns_read_through_each_mappings_own_lookup():
         def __getitem__(self, key):
             return np.asarray(dict.__getitem__(self, key)) / 0.015
 
-        def get(self, key, default=None):
-            try:
-                return self[key]
-            except KeyError:
-                return default
-
     mm = MillimetreColumns(x_px=[1.5, 3.0], y_px=[0.15, 0.3])
     x, y, sigma, flux = centroid_columns(mm)
     assert np.allclose(x, [100.0, 200.0]) and np.allclose(y, [10.0, 20.0])

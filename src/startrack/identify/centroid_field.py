@@ -65,12 +65,13 @@ def _column_getter(cols):
 
     A dict's own C lookup for a dict and for astropy's ``TableColumns`` (whose
     Python ``__getitem__`` only adds tuple keys: the same column, several
-    microseconds per frame cheaper); the mapping's ``get`` otherwise.
+    microseconds per frame cheaper); the mapping's own ``in`` and ``[]``
+    otherwise (a subclass may convert what it stores when it is read).
     """
     t = type(cols)
     if t is dict or (t.__name__ == "TableColumns" and t.__module__ == "astropy.table.table"):
         return dict.get
-    return t.get
+    return lambda c, k: c[k] if k in c else None  # noqa: SIM401 (its [] may convert)
 
 
 def centroid_columns(centroids) -> tuple[NDArray, NDArray, NDArray | None, NDArray | None]:

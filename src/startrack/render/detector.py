@@ -114,8 +114,10 @@ def _bloom_columns(q: NDArray[np.float64], full_e: float, fraction: float) -> fl
     """
     h, w = q.shape
     lost = 0.0
-    for c in range(w):
-        for r in range(h):
+    # Row-major walk (the array's order); a spill stays in its own column, so
+    # each column still sees its pixels top to bottom.
+    for r in range(h):
+        for c in range(w):
             excess = q[r, c] - full_e
             if excess <= 0.0:
                 continue
