@@ -15,6 +15,7 @@ centroid noise; image level: render + centroid).  Procedures:
 * :mod:`.campaign` -- accuracy against positions, frames and method.
 """
 
+from startrack.calibrate.ground import equipment
 from startrack.calibrate.ground.circle import CircleFit, fit_circle, fit_circle_algebraic
 from startrack.calibrate.ground.coefficient import (
     CoefficientResult,
@@ -28,17 +29,7 @@ from startrack.calibrate.ground.distortion import (
     fit_distortion,
     fit_distortion_eq7,
 )
-from startrack.calibrate.ground.equipment import (
-    ImageMeasure,
-    LabObservation,
-    LabSetup,
-    Measure,
-    Mounting,
-    PointMeasure,
-    StarSimulator,
-    Turntable,
-    seed_truth_camera,
-)
+from startrack.calibrate.ground.equipment import *  # noqa: F403  (the bench and its measures)
 from startrack.calibrate.ground.field import (
     FieldResult,
     FieldSite,
@@ -56,6 +47,7 @@ from startrack.calibrate.ground.sky import SkyObservations, observe_night_sky
 from startrack.calibrate.ground.tilt import TiltResult, tilt_from_circle, tilt_from_star_pair
 
 __all__ = [
+    *equipment.__all__,
     "CircleFit",
     "CoefficientResult",
     "DistortionResult",
@@ -63,18 +55,10 @@ __all__ = [
     "FieldSite",
     "FocalLengthResult",
     "GroundConfig",
-    "ImageMeasure",
-    "LabObservation",
-    "LabSetup",
-    "Measure",
-    "Mounting",
-    "PointMeasure",
     "PrincipalPointResult",
     "SkyObservations",
-    "StarSimulator",
     "Step",
     "TiltResult",
-    "Turntable",
     "coefficient_grid",
     "corner_distortion_px",
     "distortion_map",
@@ -91,7 +75,6 @@ __all__ = [
     "principal_point_shrinking",
     "run_all",
     "run_method",
-    "seed_truth_camera",
     "tilt_from_circle",
     "tilt_from_star_pair",
 ]
