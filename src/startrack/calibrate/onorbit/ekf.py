@@ -35,6 +35,7 @@ Improved filter (:func:`ekf`)
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 
@@ -301,18 +302,15 @@ def paper_ekf(
     relinearize : {"chunk", "frame"}
         Vectorised chunked linearisation (default) or exact per-frame EKF.
     """
-    t0 = time.perf_counter()
-    _, space, stack = prepare(matches, initial, names=names, min_stars=min_stars)
-    theta, pmat, hist, hsig, rows, pos = _run_filter(
-        stack,
-        space,
-        space.vector(),
-        default_p0(space, p0_sigma),
-        weighting="diagonal",
+    # The improved filter with the paper's choices: R = r^2 I, no gating, one
+    # linearisation per chunk (no iterated EKF).
+    result = ekf(
+        matches,
+        initial,
+        names=names,
+        p0_sigma=p0_sigma,
         r_noise=r_noise,
-        q_int=None,
         gate_probability=None,
-        max_rejections=0,
         min_stars=min_stars,
         max_chunk=max_chunk,
         relinearize=relinearize,
@@ -321,7 +319,7 @@ def paper_ekf(
         progress=progress,
     )
     info = {"r_noise": r_noise, "relinearize": relinearize}
-    return _finish("paper-ekf", space, stack, theta, pmat, hist, hsig, rows, pos, t0, info)
+    return dataclasses.replace(result, method="paper-ekf", info=info)
 
 
 def ekf(
@@ -330,6 +328,7 @@ def ekf(
     *,
     names: Sequence[str] = DEFAULT_PARAMETERS,
     p0_sigma: dict[str, float] | None = None,
+    r_noise: float | None = None,
     process_noise: dict[str, float] | None = None,
     gate_probability: float | None = 0.999,
     max_rejections: int = 2,
@@ -353,6 +352,11 @@ def ekf(
         Estimated parameters, from ``x0_mm, y0_mm, f_mm, k1_per_mm2, k2_per_mm4``.
     p0_sigma : dict, optional
         1-sigma of the initial state (default :data:`DEFAULT_P0_SIGMA`).
+    r_noise : float, optional
+        None (default): the pair noise is correlated and set by each star's
+        ``sigma_px``.  A number: the paper's ``R_noise = r^2 I`` with this
+        standard deviation of one pair cosine (dimensionless), as
+        :func:`paper_ekf` uses.
     process_noise : dict, optional
         Random-walk 1-sigma per frame for each parameter (physical units,
         e.g. ``{"f_mm": 2e-5}``); none by default (a constant camera).
@@ -392,8 +396,8 @@ def ekf(
         space,
         space.vector(),
         default_p0(space, p0_sigma),
-        weighting="correlated",
-        r_noise=None,
+        weighting="correlated" if r_noise is None else "diagonal",
+        r_noise=r_noise,
         q_int=q_int,
         gate_probability=gate_probability,
         max_rejections=max_rejections,
@@ -408,4 +412,6 @@ def ekf(
         "gate_probability": gate_probability if gate_probability is not None else float("nan"),
         "relinearize": relinearize,
     }
+    if r_noise is not None:
+        info["r_noise"] = r_noise
     return _finish("ekf", space, stack, theta, pmat, hist, hsig, rows, pos, t0, info)
