@@ -4,27 +4,26 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import positive_float, positive_int, print_json
+from startrack.cli._common import (
+    Commands,
+    add_output_flags,
+    positive_float,
+    positive_int,
+    print_json,
+    progress_option,
+)
 
 __all__ = ["register"]
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+def register(sub: Commands) -> None:
+    psub = sub.add_actions(
         "psf",
         help="build PSFs from frames (empirical PSF)",
         description="PSF tools: 'fit' builds an empirical PSF from the stars of frames.",
     )
-    psub = p.add_subparsers(dest="psf_command", metavar="SUBCOMMAND", required=True)
-    fit = psub.add_parser(
-        "fit",
-        help="fit an empirical (effective) PSF to the isolated stars of frames",
-        description=(
-            "Detect the stars of each FRAME, keep the clean, bright, isolated ones and "
-            "build their effective (pixel-integrated, oversampled) PSF; with "
-            "--grid-nodes N, one PSF per zone of an N x N grid over the detector. "
-            "Writes the PSF grid FITS layout that 'startrack render --psf FILE.fits' reads."
-        ),
+    fit = psub.add_command(
+        "fit", _run_fit, help="fit an empirical (effective) PSF to the isolated stars of frames"
     )
     fit.add_argument("frames", nargs="+", metavar="FRAME", help="frames of one camera")
     fit.add_argument("--out", required=True, metavar="psf.fits", help="output PSF grid file")
@@ -47,12 +46,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="lsq",
         help="least-squares B-spline ePSF (default) or photutils' EPSFBuilder",
     )
-    fit.add_argument("--no-progress", action="store_true", help="no progress bar")
-    fit.add_argument("--json", action="store_true", help="print a JSON summary")
-    fit.set_defaults(func=_run_fit)
+    add_output_flags(fit, json_help="print a JSON summary", progress=True)
 
 
 def _run_fit(args: argparse.Namespace) -> int:
+    """Detect the stars of each FRAME, keep the clean, bright, isolated ones and
+    build their effective (pixel-integrated, oversampled) PSF; with
+    --grid-nodes N, one PSF per zone of an N x N grid over the detector.
+    Writes the PSF grid FITS layout that 'startrack render --psf FILE.fits' reads.
+    """
     from pathlib import Path
 
     from tqdm import tqdm
@@ -72,7 +74,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         raise FrameIOError(f"cannot write {out}: directory {parent} does not exist")
     check_writable_dir(parent)
     frames = [read_image(path) for path in args.frames]  # every file read before the fit
-    show = progress_enabled(False if args.no_progress else None)
+    show = progress_enabled(progress_option(args))
     with tqdm(total=len(frames), unit="frame", desc="psf fit", disable=not show) as bar:
         result = fit_empirical_psf(
             frames,
