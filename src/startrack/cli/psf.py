@@ -4,26 +4,27 @@ from __future__ import annotations
 
 import argparse
 
-from startrack.cli._common import (
-    Commands,
-    add_output_flags,
-    positive_float,
-    positive_int,
-    print_json,
-    progress_option,
-)
+from startrack.cli._common import positive_float, positive_int, print_json
 
 __all__ = ["register"]
 
 
-def register(sub: Commands) -> None:
-    psub = sub.add_actions(
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
         "psf",
         help="build PSFs from frames (empirical PSF)",
         description="PSF tools: 'fit' builds an empirical PSF from the stars of frames.",
     )
-    fit = psub.add_command(
-        "fit", _run_fit, help="fit an empirical (effective) PSF to the isolated stars of frames"
+    psub = p.add_subparsers(dest="psf_command", metavar="SUBCOMMAND", required=True)
+    fit = psub.add_parser(
+        "fit",
+        help="fit an empirical (effective) PSF to the isolated stars of frames",
+        description=(
+            "Detect the stars of each FRAME, keep the clean, bright, isolated ones and "
+            "build their effective (pixel-integrated, oversampled) PSF; with "
+            "--grid-nodes N, one PSF per zone of an N x N grid over the detector. "
+            "Writes the PSF grid FITS layout that 'startrack render --psf FILE.fits' reads."
+        ),
     )
     fit.add_argument("frames", nargs="+", metavar="FRAME", help="frames of one camera")
     fit.add_argument("--out", required=True, metavar="psf.fits", help="output PSF grid file")
@@ -46,15 +47,12 @@ def register(sub: Commands) -> None:
         default="lsq",
         help="least-squares B-spline ePSF (default) or photutils' EPSFBuilder",
     )
-    add_output_flags(fit, json_help="print a JSON summary", progress=True)
+    fit.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fit.add_argument("--json", action="store_true", help="print a JSON summary")
+    fit.set_defaults(func=_run_fit)
 
 
 def _run_fit(args: argparse.Namespace) -> int:
-    """Detect the stars of each FRAME, keep the clean, bright, isolated ones and
-    build their effective (pixel-integrated, oversampled) PSF; with
-    --grid-nodes N, one PSF per zone of an N x N grid over the detector.
-    Writes the PSF grid FITS layout that 'startrack render --psf FILE.fits' reads.
-    """
     from pathlib import Path
 
     from tqdm import tqdm
@@ -74,7 +72,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         raise FrameIOError(f"cannot write {out}: directory {parent} does not exist")
     check_writable_dir(parent)
     frames = [read_image(path) for path in args.frames]  # every file read before the fit
-    show = progress_enabled(progress_option(args))
+    show = progress_enabled(False if args.no_progress else None)
     with tqdm(total=len(frames), unit="frame", desc="psf fit", disable=not show) as bar:
         result = fit_empirical_psf(
             frames,

@@ -6,21 +6,21 @@ import argparse
 import sys
 from pathlib import Path
 
-from startrack.cli._common import (
-    Commands,
-    add_output_flags,
-    non_negative_float,
-    non_negative_int,
-    positive_float,
-    print_json,
-)
+from startrack.cli._common import non_negative_float, non_negative_int, positive_float, print_json
 
 __all__ = ["register"]
 
 
-def register(sub: Commands) -> None:
-    p = sub.add_command(
-        "twin", _twin, help="render the digital twin of a real frame and compare them"
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "twin",
+        help="render the digital twin of a real frame and compare them",
+        description=(
+            "Solve a real frame with its calibrated camera, measure its background, noise, "
+            "photometric zero point, colour term and PSF, render the same field at the solved "
+            "attitude with those parameters to DIR/twin.fits, and write the comparison "
+            "(DIR/comparison.png, DIR/comparison.json). See docs/twin.md."
+        ),
     )
     p.add_argument("frame", metavar="FRAME", help="the real frame (FITS, TIFF, PNG...)")
     p.add_argument(
@@ -74,15 +74,11 @@ def register(sub: Commands) -> None:
         help="re-renders tuning the PSF width and zero point to the frame's (2)",
     )
     p.add_argument("--seed", type=non_negative_int, default=0, help="noise and faint-star seed")
-    add_output_flags(p)
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=_twin)
 
 
 def _twin(args: argparse.Namespace) -> int:
-    """Solve a real frame with its calibrated camera, measure its background, noise,
-    photometric zero point, colour term and PSF, render the same field at the solved
-    attitude with those parameters to DIR/twin.fits, and write the comparison
-    (DIR/comparison.png, DIR/comparison.json). See docs/twin.md.
-    """
     from startrack.calibrate.sky.frames import frame_time
     from startrack.cli._common import load_camera
     from startrack.errors import ConfigError, FrameIOError
