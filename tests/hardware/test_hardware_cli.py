@@ -76,8 +76,13 @@ def test_capture_reports_link_statistics_per_frame_and_in_total(
     summary = json.loads(capsys.readouterr().out)
     assert summary == json.loads((out / "capture.json").read_text())
     link = summary["link"]
-    for key in ("retries", "bytes_resent", "effective_bytes_per_s", "image_bytes", "transfer_s"):
-        assert key in link
+    # The keys docs/hardware.md promises (outside scripts read them).
+    promised = {
+        "requests", "retries", "bytes_resent", "bytes_received", "bytes_sent", "image_bytes",
+        "transfer_s", "effective_bytes_per_s", "fraction_of_baud", "timeouts", "lost_answers",
+        "corrupt_answers", "truncated_answers", "naks", "garbage_bytes", "failed_frames",
+    }  # fmt: skip
+    assert promised <= set(link)
     assert link["image_bytes"] == 2 * 40 * 50 * 2
     assert [f["frame_id"] for f in summary["frames"]] == [1, 2]
     per_frame = [f["link"] for f in summary["frames"]]

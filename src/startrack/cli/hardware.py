@@ -311,27 +311,15 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _link_summary(stats, baud: int) -> dict:
-    """The capture's link statistics (``capture.json`` key ``link``)."""
-    rate = stats.effective_bytes_per_s
-    return {
-        "requests": stats.requests,
-        "retries": stats.retries,
-        "bytes_resent": stats.bytes_resent,
-        "bytes_received": stats.bytes_received,
-        "bytes_sent": stats.bytes_sent,
-        "image_bytes": stats.image_bytes,
-        "transfer_s": stats.transfer_s,
-        "effective_bytes_per_s": rate,
-        # What the rate is of 8N1 at the nominal baud (a pty ignores the baud).
-        "fraction_of_baud": rate * 10.0 / baud if baud else None,
-        "timeouts": stats.timeouts,
-        "lost_answers": stats.lost_answers,
-        "corrupt_answers": stats.corrupt_answers,
-        "truncated_answers": stats.truncated_answers,
-        "naks": stats.naks,
-        "garbage_bytes": stats.garbage_bytes,
-        "failed_frames": stats.failed_frames,
-    }
+    """The capture's link statistics (``capture.json`` key ``link``): every
+    :class:`~startrack.hardware.serial.link.LinkStats` counter, its effective
+    rate and that rate as a fraction of the baud.
+    """
+    link = stats.to_dict()
+    # What the rate is of 8N1 at the nominal baud (a pty ignores the baud).
+    rate = link["effective_bytes_per_s"]
+    link["fraction_of_baud"] = rate * 10.0 / baud if baud else None
+    return link
 
 
 def _capture(args: argparse.Namespace) -> int:
