@@ -42,7 +42,7 @@ PROFILE_STEPS = (
     ("core", "_psf_width", "PSF width (adaptive moments)"),
     ("core", "_reject_sharp", "hot pixels / cosmic rays"),
     ("core", "_cut_stamps", "stamp extraction"),
-    ("core", "_measure", "IWCoG of all stars"),
+    ("methods", "measure_iwcog", "IWCoG of all stars"),
     ("core", "close_pairs", "close pairs"),
     ("deblend", "_deblend_bare", "deblending passes"),
     ("core", "deblend_neighbours", "deblending: the rest"),
