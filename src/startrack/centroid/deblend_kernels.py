@@ -19,6 +19,7 @@ import math
 import numba
 import numpy as np
 
+from startrack.centroid.binomial import horizontal_sums, vertical_sums
 from startrack.centroid.iwcog import _fixed_point, _matched_flux, _start
 from startrack.pixel_gaussian import fill_fractions_tabulated
 
@@ -123,34 +124,35 @@ def residual_peaks(
     # Per stamp, the binomial sums of the residual and of the model (vertical
     # sums of the rows, then horizontal ones: :mod:`~startrack.centroid.binomial`'s
     # order) in loops of their own, and the offsets' squares per row and column.
-    vr = np.empty((s - 2, s))
-    vm = np.empty((s - 2, s))
+    resid = np.empty((s, s))
+    v = np.empty(s)
+    rf = np.empty((s - 2, s - 2))
+    mf = np.empty((s - 2, s - 2))
     ax = np.empty(s - 2)
     for k in range(n):
         out[0, k] = -np.inf
         out[1, k] = -1.0
         if not ok[k] or saturated[k].any():
             continue
-        d, mk, vk = data[k], model[k], valid[k]
-        for i in range(s - 2):
+        mk, vk = model[k], valid[k]
+        for i in range(s):
             for j in range(s):
-                r0 = d[i, j] - mk[i, j] if vk[i, j] else 0.0
-                r1 = d[i + 1, j] - mk[i + 1, j] if vk[i + 1, j] else 0.0
-                r2 = d[i + 2, j] - mk[i + 2, j] if vk[i + 2, j] else 0.0
-                vr[i, j] = (r0 + r2) + 2.0 * r1
-                vm[i, j] = (mk[i, j] + mk[i + 2, j]) + 2.0 * mk[i + 1, j]
+                resid[i, j] = data[k, i, j] - mk[i, j] if vk[i, j] else 0.0
+        for i in range(s - 2):
+            vertical_sums(resid, i + 1, 0, 1, v)
+            horizontal_sums(v, 1, rf[i])
+            vertical_sums(mk, i + 1, 0, 1, v)
+            horizontal_sums(v, 1, mf[i])
         for j in range(s - 2):
             ax[j] = (j + 1 - h - dx[k]) ** 2
         n2 = noise[k] ** 2
         for i in range(s - 2):
             ay = (i + 1 - h - dy[k]) ** 2
             for j in range(s - 2):
-                rf = (vr[i, j] + vr[i, j + 2]) + 2.0 * vr[i, j + 1]
-                mf = (vm[i, j] + vm[i, j + 2]) + 2.0 * vm[i, j + 1]
-                if not (ax[j] + ay > 2.25 and rf > 0.1 * mf and vk[i + 1, j + 1]):
+                if not (ax[j] + ay > 2.25 and rf[i, j] > 0.1 * mf[i, j] and vk[i + 1, j + 1]):
                     continue
                 var = n2 + max(mk[i + 1, j + 1], 0.0) / gain
-                z = rf / (6.0 * math.sqrt(var))
+                z = rf[i, j] / (6.0 * math.sqrt(var))
                 if z > out[0, k]:
                     out[0, k] = z
                     out[1, k] = i * (s - 2) + j
