@@ -281,7 +281,8 @@ def residual_candidates(
     # would get the same stamp, be measured to the same star and duplicate it.
     rows, cols = stamps._image_shape
     key = np.clip(ny, 1, rows - 2) * cols + np.clip(nx, 1, cols - 2)  # as appended
-    free = ~np.isin(key, stamps.y_px * cols + stamps.x_px)
+    # (A comparison with every stamp: np.isin costs some 0.15 ms on these keys.)
+    free = ~(key[:, None] == stamps.y_px * cols + stamps.x_px).any(axis=1)
     hit, nx, ny = hit[free], nx[free], ny[free]
     if hit.size == 0:
         return empty

@@ -183,6 +183,8 @@ _STAMP_ARRAYS = tuple(
 
 def per_star(value: NDArray | float, n: int) -> NDArray[np.float64]:
     """A scalar or per-star value as a float array of shape ``(n,)`` (a copy)."""
+    if np.ndim(value) == 0:
+        return np.full(n, float(value))  # a fifth of broadcast_to's cost
     return np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
 
 
