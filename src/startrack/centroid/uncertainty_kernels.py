@@ -71,7 +71,7 @@ _MAD_TO_SIGMA = 1.4826
 
 @numba.njit(**_JIT)
 def _one_star(
-    d, v, sat, edges, u, x, y, psf, flux, n2, inv_gain, q2, bufs, out, k
+    d, v, sat, edges, u, x, y, psf, flux, n2, inv_gain, q2, bufs, flat, out, k
 ):  # pragma: no cover
     """The terms of one star into column ``k`` of ``out`` (rows :data:`TERM_ROWS`).
 
@@ -79,73 +79,82 @@ def _one_star(
     at the end (the Fisher information in the leverage, the moments in their
     noise) is expanded into sums of its own (the leverage to first order,
     ``1 / (1 - h) ~ 1 + h``: ``h`` is at most the peak pixel's flux fraction).
+    The pass runs over the stamp's pixels as one flat loop (``flat``, (8, S^2):
+    each pixel's profiles, offsets, use and value), which vectorises, where
+    rows of nine pixels with thirty sums do not.
     """
     ex, dex, dsx, ey, dey, dsy = bufs
     fill_fractions_and_derivatives_tabulated(edges, x, psf, ex, dex, dsx)
     fill_fractions_and_derivatives_tabulated(edges, y, psf, ey, dey, dsy)
     s = u.size
     f = max(flux, 0.0)
+    c = 0
+    for i in range(s):
+        for j in range(s):
+            flat[0, c], flat[1, c], flat[2, c], flat[3, c] = ex[j], dex[j], ey[i], dey[i]
+            flat[4, c], flat[5, c] = u[j] - x, u[i] - y
+            # A masked pixel has p = 0.
+            flat[6, c] = 1.0 if v[i, j] and not sat[i, j] else 0.0
+            flat[7, c] = d[i, j]
+            c += 1
     ixx = iyy = iff = 0.0
     a0x = a0y = aqx = aqy = sx4 = sy4 = 0.0
     r0x = rxx = rxy = rxf = r0y = ryx = ryy = ryf = 0.0
     n0 = nxx = nyy = nxy = k0 = kxx = kyy = kxy = 0.0
     spp = s1 = s11 = s2 = s22 = st = stt = 0.0
-    for i in range(s):
-        uy = u[i] - y
-        for j in range(s):
-            # Branch-free (a masked pixel has p = 0) so that the row vectorises.
-            use = 1.0 if v[i, j] and not sat[i, j] else 0.0
-            ux = u[j] - x
-            p = ey[i] * ex[j] * use
-            m = f * p
-            v0 = n2 + m * inv_gain
-            vq = v0 + q2 * m * m
-            iv = 1.0 / vq
-            jx = f * ey[i] * dex[j] * use
-            jy = f * dey[i] * ex[j] * use
-            jxx, jyy, pp2 = jx * jx * iv, jy * jy * iv, p * p * iv
-            ixx += jxx
-            iyy += jyy
-            iff += pp2
-            w = p / v0
-            ax2 = (w * ux) ** 2
-            ay2 = (w * uy) ** 2
-            a0x += ax2 * v0
-            a0y += ay2 * v0
-            aqx += ax2 * vq
-            aqy += ay2 * vq
-            sx4 += (ax2 * vq) ** 2
-            sy4 += (ay2 * vq) ** 2
-            r = d[i, j] - m
-            rr = r * r
-            r0x += ax2 * rr
-            rxx += ax2 * rr * jxx
-            rxy += ax2 * rr * jyy
-            rxf += ax2 * rr * pp2
-            r0y += ay2 * rr
-            ryx += ay2 * rr * jxx
-            ryy += ay2 * rr * jyy
-            ryf += ay2 * rr * pp2
-            xx, yy, xy = ux * ux, uy * uy, ux * uy
-            pd = p * d[i, j]
-            pm = p * m
-            n0 += pd
-            nxx += pd * xx
-            nyy += pd * yy
-            nxy += pd * xy
-            k0 += pm
-            kxx += pm * xx
-            kyy += pm * yy
-            kxy += pm * xy
-            pp = p * p * vq
-            q1, q2_, qt = xx - yy, 2.0 * xy, xx + yy
-            spp += pp
-            s1 += pp * q1
-            s11 += pp * q1 * q1
-            s2 += pp * q2_
-            s22 += pp * q2_ * q2_
-            st += pp * qt
-            stt += pp * qt * qt
+    for c in range(s * s):
+        exj, dexj, eyi, deyi = flat[0, c], flat[1, c], flat[2, c], flat[3, c]
+        ux, uy, use, dij = flat[4, c], flat[5, c], flat[6, c], flat[7, c]
+        p = eyi * exj * use
+        m = f * p
+        v0 = n2 + m * inv_gain
+        vq = v0 + q2 * m * m
+        iv = 1.0 / vq
+        jx = f * eyi * dexj * use
+        jy = f * deyi * exj * use
+        jxx, jyy, pp2 = jx * jx * iv, jy * jy * iv, p * p * iv
+        ixx += jxx
+        iyy += jyy
+        iff += pp2
+        w = p / v0
+        ax2 = (w * ux) ** 2
+        ay2 = (w * uy) ** 2
+        a0x += ax2 * v0
+        a0y += ay2 * v0
+        aqx += ax2 * vq
+        aqy += ay2 * vq
+        sx4 += (ax2 * vq) ** 2
+        sy4 += (ay2 * vq) ** 2
+        r = dij - m
+        rr = r * r
+        r0x += ax2 * rr
+        rxx += ax2 * rr * jxx
+        rxy += ax2 * rr * jyy
+        rxf += ax2 * rr * pp2
+        r0y += ay2 * rr
+        ryx += ay2 * rr * jxx
+        ryy += ay2 * rr * jyy
+        ryf += ay2 * rr * pp2
+        xx, yy, xy = ux * ux, uy * uy, ux * uy
+        pd = p * dij
+        pm = p * m
+        n0 += pd
+        nxx += pd * xx
+        nyy += pd * yy
+        nxy += pd * xy
+        k0 += pm
+        kxx += pm * xx
+        kyy += pm * yy
+        kxy += pm * xy
+        pp = p * p * vq
+        q1, q2_, qt = xx - yy, 2.0 * xy, xx + yy
+        spp += pp
+        s1 += pp * q1
+        s11 += pp * q1 * q1
+        s2 += pp * q2_
+        s22 += pp * q2_ * q2_
+        st += pp * qt
+        stt += pp * qt * qt
     if not (ixx > 0 and iyy > 0 and iff > 0 and a0x > 0 and a0y > 0):
         out[:, k] = np.nan
         return
@@ -191,6 +200,7 @@ def star_terms_kernel(
     edges = np.arange(-h, h + 2).astype(np.float64) - 0.5
     b = np.empty((6, s))
     bufs = (b[0], b[1], b[2], b[3], b[4], b[5])
+    flat = np.empty((8, s * s))
     inv_gain = 1.0 / gain
     for k in range(n):
         if not (math.isfinite(dx[k]) and math.isfinite(dy[k]) and flux[k] > 0):
@@ -210,6 +220,7 @@ def star_terms_kernel(
             inv_gain,
             q2,
             bufs,
+            flat,
             out,
             k,
         )
