@@ -311,15 +311,16 @@ def _add_residual_stars(
     )
     # Only the new candidates are measured; the previous round's results stay
     # (the new ones start unsubtracted in the deblending).
-    new_stamps = _cut_stamps(pix, bkg, cand.select(slice(n_old, None)), stamps.half_px)
+    new = slice(n_old, None)
+    new_cand = cand.select(new)
+    new_stamps = _cut_stamps(pix, bkg, new_cand, stamps.half_px)
     first = res.concat(config.run(new_stamps))
     stamps = stamps.concat(new_stamps)
     fresh = np.arange(len(stamps)) >= n_old
     pairs = close_pairs(stamps, psf)
     res = deblend_neighbours(first, stamps, config, fresh=fresh, pairs=pairs)
     # The new candidates' verdicts (views of their rows only).
-    new = slice(n_old, None)
-    det, noise = cand.det.select(new), stamps.noise_adu[new]
+    det, noise = new_cand.det, stamps.noise_adu[new]
     snr = optimal_snr(res.flux_adu[new], np.full(n_new, psf), noise, gain)
     peak_excess = det.peak_adu - stamps.background_adu[new]
     sharp = sharp_mask(det, psf, saturation_adu=pix.saturation_adu)

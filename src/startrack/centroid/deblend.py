@@ -45,6 +45,11 @@ __all__ = [
 ]
 
 
+def _clip(a: NDArray, lo: int, hi: int) -> NDArray:
+    """``numpy.clip`` of integers (a third of its cost on a few hundred)."""
+    return np.minimum(np.maximum(a, lo), hi)
+
+
 def close_pairs(stamps: Stamps, psf_sigma_px: float) -> NDArray[np.int64]:
     """Pairs ``(i, j)``, shape (K, 2), of stamps whose centres are close enough for
     one star's model to reach into the other's stamp (``half + 3 s_e``), sorted."""
@@ -280,7 +285,7 @@ def residual_candidates(
     # from its detection pixel leaves a residual there, and a candidate there
     # would get the same stamp, be measured to the same star and duplicate it.
     rows, cols = stamps._image_shape
-    key = np.clip(ny, 1, rows - 2) * cols + np.clip(nx, 1, cols - 2)  # as appended
+    key = _clip(ny, 1, rows - 2) * cols + _clip(nx, 1, cols - 2)  # as appended
     # (A comparison with every stamp: np.isin costs some 0.15 ms on these keys.)
     free = ~(key[:, None] == stamps.y_px * cols + stamps.x_px).any(axis=1)
     hit, nx, ny = hit[free], nx[free], ny[free]
@@ -300,8 +305,8 @@ def append_candidates(
 ) -> Detections:
     """``det`` plus candidates at integer pixels (area 0, blended) with their sharpness."""
     h, w = img.shape
-    xs = np.clip(x_px, 1, w - 2)
-    ys = np.clip(y_px, 1, h - 2)
+    xs = _clip(x_px, 1, w - 2)
+    ys = _clip(y_px, 1, h - 2)
     peak = img[ys, xs].astype(np.float64)
     level, noise = bkg.at(xs, ys)
     r_axis, r_diag, r_noise, r_ring, ring_noise = neighbour_ratios(
