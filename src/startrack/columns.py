@@ -111,7 +111,7 @@ def _shared_table(columns: Mapping[str, Any]) -> Any:
     cols = []
     for name, v in columns.items():
         col = v.view(Column)
-        col.info.name = name
+        col.name = name  # the property (info.name would make the info object first)
         cols.append(col)
     table = Table()
     try:
