@@ -265,15 +265,14 @@ def _cut_stamps(pix: _Pixels, bkg: Background, cand: _Candidates, half_px: int) 
         )
         stamps = dataclasses.replace(stamps, saturated=raw.saturated & stamps.valid)
     if cand.mask_peak.any():
-        # The hot peak pixel of a star under a hot pixel is left out.
+        # The hot peak pixel of a star under a hot pixel is left out (in place:
+        # the stamps were cut here, nobody else holds them).
         k = np.flatnonzero(cand.mask_peak)
         h = stamps.half_px
         iy = det.peak_y_px[k] - det.y_px[k] + h
         ix = det.peak_x_px[k] - det.x_px[k] + h
-        valid, data = stamps.valid.copy(), stamps.data.copy()
-        valid[k, iy, ix] = False
-        data[k, iy, ix] = 0.0
-        stamps = dataclasses.replace(stamps, valid=valid, data=data)
+        stamps.valid[k, iy, ix] = False
+        stamps.data[k, iy, ix] = 0.0
     return stamps
 
 
