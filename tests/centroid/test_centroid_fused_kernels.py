@@ -8,7 +8,10 @@
   the companion term must cover the light centroid's offset ``d / 2``;
 * :func:`~startrack.centroid.deblend_kernels.neighbour_pairs` (which
   neighbours are subtracted in the deblending) against the selection
-  rule written with numpy over the directed pair list.
+  rule written with numpy over the directed pair list;
+* :func:`~startrack.centroid.uncertainty.star_terms` (the per-star PRNU,
+  residual, Cramer-Rao and second-moment terms, one compiled pass over each
+  stamp) against the same docstring's formulas in numpy.
 """
 
 from __future__ import annotations
@@ -246,3 +249,76 @@ def test_remeasure_iwcog_on_clean_stamps_merges_into_result(star_image):
     for name in ("dx_px", "dy_px", "flux_adu", "sigma_px", "flags", "n_iter"):
         np.testing.assert_array_equal(getattr(out, name)[1:], getattr(res, name)[1:])
     assert out.flux_adu[0] == pytest.approx(9000.0, rel=1e-3)
+
+
+def _numpy_star_terms(d, valid, sat, x, y, flux, psf, n2, gain, q2):
+    """PRNU factors, reduced residual chi-square, degrees of freedom, Cramer-Rao
+    variances and the excess second moments of one star, written out with numpy
+    from :mod:`startrack.centroid.uncertainty`'s docstring (profiles from the
+    exact normal integrals, not the kernels' table)."""
+    from startrack.pixel_gaussian import pixel_fractions_and_derivatives
+
+    h = d.shape[0] // 2
+    u = np.arange(-h, h + 1.0)
+    ex, dex, _ = pixel_fractions_and_derivatives(u, x, psf)
+    ey, dey, _ = pixel_fractions_and_derivatives(u, y, psf)
+    use = valid & ~sat
+    p = np.outer(ey, ex) * use
+    m = flux * p
+    v0 = n2 + m / gain
+    vq = v0 + q2 * m * m
+    # Fisher information per pixel (x, y, flux) and the leverage of the fit.
+    info = [(flux * np.outer(ey, dex) * use) ** 2 / vq, (flux * np.outer(dey, ex) * use) ** 2 / vq]
+    info.append(p * p / vq)
+    lev = sum(i / i.sum() for i in info)
+    ux, uy = np.meshgrid(u - x, u - y)
+    out = {}
+    r2 = (d - m) ** 2
+    for axis, off in (("x", ux), ("y", uy)):
+        a2 = (p / v0 * off) ** 2
+        out[f"prnu_{axis}"] = (a2 * vq).sum() / (a2 * v0).sum()
+        out[f"rho_{axis}"] = (a2 * r2 * (1 + lev)).sum() / (a2 * vq).sum()  # 1/(1-h) ~ 1+h
+        out[f"dof_{axis}"] = (a2 * vq).sum() ** 2 / ((a2 * vq) ** 2).sum()
+    out["crb_var_x"], out["crb_var_y"] = 1 / info[0].sum(), 1 / info[1].sum()
+    quad = (ux * ux, uy * uy, ux * uy)
+    (mxx, myy, mxy), (bxx, byy, bxy) = [
+        [(wt * q).sum() / wt.sum() for q in quad] for wt in (p * d, p * m)
+    ]
+    out["e1"], out["e2"] = (mxx - myy) - (bxx - byy), 2 * (mxy - bxy)
+    out["trace"], out["model_moment"] = (mxx + myy) - (bxx + byy), 0.5 * (bxx + byy)
+    return out
+
+
+def test_star_terms_match_numpy(star_image):
+    """The per-star terms of a star with a faint companion 1.6 px away (excess
+    moments, a residual), masked pixels and PRNU against the formulas in numpy
+    (the kernels' tabulated profiles are good to ~1e-9)."""
+    from startrack.centroid.methods import MethodConfig
+    from startrack.centroid.stamps import MethodResult, extract_stamps
+    from startrack.centroid.uncertainty import SigmaModel, star_terms
+
+    xs, ys, fluxes = np.array([20.3, 21.7]), np.array([14.6, 15.4]), [20000.0, 3000.0]
+    img = star_image((30, 40), xs, ys, fluxes, 1.1, noise=False) - 20.0
+    invalid = np.zeros(img.shape, dtype=bool)
+    invalid[12, 17:19] = invalid[17, 23] = True  # off-axis: x and y differ
+    cut = extract_stamps(
+        img, [20, 21], [15, 14], 5, background_adu=np.zeros(2), noise_adu=np.full(2, 4.0),
+        invalid=invalid,
+    )  # fmt: skip
+    dx, dy = np.array([0.36, -0.52]), np.array([-0.31, 0.77])  # as measured (the blend)
+    nan = np.full(2, np.nan)
+    res = MethodResult(
+        dx_px=dx, dy_px=dy, flux_adu=np.array([21000.0, 2500.0]), width_px=nan, sigma_px=nan,
+        sigma_x_px=nan, sigma_y_px=nan, background_adu=np.zeros(2),
+        flags=np.zeros(2, np.int64), n_iter=np.zeros(2, np.int64),
+    )  # fmt: skip
+    config = MethodConfig(psf_sigma_px=1.1, gain_e_per_adu=2.0)
+    terms = star_terms(cut, res, config, SigmaModel(prnu_rms=0.03))
+    for k in range(2):
+        want = _numpy_star_terms(
+            cut.data[k], cut.valid[k], cut.saturated[k], dx[k], dy[k], res.flux_adu[k],
+            1.1, 16.0, 2.0, 0.03**2,
+        )  # fmt: skip
+        assert want["prnu_x"] != pytest.approx(want["prnu_y"], rel=1e-5)  # x and y differ
+        for name, value in want.items():
+            assert getattr(terms, name)[k] == pytest.approx(value, rel=1e-6, abs=1e-9), name
