@@ -121,9 +121,8 @@ def residual_peaks(
             cx = (x_img[j] + dx[j]) - x_img[i]
             cy = (y_img[j] + dy[j]) - y_img[i]
             _add_model(model[i], edges, cx, cy, flux[j], w, 1.0, all_valid, ex, ey)
-    # Per stamp, the binomial sums of the residual and of the model (vertical
-    # sums of the rows, then horizontal ones: :mod:`~startrack.centroid.binomial`'s
-    # order) in loops of their own, and the offsets' squares per row and column.
+    # Per stamp: the binomial sums of the residual and of the model, and the
+    # squared offsets from the star once per column (and per row).
     resid = np.empty((s, s))
     v = np.empty(s)
     rf = np.empty((s - 2, s - 2))
