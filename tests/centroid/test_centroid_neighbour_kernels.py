@@ -38,11 +38,6 @@ def test_close_pairs_match_distance_matrix(n, seed):
     got = close_pairs(stamps, psf)
     assert got.shape == (i.size, 2)
     np.testing.assert_array_equal(got, np.column_stack([i, j]))  # sorted (i, j), i < j
-    # The last stamps added to the first ones' known pairs (residual candidates).
-    n_known = n - n // 10 - 1 if n else 0
-    first = SimpleNamespace(x_px=x[:n_known], y_px=y[:n_known], half_px=4)
-    grown = close_pairs(stamps, psf, known=(close_pairs(first, psf), n_known))
-    np.testing.assert_array_equal(grown, got)
 
 
 def _brute_reference(x, y, values, ref, k):

@@ -50,28 +50,12 @@ def _clip(a: NDArray, lo: int, hi: int) -> NDArray:
     return np.minimum(np.maximum(a, lo), hi)
 
 
-def close_pairs(
-    stamps: Stamps,
-    psf_sigma_px: float,
-    *,
-    known: tuple[NDArray[np.int64], int] | None = None,
-) -> NDArray[np.int64]:
+def close_pairs(stamps: Stamps, psf_sigma_px: float) -> NDArray[np.int64]:
     """Pairs ``(i, j)``, shape (K, 2), of stamps whose centres are close enough for
-    one star's model to reach into the other's stamp (``half + 3 s_e``), sorted.
-
-    ``known``: ``(pairs, n)``, the pairs of the first ``n`` stamps when already
-    known; only those with a later stamp are searched (a few new candidates).
-    """
+    one star's model to reach into the other's stamp (``half + 3 s_e``), sorted."""
     reach = stamps.half_px + 3.0 * math.sqrt(psf_sigma_px**2 + PIXEL_VAR)
     x = np.asarray(stamps.x_px, dtype=np.float64)
     y = np.asarray(stamps.y_px, dtype=np.float64)
-    if known is not None:
-        pairs, n_known = known
-        new = np.arange(n_known, x.size)
-        d2 = (x[new, None] - x) ** 2 + (y[new, None] - y) ** 2
-        k, i = np.nonzero((d2 <= reach * reach) & (np.arange(x.size) < new[:, None]))
-        out = np.concatenate([pairs, np.column_stack([i, new[k]])]).astype(np.int64)
-        return out[np.lexsort((out[:, 1], out[:, 0]))]
     order = np.argsort(x, kind="stable")
     out = np.empty((4 * x.size, 2), np.int64)
     n = pairs_within(x, y, order, reach, out)
