@@ -265,15 +265,14 @@ def _cut_stamps(pix: _Pixels, bkg: Background, cand: _Candidates, half_px: int) 
         )
         stamps = dataclasses.replace(stamps, saturated=raw.saturated & stamps.valid)
     if cand.mask_peak.any():
-        # The hot peak pixel of a star under a hot pixel is left out.
+        # The hot peak pixel of a star under a hot pixel is left out (in place:
+        # the stamps were cut here, nobody else holds them).
         k = np.flatnonzero(cand.mask_peak)
         h = stamps.half_px
         iy = det.peak_y_px[k] - det.y_px[k] + h
         ix = det.peak_x_px[k] - det.x_px[k] + h
-        valid, data = stamps.valid.copy(), stamps.data.copy()
-        valid[k, iy, ix] = False
-        data[k, iy, ix] = 0.0
-        stamps = dataclasses.replace(stamps, valid=valid, data=data)
+        stamps.valid[k, iy, ix] = False
+        stamps.data[k, iy, ix] = 0.0
     return stamps
 
 
@@ -311,15 +310,16 @@ def _add_residual_stars(
     )
     # Only the new candidates are measured; the previous round's results stay
     # (the new ones start unsubtracted in the deblending).
-    new_stamps = _cut_stamps(pix, bkg, cand.select(slice(n_old, None)), stamps.half_px)
+    new = slice(n_old, None)
+    new_cand = cand.select(new)
+    new_stamps = _cut_stamps(pix, bkg, new_cand, stamps.half_px)
     first = res.concat(config.run(new_stamps))
     stamps = stamps.concat(new_stamps)
     fresh = np.arange(len(stamps)) >= n_old
     pairs = close_pairs(stamps, psf)
     res = deblend_neighbours(first, stamps, config, fresh=fresh, pairs=pairs)
     # The new candidates' verdicts (views of their rows only).
-    new = slice(n_old, None)
-    det, noise = cand.det.select(new), stamps.noise_adu[new]
+    det, noise = new_cand.det, stamps.noise_adu[new]
     snr = optimal_snr(res.flux_adu[new], np.full(n_new, psf), noise, gain)
     peak_excess = det.peak_adu - stamps.background_adu[new]
     sharp = sharp_mask(det, psf, saturation_adu=pix.saturation_adu)
