@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from startrack.centroid.medians import median
+from startrack.medians import median_of
 from startrack.errors import ConfigError, FrameFormatError
 
 __all__ = ["Background", "apply_dark_flat", "axis_geometry", "estimate_background"]
@@ -291,6 +292,15 @@ def _median_filter_odd(mesh, size, out):  # pragma: no cover - compiled
             out[j, i] = win[k // 2]
 
 
+@numba.njit(cache=True, nogil=True)
+def _filtered_meshes(mean, std, size, out_mean, out_std):  # pragma: no cover - compiled
+    """Both meshes median-filtered (odd ``size``) and the medians of the results
+    (:func:`_median_filter` and :func:`~startrack.medians.median`, in one call)."""
+    _median_filter_odd(mean, size, out_mean)
+    _median_filter_odd(std, size, out_std)
+    return median_of(out_mean.ravel()), median_of(out_std.ravel())
+
+
 def _median_filter(mesh: NDArray[np.float64], size: int) -> NDArray[np.float64]:
     """Median filter of a box mesh over ``size`` x ``size`` boxes, edges extended."""
     if size % 2 == 0:
@@ -322,6 +332,15 @@ def _box_stats(
     )
     _sorted_box_stats(np.sort(blocks, axis=-1), mean, std)
     return mean, std
+
+
+def _filtered_meshes_of(
+    mean: NDArray[np.float64], std: NDArray[np.float64], size: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[float, float]]:
+    """The meshes median-filtered over ``size`` (odd) boxes and their medians."""
+    out_mean, out_std = np.empty_like(mean), np.empty_like(std)
+    medians = _filtered_meshes(mean, std, size, out_mean, out_std)
+    return out_mean, out_std, medians
 
 
 def estimate_background(
@@ -362,12 +381,15 @@ def estimate_background(
     by, bx = h // ny, w // nx
     step = max(1, min(step_px, by // 4, bx // 4))
     mean, std = _box_stats(img, ny, nx, by, bx, step)
-    if filter_boxes > 1 and (ny > 1 or nx > 1):
-        mean = _median_filter(mean, filter_boxes)
-        std = _median_filter(std, filter_boxes)
-    # The median filter has already removed the boxes a bright star or a
-    # nebula pulled away; the global values are the medians of the mesh.
-    level, noise = median(mean), median(std)
+    # The median filter removes the boxes a bright star or a nebula pulled
+    # away; the global values are the medians of the filtered mesh.
+    if filter_boxes % 2 and (ny > 1 or nx > 1):
+        mean, std, (level, noise) = _filtered_meshes_of(mean, std, filter_boxes)
+    else:
+        if filter_boxes > 1 and (ny > 1 or nx > 1):
+            mean = _median_filter(mean, filter_boxes)
+            std = _median_filter(std, filter_boxes)
+        level, noise = median(mean), median(std)
     if noise_floor_adu is None:
         if np.issubdtype(img.dtype, np.integer):
             noise_floor_adu = 1.0 / math.sqrt(12.0)
@@ -377,8 +399,8 @@ def estimate_background(
     return Background(
         level_adu=float(level),
         noise_adu=float(max(noise, noise_floor_adu)),
-        mesh_level_adu=mean.astype(np.float64),
-        mesh_noise_adu=std.astype(np.float64),
+        mesh_level_adu=mean,
+        mesh_noise_adu=std,
         box_y_px=by,
         box_x_px=bx,
         shape=(h, w),

@@ -94,6 +94,42 @@ def _line_sums(
         row_n[r] = m
 
 
+@numba.njit(cache=True, nogil=True)
+def _chi2_excess(sums, noise2_mesh, line_box, axis, significance):  # pragma: no cover
+    """How far the lines' chi-square is from white noise's limit (positive: above it).
+
+    The statistic of :func:`_significant` in a plain loop (one call, no
+    temporaries), to spare it for the frames without a pattern: the sums
+    round differently from numpy's, so a frame is decided here only when it
+    is clearly below the limit.  ``axis``: the mesh axis a line crosses.
+    """
+    n_line = sums.shape[1]
+    nb = noise2_mesh.shape[axis]
+    box_var = np.empty(noise2_mesh.shape[1 - axis])
+    for j in range(box_var.size):
+        acc = 0.0
+        for i in range(nb):
+            acc += noise2_mesh[j, i] if axis == 1 else noise2_mesh[i, j]
+        box_var[j] = acc / nb
+    count = 0
+    total = 0.0
+    for r in range(n_line):
+        if sums[1, r] > 8:
+            count += 1
+            total += float(sums[0, r]) / float(sums[1, r])
+    if count < 8:
+        return -1.0
+    mean = total / count
+    chi2 = 0.0
+    for r in range(n_line):
+        n = float(sums[1, r])
+        if n > 8:
+            d = float(sums[0, r]) / n - mean
+            chi2 += d * d * n / box_var[line_box[r]]
+    dof = count - 1
+    return chi2 - (dof + significance * math.sqrt(2.0 * dof))
+
+
 def _significant(sums: NDArray, noise2_adu2: NDArray) -> NDArray[np.float32] | None:
     """Offsets of the lines (mean removed) if their scatter exceeds white noise.
 
@@ -113,6 +149,18 @@ def _significant(sums: NDArray, noise2_adu2: NDArray) -> NDArray[np.float32] | N
     if chi2 <= dof + _SIGNIFICANCE * math.sqrt(2.0 * dof):
         return None
     return mean.astype(np.float32)
+
+
+def _line_offsets(
+    sums: NDArray, noise: NDArray, line_box: NDArray, axis: int
+) -> NDArray[np.float32] | None:
+    """:func:`_significant` of one direction's lines (``axis``: the mesh axis they cross)."""
+    var = noise**2
+    # Clearly below the limit (by far more than rounding): no pattern.
+    if _chi2_excess(sums, var, line_box, axis, _SIGNIFICANCE) < -1e-5 * sums.shape[1]:
+        return None
+    sums = sums.astype(np.float64)
+    return _significant(sums, var.mean(axis=axis)[line_box])
 
 
 def row_column_pattern(image: NDArray, background: Background) -> ReadoutPattern:
@@ -144,12 +192,10 @@ def row_column_pattern(image: NDArray, background: Background) -> ReadoutPattern
     _line_sums(
         np.ascontiguousarray(image), levx, cutx, ry0, ry1, ty32, rows[0], rows[1], cols[0], cols[1]
     )
-    rows, cols = rows.astype(np.float64), cols.astype(np.float64)
     # The noise variance along each line, from the mesh boxes it crosses.
-    var = noise**2
-    row_var = var.mean(axis=1)[row_box]
-    col_var = var.mean(axis=0)[col_box]
-    return ReadoutPattern(_significant(rows, row_var), _significant(cols, col_var))
+    return ReadoutPattern(
+        _line_offsets(rows, noise, row_box, 1), _line_offsets(cols, noise, col_box, 0)
+    )
 
 
 def remove_pattern(image: NDArray, pattern: ReadoutPattern) -> NDArray[np.float32]:

@@ -17,6 +17,7 @@ look with the peak pixel masked (a star under a hot pixel survives).
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numba
@@ -113,7 +114,13 @@ def neighbour_ratios(
 
 def psf_neighbour_ratio(sigma_px: float) -> tuple[float, float]:
     """Neighbour/peak ratios ``(axis, diagonal)`` of a centred pixel-integrated Gaussian."""
-    e0, e1 = centred_fractions(max(float(sigma_px), 1e-3), 2)
+    return _neighbour_ratio(max(float(sigma_px), 1e-3))
+
+
+@lru_cache(maxsize=64)
+def _neighbour_ratio(sigma_px: float) -> tuple[float, float]:
+    # Asked for several times per frame with the frame's PSF width (~20 us each).
+    e0, e1 = centred_fractions(sigma_px, 2)
     r = float(e1 / e0)
     return r, r * r
 
