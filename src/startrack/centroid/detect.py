@@ -24,7 +24,9 @@
    they rise at least ``deblend_sigma`` filtered-noise units (plus shot
    noise, at least 5 %) above the lowest point of the straight path to
    every brighter kept maximum of the region.
-6. :func:`_raw_peaks`: the brightest raw pixel next to each maximum, and its
+6. :func:`~startrack.centroid.detect_kernels.raw_peaks`: the brightest raw
+   pixel next to each maximum (steps 4 to 6 in one compiled call,
+   :func:`~startrack.centroid.detect_kernels.candidates`), and its
    sharpness ratios (:func:`startrack.centroid.sharpness.neighbour_ratios`),
    with which hot pixels and cosmic rays are told from stars.
 """
@@ -40,13 +42,10 @@ from numpy.typing import NDArray
 from startrack.centroid.background import Background, _box_stats, axis_geometry
 from startrack.centroid.binomial import WHITE_NOISE_RATIO, _binomial_stack
 from startrack.centroid.detect_kernels import (
-    brightest_first,
+    candidates,
     column_thresholds,
     filter_threshold_maxima,
     label_regions,
-    raw_peaks,
-    region_maxima,
-    split_blends,
 )
 from startrack.centroid.medians import median
 from startrack.centroid.sharpness import neighbour_ratios
@@ -230,14 +229,6 @@ def _detected_pixels(
         capacity = n
 
 
-def _raw_peaks(img: NDArray, mi: NDArray) -> tuple[NDArray, NDArray]:
-    """Flat index and value of the brightest raw pixel in the 3 x 3 around each ``mi``."""
-    pi = np.empty(mi.size, np.int64)
-    peak = np.empty(mi.size, np.float64)
-    raw_peaks(img, mi, pi, peak)
-    return pi, peak
-
-
 def detect_sources(
     image: NDArray,
     background: Background,
@@ -294,48 +285,38 @@ def detect_sources(
     if idx.size == 0:
         return Detections.empty(fbkg)
     lab, area = label_regions(idx, h, w)
-    mi, ml, mv = region_maxima(
-        idx, val, is_max, lab, area, min_area_px, -1 if max_area_px is None else max_area_px
-    )
-    if mi.size == 0:
-        return Detections.empty(fbkg)
-    keep = np.zeros(mi.size, dtype=bool)
-    blended = np.zeros(mi.size, dtype=bool)
-    split_blends(
+    n_maxima, mx, my, px, py, region_area, ml, blended, peak, fsnr = candidates(
         img,
-        mi,
-        ml,
-        mv,
-        fbkg.mesh_level_adu,
-        fbkg.mesh_noise_adu,
+        idx,
+        val,
+        is_max,
+        lab,
+        area,
+        min_area_px,
+        -1 if max_area_px is None else max_area_px,
+        np.ascontiguousarray(fbkg.mesh_level_adu, dtype=np.float64),
+        np.ascontiguousarray(fbkg.mesh_noise_adu, dtype=np.float64),
         fbkg.box_y_px,
         fbkg.box_x_px,
         float(deblend_sigma),
         float(gain_e_per_adu),
-        keep,
-        blended,
+        max_regions,
     )
-    # Brightest first; cap the number of candidates.
-    mi, ml, mv, blended = brightest_first(mi, ml, mv, blended, keep, max_regions)
-    my, mx = np.divmod(mi, w)
-    pi, peak = _raw_peaks(img, mi)
-    py, px = np.divmod(pi, w)
+    if n_maxima == 0:
+        return Detections.empty(fbkg)
     level, noise = background.at(px, py)
-    jy = np.minimum(my // fbkg.box_y_px, fbkg.mesh_level_adu.shape[0] - 1)
-    jx = np.minimum(mx // fbkg.box_x_px, fbkg.mesh_level_adu.shape[1] - 1)
-    fsnr = (mv - fbkg.mesh_level_adu[jy, jx]) / fbkg.mesh_noise_adu[jy, jx]
     ratio_axis, ratio_diag, ratio_noise, ratio_ring, ring_noise = neighbour_ratios(
         img, px, py, peak, level, noise, gain_e_per_adu
     )
     return Detections(
-        x_px=mx.astype(np.int64),
-        y_px=my.astype(np.int64),
+        x_px=mx,
+        y_px=my,
         peak_adu=peak,
-        peak_x_px=px.astype(np.int64),
-        peak_y_px=py.astype(np.int64),
-        filtered_snr=fsnr.astype(np.float64),
-        area_px=area[ml].astype(np.int64),
-        region=ml.astype(np.int64),
+        peak_x_px=px,
+        peak_y_px=py,
+        filtered_snr=fsnr,
+        area_px=region_area,
+        region=ml,
         blended=blended,
         ratio_axis=ratio_axis,
         ratio_diag=ratio_diag,

@@ -13,6 +13,8 @@
 * :func:`region_maxima` and :func:`brightest_first` -- the candidates:
   selection and orders (stable sorts, as numpy's ``lexsort``, ``argsort``).
 * :func:`raw_peaks` -- the brightest raw pixel next to each maximum.
+* :func:`candidates` -- all of these and :func:`split_blends` in one call, the
+  candidates' fields out.
 * :func:`split_blends` -- which maxima of a region are separate stars (the
   saddle on the straight path to every brighter kept maximum).
 """
@@ -28,6 +30,7 @@ from startrack.centroid.binomial import binomial16_at, horizontal_sums, vertical
 
 __all__ = [
     "brightest_first",
+    "candidates",
     "column_thresholds",
     "filter_threshold_maxima",
     "label_regions",
@@ -250,32 +253,67 @@ def label_regions(idx, h, w):  # pragma: no cover - compiled
 def region_maxima(idx, val, is_max, lab, area, min_area, max_area):  # pragma: no cover
     """The local maxima in regions of ``min_area``..``max_area`` pixels (no upper
     limit if ``max_area < 0``), sorted by region, brightest first in each
-    (raster order on a tie): flat index, region label and filtered value."""
+    (raster order on a tie): flat index, region label and filtered value.
+
+    The order of numpy's stable ``lexsort``: the maxima (in raster order)
+    counted into their regions, then each region's few sorted by value
+    (insertion; a stable merge sort for a region of many).
+    """
     n = 0
-    for k in range(idx.size):
-        if is_max[k]:
-            a = area[lab[k]]
-            n += (a >= min_area) & ((max_area < 0) | (a <= max_area))
-    mi = np.empty(n, np.int64)
-    ml = np.empty(n, np.int64)
-    mv = np.empty(n, val.dtype)
-    m = 0
+    count = np.zeros(area.size + 1, np.int64)
     for k in range(idx.size):
         if is_max[k]:
             a = area[lab[k]]
             if (a >= min_area) & ((max_area < 0) | (a <= max_area)):
+                count[lab[k] + 1] += 1
+                n += 1
+    for q in range(1, count.size):
+        count[q] += count[q - 1]
+    mi = np.empty(n, np.int64)
+    ml = np.empty(n, np.int64)
+    mv = np.empty(n, val.dtype)
+    for k in range(idx.size):
+        if is_max[k]:
+            a = area[lab[k]]
+            if (a >= min_area) & ((max_area < 0) | (a <= max_area)):
+                m = count[lab[k]]
                 mi[m], ml[m], mv[m] = idx[k], lab[k], val[k]
-                m += 1
-    by_value = np.argsort(-mv, kind="mergesort")
-    order = by_value[np.argsort(ml[by_value], kind="mergesort")]
-    return mi[order], ml[order], mv[order]
+                count[lab[k]] += 1
+    s = 0
+    while s < n:
+        e = s + 1
+        while e < n and ml[e] == ml[s]:
+            e += 1
+        if e - s > 32:
+            order = s + np.argsort(-mv[s:e], kind="mergesort")
+            mi[s:e], mv[s:e] = mi[order], mv[order]
+        else:
+            for k in range(s + 1, e):
+                ik, vk = mi[k], mv[k]
+                q = k
+                while q > s and mv[q - 1] < vk:
+                    mi[q], mv[q] = mi[q - 1], mv[q - 1]
+                    q -= 1
+                mi[q], mv[q] = ik, vk
+        s = e
+    return mi, ml, mv
 
 
 @numba.njit(cache=True, nogil=True)
 def brightest_first(mi, ml, mv, blended, keep, max_regions):  # pragma: no cover - compiled
-    """The kept maxima, brightest first (stable), at most ``max_regions``."""
+    """The kept maxima, brightest first (stable), at most ``max_regions``.
+
+    Sorted on unique integer keys (the value's order-preserving bits, then
+    the position: numpy's stable ``argsort(-mv)``); the values are finite.
+    """
     sel = np.flatnonzero(keep)
-    order = sel[np.argsort(-mv[sel], kind="mergesort")][:max_regions]
+    bits = (mv[sel].astype(np.float32) + np.float32(0.0)).view(np.int32)  # -0 is +0
+    keys = np.empty(sel.size, np.int64)
+    for k in range(sel.size):
+        i = np.int64(bits[k])
+        u = i if i >= 0 else i ^ 0x7FFFFFFF  # ascending with the value
+        keys[k] = -u * 4294967296 + k
+    order = sel[np.sort(keys)[:max_regions] & 0xFFFFFFFF]
     return mi[order], ml[order], mv[order], blended[order]
 
 
@@ -357,3 +395,61 @@ def split_blends(
             if keep[s:e].sum() > 1:
                 blended[s:e] = keep[s:e]
         s = e
+
+
+@numba.njit(cache=True, nogil=True)
+def candidates(
+    image,
+    idx,
+    val,
+    is_max,
+    lab,
+    area,
+    min_area,
+    max_area,
+    level_mesh,
+    noise_mesh,
+    box_y,
+    box_x,
+    deblend_sigma,
+    gain,
+    max_regions,
+):  # pragma: no cover - compiled
+    """The candidate stars of the detected pixels, brightest first, in one call:
+    :func:`region_maxima`, :func:`split_blends`, :func:`brightest_first` and
+    :func:`raw_peaks`, with the filtered SNR over the (16x) filtered mesh.
+
+    Returns
+    -------
+    n_maxima : int
+        Local maxima in regions of acceptable area (before the blend split).
+    x, y, peak_x, peak_y, area, region : (N,) int64
+    blended : (N,) bool
+    peak, filtered_snr : (N,) float64
+    """
+    mi, ml, mv = region_maxima(idx, val, is_max, lab, area, min_area, max_area)
+    n_maxima = mi.size
+    keep = np.zeros(n_maxima, np.bool_)
+    blended = np.zeros(n_maxima, np.bool_)
+    split_blends(
+        image, mi, ml, mv, level_mesh, noise_mesh, box_y, box_x, deblend_sigma, gain, keep, blended
+    )
+    mi, ml, mv, blended = brightest_first(mi, ml, mv, blended, keep, max_regions)
+    n = mi.size
+    pi = np.empty(n, np.int64)
+    peak = np.empty(n, np.float64)
+    raw_peaks(image, mi, pi, peak)
+    w = image.shape[1]
+    ny, nx = level_mesh.shape
+    x, y = np.empty(n, np.int64), np.empty(n, np.int64)
+    peak_x, peak_y = np.empty(n, np.int64), np.empty(n, np.int64)
+    region_area = np.empty(n, np.int64)
+    fsnr = np.empty(n, np.float64)
+    for k in range(n):
+        y[k], x[k] = mi[k] // w, mi[k] % w
+        peak_y[k], peak_x[k] = pi[k] // w, pi[k] % w
+        region_area[k] = area[ml[k]]
+        jy = min(y[k] // box_y, ny - 1)
+        jx = min(x[k] // box_x, nx - 1)
+        fsnr[k] = (np.float64(mv[k]) - level_mesh[jy, jx]) / noise_mesh[jy, jx]
+    return n_maxima, x, y, peak_x, peak_y, region_area, ml, blended, peak, fsnr
