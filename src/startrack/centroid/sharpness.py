@@ -125,16 +125,26 @@ def _neighbour_ratio(sigma_px: float) -> tuple[float, float]:
     return r, r * r
 
 
-def _is_sharp(
-    r_axis, r_diag, r_noise, psf_sigma_px: float, ring=None, ring_noise=None
-) -> NDArray[np.bool_]:
-    e_axis, e_diag = psf_neighbour_ratio(psf_sigma_px)
+@numba.njit(cache=True, nogil=True)
+def _is_sharp(r_axis, r_diag, r_noise, e_axis, e_diag, ring, ring_noise):  # pragma: no cover
+    """Whether one candidate's ratios are below half the PSF's ``(e_axis, e_diag)``
+    minus twice their noise (the ring too unless ``ring`` is NaN)."""
     sharp = (r_axis < 0.5 * e_axis - 2.0 * r_noise) | (r_diag < 0.5 * e_diag - 2.0 * r_noise)
-    if ring is not None:
+    if not math.isnan(ring):
         # A centred star has the smallest ring: 4 axis and 4 diagonal neighbours.
         e_ring = 4.0 * (e_axis + e_diag)
         sharp |= ring < 0.5 * e_ring - 2.0 * ring_noise
     return sharp
+
+
+@numba.njit(cache=True, nogil=True)
+def _sharp_flags(ra, rd, rn, ring, ring_noise, peak, e_axis, e_diag, sat, out):  # pragma: no cover
+    """:func:`_is_sharp` of every candidate; with a saturation level ``sat`` (a
+    1-element array, or empty for none), only peaks below it."""
+    for k in range(out.size):
+        out[k] = _is_sharp(ra[k], rd[k], rn[k], e_axis, e_diag, ring[k], ring_noise[k])
+        if sat.size:
+            out[k] &= peak[k] < sat[0]
 
 
 def sharp_mask(
@@ -146,25 +156,30 @@ def sharp_mask(
     neighbour/peak ratio, or its ring ratio, is below ``0.5 * expected - 2 * noise``.  Saturated
     peaks are never sharp (their flat tops have ratios near 1).
     """
-    sharp = _is_sharp(
+    e_axis, e_diag = psf_neighbour_ratio(psf_sigma_px)
+    out = np.empty(len(det), dtype=bool)
+    _sharp_flags(
         det.ratio_axis,
         det.ratio_diag,
         det.ratio_noise,
-        psf_sigma_px,
         det.ratio_ring,
         det.ring_noise,
+        det.peak_adu,
+        e_axis,
+        e_diag,
+        np.array([] if saturation_adu is None else [saturation_adu], dtype=np.float64),
+        out,
     )
-    if saturation_adu is not None:
-        sharp &= det.peak_adu < saturation_adu
-    return sharp
+    return out
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _second_look(image, px, py, level, noise, gain, out):  # pragma: no cover - compiled
-    """Ratios around the brightest of the 8 neighbours of each peak (the peak masked).
+def _second_look(image, px, py, level, noise, gain, e_axis, e_diag, star):  # pragma: no cover
+    """Which sharp candidates are stars under a hot peak pixel (into ``star``).
 
-    ``out`` (4, N): axis and diagonal ratios, their noise, and the ring sum
-    (the 8 neighbours above background).
+    With the peak masked: the ring of its 8 neighbours (above background)
+    holds a 5-sigma signal, and the ratios around the brightest of them are
+    not sharp for the PSF's ``(e_axis, e_diag)``.
     """
     h, w = image.shape
     patch = np.empty((5, 5))
@@ -196,10 +211,11 @@ def _second_look(image, px, py, level, noise, gain, out):  # pragma: no cover - 
             else:
                 mean = 0.5 * (a + b)
             ratios[m] = mean / c2pos
-        out[0, k] = min(ratios[0], ratios[1])
-        out[1, k] = min(ratios[2], ratios[3])
-        out[2, k] = math.sqrt(noise[k] ** 2 + 0.6 * max(c2, 0.0) / gain) / c2pos
-        out[3, k] = ring
+        r_noise = math.sqrt(noise[k] ** 2 + 0.6 * max(c2, 0.0) / gain) / c2pos
+        sharp = _is_sharp(
+            min(ratios[0], ratios[1]), min(ratios[2], ratios[3]), r_noise, e_axis, e_diag, np.nan, 0.0
+        )
+        star[k] = (ring > 5.0 * math.sqrt(8.0) * noise[k]) & (not sharp)
 
 
 def classify_sharp(
@@ -223,21 +239,16 @@ def classify_sharp(
     -------
     reject, mask_peak : ndarray of bool
     """
-    first = sharp_mask(det, psf_sigma_px, saturation_adu=saturation_adu)
-    reject = first.copy()
-    mask_peak = np.zeros_like(first)
-    idx = np.flatnonzero(first)
+    reject = sharp_mask(det, psf_sigma_px, saturation_adu=saturation_adu)
+    mask_peak = np.zeros_like(reject)
+    idx = np.flatnonzero(reject)
     if idx.size == 0:
         return reject, mask_peak
     py, px = det.peak_y_px[idx], det.peak_x_px[idx]
     level, noise = background.at(px, py)
-    out = np.empty((4, idx.size))
-    _second_look(image, px, py, level, noise, float(gain_e_per_adu), out)
-    r_axis, r_diag, r_noise, ring = out
-    # The ring of 8 pixels around the masked peak must hold a 5-sigma signal.
-    star = (ring > 5.0 * math.sqrt(8.0) * noise) & ~_is_sharp(
-        r_axis, r_diag, r_noise, psf_sigma_px
-    )
+    e_axis, e_diag = psf_neighbour_ratio(psf_sigma_px)
+    star = np.empty(idx.size, dtype=bool)
+    _second_look(image, px, py, level, noise, float(gain_e_per_adu), e_axis, e_diag, star)
     reject[idx[star]] = False
     mask_peak[idx[star]] = True
     return reject, mask_peak
