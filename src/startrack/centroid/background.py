@@ -28,9 +28,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
-from startrack.centroid.medians import median
-from startrack.medians import median_of
 from startrack.errors import ConfigError, FrameFormatError
+from startrack.medians import median, median_of
 
 __all__ = ["Background", "apply_dark_flat", "axis_geometry", "estimate_background"]
 

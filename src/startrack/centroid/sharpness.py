@@ -212,9 +212,8 @@ def _second_look(image, px, py, level, noise, gain, e_axis, e_diag, star):  # pr
                 mean = 0.5 * (a + b)
             ratios[m] = mean / c2pos
         r_noise = math.sqrt(noise[k] ** 2 + 0.6 * max(c2, 0.0) / gain) / c2pos
-        sharp = _is_sharp(
-            min(ratios[0], ratios[1]), min(ratios[2], ratios[3]), r_noise, e_axis, e_diag, np.nan, 0.0
-        )
+        r_axis, r_diag = min(ratios[0], ratios[1]), min(ratios[2], ratios[3])
+        sharp = _is_sharp(r_axis, r_diag, r_noise, e_axis, e_diag, np.nan, 0.0)
         star[k] = (ring > 5.0 * math.sqrt(8.0) * noise[k]) & (not sharp)
 
 
