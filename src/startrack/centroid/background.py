@@ -28,8 +28,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
-from startrack.centroid.medians import median
 from startrack.errors import ConfigError, FrameFormatError
+from startrack.medians import median, median_of
 
 __all__ = ["Background", "apply_dark_flat", "axis_geometry", "estimate_background"]
 
@@ -140,8 +140,14 @@ def _gather_box(flat, w, j, i, sy, sx, step, sample):  # pragma: no cover - comp
     lo = flat[(j * sy * step) * w + i * sx * step]
     for a in range(sy):
         base = ((j * sy + a) * step) * w + i * sx * step
-        src = flat[base : base + sx * step : step]
         out = sample[a * sx : (a + 1) * sx]
+        if step == 2:  # the default: a constant stride vectorises (-30 %)
+            src = flat[base : base + 2 * sx]
+            for b in range(sx):
+                out[b] = src[2 * b]
+                lo = min(lo, src[2 * b])
+            continue
+        src = flat[base : base + sx * step : step]
         for b in range(sx):
             out[b] = src[b]
             lo = min(lo, src[b])
@@ -268,10 +274,51 @@ def _mesh_at(level, noise, by, bx, x, y, out):  # pragma: no cover - compiled
         out[1, k] = (1.0 - ty) * top + ty * bottom
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _order(a, b):  # pragma: no cover - compiled
+    return min(a, b), max(a, b)
+
+
+@numba.njit(cache=True, nogil=True)
+def _median3x3(mesh, out):  # pragma: no cover - compiled
+    """The 3 x 3 case of :func:`_median_filter_odd` by a median-of-9 network
+    (Paeth, Graphics Gems, 1990: 19 compare-exchanges, no branch to mispredict)."""
+    ny, nx = mesh.shape
+    for j in range(ny):
+        r0, r1, r2 = mesh[max(j - 1, 0)], mesh[j], mesh[min(j + 1, ny - 1)]
+        for i in range(nx):
+            a, b = max(i - 1, 0), min(i + 1, nx - 1)
+            p0, p1, p2 = r0[a], r0[i], r0[b]
+            p3, p4, p5 = r1[a], r1[i], r1[b]
+            p6, p7, p8 = r2[a], r2[i], r2[b]
+            p1, p2 = _order(p1, p2)
+            p4, p5 = _order(p4, p5)
+            p7, p8 = _order(p7, p8)
+            p0, p1 = _order(p0, p1)
+            p3, p4 = _order(p3, p4)
+            p6, p7 = _order(p6, p7)
+            p1, p2 = _order(p1, p2)
+            p4, p5 = _order(p4, p5)
+            p7, p8 = _order(p7, p8)
+            p3 = max(p0, p3)
+            p5 = min(p5, p8)
+            p4, p7 = _order(p4, p7)
+            p6 = max(p3, p6)
+            p4 = max(p1, p4)
+            p2 = min(p2, p5)
+            p4 = min(p4, p7)
+            p4, p2 = _order(p4, p2)
+            p4 = max(p6, p4)
+            out[j, i] = min(p4, p2)
+
+
 @numba.njit(cache=True, nogil=True)
 def _median_filter_odd(mesh, size, out):  # pragma: no cover - compiled
     """``scipy.ndimage.median_filter(mesh, size, mode="nearest")`` for an odd
     ``size``: the middle value of each edge-extended window (the same values)."""
+    if size == 3:
+        _median3x3(mesh, out)
+        return
     ny, nx = mesh.shape
     r = size // 2
     win = np.empty(size * size)
@@ -289,6 +336,15 @@ def _median_filter_odd(mesh, size, out):  # pragma: no cover - compiled
                     win[p] = val
                     k += 1
             out[j, i] = win[k // 2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _filtered_meshes(mean, std, size, out_mean, out_std):  # pragma: no cover - compiled
+    """Both meshes median-filtered (odd ``size``) and the medians of the results
+    (:func:`_median_filter` and :func:`~startrack.medians.median`, in one call)."""
+    _median_filter_odd(mean, size, out_mean)
+    _median_filter_odd(std, size, out_std)
+    return median_of(out_mean.ravel()), median_of(out_std.ravel())
 
 
 def _median_filter(mesh: NDArray[np.float64], size: int) -> NDArray[np.float64]:
@@ -322,6 +378,15 @@ def _box_stats(
     )
     _sorted_box_stats(np.sort(blocks, axis=-1), mean, std)
     return mean, std
+
+
+def _filtered_meshes_of(
+    mean: NDArray[np.float64], std: NDArray[np.float64], size: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[float, float]]:
+    """The meshes median-filtered over ``size`` (odd) boxes and their medians."""
+    out_mean, out_std = np.empty_like(mean), np.empty_like(std)
+    medians = _filtered_meshes(mean, std, size, out_mean, out_std)
+    return out_mean, out_std, medians
 
 
 def estimate_background(
@@ -362,12 +427,15 @@ def estimate_background(
     by, bx = h // ny, w // nx
     step = max(1, min(step_px, by // 4, bx // 4))
     mean, std = _box_stats(img, ny, nx, by, bx, step)
-    if filter_boxes > 1 and (ny > 1 or nx > 1):
-        mean = _median_filter(mean, filter_boxes)
-        std = _median_filter(std, filter_boxes)
-    # The median filter has already removed the boxes a bright star or a
-    # nebula pulled away; the global values are the medians of the mesh.
-    level, noise = median(mean), median(std)
+    # The median filter removes the boxes a bright star or a nebula pulled
+    # away; the global values are the medians of the filtered mesh.
+    if filter_boxes % 2 and (ny > 1 or nx > 1):
+        mean, std, (level, noise) = _filtered_meshes_of(mean, std, filter_boxes)
+    else:
+        if filter_boxes > 1 and (ny > 1 or nx > 1):
+            mean = _median_filter(mean, filter_boxes)
+            std = _median_filter(std, filter_boxes)
+        level, noise = median(mean), median(std)
     if noise_floor_adu is None:
         if np.issubdtype(img.dtype, np.integer):
             noise_floor_adu = 1.0 / math.sqrt(12.0)
@@ -377,8 +445,8 @@ def estimate_background(
     return Background(
         level_adu=float(level),
         noise_adu=float(max(noise, noise_floor_adu)),
-        mesh_level_adu=mean.astype(np.float64),
-        mesh_noise_adu=std.astype(np.float64),
+        mesh_level_adu=mean,
+        mesh_noise_adu=std,
         box_y_px=by,
         box_x_px=bx,
         shape=(h, w),
