@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any
 
@@ -167,9 +168,12 @@ def map_tasks(
     """Run ``function(*args, **kwargs)`` for each ``(args, kwargs)`` of ``calls``.
 
     Without a client the calls run here, one after the other (each as soon as
-    ``calls`` yields it); with one they are submitted as ``calls`` yields them
-    and ``on_result`` gets each result in completion order.  A task's
-    exception is raised here.
+    ``calls`` yields it); with one, ``on_result`` gets each result in
+    completion order.  Calls given as a list or tuple (all known up front) go
+    to the scheduler as one graph: one message instead of one per task (each
+    costs ~2 ms of CPU here, on cores the workers share); an iterator's calls
+    are submitted as it yields them (a live source's frames are processed
+    while the next ones are read).  A task's exception is raised here.
     """
     if client is None:
         for args, kwargs in calls:
@@ -177,9 +181,28 @@ def map_tasks(
         return
     from distributed import as_completed
 
-    futures = [client.submit(function, *args, pure=False, **kwargs) for args, kwargs in calls]
+    if isinstance(calls, (list, tuple)):
+        # Keys named after the function (what the dashboard shows); the tasks
+        # run in the order given (the scheduler keeps a map's order).
+        token = uuid.uuid4().hex
+        keys = [f"{function.__name__}-{token}-{k}" for k in range(len(calls))]
+        futures = client.map(
+            _apply,
+            [function] * len(calls),
+            [args for args, _ in calls],
+            [kwargs for _, kwargs in calls],
+            key=keys,
+            pure=False,
+        )
+    else:
+        futures = [client.submit(function, *args, pure=False, **kwargs) for args, kwargs in calls]
     for future in as_completed(futures):
         on_result(future.result())
+
+
+def _apply(function: Callable[..., Any], args: tuple, kwargs: Mapping[str, Any]) -> Any:
+    """``function(*args, **kwargs)`` (one task of a graph :func:`map_tasks` submits)."""
+    return function(*args, **kwargs)
 
 
 def progress_enabled(progress: bool | None) -> bool:

@@ -218,40 +218,47 @@ def process_frames(
         )
         map_tasks(client, process_simulated_frame, calls, done)
         return n_workers, t_loop
-    # On workers: batches of frames per task, so the scheduler's and the
-    # client's cost per task (~ms of CPU on the cores the workers share) is
-    # paid once per batch; each batch's results travel back together.
-    batches = (
+    # On workers: batches of frames per task, so the scheduler's, the
+    # client's and the worker's cost per task (~10 ms of CPU in all, on the
+    # cores the workers share) is paid once per batch; each batch's results
+    # travel back together, and the batches go to the scheduler as one graph.
+    batches = [
         (
             (source, range(lo, hi), config.camera),
             {"centroid_options": centroid, "keep_frame": config.keep_frame},
         )
         for lo, hi in batch_bounds(first, n, n_workers)
-    )
+    ]
     map_tasks(client, process_simulated_frames, batches, done_chunk)
     return n_workers, t_loop
 
 
-#: Most frames in one worker task of an untracked simulated run.
-MAX_BATCH_FRAMES = 8
+#: Most frames in one worker task of an untracked simulated run (about 0.7 s
+#: of one core: the progress bar still moves, a batch's results stay ~1 MB).
+MAX_BATCH_FRAMES = 32
 
 
 def batch_bounds(first: int, n_frames: int, n_workers: int) -> list[tuple[int, int]]:
     """``[(lo, hi), ...]`` frame ranges of an untracked run's worker tasks.
 
-    Guided sizes: each task takes 1/(2 x workers) of the frames still left, at
-    most :data:`MAX_BATCH_FRAMES`, so the tasks shrink to one frame at the end
-    and no worker idles through another's last batch (with equal batches of 8
-    one worker ran alone for half a batch on average: ~6 % of a 120-frame run
-    on 2 workers); the scheduler's cost is still paid once per batch.
+    Factoring: round after round, half of the frames still left are cut into
+    one batch per worker (at most :data:`MAX_BATCH_FRAMES`), so the batches
+    shrink to one frame each at the end and no worker idles through another's
+    last batch, in few tasks (120 frames on 2 workers: 30, 30, 15, 15, 8, 8,
+    4, 4, 2, 2, 1, 1; every task costs ~10 ms of CPU on the shared cores).
+    Half, not all, of what is left: the scheduler hands each worker its next
+    task while it computes the current one.
     """
-    share = 2 * max(1, n_workers)
+    workers = max(1, n_workers)
     out: list[tuple[int, int]] = []
     lo, end = first, first + n_frames
     while lo < end:
-        size = min(MAX_BATCH_FRAMES, max(1, -(-(end - lo) // share)))
-        out.append((lo, lo + size))
-        lo += size
+        size = min(MAX_BATCH_FRAMES, max(1, -(-(end - lo) // (2 * workers))))
+        for _ in range(workers):
+            hi = min(end, lo + size)
+            if hi > lo:
+                out.append((lo, hi))
+            lo = hi
     return out
 
 
