@@ -26,8 +26,9 @@ this process's CPU per frame during the loop (the client and the scheduler
 share the workers' cores: Dask's cost per frame).
 
 Workers process simulated frames in batches (``process_simulated_frames``,
-up to ``MAX_BATCH_FRAMES`` per task): ``--batch 1`` measures one task per
-frame, the previous path.
+up to ``MAX_BATCH_FRAMES`` per task, shrinking to one frame at the end,
+``batch_bounds``), submitted as one graph: ``--batch 1`` measures one task
+per frame, the first path.
 
 Usage::
 
@@ -153,6 +154,7 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
             "workers_ms": 1e3 * (w1 - w0) / (n_frames + workers),
             "idle": idle,
             "busy": _busy_fractions(stream.data, res.wall_s),
+            "tasks": len(stream.data),
             "result_kb": len(pickle.dumps(res.frames)) / 1e3 / len(res.frames),
         }
     total = time.perf_counter() - t0
@@ -268,7 +270,9 @@ def _scaling_lines(runs: dict) -> list[str]:
         f"Idle cluster: this process {sp['idle']['driver_ms_per_s']:.1f} ms of CPU per second, "
         f"each worker {sp['idle']['worker_ms_per_s']:.1f}. Worker busy fraction over the "
         f"frame loop (computing / loop wall): {busy} (1.00 = no idling at the start or the "
-        f"end). Results travel back at {sp['result_kb']:.0f} kB per frame (pickled). "
+        f"end). Worker tasks in the loop: {sp['tasks']} ({r2['frames']} frames; each costs "
+        "~10 ms of CPU in the client, the scheduler and its worker). "
+        f"Results travel back at {sp['result_kb']:.0f} kB per frame (pickled). "
         f"CPU-bound ceiling of the scaling: {100 * base / total:.0f} % "
         "(1-worker CPU per frame over the 2-worker run's, every process).",
     ]
@@ -287,7 +291,7 @@ def main() -> None:
     )
     parser.add_argument("--seed", type=int, default=300, help=argparse.SUPPRESS)
     parser.add_argument(
-        "--batch", type=int, default=None, help="most frames per worker task (default: 8)"
+        "--batch", type=int, default=None, help="most frames per worker task (default: 32)"
     )
     args = parser.parse_args()
     if args.batch is not None:

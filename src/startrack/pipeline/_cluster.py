@@ -144,7 +144,9 @@ def dask_client(
             dashboard_address=":0",  # a free port: never clash with another cluster
             silence_logs=logging.ERROR,
         )
-    client = Client(cluster)
+    # Results are fetched from the workers themselves, not relayed by the
+    # scheduler (two messages less per task on the cores the workers share).
+    client = Client(cluster, direct_to_workers=True)
     try:
         yield client
     finally:

@@ -213,7 +213,8 @@ def _generate(
             on_frame(rec)
 
     try:
-        map_tasks(client, make_frame, (((new_config, i, str(out)), {}) for i in todo), finished)
+        # A list: the frames' tasks go to the scheduler as one graph.
+        map_tasks(client, make_frame, [((new_config, i, str(out)), {}) for i in todo], finished)
     finally:
         bar.close()
     complete = len(done) == config.n_frames
