@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 
 import numpy as np
 import pytest
@@ -206,7 +207,7 @@ def test_a_batch_task_gives_each_frames_own_result():
     frame by frame, the result of rendering and processing that frame alone: the
     same stars, matches and attitude errors (frames are independent by their
     seeds), the kept frame's pixels only for ``keep_frame``; batches stay small
-    enough to balance the workers."""
+    enough to balance the workers, in few tasks."""
     from startrack.pipeline.run.driver import simulated_source
     from startrack.pipeline.run.frame import process_simulated_frame
     from startrack.pipeline.run.workers import (
@@ -240,3 +241,9 @@ def test_a_batch_task_gives_each_frames_own_result():
         assert all(a[1] == b[0] for a, b in itertools.pairwise(bounds))
         assert max(sizes) <= MAX_BATCH_FRAMES and sizes == sorted(sizes, reverse=True)
         assert sizes[-workers:] == [1] * min(workers, len(sizes))
+        # Few tasks (each costs ~10 ms of CPU on the cores the workers share):
+        # full batches, then batches halving round by round, one per worker a
+        # round (factoring), from the last 2 x workers x MAX_BATCH_FRAMES frames.
+        tail = min(n, 2 * workers * MAX_BATCH_FRAMES)
+        rounds = math.ceil(math.log2(max(1.0, tail / workers))) + 1
+        assert len(bounds) <= -(-(n - tail) // MAX_BATCH_FRAMES) + workers * rounds
