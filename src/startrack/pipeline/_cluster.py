@@ -184,6 +184,8 @@ def map_tasks(
     from distributed import as_completed
 
     if isinstance(calls, (list, tuple)):
+        if not calls:
+            return
         # Keys named after the function (what the dashboard shows); the tasks
         # run in the order given (the scheduler keeps a map's order).
         token = uuid.uuid4().hex
