@@ -250,11 +250,15 @@ def test_candidate_orders_match_numpy_lexsort_and_argsort(max_area):
     rng = np.random.default_rng(4)
     n = 3000
     idx = np.sort(rng.choice(10**6, n, replace=False)).astype(np.int64)
-    val = rng.integers(0, 12, n).astype(np.float32)  # ties
+    val = (rng.integers(0, 12, n) - 6).astype(np.float32)  # ties, negatives
+    zero = np.flatnonzero(val == 0)
+    val[zero[::2]] = -0.0  # -0.0 ties with +0.0
     is_max = rng.random(n) < 0.4
     lab = rng.integers(1, 80, n).astype(np.int64)
+    lab[::20] = 1  # one region of some 60 maxima: the merge-sort branch (> 32)
     area = rng.integers(1, 10, 80).astype(np.int64)
     area[0] = 0
+    area[1] = 4
     mi, ml, mv = region_maxima(idx, val, is_max, lab, area, 2, max_area)
     good = is_max & (area[lab] >= 2)
     if max_area >= 0:
@@ -287,3 +291,26 @@ def test_subgrid_sums_in_uint16_are_exact_up_to_12_bits():
     _binomial_stack(img[None], 3, out, np.empty(img.shape[1], np.uint16))
     np.testing.assert_array_equal(out[0], ref)
     assert out.max() == 16 * 4095
+
+
+def test_a_noiseless_frame_gives_an_infinite_snr_not_an_exception():
+    """A flat frame with zero noise (``noise_floor_adu=0``): no pattern, one star, SNR inf.
+
+    A noiseless pixel above a flat background is infinitely significant; the
+    compiled pattern test and candidate list must say so rather than raise
+    ZeroDivisionError (numba's default error model).
+    """
+    from startrack.centroid.background import estimate_background
+    from startrack.centroid.detect import detect_sources
+    from startrack.centroid.pattern import row_column_pattern
+
+    img = np.full((128, 128), 100.0)
+    img[60:63, 70:73] += np.outer([1, 2, 1], [1, 2, 1]) * 50.0
+    bg = estimate_background(img, noise_floor_adu=0.0)
+    pattern = row_column_pattern(img, bg)
+    for offsets in (pattern.row_adu, pattern.column_adu):  # a flat frame: nothing to remove
+        assert offsets is None or not np.any(offsets)
+    det = detect_sources(img, bg)
+    assert len(det.x_px) == 1
+    assert (det.x_px[0], det.y_px[0]) == (71, 61)
+    assert np.isposinf(det.filtered_snr[0])

@@ -81,6 +81,7 @@ def test_capture_reports_link_statistics_per_frame_and_in_total(
         "requests", "retries", "bytes_resent", "bytes_received", "bytes_sent", "image_bytes",
         "transfer_s", "effective_bytes_per_s", "fraction_of_baud", "timeouts", "lost_answers",
         "corrupt_answers", "truncated_answers", "naks", "garbage_bytes", "failed_frames",
+        "stale_packets", "frames", "reconnects",
     }  # fmt: skip
     assert promised <= set(link)
     assert link["image_bytes"] == 2 * 40 * 50 * 2

@@ -286,8 +286,11 @@ def residual_candidates(
     # would get the same stamp, be measured to the same star and duplicate it.
     rows, cols = stamps._image_shape
     key = _clip(ny, 1, rows - 2) * cols + _clip(nx, 1, cols - 2)  # as appended
-    # (A comparison with every stamp: np.isin costs some 0.15 ms on these keys.)
-    free = ~(key[:, None] == stamps.y_px * cols + stamps.x_px).any(axis=1)
+    # Looked up in the sorted stamp keys (np.isin costs some 0.15 ms on these
+    # keys; a comparison with every stamp grows as hits x stamps).
+    centres = np.sort(stamps.y_px * cols + stamps.x_px)
+    at = np.minimum(np.searchsorted(centres, key), centres.size - 1)
+    free = centres[at] != key
     hit, nx, ny = hit[free], nx[free], ny[free]
     if hit.size == 0:
         return empty

@@ -304,7 +304,9 @@ def brightest_first(mi, ml, mv, blended, keep, max_regions):  # pragma: no cover
     """The kept maxima, brightest first (stable), at most ``max_regions``.
 
     Sorted on unique integer keys (the value's order-preserving bits, then
-    the position: numpy's stable ``argsort(-mv)``); the values are finite.
+    the position: numpy's stable ``argsort(-mv)``).  The values must be
+    finite float32 (detection's own filtered values): a float64 value is
+    ordered by its float32 rounding.
     """
     sel = np.flatnonzero(keep)
     bits = (mv[sel].astype(np.float32) + np.float32(0.0)).view(np.int32)  # -0 is +0
@@ -397,7 +399,8 @@ def split_blends(
         s = e
 
 
-@numba.njit(cache=True, nogil=True)
+# error_model="numpy": a zero-noise mesh gives an infinite SNR, not an exception.
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def candidates(
     image,
     idx,

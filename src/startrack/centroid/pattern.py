@@ -94,7 +94,8 @@ def _line_sums(
         row_n[r] = m
 
 
-@numba.njit(cache=True, nogil=True)
+# error_model="numpy": a zero-noise box gives inf/NaN (then the exact test), not an exception.
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _chi2_excess(sums, noise2_mesh, line_box, axis, significance):  # pragma: no cover
     """How far the lines' chi-square is from white noise's limit (positive: above it).
 
