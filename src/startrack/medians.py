@@ -2,7 +2,7 @@
 
 One implementation below every stage (numpy and numba only, like
 :mod:`startrack.pixel_gaussian`): the centroiders' mesh levels, noise ratios
-and PSF widths (:mod:`startrack.centroid.medians` re-exports it) and the
+and PSF widths and the
 identification kernels' residual and magnitude medians
 (:mod:`startrack.identify.numerics` re-exports :func:`median_of`) call it.
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from startrack.centroid.medians import median, row_medians
+from startrack.medians import median, row_medians
 from startrack.pixel_gaussian import (
     fill_fractions_and_derivatives_tabulated,
     fill_fractions_tabulated,

@@ -15,9 +15,8 @@ import numba
 import numpy as np
 import pytest
 
-from startrack.centroid.medians import median, row_medians
 from startrack.identify.numerics import median_of as identify_median_of
-from startrack.medians import median_of, median_of_sorted
+from startrack.medians import median, median_of, median_of_sorted, row_medians
 
 
 @numba.njit(cache=False)

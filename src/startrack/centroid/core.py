@@ -44,7 +44,6 @@ from startrack.centroid.detect import Detections, detect_sources
 from startrack.centroid.flags import FLAG_BLENDED, FLAG_SHARP
 from startrack.centroid.frame_input import check_image, frame_defaults, to_luminance
 from startrack.centroid.measure import DEFAULT_PSF_SIGMA_PX, measure_stars
-from startrack.centroid.medians import median
 from startrack.centroid.methods import MethodConfig, check_method
 from startrack.centroid.moments import adaptive_width
 from startrack.centroid.pattern import remove_pattern, row_column_pattern
@@ -59,6 +58,7 @@ from startrack.centroid.table import (
 )
 from startrack.centroid.uncertainty import SigmaModel, honest_sigma
 from startrack.errors import ConfigError
+from startrack.medians import median
 
 __all__ = ["COLUMNS", "empty_table", "find_stars", "measure_stars", "to_luminance"]
 

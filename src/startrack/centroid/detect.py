@@ -47,9 +47,9 @@ from startrack.centroid.detect_kernels import (
     filter_threshold_maxima,
     label_regions,
 )
-from startrack.centroid.medians import median
 from startrack.centroid.sharpness import neighbour_ratios
 from startrack.errors import ConfigError
+from startrack.medians import median
 
 __all__ = ["Detections", "detect_sources"]
 
