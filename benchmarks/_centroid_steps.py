@@ -68,7 +68,7 @@ def back_end_ms(rows: list[tuple[str, float]]) -> float:
     :data:`BACK_END_FROM` to the table (the find_stars body left out)."""
     labels = [label for label, _ in rows]
     first = labels.index(BACK_END_FROM)
-    return sum(ms for label, ms in rows[first:] if not label.startswith("find_stars body"))
+    return sum(ms for _, ms in rows[first:-1])  # the body row is last
 
 
 def profile_steps(frames: list, repeat: int = 5) -> tuple[float, list[tuple[str, float]]]:

@@ -2,9 +2,8 @@
 
 One implementation below every stage (numpy and numba only, like
 :mod:`startrack.pixel_gaussian`): the centroiders' mesh levels, noise ratios
-and PSF widths and the
-identification kernels' residual and magnitude medians
-(:mod:`startrack.identify.numerics` re-exports :func:`median_of`) call it.
+and PSF widths and the identification kernels' residual and magnitude
+medians call it, each imported from here.
 
 ``numpy.median`` of a few hundred numbers costs 60-190 us in numpy 2.4 (a
 partition behind several Python layers), against a few microseconds for a

@@ -2,9 +2,9 @@
 
 numpy's median is the independent reference: the middle element of an odd
 sample, the mean ``(a + b) / 2`` of the two middle ones of an even one.  The
-values must be equal to the bit, through every name the stages call: the
-centroid stage's ``median``/``row_medians`` and identification's
-``median_of`` (called inside its compiled kernels).
+values must be equal to the bit, through every function the stages call:
+``median``/``row_medians`` and ``median_of`` (also inside a compiled
+kernel, as identification calls it).
 """
 
 from __future__ import annotations
@@ -15,18 +15,13 @@ import numba
 import numpy as np
 import pytest
 
-from startrack.identify.numerics import median_of as identify_median_of
 from startrack.medians import median, median_of, median_of_sorted, row_medians
 
 
 @numba.njit(cache=False)
 def _inside_a_kernel(a):
     # How identification calls it: from compiled code, on a slice.
-    return identify_median_of(a[1:])
-
-
-def test_identification_uses_the_one_median():
-    assert identify_median_of is median_of
+    return median_of(a[1:])
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 9, 10, 40, 41, 256, 257])

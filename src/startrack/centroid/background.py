@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from startrack.errors import ConfigError, FrameFormatError
-from startrack.medians import median, median_of
+from startrack.medians import median
 
 __all__ = ["Background", "apply_dark_flat", "axis_geometry", "estimate_background"]
 
@@ -338,15 +338,6 @@ def _median_filter_odd(mesh, size, out):  # pragma: no cover - compiled
             out[j, i] = win[k // 2]
 
 
-@numba.njit(cache=True, nogil=True)
-def _filtered_meshes(mean, std, size, out_mean, out_std):  # pragma: no cover - compiled
-    """Both meshes median-filtered (odd ``size``) and the medians of the results
-    (:func:`_median_filter` and :func:`~startrack.medians.median`, in one call)."""
-    _median_filter_odd(mean, size, out_mean)
-    _median_filter_odd(std, size, out_std)
-    return median_of(out_mean.ravel()), median_of(out_std.ravel())
-
-
 def _median_filter(mesh: NDArray[np.float64], size: int) -> NDArray[np.float64]:
     """Median filter of a box mesh over ``size`` x ``size`` boxes, edges extended."""
     if size % 2 == 0:
@@ -378,15 +369,6 @@ def _box_stats(
     )
     _sorted_box_stats(np.sort(blocks, axis=-1), mean, std)
     return mean, std
-
-
-def _filtered_meshes_of(
-    mean: NDArray[np.float64], std: NDArray[np.float64], size: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[float, float]]:
-    """The meshes median-filtered over ``size`` (odd) boxes and their medians."""
-    out_mean, out_std = np.empty_like(mean), np.empty_like(std)
-    medians = _filtered_meshes(mean, std, size, out_mean, out_std)
-    return out_mean, out_std, medians
 
 
 def estimate_background(
@@ -429,13 +411,10 @@ def estimate_background(
     mean, std = _box_stats(img, ny, nx, by, bx, step)
     # The median filter removes the boxes a bright star or a nebula pulled
     # away; the global values are the medians of the filtered mesh.
-    if filter_boxes % 2 and (ny > 1 or nx > 1):
-        mean, std, (level, noise) = _filtered_meshes_of(mean, std, filter_boxes)
-    else:
-        if filter_boxes > 1 and (ny > 1 or nx > 1):
-            mean = _median_filter(mean, filter_boxes)
-            std = _median_filter(std, filter_boxes)
-        level, noise = median(mean), median(std)
+    if filter_boxes > 1 and (ny > 1 or nx > 1):
+        mean = _median_filter(mean, filter_boxes)
+        std = _median_filter(std, filter_boxes)
+    level, noise = median(mean), median(std)
     if noise_floor_adu is None:
         if np.issubdtype(img.dtype, np.integer):
             noise_floor_adu = 1.0 / math.sqrt(12.0)

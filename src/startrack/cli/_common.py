@@ -111,8 +111,8 @@ def positive_float(text: str) -> float:
 
 def probability(text: str) -> float:
     """argparse type: a probability in [0, 1]."""
-    value = _float_at_least(text, 0.0)
-    if value > 1.0:
+    value = finite_float(text)
+    if not 0.0 <= value <= 1.0:
         raise argparse.ArgumentTypeError(f"must be a probability in [0, 1], got {text!r}")
     return value
 

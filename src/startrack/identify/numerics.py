@@ -20,15 +20,11 @@ import math
 import numpy as np
 from numba import njit
 
-# The one compiled median lives below every stage; the kernels here import it from this module.
-from startrack.medians import median_of
-
 __all__ = [
     "angle_between",
     "binomial_sf",
     "matrix_quat",
     "matrix_rotvec",
-    "median_of",
     "propagate_prior",
     "rotvec_matrix",
     "sort_small",

@@ -21,8 +21,8 @@ from numpy.typing import NDArray
 from startrack.camera import Camera
 from startrack.errors import IdentificationError
 from startrack.identify.centroid_field import CentroidField
-from startrack.identify.numerics import median_of
 from startrack.identify.result import Identification
+from startrack.medians import median_of
 
 __all__ = [
     "CameraGeometry",

@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from startrack.identify.centroid_field import _clean_sort
-from startrack.identify.numerics import median_of, stable_argsort, wahba_matrix
+from startrack.identify.numerics import stable_argsort, wahba_matrix
 from startrack.identify.solution import _context_arrays
 from startrack.identify.verify import (
     cam_vectors,
@@ -36,6 +36,7 @@ from startrack.identify.verify import (
     verify_kernel,
     with_grid,
 )
+from startrack.medians import median_of
 
 __all__ = [
     "radec_roll_deg",

@@ -30,8 +30,9 @@ import math
 import numpy as np
 from numba import njit
 
-from startrack.identify.numerics import binomial_sf, median_of, wahba_matrix
+from startrack.identify.numerics import binomial_sf, wahba_matrix
 from startrack.identify.skygrid import build_plane_grid, cone_query, nearest_in_plane
+from startrack.medians import median_of
 
 __all__ = [
     "cam_vectors",

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import uuid
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any
 
@@ -186,16 +185,15 @@ def map_tasks(
     if isinstance(calls, (list, tuple)):
         if not calls:
             return
-        # Keys named after the function (what the dashboard shows); the tasks
-        # run in the order given (the scheduler keeps a map's order).
-        token = uuid.uuid4().hex
-        keys = [f"{function.__name__}-{token}-{k}" for k in range(len(calls))]
+        # Keys named after the function (what the dashboard shows; with
+        # pure=False dask makes them unique); the tasks run in the order given
+        # (the scheduler keeps a map's order).
         futures = client.map(
             _apply,
             [function] * len(calls),
             [args for args, _ in calls],
             [kwargs for _, kwargs in calls],
-            key=keys,
+            key=function.__name__,
             pure=False,
         )
     else:
