@@ -187,6 +187,18 @@ def width_from_moment(m2: float, psf: float) -> float:  # pragma: no cover - com
     return np.nan
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _row_moments(i, h, dy, wy, rs, rx, rxx, sws, mx, my, mr):  # pragma: no cover - compiled
+    """Row ``i``'s sums (weight, x, x^2 moments) added to the stamp's, weighted by ``wy[i]``."""
+    vy = i - h - dy
+    return (
+        sws + wy[i] * rs,
+        mx + wy[i] * rx,
+        my + wy[i] * rs * vy,
+        mr + wy[i] * (rxx + rs * vy * vy),
+    )
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _adaptive_widths(data, valid, start_sigma_px, n_iter, out):  # pragma: no cover - compiled
     """Adaptive moments of every stamp (one star at a time; separable weights)."""
@@ -195,6 +207,7 @@ def _adaptive_widths(data, valid, start_sigma_px, n_iter, out):  # pragma: no co
     lim = float(h)
     wx = np.empty(s)
     wy = np.empty(s)
+    ux = np.empty(s)
     vf = np.empty((s, s))
     for k in range(n):
         d = data[k]
@@ -207,20 +220,37 @@ def _adaptive_widths(data, valid, start_sigma_px, n_iter, out):  # pragma: no co
         for _ in range(n_iter):
             _gaussian_row(h + dx, sw, wx)
             _gaussian_row(h + dy, sw, wy)
+            for j in range(s):
+                ux[j] = j - h - dx
             sws = mx = my = mr = 0.0
-            for i in range(s):
-                vy = i - h - dy
+            # Three rows at a time: each row's sums are the same chain of
+            # additions as alone (the same values), three chains in flight.
+            for i in range(0, s - s % 3, 3):
+                ra = rb = rc = xa = xb = xc = qa = qb = qc = 0.0
+                for j in range(s):
+                    u = ux[j]
+                    wa, wb, wc = wx[j] * vf[i, j], wx[j] * vf[i + 1, j], wx[j] * vf[i + 2, j]
+                    ra += wa
+                    rb += wb
+                    rc += wc
+                    xa += wa * u
+                    xb += wb * u
+                    xc += wc * u
+                    qa += wa * u * u
+                    qb += wb * u * u
+                    qc += wc * u * u
+                sws, mx, my, mr = _row_moments(i, h, dy, wy, ra, xa, qa, sws, mx, my, mr)
+                sws, mx, my, mr = _row_moments(i + 1, h, dy, wy, rb, xb, qb, sws, mx, my, mr)
+                sws, mx, my, mr = _row_moments(i + 2, h, dy, wy, rc, xc, qc, sws, mx, my, mr)
+            for i in range(s - s % 3, s):
                 rs = rx = rxx = 0.0
                 for j in range(s):
-                    ux = j - h - dx
+                    u = ux[j]
                     ws = wx[j] * vf[i, j]
                     rs += ws
-                    rx += ws * ux
-                    rxx += ws * ux * ux
-                sws += wy[i] * rs
-                mx += wy[i] * rx
-                my += wy[i] * rs * vy
-                mr += wy[i] * (rxx + rs * vy * vy)
+                    rx += ws * u
+                    rxx += ws * u * u
+                sws, mx, my, mr = _row_moments(i, h, dy, wy, rs, rx, rxx, sws, mx, my, mr)
             dx = min(max(_finite(dx + 2.0 * mx / sws), -lim), lim)
             dy = min(max(_finite(dy + 2.0 * my / sws), -lim), lim)
             m2 = 0.5 * mr / sws
