@@ -174,10 +174,13 @@ def _reference_clipped(sample):
     return kept.mean(), kept.std(ddof=1) / 0.9865
 
 
+@pytest.mark.parametrize("step", [1, 2])  # 1: every pixel (the filtered sub-grid's)
 @pytest.mark.parametrize("dtype", [np.uint16, np.int32, np.float32])
-def test_box_statistics_match_sorted_reference(dtype):
+def test_box_statistics_match_sorted_reference(dtype, step):
+    """Each box against a sort of its sample; the boxes after the star's and the
+    hot pixel's find their histogram clean (levels beyond the clip cleared)."""
     rng = np.random.default_rng(5)
-    h, w, box, step = 128, 192, 64, 2
+    h, w, box = 128, 192, 64
     img = rng.normal(300.0, 7.0, size=(h, w))
     img[:64, 64:128] += 150.0  # one box brighter
     img[70:80, 10:20] += 5000.0  # a star, in the clipped tail
@@ -194,6 +197,27 @@ def test_box_statistics_match_sorted_reference(dtype):
             assert mean[j, i] == pytest.approx(m_ref, rel=1e-9)
             assert std[j, i] == pytest.approx(s_ref, rel=1e-9)
     assert mean[0, 1] == pytest.approx(450.0, abs=1.5)  # 7 / sqrt(1024) * 5 sigma
+
+
+@pytest.mark.parametrize("step", [1, 2])
+@pytest.mark.parametrize("dtype", [np.uint16, np.int32])
+def test_box_histogram_is_clean_after_a_box_with_a_hot_pixel(dtype, step):
+    """A quiet box holding a faint source and a hot pixel (more levels than
+    samples: its histogram is cleared up to the clip range, the rest sample by
+    sample), then a wide box whose percentiles would shift by any count left."""
+    rng = np.random.default_rng(9)
+    h, w, box = 64, 192, 64
+    img = rng.normal(500.0, 2.0, size=(h, w))
+    img[:, 64:128] = rng.normal(500.0, 25.0, size=(h, 64))  # the wide box
+    img[10:30, 10:40] += 12.0 + 30.0 * rng.random((20, 30))  # levels beyond the clip
+    img[30, 30] = img[31, 31] = 9000.0  # hot pixels (beyond the histogram)
+    img = np.rint(img).astype(dtype)
+    mean, std = _box_stats(img, 1, 3, box, box, step)
+    for i in range(3):
+        sample = img[::step, i * box : (i + 1) * box : step]
+        m_ref, s_ref = _reference_clipped(sample.astype(np.float32))
+        assert mean[0, i] == pytest.approx(m_ref, rel=1e-9)
+        assert std[0, i] == pytest.approx(s_ref, rel=1e-9)
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])

@@ -136,22 +136,33 @@ _HIST_LEVELS = 4096
 @numba.njit(cache=True, nogil=True)
 def _gather_box(flat, w, j, i, sy, sx, step, sample):  # pragma: no cover - compiled
     """Box ``(j, i)``'s sample of a C-contiguous image (flattened, ``w`` wide) into
-    ``sample``; returns its minimum."""
-    lo = flat[(j * sy * step) * w + i * sx * step]
+    ``sample``; returns its minimum and maximum."""
+    lo = hi = flat[(j * sy * step) * w + i * sx * step]
     for a in range(sy):
         base = ((j * sy + a) * step) * w + i * sx * step
         out = sample[a * sx : (a + 1) * sx]
-        if step == 2:  # the default: a constant stride vectorises (-30 %)
-            src = flat[base : base + 2 * sx]
+        if step <= 2:  # the default, and every pixel: a constant stride vectorises (-30 %)
+            src = flat[base : base + step * sx]
             for b in range(sx):
-                out[b] = src[2 * b]
-                lo = min(lo, src[2 * b])
+                x = src[step * b] if step == 2 else src[b]
+                out[b] = x
+                lo = min(lo, x)
+                hi = max(hi, x)
             continue
         src = flat[base : base + sx * step : step]
         for b in range(sx):
-            out[b] = src[b]
-            lo = min(lo, src[b])
-    return lo
+            x = src[b]
+            out[b] = x
+            lo = min(lo, x)
+            hi = max(hi, x)
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _level(x, lo, top):  # pragma: no cover - compiled
+    """The histogram bin of pixel ``x``: its level above ``lo``, at most ``top``;
+    unsigned, so that indexing with it needs no negative-index wraparound (-25 %)."""
+    return np.uint64(min(np.int64(x) - lo, top))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -160,11 +171,12 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
     box's sample.
 
     Exact order statistics without a sort: the sample gathered with its
-    minimum, each value's level above it counted (the last bin collects
-    everything beyond :data:`_HIST_LEVELS`), then the levels up to the clip
-    range only.  The histogram is cleared level by level, or sample by
-    sample when the sample spans more levels than it has values (a star in
-    a filtered image).  A box whose 84.13 % point or clip range reaches the
+    minimum and maximum, each value's level above the minimum counted (the
+    last bin collects everything beyond :data:`_HIST_LEVELS`), then the
+    levels up to the clip range only.  The histogram is cleared level by
+    level, up to the clip range when the sample spans more levels than it
+    has values (a star in a filtered image) and then the samples beyond it
+    one by one.  A box whose 84.13 % point or clip range reaches the
     overflow bin is sorted instead.
     """
     n = sy * sx
@@ -173,23 +185,20 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
     w = image.shape[1]
     flat = image.reshape(-1)
     buf = np.empty(n, np.float64)
-    sample = np.empty(n, np.int64)
+    sample = np.empty(n, image.dtype)
     sub = np.zeros((4, top + 1), np.int32)
     for j in range(ny):
         for i in range(nx):
-            lo = _gather_box(flat, w, j, i, sy, sx, step, sample)
-            hi = 0
-            for k in range(n):
-                v = min(sample[k] - lo, top)
-                sample[k] = v
-                hi = max(hi, v)
+            lo_px, hi_px = _gather_box(flat, w, j, i, sy, sx, step, sample)
+            lo = np.int64(lo_px)
+            hi = min(np.int64(hi_px) - lo, top)
             # Four interleaved histograms: background values fall in a few
             # levels, and one counter incremented back to back waits for itself.
             for k in range(0, n - 3, 4):
                 for q in range(4):
-                    sub[q, sample[k + q]] += 1
+                    sub[q, _level(sample[k + q], lo, top)] += 1
             for k in range(n - n % 4, n):
-                sub[0, sample[k]] += 1
+                sub[0, _level(sample[k], lo, top)] += 1
             c = 0
             p16 = p50 = p84 = -1
             for v in range(top + 1):
@@ -214,13 +223,16 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
                     m0 += cv
                     m1 += cv * d
                     m2 += cv * d * d
-            if hi < n:
-                for q in range(4):
-                    sub[q, : hi + 1] = 0
-            else:
+            # The levels up to the clip range (or all of them) cleared at once,
+            # the few samples beyond (stars) one by one.
+            cut = hi if hi < n else min(last, top)
+            for q in range(4):
+                sub[q, : cut + 1] = 0
+            if cut < hi:
                 for k in range(n):
-                    v = sample[k]
-                    sub[0, v] = sub[1, v] = sub[2, v] = sub[3, v] = 0
+                    v = _level(sample[k], lo, top)
+                    if v > cut:
+                        sub[0, v] = sub[1, v] = sub[2, v] = sub[3, v] = 0
             if last >= top:
                 k = 0
                 for a in range(sy):
