@@ -101,7 +101,9 @@ class _Candidates:
     def __len__(self) -> int:
         return len(self.det)
 
-    def select(self, keep: NDArray[np.bool_]) -> _Candidates:
+    def select(self, keep: NDArray[np.bool_] | slice) -> _Candidates:
+        if not isinstance(keep, slice) and np.asarray(keep).dtype == np.bool_:
+            keep = np.flatnonzero(keep)  # the mask's indices once for every field
         return _Candidates(self.det.select(keep), self.extra_flags[keep], self.mask_peak[keep])
 
 
@@ -134,7 +136,10 @@ def _prepare_pixels(
             if not finite.any():
                 return None, "no finite pixel"
             invalid = ~finite
-            img = np.where(finite, img, np.float32(np.median(img[finite]))).astype(np.float32)
+            # The median partitions its own copy of the finite pixels in place.
+            fill = np.float32(np.median(img[finite], overwrite_input=True))
+            img = np.where(finite, img, fill)
+            img = img.astype(np.float32, copy=False)  # a float32 frame is not copied twice
     return _Pixels(img, raw, invalid, gain, saturation), ""
 
 

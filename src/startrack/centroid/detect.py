@@ -33,6 +33,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -104,13 +105,17 @@ class Detections:
     def __len__(self) -> int:
         return int(self.x_px.size)
 
-    def select(self, keep: NDArray[np.bool_]) -> Detections:
-        """A copy with only the candidates where ``keep`` is true."""
-        fields = {
-            name: getattr(self, name)[keep]
-            for name in self.__dataclass_fields__
-            if isinstance(getattr(self, name), np.ndarray)
-        }
+    def select(self, keep: NDArray | slice) -> Detections:
+        """The candidates ``keep`` (boolean mask, indices or a slice)."""
+        if isinstance(keep, slice):
+            fields = {name: getattr(self, name)[keep] for name in _DETECTION_ARRAYS}
+        else:
+            keep = np.asarray(keep)
+            if keep.dtype == np.bool_:
+                if keep.shape != (len(self),):
+                    raise IndexError(f"boolean selection of shape {keep.shape} for {len(self)}")
+                keep = np.flatnonzero(keep)  # once, not once per field
+            fields = {name: getattr(self, name).take(keep) for name in _DETECTION_ARRAYS}
         return Detections(
             **fields, filtered_background=self.filtered_background, n_regions=self.n_regions
         )
@@ -137,6 +142,14 @@ class Detections:
             filtered_background=filtered_background,
             n_regions=0,
         )
+
+
+#: The per-candidate array fields of :class:`Detections`.
+_DETECTION_ARRAYS = tuple(
+    f.name
+    for f in dataclasses.fields(Detections)
+    if f.name not in ("filtered_background", "n_regions")
+)
 
 
 def _filtered_background(

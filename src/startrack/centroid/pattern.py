@@ -201,7 +201,7 @@ def row_column_pattern(image: NDArray, background: Background) -> ReadoutPattern
 
 def remove_pattern(image: NDArray, pattern: ReadoutPattern) -> NDArray[np.float32]:
     """``image`` minus the row and column offsets (float32 copy)."""
-    out = np.asarray(image, dtype=np.float32).copy()
+    out = np.array(image, dtype=np.float32)  # one frame-sized copy, even from integers
     if pattern.row_adu is not None:
         out -= pattern.row_adu[:, None]
     if pattern.column_adu is not None:
