@@ -76,7 +76,9 @@ def profile_steps(frames: list, repeat: int = 5) -> tuple[float, list[tuple[str,
 
     Each step function is wrapped in its module for the run (exclusive CPU
     time: a step's callees that are steps themselves are subtracted).
-    Returns the median total and the per-step medians, the find_stars body last.
+    Returns the median total and the per-step medians, the find_stars body last
+    (per frame, the best call's total less its own steps: the medians of the
+    steps need not add up to the median total, so their difference is no body).
     """
     acc: dict[str, float] = {}
     stack: list[float] = []
@@ -123,7 +125,8 @@ def profile_steps(frames: list, repeat: int = 5) -> tuple[float, list[tuple[str,
         for _, _, label in PROFILE_STEPS
     ]
     total_ms = float(np.median(totals)) * 1e3
-    rows.append(("find_stars body (argument checks, meta)", total_ms - sum(v for _, v in rows)))
+    body = [t - sum(s.values()) for t, s in zip(totals, steps, strict=True)]
+    rows.append(("find_stars body (argument checks, meta)", float(np.median(body)) * 1e3))
     return total_ms, rows
 
 
@@ -149,6 +152,11 @@ def profile_main(args, frames: list) -> int:
         f"\nPer-star back end (stamps to the table, the rows from {BACK_END_FROM!r} "
         f"on): **{back:.2f} ms** CPU per frame; target <= {BACK_END_TARGET_MS:g} ms "
         f"(issue 16): {met}."
+    )
+    front = sum(ms for _, ms in rows[: [label for label, _ in rows].index(BACK_END_FROM)])
+    lines.append(
+        f"Detection front end (the rows before {BACK_END_FROM!r}): **{front:.2f} ms**; "
+        f"with the find_stars body: {front + rows[-1][1]:.2f} ms."
     )
     text = "\n".join(lines) + "\n"
     print(text)
