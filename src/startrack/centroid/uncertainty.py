@@ -87,7 +87,7 @@ ALL_TERMS = ("prnu", "residual", "companion", "floor")
 
 # How many nearest reference stars set the local PSF anisotropy.
 _REFERENCE_K = 9
-# Up to this many star x reference pairs a compiled sweep beats a k-d tree.
+# Up to this many star x reference pairs a compiled loop over them beats a k-d tree.
 _BRUTE_FORCE_PAIRS = 200_000
 
 
@@ -228,7 +228,8 @@ def _local_reference(x: NDArray, y: NDArray, values: NDArray, ref: NDArray[np.bo
     k = min(_REFERENCE_K, idx.size)
     good = np.flatnonzero(np.isfinite(x) & np.isfinite(y))
     if good.size * idx.size <= _BRUTE_FORCE_PAIRS:
-        # A few hundred stars: a compiled sweep along x beats a tree.
+        # A few hundred stars: a compiled loop over the pairs beats a tree
+        # (positionless references last).
         by_x = idx[np.argsort(np.where(np.isfinite(y[idx]), x[idx], np.nan), kind="stable")]
         nearest_medians(x, y, values, by_x, good, k, out)
         return out

@@ -227,64 +227,88 @@ def star_terms_kernel(
 
 
 @numba.njit(cache=True, nogil=True)
-def _insert(best_d, best_i, n_best, d2, r):  # pragma: no cover - compiled
-    """Insert ``(d2, r)`` into the ascending k-best lists; returns their new length."""
-    k = best_d.size
-    if n_best == k and d2 >= best_d[k - 1]:
-        return n_best
-    q = n_best if n_best < k else k - 1
-    while q > 0 and best_d[q - 1] > d2:
-        best_d[q], best_i[q] = best_d[q - 1], best_i[q - 1]
-        q -= 1
-    best_d[q], best_i[q] = d2, r
-    return min(n_best + 1, k)
+def _sorted_pair(a, b):  # pragma: no cover - compiled
+    return min(a, b), max(a, b)
+
+
+@numba.njit(cache=True, nogil=True)
+def _median_of_9(p0, p1, p2, p3, p4, p5, p6, p7, p8):  # pragma: no cover - compiled
+    """The median of nine finite values by a fixed exchange network (19 min/max
+    pairs, no branch: sorting nine mispredicts most of its branches)."""
+    p1, p2 = _sorted_pair(p1, p2)
+    p4, p5 = _sorted_pair(p4, p5)
+    p7, p8 = _sorted_pair(p7, p8)
+    p0, p1 = _sorted_pair(p0, p1)
+    p3, p4 = _sorted_pair(p3, p4)
+    p6, p7 = _sorted_pair(p6, p7)
+    p1, p2 = _sorted_pair(p1, p2)
+    p4, p5 = _sorted_pair(p4, p5)
+    p7, p8 = _sorted_pair(p7, p8)
+    p0, p3 = _sorted_pair(p0, p3)
+    p5, p8 = _sorted_pair(p5, p8)
+    p4, p7 = _sorted_pair(p4, p7)
+    p3, p6 = _sorted_pair(p3, p6)
+    p1, p4 = _sorted_pair(p1, p4)
+    p2, p5 = _sorted_pair(p2, p5)
+    p4, p7 = _sorted_pair(p4, p7)
+    p4, p2 = _sorted_pair(p4, p2)
+    p6, p4 = _sorted_pair(p6, p4)
+    p4, p2 = _sorted_pair(p4, p2)
+    return p4
+
+
+@numba.njit(cache=True, nogil=True)
+def _median_at(v, at, k, vals):  # pragma: no cover - compiled
+    """The median of ``v[at[:k]]`` (finite values; ``vals``: a work array of ``k``)."""
+    if k == 9:
+        return _median_of_9(v[at[0]], v[at[1]], v[at[2]], v[at[3]], v[at[4]],
+                            v[at[5]], v[at[6]], v[at[7]], v[at[8]])  # fmt: skip
+    for q in range(k):  # insertion sort: k is a handful
+        val = v[at[q]]
+        p = q
+        while p > 0 and vals[p - 1] > val:
+            vals[p] = vals[p - 1]
+            p -= 1
+        vals[p] = val
+    return 0.5 * (vals[(k - 1) // 2] + vals[k // 2])
 
 
 @numba.njit(cache=True, nogil=True)
 def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - compiled
-    """``out[:, g]``: per row of ``values``, the median over the ``k`` stars of
-    ``idx`` nearest to each star ``g`` of ``good``.
+    """``out[:, g]``: per row of ``values`` (finite), the median over the ``k``
+    stars of ``idx`` nearest to each star ``g`` of ``good``.
 
-    ``idx`` sorted by x (positionless ones last, at infinite distance): each
-    star scans outwards from its own x until the column distance alone
-    exceeds its k-th nearest.
+    ``idx``: the reference stars, positionless ones last (at infinite
+    distance; of equal distances the first in ``idx`` counts).  Every
+    distance is computed (a few hundred stars: one vectorised loop per star),
+    and the k nearest are kept unsorted, the farthest replaced when a nearer
+    one comes: few branches, most of them foreseeable (a sweep along x with
+    a sorted insertion mispredicts several per star met).
     """
     m = idx.size
-    xs = x[idx]
+    xs, ys = x[idx], y[idx]
+    d2 = np.empty(m)
     best_d = np.empty(k)
     best_i = np.empty(k, np.int64)
     vals = np.empty(k)
-    n_pos = 0
-    while n_pos < m and xs[n_pos] < math.inf:
-        n_pos += 1
     for g in good:
-        n_best = 0
-        hi = np.searchsorted(xs[:n_pos], x[g])
-        lo = hi - 1
-        while lo >= 0 or hi < n_pos:
-            if hi < n_pos and (lo < 0 or xs[hi] - x[g] <= x[g] - xs[lo]):
-                q = hi
-                hi += 1
-            else:
-                q = lo
-                lo -= 1
-            dx2 = (x[g] - xs[q]) ** 2
-            if n_best == k and dx2 > best_d[k - 1]:
-                break  # every farther column is farther still
-            r = idx[q]
-            d2 = dx2 + (y[g] - y[r]) ** 2
-            n_best = _insert(best_d, best_i, n_best, d2 if d2 < math.inf else math.inf, r)
-        for q in range(n_pos, m):
-            n_best = _insert(best_d, best_i, n_best, math.inf, idx[q])
+        xg, yg = x[g], y[g]
+        for q in range(m):
+            d2[q] = (xg - xs[q]) ** 2 + (yg - ys[q]) ** 2
+        for q in range(k):
+            best_d[q] = d2[q] if d2[q] < math.inf else math.inf
+            best_i[q] = idx[q]
+        far = 0
+        for q in range(1, k):
+            far = q if best_d[q] >= best_d[far] else far
+        for q in range(k, m):
+            if d2[q] < best_d[far]:
+                best_d[far], best_i[far] = d2[q], idx[q]
+                far = 0
+                for p in range(1, k):
+                    far = p if best_d[p] >= best_d[far] else far
         for row in range(values.shape[0]):
-            for q in range(k):  # insertion sort: k is a handful
-                val = values[row, best_i[q]]
-                p = q
-                while p > 0 and vals[p - 1] > val:
-                    vals[p] = vals[p - 1]
-                    p -= 1
-                vals[p] = val
-            out[row, g] = 0.5 * (vals[(k - 1) // 2] + vals[k // 2])
+            out[row, g] = _median_at(values[row], best_i, k, vals)
 
 
 @numba.njit(**_EXACT)
