@@ -360,6 +360,14 @@ def stamp_flags(valid, saturated, x, y, rows, cols):  # pragma: no cover - compi
     ``rows x cols`` image (centre ``x, y``), invalid pixel inside the image."""
     s = valid.shape[0]
     h = s // 2
+    if y >= h and x >= h and y + h < rows and x + h < cols:
+        # Inside the image (the common case): two reductions, no branch per pixel.
+        sat = bad = False
+        for i in range(s):
+            for j in range(s):
+                sat |= saturated[i, j]
+                bad |= not valid[i, j]
+        return (FLAG_SATURATED if sat else 0) | (FLAG_MASKED_PIXELS if bad else 0)
     f = 0
     for i in range(s):
         r = y + i - h
