@@ -1,6 +1,7 @@
 """The compiled neighbour searches and mesh filter against brute-force references.
 
-Close stamp pairs (:func:`~startrack.centroid.deblend.close_pairs`), the
+Close stamp pairs (:func:`~startrack.centroid.deblend.close_pairs`, also
+with stamps appended to known ones), the
 local PSF reference of the companion term (the median over the nearest
 reference stars) and the background mesh's median filter are checked
 against numpy/scipy written out in the test: a full distance matrix, a
@@ -38,6 +39,13 @@ def test_close_pairs_match_distance_matrix(n, seed):
     got = close_pairs(stamps, psf)
     assert got.shape == (i.size, 2)
     np.testing.assert_array_equal(got, np.column_stack([i, j]))  # sorted (i, j), i < j
+    # Stamps appended to known ones (the residual stars): only their pairs are
+    # searched, the known pairs of the first ones are kept.
+    n_known = n - n // 7
+    first = SimpleNamespace(x_px=x[:n_known], y_px=y[:n_known], half_px=4)
+    known = close_pairs(first, psf)
+    both = close_pairs(stamps, psf, known=known, n_known=n_known)
+    np.testing.assert_array_equal(both, np.column_stack([i, j]))
 
 
 def _brute_reference(x, y, values, ref, k):

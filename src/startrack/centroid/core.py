@@ -316,7 +316,7 @@ def _add_residual_stars(
     first = res.concat(config.run(new_stamps))
     stamps = stamps.concat(new_stamps)
     fresh = np.arange(len(stamps)) >= n_old
-    pairs = close_pairs(stamps, psf)
+    pairs = close_pairs(stamps, psf, known=pairs, n_known=n_old)
     res = deblend_neighbours(first, stamps, config, fresh=fresh, pairs=pairs)
     # The new candidates' verdicts (views of their rows only).
     det, noise = new_cand.det, stamps.noise_adu[new]

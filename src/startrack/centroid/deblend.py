@@ -24,7 +24,9 @@ from startrack.centroid.deblend_kernels import (
     CONVERGED_PX,
     bare_passes,
     distinct_candidates,
+    measured_and_unsure,
     neighbour_pairs,
+    pairs_with_later,
     pairs_within,
     quantile_linear,
     residual_peaks,
@@ -50,18 +52,37 @@ def _clip(a: NDArray, lo: int, hi: int) -> NDArray:
     return np.minimum(np.maximum(a, lo), hi)
 
 
-def close_pairs(stamps: Stamps, psf_sigma_px: float) -> NDArray[np.int64]:
+def close_pairs(
+    stamps: Stamps,
+    psf_sigma_px: float,
+    *,
+    known: NDArray[np.int64] | None = None,
+    n_known: int = 0,
+) -> NDArray[np.int64]:
     """Pairs ``(i, j)``, shape (K, 2), of stamps whose centres are close enough for
-    one star's model to reach into the other's stamp (``half + 3 s_e``), sorted."""
+    one star's model to reach into the other's stamp (``half + 3 s_e``), sorted.
+
+    ``known``: the pairs of the first ``n_known`` stamps, when already known
+    (stamps appended since: only their pairs are searched).
+    """
     reach = stamps.half_px + 3.0 * math.sqrt(psf_sigma_px**2 + PIXEL_VAR)
     x = np.asarray(stamps.x_px, dtype=np.float64)
     y = np.asarray(stamps.y_px, dtype=np.float64)
-    order = np.argsort(x, kind="stable")
-    out = np.empty((4 * x.size, 2), np.int64)
-    n = pairs_within(x, y, order, reach, out)
-    if n > out.shape[0]:
-        out = np.empty((n, 2), np.int64)
-        pairs_within(x, y, order, reach, out)
+    if known is None:
+        order = np.argsort(x, kind="stable")
+        out = np.empty((4 * x.size, 2), np.int64)
+        n = pairs_within(x, y, order, reach, out)
+        if n > out.shape[0]:
+            out = np.empty((n, 2), np.int64)
+            pairs_within(x, y, order, reach, out)
+    else:
+        out = np.empty((4 * (x.size - n_known), 2), np.int64)
+        n = pairs_with_later(x, y, n_known, reach, out)
+        if n > out.shape[0]:
+            out = np.empty((n, 2), np.int64)
+            pairs_with_later(x, y, n_known, reach, out)
+        out = np.concatenate([known, out[:n]])
+        n = out.shape[0]
     out = out[:n]
     return out[np.lexsort((out[:, 1], out[:, 0]))]
 
@@ -111,10 +132,14 @@ def deblend_neighbours(
         ``res`` with the deblended stars re-measured.
     """
     psf_sigma_px = config.psf_sigma_px
-    x = stamps.x_px + res.dx_px
-    y = stamps.y_px + res.dy_px
-    ok = np.isfinite(x) & np.isfinite(y) & (res.flux_adu > 0)
-    if ok.sum() < 2:
+    n = res.dx_px.size
+    is_new = np.zeros(n, dtype=bool) if fresh is None else fresh
+    # A star that wandered off its detection peak (pulled by a brighter
+    # neighbour), or a new residual candidate, is not subtracted from its
+    # neighbours in the first pass.
+    unsure = np.empty(n, dtype=bool)
+    xi, yi = stamps.x_px, stamps.y_px
+    if measured_and_unsure(xi, yi, res.dx_px, res.dy_px, res.flux_adu, is_new, unsure) < 2:
         return res
     if pairs is None:
         pairs = close_pairs(stamps, psf_sigma_px)
@@ -123,7 +148,6 @@ def deblend_neighbours(
     # Only neighbours that matter (see :func:`neighbour_pairs`); a second
     # round (``fresh``: the others were deblended already) only deblends
     # pairs with a new candidate and affords more passes (few stars).
-    is_new = np.zeros(res.dx_px.size, dtype=bool) if fresh is None else fresh
     a = np.empty(2 * len(pairs), np.int64)  # stamp that receives the model
     b = np.empty(2 * len(pairs), np.int64)  # star that is subtracted
     m = neighbour_pairs(
@@ -147,12 +171,6 @@ def deblend_neighbours(
     if a.size == 0:
         return res
     targets = np.unique(a)
-    # A star that wandered off its detection peak (pulled by a brighter
-    # neighbour), or a new residual candidate, is not subtracted from its
-    # neighbours in the first pass.
-    unsure = np.hypot(res.dx_px, res.dy_px) > 1.5
-    if fresh is not None:
-        unsure |= fresh
     if config.method in ("iwcog", "gauss"):
         return _deblend_bare(res, stamps, config, a, b, targets, unsure, n_pass)
     return _deblend_method(res, stamps, config, a, b, targets, unsure, n_pass)

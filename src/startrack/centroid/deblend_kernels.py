@@ -9,7 +9,9 @@
 * :func:`neighbour_pairs` -- the close pairs whose models matter to each other;
 * :func:`quantile_linear` -- numpy's default (linear) quantile of a sample;
 * :func:`pairs_within` -- the stamps close enough to reach each other (a
-  sweep along x: a few hundred stars cost less than building a k-d tree).
+  sweep along x: a few hundred stars cost less than building a k-d tree);
+  :func:`pairs_with_later` those with a stamp added later;
+* :func:`measured_and_unsure` -- the per-star tests that start the deblending.
 """
 
 from __future__ import annotations
@@ -27,7 +29,9 @@ __all__ = [
     "CONVERGED_PX",
     "bare_passes",
     "distinct_candidates",
+    "measured_and_unsure",
     "neighbour_pairs",
+    "pairs_with_later",
     "pairs_within",
     "quantile_linear",
     "residual_peaks",
@@ -363,3 +367,39 @@ def pairs_within(x, y, order, reach, out):  # pragma: no cover - compiled
                     out[k, 0], out[k, 1] = min(i, j), max(i, j)
                 k += 1
     return k
+
+
+@numba.njit(cache=True, nogil=True)
+def pairs_with_later(x, y, first, reach, out):  # pragma: no cover - compiled
+    """The pairs ``(i, j)``, ``i < j``, ``j >= first``, of points closer than ``reach``
+    (``d <= reach``, the test of :func:`pairs_within`: the squares of the
+    differences are the same either way round), ``j`` then ``i`` ascending.
+
+    Writes up to ``out.shape[0]`` pairs into ``out`` and returns how many
+    there are (call again with room for all).
+    """
+    r2 = reach * reach
+    k = 0
+    for j in range(first, x.size):
+        for i in range(j):
+            dx = x[j] - x[i]
+            dy = y[j] - y[i]
+            if dx * dx + dy * dy <= r2:
+                if k < out.shape[0]:
+                    out[k, 0], out[k, 1] = i, j
+                k += 1
+    return k
+
+
+@numba.njit(cache=True, nogil=True)
+def measured_and_unsure(x_img, y_img, dx, dy, flux, fresh, unsure):  # pragma: no cover
+    """How many stars have a measurement (finite position ``x_img + dx``,
+    ``y_img + dy`` and a positive ``flux``); ``unsure``: the stars more than
+    1.5 px from their stamp centre, or ``fresh``, which the first pass of the
+    deblending does not subtract from their neighbours."""
+    n_ok = 0
+    for k in range(dx.size):
+        ok = math.isfinite(x_img[k] + dx[k]) and math.isfinite(y_img[k] + dy[k])
+        n_ok += ok and flux[k] > 0
+        unsure[k] = math.hypot(dx[k], dy[k]) > 1.5 or fresh[k]
+    return n_ok
