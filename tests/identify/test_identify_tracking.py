@@ -143,26 +143,31 @@ def test_tracking_angles_near_the_truth(catalog, seed_camera, seed_db):
 def test_tracking_catalog_layout_cone_queries_match_brute_force(seed_db):
     """The tracker's packed database arrays, unpacked in compiled code, against brute force.
 
-    HIP numbers and magnitudes come back star for star, and a cone query through
-    the unpacked sky grid returns exactly the stars a dot product over the whole
-    catalog puts inside the cone.
+    Every star comes back once with its own HIP number, direction and
+    magnitude (the database's, matched by HIP), the stars of each sky cell
+    contiguous (that is the layout's point), and a cone query through the
+    unpacked sky grid returns exactly the HIP numbers that a dot product over
+    the database's whole catalog puts inside the cone.
     """
     from startrack.identify.skygrid import cone_query
     from startrack.identify.tracking import _unpack_catalog
 
-    vectors = np.ascontiguousarray(seed_db.vectors, dtype=np.float64)
-    (vec, mag, grid), hip = _unpack_catalog(vectors, *seed_db.tracking_catalog)
-    assert vec is vectors or np.array_equal(vec, vectors)
-    assert np.array_equal(hip, seed_db.hip) and np.array_equal(mag, seed_db.mag)
+    vectors = np.asarray(seed_db.vectors, dtype=np.float64)
+    (vec, mag, grid), hip = _unpack_catalog(*seed_db.tracking_catalog)
+    row = {int(h): i for i, h in enumerate(seed_db.hip)}
+    src = np.array([row[int(h)] for h in hip])
+    assert np.array_equal(np.sort(src), np.arange(seed_db.n_stars))
+    assert np.array_equal(vec, vectors[src]) and np.array_equal(mag, seed_db.mag[src])
+    assert np.array_equal(grid[1], np.arange(seed_db.n_stars))
     rng = np.random.default_rng(9)
-    buf = np.empty(vectors.shape[0], dtype=np.int64)
+    buf = np.empty(vec.shape[0], dtype=np.int64)
     centres = rng.normal(size=(30, 3))
     centres = np.vstack([centres, [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]])
     for c, r_deg in zip(centres, rng.uniform(2.0, 20.0, centres.shape[0]), strict=True):
         c = c / np.linalg.norm(c)
         n = cone_query(grid, vec, c[0], c[1], c[2], np.radians(r_deg), buf)
         brute = np.flatnonzero(vectors @ c >= np.cos(np.radians(r_deg)))
-        assert np.array_equal(np.sort(buf[:n]), brute), r_deg
+        assert np.array_equal(np.sort(hip[buf[:n]]), np.sort(seed_db.hip[brute])), r_deg
 
 
 def test_centroid_columns_any_numeric_dtype_reads_as_float64():

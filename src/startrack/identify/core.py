@@ -57,6 +57,7 @@ _MIN_MATCH_FRACTION = 0.3
 _EMPTY_I = np.zeros(0, dtype=np.int64)
 _EMPTY_F = np.zeros(0)
 _NO_Q = np.zeros((0, 2))
+_NO_V = np.zeros((0, 3))
 # Pattern databases cover fields of view on this geometric ladder (deg).
 _FOV_LADDER = 1.05
 _DEFAULT_CONFIG = IdentifyConfig()
@@ -238,21 +239,22 @@ def _track(
     None when tracking failed (the state then carries its hypotheses) or the
     field has fewer than 3 centroids.
     """  # fmt: skip
-    _, cat = database.kernel_arrays
     on = None
     if sky is not None:
         # The prior says where the field is: track on the apparent
-        # directions of the stars around it (no second refinement).
+        # directions of the stars around it (no second refinement), in the
+        # tracking catalog's order of stars.
         reach = math.atan(geo.t_max) + cfg.tracking_gate_sigma * sigma_rad
-        on = apparent_catalog(cat, database.hip, prior_m, reach, *sky[:2], frame=sky[2])
+        t_cat, t_hip = database.tracking_stars
+        on = apparent_catalog(t_cat, t_hip, prior_m, reach, *sky[:2], frame=sky[2])
     x, y, sigma, flux = cols
     params = track_params(geo, cfg, stage, on is not None)
     q_raw = _NO_Q if geo.inv_aff is not None else raw_ideal_pixels(camera, x, y, geo)
     cat_f, cat_i = database.tracking_catalog
     code, f, ints = track_frame(
         x, y, _EMPTY_F if sigma is None else sigma, _EMPTY_F if flux is None else flux, q_raw,
-        params, prior_m, sigma_rad, cat[0] if on is None else on[0][0],
-        cat[0] if on is None else on[1], cat_f, cat_i,
+        params, prior_m, sigma_rad, _NO_V if on is None else on[0][0],
+        _NO_V if on is None else on[1], cat_f, cat_i,
     )  # fmt: skip
     if code != 1:
         return None, (f[:4] if code == 2 else None)

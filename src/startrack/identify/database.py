@@ -32,7 +32,7 @@ from startrack.catalog import Catalog
 from startrack.errors import IdentificationError
 from startrack.identify.skygrid import build_sky_grid
 from startrack.identify.store import StoredDatabase, bright_stars, catalog_digest
-from startrack.identify.tracking import tracking_catalog
+from startrack.identify.tracking import _unpack_catalog, tracking_catalog
 
 __all__ = [
     "STARS_PER_FIELD",
@@ -321,6 +321,11 @@ class PairDatabase(StoredDatabase):
         :attr:`kernel_arrays`' catalog and the HIP numbers.
         """
         return tracking_catalog(self.kernel_arrays[1], self.hip)
+
+    @cached_property
+    def tracking_stars(self) -> tuple[tuple, np.ndarray]:
+        """``(kernel catalog, hip)`` of :attr:`tracking_catalog`: its stars' order, as views."""
+        return _unpack_catalog(*self.tracking_catalog)
 
     def range_indices(self, lo_rad: float, hi_rad: float) -> tuple[int, int]:
         """Sorted-pair index range ``[start, stop)`` of separations within ``[lo, hi]`` rad.

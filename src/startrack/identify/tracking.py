@@ -41,7 +41,6 @@ from startrack.medians import median_of
 __all__ = [
     "radec_roll_deg",
     "track_frame",
-    "track_kernel",
     "track_solve",
     "tracking_catalog",
     "tracking_params",
@@ -52,19 +51,14 @@ _RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
 
 
 @njit(cache=True, nogil=True)
-def track_kernel(cat, image, prior, prior_sigma_rad, stage, cfg, state, mag_cut):
+def _track_on(cat, img, prior, prior_sigma_rad, stage, cfg, state, mag_cut):
     """A hypothesis from a prior ``R_cam_from_icrs``: ``(code, hypothesis)``, 1 verified.
 
-    ``stage``, ``cfg`` and ``state`` as for
+    ``img`` is an image context with its grid (:func:`with_grid`); ``stage``,
+    ``cfg`` and ``state`` as for
     :func:`startrack.identify.triangle.triangle_search`; ``cfg[8]`` is the
     tracking gate in prior sigmas.
     """
-    return _track_on(cat, with_grid(image), prior, prior_sigma_rad, stage, cfg, state, mag_cut)
-
-
-@njit(cache=True, nogil=True)
-def _track_on(cat, img, prior, prior_sigma_rad, stage, cfg, state, mag_cut):
-    """:func:`track_kernel` on an image context that has its grid (:func:`with_grid`)."""
     vectors = cat[0]
     q = img[0]
     geom = img[5]
@@ -183,7 +177,7 @@ def track_solve(
 ):
     """Tracking and the refinement of its answer in one call: ``(ok, fmp, finalize tuple)``.
 
-    :func:`track_kernel` then :func:`~startrack.identify.verify.finalize_kernel`
+    :func:`_track_on` then :func:`~startrack.identify.verify.finalize_kernel`
     (``settings`` and ``fit_focal`` as there); ``ok`` is True for a verified,
     refined solution.
     """
@@ -222,7 +216,7 @@ def tracking_params(
     """:func:`track_frame`'s constant inputs in one array (one argument to unbox, not twenty).
 
     ``geometry`` is ``(inv_aff, aff, [f_px, t_max, W, H])``; ``stage``, ``cfg``
-    and ``settings`` the kernels' arrays (:func:`track_kernel`,
+    and ``settings`` the kernels' arrays (:func:`track_solve`,
     :func:`~startrack.identify.verify.finalize_kernel`).
     """
     inv_aff, aff, geo4 = geometry
@@ -256,27 +250,33 @@ def radec_roll_deg(m):
 
 
 def tracking_catalog(cat: tuple, hip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`track_frame`'s database arrays but the vectors: ``(floats, ints)``.
+    """:func:`track_frame`'s database arrays, the stars in sky-cell order: ``(floats, ints)``.
 
     ``cat`` is a kernel catalog ``(vectors (S, 3), mag (S,), sky grid)`` and
-    ``hip`` its HIP numbers; ``floats = [mag, grid params]``, ``ints = [S,
-    sizes (3), cell_start, cell_star, band_offset, band_nra, hip]``.  Two
-    arrays unbox in a fraction of the time of a nested tuple of seven (whose
-    type numba's dispatcher works out in Python on every call).
+    ``hip`` its HIP numbers; ``floats = [vectors (row major), mag, grid
+    params]``, ``ints = [S, sizes (3), cell_start, cell_star, band_offset,
+    band_nra, hip]``, every star array reordered cell by cell (``cell_star``
+    becomes ``0..S-1``): the stars around a field, which a tracking call
+    reads, lie together in memory instead of scattered over the catalog (the
+    call runs on caches the frame between two calls has emptied).  Cone
+    queries visit the same stars in the same order, so the results do not
+    change.  Two arrays unbox in a fraction of the time of a nested tuple of
+    seven (whose type numba's dispatcher works out in Python on every call).
     """
     vectors, mag, (cell_start, cell_star, band_offset, band_nra, grid_params) = cat
     n_stars = vectors.shape[0]
     if mag.shape != (n_stars,) or hip.shape != (n_stars,) or cell_star.shape != (n_stars,):
         raise ValueError("tracking catalog: mag, hip and the grid must hold every star")
-    floats = np.concatenate([mag, grid_params]).astype(np.float64)
+    order = np.asarray(cell_star, dtype=np.int64)
+    floats = np.concatenate([np.ravel(vectors[order]), mag[order], grid_params])
     sizes = [n_stars, cell_start.shape[0], band_offset.shape[0], band_nra.shape[0]]
-    parts = [sizes, cell_start, cell_star, band_offset, band_nra, hip]
+    parts = [sizes, cell_start, np.arange(n_stars), band_offset, band_nra, hip[order]]
     ints = np.concatenate([np.asarray(a, dtype=np.int64) for a in parts])
-    return floats, ints
+    return floats.astype(np.float64), ints
 
 
 @njit(cache=True, nogil=True)
-def _unpack_catalog(vectors, cat_f, cat_i):
+def _unpack_catalog(cat_f, cat_i):
     """The kernel catalog and HIP numbers of :func:`tracking_catalog`'s arrays (views)."""
     n_stars, n_start, n_offset, n_nra = cat_i[0], cat_i[1], cat_i[2], cat_i[3]
     o = 4
@@ -289,8 +289,9 @@ def _unpack_catalog(vectors, cat_f, cat_i):
     band_nra = cat_i[o : o + n_nra]
     o += n_nra
     hip = cat_i[o : o + n_stars]
-    grid = (cell_start, cell_star, band_offset, band_nra, cat_f[n_stars : n_stars + 2])
-    return (vectors, cat_f[:n_stars], grid), hip
+    grid = (cell_start, cell_star, band_offset, band_nra, cat_f[4 * n_stars : 4 * n_stars + 2])
+    vectors = cat_f[: 3 * n_stars].reshape((n_stars, 3))
+    return (vectors, cat_f[3 * n_stars : 4 * n_stars], grid), hip
 
 
 @njit(cache=True, nogil=True)
@@ -304,7 +305,7 @@ def _param_block(params, start, n):
 
 @njit(cache=True, nogil=True)
 def track_frame(
-    x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, directions, vectors, cat_f, cat_i
+    x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, apparent, icrs, cat_f, cat_i
 ):
     """One frame tracked from its raw centroid columns to the result's arrays, in one call.
 
@@ -329,11 +330,14 @@ def track_frame(
         :func:`tracking_params` of the camera, configuration and stage.
     prior : ndarray (3, 3)
         Prior ``R_cam_from_icrs``; ``prior_sigma_rad`` its uncertainty.
-    directions, vectors : ndarray (S, 3)
-        Directions of the database stars matched against (catalog or
-        apparent) and their ICRS directions (the same array when catalog).
+    apparent, icrs : ndarray (S, 3) or (0, 3)
+        With ``want_apparent``: the apparent directions of the database stars
+        matched against and their ICRS directions, in the order of
+        :func:`tracking_catalog`
+        (:attr:`~startrack.identify.database.PairDatabase.tracking_stars`); else empty (the
+        catalog directions of ``cat_f`` are matched).
     cat_f, cat_i : ndarray
-        The rest of the database (:func:`tracking_catalog`).
+        The database (:func:`tracking_catalog`).
 
     Returns
     -------
@@ -348,7 +352,7 @@ def track_frame(
         ``want_apparent``) and camera vectors ((M, 3) each, row major);
         ``ints`` the centroid indices and HIP numbers (M each).
     """
-    cat, hip = _unpack_catalog(directions, cat_f, cat_i)
+    cat, hip = _unpack_catalog(cat_f, cat_i)
     inv_aff = _param_block(params, _P_INV_AFF, 6).reshape((2, 3))
     aff = _param_block(params, _P_AFF, 6).reshape((2, 3))
     geo4 = _param_block(params, _P_GEO, 4)
@@ -359,6 +363,10 @@ def track_frame(
     n_search = int(params[_P_FLAGS + 1])
     default_sigma = params[_P_FLAGS + 2]
     want_apparent = params[_P_FLAGS + 3] != 0.0
+    vectors = cat[0]
+    if want_apparent:
+        vectors = icrs
+        cat = (apparent, cat[1], cat[2])
     has_sigma = sigma.shape[0] > 0
     has_flux = flux.shape[0] > 0
     idx, xs, ys, ss, fs = _clean_sort(x, y, sigma, flux, has_sigma, has_flux, default_sigma)
