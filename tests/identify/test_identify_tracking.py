@@ -229,3 +229,40 @@ def test_centroid_columns_read_through_each_mappings_own_lookup():
     assert np.array_equal(x, [1.0]) and np.array_equal(flux, [5.0])
     with pytest.raises(IdentificationError, match="x_px and y_px"):
         centroid_columns({"x_px": [1.0, 2.0]})
+
+
+def test_tracked_result_arrays_agree_with_the_input_and_the_catalog(
+    catalog, seed_camera, seed_db
+):
+    """A tracked result's per-match arrays (made on first read) against their sources.
+
+    Positions are the input rows named by ``centroid_index``, HIP numbers the
+    simulated stars there, ICRS vectors the database's for those HIP numbers,
+    camera vectors the camera's own ``pixel_to_vector`` of the positions, and
+    each residual the angle between the camera vector and the attitude-rotated
+    ICRS vector; the same after a pickle round trip and ``dataclasses.replace``.
+    """
+    import dataclasses
+    import pickle
+
+    truth = from_radec_roll(33.0, 61.0, 75.0)
+    field = simulate_field(catalog, seed_camera, truth, config=CLEAN, rng=21)
+    table = field.to_table()
+    near = Rotation.from_rotvec(np.radians(0.8) * np.array([0.0, 0.6, 0.8])) * truth
+    fresh = identify(table, seed_camera, database=seed_db, prior=near, prior_sigma_deg=1)
+    assert fresh.identified and fresh.mode == "tracking" and fresh.n_matches >= 8
+    row = {int(h): i for i, h in enumerate(seed_db.hip)}
+    for r in (fresh, pickle.loads(pickle.dumps(fresh)), dataclasses.replace(fresh, mode="x")):
+        i = r.centroid_index
+        assert np.array_equal(r.x_px, np.asarray(table["x_px"])[i])
+        assert np.array_equal(r.y_px, np.asarray(table["y_px"])[i])
+        assert np.array_equal(r.hip, field.hip[i])
+        icrs = np.asarray(seed_db.vectors)[[row[int(h)] for h in r.hip]]
+        assert np.array_equal(r.icrs_vectors, icrs)
+        cam = np.asarray(seed_camera.pixel_to_vector(r.x_px, r.y_px)).reshape(-1, 3)
+        assert np.allclose(r.cam_vectors, cam, atol=1e-12, rtol=0)
+        rotated = icrs @ r.attitude_matrix.T
+        angle = np.arctan2(np.linalg.norm(np.cross(cam, rotated), axis=1), (cam * rotated).sum(1))
+        assert np.allclose(r.residual_arcsec, np.degrees(angle) * 3600.0, atol=1e-6, rtol=0)
+        assert r.sigma_px.shape == r.hip.shape and np.all(r.sigma_px > 0)
+        assert r.apparent_vectors.shape == (0, 3) and r.observer is None

@@ -26,13 +26,13 @@ from startrack.identify.solution import (
     CameraGeometry,
     Stage,
     camera_geometry,
-    identified,
+    identified_packed,
     image_context,
     raw_ideal_pixels,
     to_identification,
 )
 from startrack.identify.stage_settings import cfg_array, final_settings, stages, track_params
-from startrack.identify.tracking import _HEADER, track_frame
+from startrack.identify.tracking import _HEADER, track_frame, tracked_arrays
 from startrack.identify.triangle import triangle_order, triangle_search
 from startrack.identify.verify import finalize_kernel
 
@@ -259,20 +259,11 @@ def _track(
     if code != 1:
         return None, (f[:4] if code == 2 else None)
     head = f[:_HEADER].tolist()  # Python floats in one call
-    nm = int(head[8])
-    o = _HEADER + 4 * nm
-    v = 3 * nm
-    seen = None if on is None else sky[0]
-    return identified(
-        m=f[9:18].reshape(3, 3), k=head[5], fmp=head[4], centroid_index=ints[:nm],
-        hip=ints[nm:], x_px=f[_HEADER : _HEADER + nm], y_px=f[_HEADER + nm : _HEADER + 2 * nm],
-        sigma_px=f[_HEADER + 2 * nm : o - nm], residual_arcsec=f[o - nm : o],
-        icrs_vectors=f[o : o + v].reshape(nm, 3),
-        cam_vectors=f[o + v : o + 2 * v].reshape(nm, 3) if on is None
-        else f[o + 2 * v : o + 3 * v].reshape(nm, 3),
-        n_predicted=int(head[6]), n_centroids=int(head[7]), geo=geo, mode="tracking", t0=t0,
-        apparent_vectors=None if on is None else f[o + v : o + 2 * v].reshape(nm, 3),
-        observer=seen, observer_frame=None if on is None else sky[2],
+    return identified_packed(
+        m=f[9:18].reshape(3, 3), k=head[5], fmp=head[4],
+        packed=(tracked_arrays, (f, ints, on is not None)), n_predicted=int(head[6]),
+        n_centroids=int(head[7]), geo=geo, mode="tracking", t0=t0,
+        observer=None if on is None else sky[0], observer_frame=None if on is None else sky[2],
         radec_roll=(head[18], head[19], head[20]),
     ), None  # fmt: skip
 

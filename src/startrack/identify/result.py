@@ -16,11 +16,26 @@ from startrack.attitude import matrix_to_radec_roll
 if TYPE_CHECKING:
     from scipy.spatial.transform import Rotation
 
-__all__ = ["STATUSES", "Identification"]
+__all__ = ["MATCH_ARRAYS", "STATUSES", "Identification"]
 
 #: Possible values of :attr:`Identification.status`.
 STATUSES = ("identified", "too_few_stars", "no_match", "ambiguous", "excluded")
 
+#: The per-match array fields, which a per-frame result may hold packed (see
+#: :meth:`Identification._fast`) and slice on first read.
+MATCH_ARRAYS = frozenset(
+    {
+        "centroid_index",
+        "hip",
+        "x_px",
+        "y_px",
+        "sigma_px",
+        "icrs_vectors",
+        "cam_vectors",
+        "residual_arcsec",
+        "apparent_vectors",
+    }
+)
 _EMPTY_I = np.zeros(0, dtype=np.int64)
 _EMPTY_F = np.zeros(0)
 _EMPTY_V = np.zeros((0, 3))
@@ -110,23 +125,43 @@ class Identification:
             raise ValueError(f"status must be one of {', '.join(STATUSES)}, got {self.status!r}")
 
     @classmethod
-    def _fast(cls, values: dict[str, Any]) -> Identification:
+    def _fast(cls, values: dict[str, Any], packed: tuple | None = None) -> Identification:
         """The constructor of the per-frame path: the same object as ``cls(**values)``.
 
         A frozen dataclass sets each of its 21 fields through
         ``object.__setattr__``, which costs more than a tracking solve's
         kernels; filling the instance dictionary from one dict does not.
         ``values`` may also hold ``_radec_roll_cache``, the boresight angles
-        (deg) of ``attitude_matrix`` when the caller has them.
+        (deg) of ``attitude_matrix`` when the caller has them.  With ``packed =
+        (function, args)``, the per-match arrays (:data:`MATCH_ARRAYS`) are
+        ``function(*args)``, a dict of all of them, made on the first read of
+        one (a frame loop that reads the attitude does not pay for ten slices).
         """
         if values.get("status") not in STATUSES:
             values.pop("_radec_roll_cache", None)
             return cls(**values)  # the usual error
         obj = object.__new__(cls)
         d = obj.__dict__
-        d.update(_defaults())
+        if packed is None:
+            d.update(_defaults())
+        else:
+            d.update(_scalar_defaults())
+            d["_packed"] = packed
         d.update(values)
         return obj
+
+    def __getattr__(self, name: str) -> Any:
+        # Called only for a name the instance does not hold: the per-match
+        # arrays of a packed result (:meth:`_fast`), unpacked all at once.
+        d = self.__dict__
+        packed = d.get("_packed")
+        if packed is None or name not in MATCH_ARRAYS:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        arrays = packed[0](*packed[1])
+        for key in MATCH_ARRAYS:
+            d.setdefault(key, arrays[key])
+        d.pop("_packed", None)
+        return d[name]
 
     @cached_property
     def attitude(self) -> Rotation | None:
@@ -288,6 +323,12 @@ def _defaults() -> dict[str, Any]:
         elif f.default_factory is not MISSING:
             out[f.name] = f.default_factory()
     return out
+
+
+@lru_cache(maxsize=1)
+def _scalar_defaults() -> dict[str, Any]:
+    """:func:`_defaults` without the per-match arrays (a packed result's)."""
+    return {k: v for k, v in _defaults().items() if k not in MATCH_ARRAYS}
 
 
 def _num(value: float) -> float | None:

@@ -29,6 +29,7 @@ __all__ = [
     "Stage",
     "camera_geometry",
     "identified",
+    "identified_packed",
     "image_context",
     "raw_ideal_pixels",
     "to_identification",
@@ -292,18 +293,59 @@ def identified(
     seen by ``observer`` (at its entry ``observer_frame``); ``radec_roll`` are
     the boresight angles of ``m`` (deg) when the caller computed them.
     """
+    values = _scalar_values(
+        m=m, k=k, fmp=fmp, n_predicted=n_predicted, n_centroids=n_centroids, geo=geo,
+        mode=mode, t0=t0, seen=apparent_vectors is not None, observer=observer,
+        observer_frame=observer_frame, radec_roll=radec_roll,
+    )  # fmt: skip
+    values.update(
+        centroid_index=centroid_index, hip=hip, x_px=x_px, y_px=y_px, sigma_px=sigma_px,
+        icrs_vectors=icrs_vectors, cam_vectors=cam_vectors, residual_arcsec=residual_arcsec,
+    )  # fmt: skip
+    if apparent_vectors is not None:
+        values["apparent_vectors"] = apparent_vectors
+    return Identification._fast(values)
+
+
+def identified_packed(
+    *,
+    m: NDArray[np.float64],
+    k: float,
+    fmp: float,
+    packed: tuple,
+    n_predicted: int,
+    n_centroids: int,
+    geo: CameraGeometry,
+    mode: str,
+    t0: float,
+    observer=None,
+    observer_frame: int | None = None,
+    radec_roll: tuple[float, float, float] | None = None,
+) -> Identification:
+    """:func:`identified` with the per-match arrays made on first read.
+
+    ``packed = (function, args)``: ``function(*args)`` returns the dict of
+    every :data:`~startrack.identify.result.MATCH_ARRAYS` field (in match
+    order); ``observer`` is given when the pairs were matched against
+    apparent directions.
+    """
+    values = _scalar_values(
+        m=m, k=k, fmp=fmp, n_predicted=n_predicted, n_centroids=n_centroids, geo=geo,
+        mode=mode, t0=t0, seen=observer is not None, observer=observer,
+        observer_frame=observer_frame, radec_roll=radec_roll,
+    )  # fmt: skip
+    return Identification._fast(values, packed)
+
+
+def _scalar_values(
+    *, m, k, fmp, n_predicted, n_centroids, geo, mode, t0, seen, observer, observer_frame,
+    radec_roll,
+) -> dict:  # fmt: skip
+    """The fields of an identified result but the per-match arrays (``seen``: the observer's)."""
     k = float(k)
     values = {
         "status": "identified",
         "attitude_matrix": m,
-        "centroid_index": centroid_index,
-        "hip": hip,
-        "x_px": x_px,
-        "y_px": y_px,
-        "sigma_px": sigma_px,
-        "icrs_vectors": icrs_vectors,
-        "cam_vectors": cam_vectors,
-        "residual_arcsec": residual_arcsec,
         "false_match_probability": float(fmp),
         "focal_scale": 1.0 / k,
         "time_ms": (time.perf_counter() - t0) * 1e3,
@@ -312,10 +354,9 @@ def identified(
         "n_predicted": int(n_predicted),
         "fov_deg": geo.fov_deg(k),
     }
-    if apparent_vectors is not None:
-        values["apparent_vectors"] = apparent_vectors
+    if seen:
         values["observer"] = observer
         values["observer_frame"] = observer_frame
     if radec_roll is not None:
         values["_radec_roll_cache"] = radec_roll
-    return Identification._fast(values)
+    return values

@@ -42,11 +42,13 @@ __all__ = [
     "radec_roll_deg",
     "track_frame",
     "track_solve",
+    "tracked_arrays",
     "tracking_catalog",
     "tracking_params",
 ]
 
 _N_BRIGHT = 20
+_EMPTY_V = np.zeros((0, 3))
 _RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
 
 
@@ -437,3 +439,27 @@ def track_frame(
             if want_apparent:
                 floats[v + 6 * nm + d] = b[t, d]
     return 1, floats, ints
+
+
+def tracked_arrays(floats: np.ndarray, ints: np.ndarray, apparent: bool) -> dict:
+    """The result's per-match arrays of :func:`track_frame`'s ``(floats, ints)`` (views).
+
+    The :data:`~startrack.identify.result.MATCH_ARRAYS` fields, the apparent
+    vectors empty unless ``apparent`` (the call's ``want_apparent``).
+    """
+    nm = int(floats[8])
+    o = _HEADER + 4 * nm
+    v = 3 * nm
+    return {
+        "centroid_index": ints[:nm],
+        "hip": ints[nm:],
+        "x_px": floats[_HEADER : _HEADER + nm],
+        "y_px": floats[_HEADER + nm : _HEADER + 2 * nm],
+        "sigma_px": floats[_HEADER + 2 * nm : o - nm],
+        "residual_arcsec": floats[o - nm : o],
+        "icrs_vectors": floats[o : o + v].reshape(nm, 3),
+        "cam_vectors": floats[o + 2 * v : o + 3 * v].reshape(nm, 3)
+        if apparent
+        else floats[o + v : o + 2 * v].reshape(nm, 3),
+        "apparent_vectors": floats[o + v : o + 2 * v].reshape(nm, 3) if apparent else _EMPTY_V,
+    }
