@@ -231,9 +231,7 @@ def test_centroid_columns_read_through_each_mappings_own_lookup():
         centroid_columns({"x_px": [1.0, 2.0]})
 
 
-def test_tracked_result_arrays_agree_with_the_input_and_the_catalog(
-    catalog, seed_camera, seed_db
-):
+def test_tracked_result_arrays_agree_with_the_input_and_the_catalog(catalog, seed_camera, seed_db):
     """A tracked result's per-match arrays (made on first read) against their sources.
 
     Positions are the input rows named by ``centroid_index``, HIP numbers the
