@@ -32,7 +32,7 @@ from startrack.identify.solution import (
     to_identification,
 )
 from startrack.identify.stage_settings import cfg_array, final_settings, stages, track_params
-from startrack.identify.tracking import _HEADER, track_frame, tracked_arrays
+from startrack.identify.tracking import _H_CODE, _HEADER, track_frame, tracked_arrays
 from startrack.identify.triangle import triangle_order, triangle_search
 from startrack.identify.verify import finalize_kernel
 
@@ -251,17 +251,17 @@ def _track(
     params = track_params(geo, cfg, stage, on is not None)
     q_raw = _NO_Q if geo.inv_aff is not None else raw_ideal_pixels(camera, x, y, geo)
     cat_f, cat_i = database.tracking_catalog
-    code, f, ints = track_frame(
+    f = track_frame(
         x, y, _EMPTY_F if sigma is None else sigma, _EMPTY_F if flux is None else flux, q_raw,
         params, prior_m, sigma_rad, _NO_V if on is None else on[0][0],
         _NO_V if on is None else on[1], cat_f, cat_i,
     )  # fmt: skip
-    if code != 1:
-        return None, (f[:4] if code == 2 else None)
     head = f[:_HEADER].tolist()  # Python floats in one call
+    if head[_H_CODE] != 1.0:
+        return None, (f[:4] if head[_H_CODE] == 2.0 else None)
     return identified_packed(
         m=f[9:18].reshape(3, 3), k=head[5], fmp=head[4],
-        packed=(tracked_arrays, (f, ints, on is not None)), n_predicted=int(head[6]),
+        packed=(tracked_arrays, (f, on is not None)), n_predicted=int(head[6]),
         n_centroids=int(head[7]), geo=geo, mode="tracking", t0=t0,
         observer=None if on is None else sky[0], observer_frame=None if on is None else sky[2],
         radec_roll=(head[18], head[19], head[20]),

@@ -207,8 +207,9 @@ def _rows(a, idx):
 _P_INV_AFF, _P_AFF, _P_GEO, _P_STAGE, _P_CFG, _P_SETTINGS, _P_FLAGS = 0, 6, 12, 16, 20, 29, 33
 _N_PARAMS = 38
 #: Header of :func:`track_frame`'s ``floats``: state (4), fmp, k, n_predicted, n_centroids,
-#: n_matches, M (9, row major), ra, dec, roll (deg); the per-match arrays follow.
-_HEADER = 21
+#: n_matches, M (9, row major), ra, dec, roll (deg), code; the per-match arrays follow.
+_HEADER = 22
+_H_CODE = 21
 
 
 def tracking_params(
@@ -343,16 +344,17 @@ def track_frame(
 
     Returns
     -------
-    tuple
-        ``(code, floats, ints)``; ``code`` 1 identified, 2 tracking failed, 0
-        fewer than 3 centroids.  ``floats`` holds the header (:data:`_HEADER`
-        values: the search state (4; after a failure, the hypotheses counted
-        against lost-in-space's answer), fmp, k, n_predicted, n_centroids,
-        n_matches, ``M`` (9, row major), its ``ra, dec, roll`` (deg,
-        :func:`radec_roll_deg`)), then per match ``x_px, y_px,
-        sigma_px, residual_arcsec`` (M each), the ICRS, apparent (only with
-        ``want_apparent``) and camera vectors ((M, 3) each, row major);
-        ``ints`` the centroid indices and HIP numbers (M each).
+    ndarray
+        One float64 array (one array to box and hand back, not a tuple of
+        three): the header (:data:`_HEADER` values: the search state (4;
+        after a failure, the hypotheses counted against lost-in-space's
+        answer), fmp, k, n_predicted, n_centroids, n_matches, ``M`` (9, row
+        major), its ``ra, dec, roll`` (deg, :func:`radec_roll_deg`), the code:
+        1 identified, 2 tracking failed, 0 fewer than 3 centroids), then per
+        match ``x_px, y_px, sigma_px, residual_arcsec`` (M each), the ICRS,
+        apparent (only with ``want_apparent``) and camera vectors ((M, 3)
+        each, row major), the centroid indices and the HIP numbers (M each,
+        integers, exact in float64).
     """
     cat, hip = _unpack_catalog(cat_f, cat_i)
     inv_aff = _param_block(params, _P_INV_AFF, 6).reshape((2, 3))
@@ -380,7 +382,7 @@ def track_frame(
     head[5] = 1.0
     head[7] = n_full
     if n_full < 3:
-        return 0, head, e_i
+        return head
     state = np.array([0.0, 0.0, 1.0, 0.0])
     q_in = q_raw if q_raw.shape[0] == 0 else _rows(q_raw, idx)
     q, inst, med_full = _context_arrays(xs, ys, ss, fs, has_flux, q_in, inv_aff)
@@ -395,7 +397,8 @@ def track_frame(
     if not ok:
         head[:4] = state
         head[4] = fmp
-        return 2, head, e_i
+        head[_H_CODE] = 2.0
+        return head
     _, m, k, cen, stars, res, n_pred, b = fin
     if n_full > n:
         # The fainter centroids join (the answer is kept if they lose pairs):
@@ -411,14 +414,15 @@ def track_frame(
             _, m, k, cen, stars, res, n_pred, b = full
     nm = cen.shape[0]
     n_vec = 3 if want_apparent else 2
-    floats = np.empty(_HEADER + 4 * nm + 3 * n_vec * nm)
+    floats = np.empty(_HEADER + 6 * nm + 3 * n_vec * nm)
     floats[:4] = state
     floats[4] = fmp
     floats[5] = k
     floats[6] = n_pred
     floats[7] = n_full
     floats[8] = nm
-    ints = np.empty(2 * nm, dtype=np.int64)
+    floats[_H_CODE] = 1.0
+    oi = _HEADER + 4 * nm + 3 * n_vec * nm
     for r in range(3):
         for c in range(3):
             floats[9 + 3 * r + c] = m[r, c]
@@ -430,19 +434,19 @@ def track_frame(
         floats[o + nm + t] = ys[i]
         floats[o + 2 * nm + t] = ss[i]
         floats[o + 3 * nm + t] = res[t] * _RAD_TO_ARCSEC
-        ints[t] = idx[i]
-        ints[nm + t] = hip[j]
+        floats[oi + t] = idx[i]
+        floats[oi + nm + t] = hip[j]
         v = o + 4 * nm + 3 * t
         for d in range(3):
             floats[v + d] = vectors[j, d]
             floats[v + 3 * nm + d] = cat[0][j, d] if want_apparent else b[t, d]
             if want_apparent:
                 floats[v + 6 * nm + d] = b[t, d]
-    return 1, floats, ints
+    return floats
 
 
-def tracked_arrays(floats: np.ndarray, ints: np.ndarray, apparent: bool) -> dict:
-    """The result's per-match arrays of :func:`track_frame`'s ``(floats, ints)`` (views).
+def tracked_arrays(floats: np.ndarray, apparent: bool) -> dict:
+    """The result's per-match arrays of :func:`track_frame`'s answer (views, and two int64).
 
     The :data:`~startrack.identify.result.MATCH_ARRAYS` fields, the apparent
     vectors empty unless ``apparent`` (the call's ``want_apparent``).
@@ -450,9 +454,10 @@ def tracked_arrays(floats: np.ndarray, ints: np.ndarray, apparent: bool) -> dict
     nm = int(floats[8])
     o = _HEADER + 4 * nm
     v = 3 * nm
+    oi = o + (3 if apparent else 2) * v
     return {
-        "centroid_index": ints[:nm],
-        "hip": ints[nm:],
+        "centroid_index": floats[oi : oi + nm].astype(np.int64),
+        "hip": floats[oi + nm : oi + 2 * nm].astype(np.int64),
         "x_px": floats[_HEADER : _HEADER + nm],
         "y_px": floats[_HEADER + nm : _HEADER + 2 * nm],
         "sigma_px": floats[_HEADER + 2 * nm : o - nm],
