@@ -56,6 +56,7 @@ _CHUNK = 64
 _MIN_MATCH_FRACTION = 0.3
 _EMPTY_I = np.zeros(0, dtype=np.int64)
 _EMPTY_F = np.zeros(0)
+_F64 = np.dtype(np.float64)
 _NO_Q = np.zeros((0, 2))
 _NO_V = np.zeros((0, 3))
 # Pattern databases cover fields of view on this geometric ladder (deg).
@@ -284,6 +285,57 @@ def _check_camera(camera) -> None:
         )
 
 
+# The camera, configuration, database and magnitude limit of the last call and
+# their plan: a sequence passes the same objects frame after frame (comparing
+# them is cheaper than the checks and lookups they stand for).
+_LAST_PLAN: list = [None, None, None, None, None]
+
+
+def _plan(camera, cfg: IdentifyConfig, database: PairDatabase | None, mag_limit) -> tuple:
+    """``(database, geometry, tight stage, wide stage, database load time s)`` of a call.
+
+    The camera and configuration checks of :func:`identify` run here, once
+    per combination (memoised for the last call's objects, by identity).
+    """
+    last = _LAST_PLAN
+    if last[0] is camera and last[1] is cfg and last[2] is database and last[3] == mag_limit:
+        return last[4]
+    _check_camera(camera)
+    if cfg.fit_focal and not isinstance(camera, Camera):
+        # Fitting the plate scale changes f_mm, a parameter of the pinhole only:
+        # any other model (eq. 2 coefficients) is taken as calibrated.
+        raise IdentificationError(
+            f"fit_focal needs a 'pinhole-radial' camera (it searches the focal length), "
+            f"got a {camera.model!r} one (used at its own scale: fit_focal=None)"
+        )
+    db, load_s = database, 0.0
+    if db is None:
+        t_db = time.perf_counter()
+        db = default_database(camera, mag_limit=mag_limit)
+        load_s = time.perf_counter() - t_db
+    geo = camera_geometry(camera)
+    tight, wide = stages(cfg, geo.has_focal_length)
+    plan = (db, geo, tight, wide, load_s)
+    # A database built for this call is cached by default_database: the next
+    # call with the same objects finds it there (no load time to discount).
+    last[:] = [camera, cfg, database, mag_limit, (db, geo, tight, wide, 0.0)]
+    return plan
+
+
+def _prior_matrix(prior) -> NDArray[np.float64]:
+    """A prior rotation or (3, 3) matrix as a C-contiguous float64 matrix."""
+    if type(prior) is np.ndarray and prior.dtype is _F64 and prior.flags.c_contiguous:
+        prior_m = prior
+    else:
+        prior_m = prior.as_matrix() if hasattr(prior, "as_matrix") else prior
+        prior_m = np.ascontiguousarray(prior_m, dtype=np.float64)
+    if prior_m.shape != (3, 3):
+        raise IdentificationError(
+            f"prior must be a Rotation or a (3, 3) matrix, got shape {prior_m.shape}"
+        )
+    return prior_m
+
+
 def identify(
     centroids: Any,
     camera,
@@ -353,40 +405,23 @@ def identify(
     t0 = time.perf_counter()
     del rng  # deterministic search
     cfg = config if config is not None else _DEFAULT_CONFIG
-    _check_camera(camera)
-    if cfg.fit_focal and not isinstance(camera, Camera):
-        # Fitting the plate scale changes f_mm, a parameter of the pinhole only:
-        # any other model (eq. 2 coefficients) is taken as calibrated.
-        raise IdentificationError(
-            f"fit_focal needs a 'pinhole-radial' camera (it searches the focal length), "
-            f"got a {camera.model!r} one (used at its own scale: fit_focal=None)"
-        )
     cols = centroid_columns(centroids)
     prior_m = None
     if prior is not None:
         sigma_deg = 1.0 if prior_sigma_deg is None else float(prior_sigma_deg)
         if not (math.isfinite(sigma_deg) and sigma_deg > 0):
             raise IdentificationError(f"prior_sigma_deg must be > 0, got {prior_sigma_deg!r}")
-        prior_m = prior.as_matrix() if hasattr(prior, "as_matrix") else prior
-        prior_m = np.ascontiguousarray(prior_m, dtype=np.float64)
-        if prior_m.shape != (3, 3):
-            raise IdentificationError(
-                f"prior must be a Rotation or a (3, 3) matrix, got shape {prior_m.shape}"
-            )
-    if database is None:
-        # Loading (or building) the database is a one-time cost: not timed.
-        t_db = time.perf_counter()
-        database = default_database(camera, mag_limit=mag_limit)
-        t0 += time.perf_counter() - t_db
-    observer = check_observer(observer, frame=observer_frame)
+        prior_m = _prior_matrix(prior)
+    plan = _plan(camera, cfg, database, mag_limit)
+    database, geo, tight, wide = plan[0], plan[1], plan[2], plan[3]
+    t0 += plan[4]  # loading (or building) the database is a one-time cost: not timed
+    if observer is not None or observer_frame is not None:
+        observer = check_observer(observer, frame=observer_frame)
     if observer is not None and catalog is None:
         t_cat = time.perf_counter()
         catalog = default_catalog()  # loaded once per process: not timed
         t0 += time.perf_counter() - t_cat
     sky = None if observer is None else (observer, catalog, observer_frame)
-    geo = camera_geometry(camera)
-    _, cat = database.kernel_arrays
-    tight, wide = stages(cfg, geo.has_focal_length)
     state = None
     if prior_m is not None:
         tracked, state = _track(
@@ -394,6 +429,7 @@ def identify(
         )
         if tracked is not None:
             return tracked
+    _, cat = database.kernel_arrays
     field = CentroidField.from_columns(*cols, default_sigma_px=cfg.default_sigma_px)
     if field.n < 3:
         return _too_few(field, 3, "identification", t0)
