@@ -140,6 +140,15 @@ def case_table(run: dict) -> list[str]:
             "(`startrack.identify.simulate.boresight_chi2`; the rest is centroid noise: 1 px is "
             "71 arcsec on the seed sensor).",
         ]
+    for name, c in run["cases"].items():
+        if name.startswith("tracking"):
+            cpu = c.get("cpu_median_ms", {}).get("ours", math.nan)
+            lines += [
+                "",
+                f"Issue 16 target, tracking <= {_TRACKING_TARGET_MS} ms (CPU median, each "
+                f"field simulated before its call): {cpu:.3f} ms, "
+                f"{'met' if cpu <= _TRACKING_TARGET_MS else '**not met**'}.",
+            ]
     tuned = {k: v["tuned"] for k, v in run["cases"].items() if v["tuned"]}
     if tuned:
         lines.append("")
@@ -151,4 +160,5 @@ def case_table(run: dict) -> list[str]:
     return lines
 
 
+_TRACKING_TARGET_MS = 0.2
 _SOLVER = {"ours": "startrack", "t3_default": "tetra3rs default", "t3_tuned": "tetra3rs tuned"}
