@@ -288,7 +288,7 @@ def _check_camera(camera) -> None:
 # The camera, configuration, database and magnitude limit of the last call and
 # their plan: a sequence passes the same objects frame after frame (comparing
 # them is cheaper than the checks and lookups they stand for).
-_LAST_PLAN: list = [None, None, None, None, None]
+_LAST_PLAN: list = [None]
 
 
 def _plan(camera, cfg: IdentifyConfig, database: PairDatabase | None, mag_limit) -> tuple:
@@ -297,8 +297,15 @@ def _plan(camera, cfg: IdentifyConfig, database: PairDatabase | None, mag_limit)
     The camera and configuration checks of :func:`identify` run here, once
     per combination (memoised for the last call's objects, by identity).
     """
-    last = _LAST_PLAN
-    if last[0] is camera and last[1] is cfg and last[2] is database and last[3] == mag_limit:
+    # One tuple, read and replaced whole (another thread may call at the same time).
+    last = _LAST_PLAN[0]
+    if (
+        last is not None
+        and last[0] is camera
+        and last[1] is cfg
+        and last[2] is database
+        and last[3] == mag_limit
+    ):
         return last[4]
     _check_camera(camera)
     if cfg.fit_focal and not isinstance(camera, Camera):
@@ -316,9 +323,9 @@ def _plan(camera, cfg: IdentifyConfig, database: PairDatabase | None, mag_limit)
     geo = camera_geometry(camera)
     tight, wide = stages(cfg, geo.has_focal_length)
     plan = (db, geo, tight, wide, load_s)
-    # A database built for this call is cached by default_database: the next
-    # call with the same objects finds it there (no load time to discount).
-    last[:] = [camera, cfg, database, mag_limit, (db, geo, tight, wide, 0.0)]
+    # The next call with the same objects reuses the database loaded here:
+    # no load time to discount then.
+    _LAST_PLAN[0] = (camera, cfg, database, mag_limit, (db, geo, tight, wide, 0.0))
     return plan
 
 
