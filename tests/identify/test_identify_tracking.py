@@ -143,26 +143,31 @@ def test_tracking_angles_near_the_truth(catalog, seed_camera, seed_db):
 def test_tracking_catalog_layout_cone_queries_match_brute_force(seed_db):
     """The tracker's packed database arrays, unpacked in compiled code, against brute force.
 
-    HIP numbers and magnitudes come back star for star, and a cone query through
-    the unpacked sky grid returns exactly the stars a dot product over the whole
-    catalog puts inside the cone.
+    Every star comes back once with its own HIP number, direction and
+    magnitude (the database's, matched by HIP), the stars of each sky cell
+    contiguous (that is the layout's point), and a cone query through the
+    unpacked sky grid returns exactly the HIP numbers that a dot product over
+    the database's whole catalog puts inside the cone.
     """
     from startrack.identify.skygrid import cone_query
     from startrack.identify.tracking import _unpack_catalog
 
-    vectors = np.ascontiguousarray(seed_db.vectors, dtype=np.float64)
-    (vec, mag, grid), hip = _unpack_catalog(vectors, *seed_db.tracking_catalog)
-    assert vec is vectors or np.array_equal(vec, vectors)
-    assert np.array_equal(hip, seed_db.hip) and np.array_equal(mag, seed_db.mag)
+    vectors = np.asarray(seed_db.vectors, dtype=np.float64)
+    (vec, mag, grid), hip = _unpack_catalog(*seed_db.tracking_catalog)
+    row = {int(h): i for i, h in enumerate(seed_db.hip)}
+    src = np.array([row[int(h)] for h in hip])
+    assert np.array_equal(np.sort(src), np.arange(seed_db.n_stars))
+    assert np.array_equal(vec, vectors[src]) and np.array_equal(mag, seed_db.mag[src])
+    assert np.array_equal(grid[1], np.arange(seed_db.n_stars))
     rng = np.random.default_rng(9)
-    buf = np.empty(vectors.shape[0], dtype=np.int64)
+    buf = np.empty(vec.shape[0], dtype=np.int64)
     centres = rng.normal(size=(30, 3))
     centres = np.vstack([centres, [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]])
     for c, r_deg in zip(centres, rng.uniform(2.0, 20.0, centres.shape[0]), strict=True):
         c = c / np.linalg.norm(c)
         n = cone_query(grid, vec, c[0], c[1], c[2], np.radians(r_deg), buf)
         brute = np.flatnonzero(vectors @ c >= np.cos(np.radians(r_deg)))
-        assert np.array_equal(np.sort(buf[:n]), brute), r_deg
+        assert np.array_equal(np.sort(hip[buf[:n]]), np.sort(seed_db.hip[brute])), r_deg
 
 
 def test_centroid_columns_any_numeric_dtype_reads_as_float64():
@@ -224,3 +229,38 @@ def test_centroid_columns_read_through_each_mappings_own_lookup():
     assert np.array_equal(x, [1.0]) and np.array_equal(flux, [5.0])
     with pytest.raises(IdentificationError, match="x_px and y_px"):
         centroid_columns({"x_px": [1.0, 2.0]})
+
+
+def test_tracked_result_arrays_agree_with_the_input_and_the_catalog(catalog, seed_camera, seed_db):
+    """A tracked result's per-match arrays (made on first read) against their sources.
+
+    Positions are the input rows named by ``centroid_index``, HIP numbers the
+    simulated stars there, ICRS vectors the database's for those HIP numbers,
+    camera vectors the camera's own ``pixel_to_vector`` of the positions, and
+    each residual the angle between the camera vector and the attitude-rotated
+    ICRS vector; the same after a pickle round trip and ``dataclasses.replace``.
+    """
+    import dataclasses
+    import pickle
+
+    truth = from_radec_roll(33.0, 61.0, 75.0)
+    field = simulate_field(catalog, seed_camera, truth, config=CLEAN, rng=21)
+    table = field.to_table()
+    near = Rotation.from_rotvec(np.radians(0.8) * np.array([0.0, 0.6, 0.8])) * truth
+    fresh = identify(table, seed_camera, database=seed_db, prior=near, prior_sigma_deg=1)
+    assert fresh.identified and fresh.mode == "tracking" and fresh.n_matches >= 8
+    row = {int(h): i for i, h in enumerate(seed_db.hip)}
+    for r in (fresh, pickle.loads(pickle.dumps(fresh)), dataclasses.replace(fresh, mode="x")):
+        i = r.centroid_index
+        assert np.array_equal(r.x_px, np.asarray(table["x_px"])[i])
+        assert np.array_equal(r.y_px, np.asarray(table["y_px"])[i])
+        assert np.array_equal(r.hip, field.hip[i])
+        icrs = np.asarray(seed_db.vectors)[[row[int(h)] for h in r.hip]]
+        assert np.array_equal(r.icrs_vectors, icrs)
+        cam = np.asarray(seed_camera.pixel_to_vector(r.x_px, r.y_px)).reshape(-1, 3)
+        assert np.allclose(r.cam_vectors, cam, atol=1e-12, rtol=0)
+        rotated = icrs @ r.attitude_matrix.T
+        angle = np.arctan2(np.linalg.norm(np.cross(cam, rotated), axis=1), (cam * rotated).sum(1))
+        assert np.allclose(r.residual_arcsec, np.degrees(angle) * 3600.0, atol=1e-6, rtol=0)
+        assert r.sigma_px.shape == r.hip.shape and np.all(r.sigma_px > 0)
+        assert r.apparent_vectors.shape == (0, 3) and r.observer is None

@@ -26,13 +26,13 @@ from startrack.identify.solution import (
     CameraGeometry,
     Stage,
     camera_geometry,
-    identified,
+    identified_packed,
     image_context,
     raw_ideal_pixels,
     to_identification,
 )
 from startrack.identify.stage_settings import cfg_array, final_settings, stages, track_params
-from startrack.identify.tracking import _HEADER, track_frame
+from startrack.identify.tracking import _H_CODE, _HEADER, track_frame, tracked_arrays
 from startrack.identify.triangle import triangle_order, triangle_search
 from startrack.identify.verify import finalize_kernel
 
@@ -56,7 +56,9 @@ _CHUNK = 64
 _MIN_MATCH_FRACTION = 0.3
 _EMPTY_I = np.zeros(0, dtype=np.int64)
 _EMPTY_F = np.zeros(0)
+_F64 = np.dtype(np.float64)
 _NO_Q = np.zeros((0, 2))
+_NO_V = np.zeros((0, 3))
 # Pattern databases cover fields of view on this geometric ladder (deg).
 _FOV_LADDER = 1.05
 _DEFAULT_CONFIG = IdentifyConfig()
@@ -238,39 +240,31 @@ def _track(
     None when tracking failed (the state then carries its hypotheses) or the
     field has fewer than 3 centroids.
     """  # fmt: skip
-    _, cat = database.kernel_arrays
     on = None
     if sky is not None:
         # The prior says where the field is: track on the apparent
-        # directions of the stars around it (no second refinement).
+        # directions of the stars around it (no second refinement), in the
+        # tracking catalog's order of stars.
         reach = math.atan(geo.t_max) + cfg.tracking_gate_sigma * sigma_rad
-        on = apparent_catalog(cat, database.hip, prior_m, reach, *sky[:2], frame=sky[2])
+        t_cat, t_hip = database.tracking_stars
+        on = apparent_catalog(t_cat, t_hip, prior_m, reach, *sky[:2], frame=sky[2])
     x, y, sigma, flux = cols
     params = track_params(geo, cfg, stage, on is not None)
     q_raw = _NO_Q if geo.inv_aff is not None else raw_ideal_pixels(camera, x, y, geo)
     cat_f, cat_i = database.tracking_catalog
-    code, f, ints = track_frame(
+    f = track_frame(
         x, y, _EMPTY_F if sigma is None else sigma, _EMPTY_F if flux is None else flux, q_raw,
-        params, prior_m, sigma_rad, cat[0] if on is None else on[0][0],
-        cat[0] if on is None else on[1], cat_f, cat_i,
+        params, prior_m, sigma_rad, _NO_V if on is None else on[0][0],
+        _NO_V if on is None else on[1], cat_f, cat_i,
     )  # fmt: skip
-    if code != 1:
-        return None, (f[:4] if code == 2 else None)
     head = f[:_HEADER].tolist()  # Python floats in one call
-    nm = int(head[8])
-    o = _HEADER + 4 * nm
-    v = 3 * nm
-    seen = None if on is None else sky[0]
-    return identified(
-        m=f[9:18].reshape(3, 3), k=head[5], fmp=head[4], centroid_index=ints[:nm],
-        hip=ints[nm:], x_px=f[_HEADER : _HEADER + nm], y_px=f[_HEADER + nm : _HEADER + 2 * nm],
-        sigma_px=f[_HEADER + 2 * nm : o - nm], residual_arcsec=f[o - nm : o],
-        icrs_vectors=f[o : o + v].reshape(nm, 3),
-        cam_vectors=f[o + v : o + 2 * v].reshape(nm, 3) if on is None
-        else f[o + 2 * v : o + 3 * v].reshape(nm, 3),
-        n_predicted=int(head[6]), n_centroids=int(head[7]), geo=geo, mode="tracking", t0=t0,
-        apparent_vectors=None if on is None else f[o + v : o + 2 * v].reshape(nm, 3),
-        observer=seen, observer_frame=None if on is None else sky[2],
+    if head[_H_CODE] != 1.0:
+        return None, (f[:4] if head[_H_CODE] == 2.0 else None)
+    return identified_packed(
+        m=f[9:18].reshape(3, 3), k=head[5], fmp=head[4],
+        packed=(tracked_arrays, (f, on is not None)), n_predicted=int(head[6]),
+        n_centroids=int(head[7]), geo=geo, mode="tracking", t0=t0,
+        observer=None if on is None else sky[0], observer_frame=None if on is None else sky[2],
         radec_roll=(head[18], head[19], head[20]),
     ), None  # fmt: skip
 
@@ -289,6 +283,64 @@ def _check_camera(camera) -> None:
         raise IdentificationError(
             f"camera must be a startrack camera model, got {type(camera).__name__}"
         )
+
+
+# The camera, configuration, database and magnitude limit of the last call and
+# their plan: a sequence passes the same objects frame after frame (comparing
+# them is cheaper than the checks and lookups they stand for).
+_LAST_PLAN: list = [None]
+
+
+def _plan(camera, cfg: IdentifyConfig, database: PairDatabase | None, mag_limit) -> tuple:
+    """``(database, geometry, tight stage, wide stage, database load time s)`` of a call.
+
+    The camera and configuration checks of :func:`identify` run here, once
+    per combination (memoised for the last call's objects, by identity).
+    """
+    # One tuple, read and replaced whole (another thread may call at the same time).
+    last = _LAST_PLAN[0]
+    if (
+        last is not None
+        and last[0] is camera
+        and last[1] is cfg
+        and last[2] is database
+        and last[3] == mag_limit
+    ):
+        return last[4]
+    _check_camera(camera)
+    if cfg.fit_focal and not isinstance(camera, Camera):
+        # Fitting the plate scale changes f_mm, a parameter of the pinhole only:
+        # any other model (eq. 2 coefficients) is taken as calibrated.
+        raise IdentificationError(
+            f"fit_focal needs a 'pinhole-radial' camera (it searches the focal length), "
+            f"got a {camera.model!r} one (used at its own scale: fit_focal=None)"
+        )
+    db, load_s = database, 0.0
+    if db is None:
+        t_db = time.perf_counter()
+        db = default_database(camera, mag_limit=mag_limit)
+        load_s = time.perf_counter() - t_db
+    geo = camera_geometry(camera)
+    tight, wide = stages(cfg, geo.has_focal_length)
+    plan = (db, geo, tight, wide, load_s)
+    # The next call with the same objects reuses the database loaded here:
+    # no load time to discount then.
+    _LAST_PLAN[0] = (camera, cfg, database, mag_limit, (db, geo, tight, wide, 0.0))
+    return plan
+
+
+def _prior_matrix(prior) -> NDArray[np.float64]:
+    """A prior rotation or (3, 3) matrix as a C-contiguous float64 matrix."""
+    if type(prior) is np.ndarray and prior.dtype is _F64 and prior.flags.c_contiguous:
+        prior_m = prior
+    else:
+        prior_m = prior.as_matrix() if hasattr(prior, "as_matrix") else prior
+        prior_m = np.ascontiguousarray(prior_m, dtype=np.float64)
+    if prior_m.shape != (3, 3):
+        raise IdentificationError(
+            f"prior must be a Rotation or a (3, 3) matrix, got shape {prior_m.shape}"
+        )
+    return prior_m
 
 
 def identify(
@@ -360,40 +412,23 @@ def identify(
     t0 = time.perf_counter()
     del rng  # deterministic search
     cfg = config if config is not None else _DEFAULT_CONFIG
-    _check_camera(camera)
-    if cfg.fit_focal and not isinstance(camera, Camera):
-        # Fitting the plate scale changes f_mm, a parameter of the pinhole only:
-        # any other model (eq. 2 coefficients) is taken as calibrated.
-        raise IdentificationError(
-            f"fit_focal needs a 'pinhole-radial' camera (it searches the focal length), "
-            f"got a {camera.model!r} one (used at its own scale: fit_focal=None)"
-        )
     cols = centroid_columns(centroids)
     prior_m = None
     if prior is not None:
         sigma_deg = 1.0 if prior_sigma_deg is None else float(prior_sigma_deg)
         if not (math.isfinite(sigma_deg) and sigma_deg > 0):
             raise IdentificationError(f"prior_sigma_deg must be > 0, got {prior_sigma_deg!r}")
-        prior_m = prior.as_matrix() if hasattr(prior, "as_matrix") else prior
-        prior_m = np.ascontiguousarray(prior_m, dtype=np.float64)
-        if prior_m.shape != (3, 3):
-            raise IdentificationError(
-                f"prior must be a Rotation or a (3, 3) matrix, got shape {prior_m.shape}"
-            )
-    if database is None:
-        # Loading (or building) the database is a one-time cost: not timed.
-        t_db = time.perf_counter()
-        database = default_database(camera, mag_limit=mag_limit)
-        t0 += time.perf_counter() - t_db
-    observer = check_observer(observer, frame=observer_frame)
+        prior_m = _prior_matrix(prior)
+    plan = _plan(camera, cfg, database, mag_limit)
+    database, geo, tight, wide = plan[0], plan[1], plan[2], plan[3]
+    t0 += plan[4]  # loading (or building) the database is a one-time cost: not timed
+    if observer is not None or observer_frame is not None:
+        observer = check_observer(observer, frame=observer_frame)
     if observer is not None and catalog is None:
         t_cat = time.perf_counter()
         catalog = default_catalog()  # loaded once per process: not timed
         t0 += time.perf_counter() - t_cat
     sky = None if observer is None else (observer, catalog, observer_frame)
-    geo = camera_geometry(camera)
-    _, cat = database.kernel_arrays
-    tight, wide = stages(cfg, geo.has_focal_length)
     state = None
     if prior_m is not None:
         tracked, state = _track(
@@ -401,6 +436,7 @@ def identify(
         )
         if tracked is not None:
             return tracked
+    _, cat = database.kernel_arrays
     field = CentroidField.from_columns(*cols, default_sigma_px=cfg.default_sigma_px)
     if field.n < 3:
         return _too_few(field, 3, "identification", t0)

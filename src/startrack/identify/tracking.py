@@ -41,30 +41,26 @@ from startrack.medians import median_of
 __all__ = [
     "radec_roll_deg",
     "track_frame",
-    "track_kernel",
     "track_solve",
+    "tracked_arrays",
     "tracking_catalog",
     "tracking_params",
 ]
 
 _N_BRIGHT = 20
+_EMPTY_V = np.zeros((0, 3))
 _RAD_TO_ARCSEC = 180.0 / math.pi * 3600.0
 
 
 @njit(cache=True, nogil=True)
-def track_kernel(cat, image, prior, prior_sigma_rad, stage, cfg, state, mag_cut):
+def _track_on(cat, img, prior, prior_sigma_rad, stage, cfg, state, mag_cut):
     """A hypothesis from a prior ``R_cam_from_icrs``: ``(code, hypothesis)``, 1 verified.
 
-    ``stage``, ``cfg`` and ``state`` as for
+    ``img`` is an image context with its grid (:func:`with_grid`); ``stage``,
+    ``cfg`` and ``state`` as for
     :func:`startrack.identify.triangle.triangle_search`; ``cfg[8]`` is the
     tracking gate in prior sigmas.
     """
-    return _track_on(cat, with_grid(image), prior, prior_sigma_rad, stage, cfg, state, mag_cut)
-
-
-@njit(cache=True, nogil=True)
-def _track_on(cat, img, prior, prior_sigma_rad, stage, cfg, state, mag_cut):
-    """:func:`track_kernel` on an image context that has its grid (:func:`with_grid`)."""
     vectors = cat[0]
     q = img[0]
     geom = img[5]
@@ -183,7 +179,7 @@ def track_solve(
 ):
     """Tracking and the refinement of its answer in one call: ``(ok, fmp, finalize tuple)``.
 
-    :func:`track_kernel` then :func:`~startrack.identify.verify.finalize_kernel`
+    :func:`_track_on` then :func:`~startrack.identify.verify.finalize_kernel`
     (``settings`` and ``fit_focal`` as there); ``ok`` is True for a verified,
     refined solution.
     """
@@ -211,8 +207,9 @@ def _rows(a, idx):
 _P_INV_AFF, _P_AFF, _P_GEO, _P_STAGE, _P_CFG, _P_SETTINGS, _P_FLAGS = 0, 6, 12, 16, 20, 29, 33
 _N_PARAMS = 38
 #: Header of :func:`track_frame`'s ``floats``: state (4), fmp, k, n_predicted, n_centroids,
-#: n_matches, M (9, row major), ra, dec, roll (deg); the per-match arrays follow.
-_HEADER = 21
+#: n_matches, M (9, row major), ra, dec, roll (deg), code; the per-match arrays follow.
+_HEADER = 22
+_H_CODE = 21
 
 
 def tracking_params(
@@ -222,7 +219,7 @@ def tracking_params(
     """:func:`track_frame`'s constant inputs in one array (one argument to unbox, not twenty).
 
     ``geometry`` is ``(inv_aff, aff, [f_px, t_max, W, H])``; ``stage``, ``cfg``
-    and ``settings`` the kernels' arrays (:func:`track_kernel`,
+    and ``settings`` the kernels' arrays (:func:`track_solve`,
     :func:`~startrack.identify.verify.finalize_kernel`).
     """
     inv_aff, aff, geo4 = geometry
@@ -256,27 +253,33 @@ def radec_roll_deg(m):
 
 
 def tracking_catalog(cat: tuple, hip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`track_frame`'s database arrays but the vectors: ``(floats, ints)``.
+    """:func:`track_frame`'s database arrays, the stars in sky-cell order: ``(floats, ints)``.
 
     ``cat`` is a kernel catalog ``(vectors (S, 3), mag (S,), sky grid)`` and
-    ``hip`` its HIP numbers; ``floats = [mag, grid params]``, ``ints = [S,
-    sizes (3), cell_start, cell_star, band_offset, band_nra, hip]``.  Two
-    arrays unbox in a fraction of the time of a nested tuple of seven (whose
-    type numba's dispatcher works out in Python on every call).
+    ``hip`` its HIP numbers; ``floats = [vectors (row major), mag, grid
+    params]``, ``ints = [S, sizes (3), cell_start, cell_star, band_offset,
+    band_nra, hip]``, every star array reordered cell by cell (``cell_star``
+    becomes ``0..S-1``): the stars around a field, which a tracking call
+    reads, lie together in memory instead of scattered over the catalog (the
+    call runs on caches the frame between two calls has emptied).  Cone
+    queries visit the same stars in the same order, so the results do not
+    change.  Two arrays unbox in a fraction of the time of a nested tuple of
+    seven (whose type numba's dispatcher works out in Python on every call).
     """
     vectors, mag, (cell_start, cell_star, band_offset, band_nra, grid_params) = cat
     n_stars = vectors.shape[0]
     if mag.shape != (n_stars,) or hip.shape != (n_stars,) or cell_star.shape != (n_stars,):
         raise ValueError("tracking catalog: mag, hip and the grid must hold every star")
-    floats = np.concatenate([mag, grid_params]).astype(np.float64)
+    order = np.asarray(cell_star, dtype=np.int64)
+    floats = np.concatenate([np.ravel(vectors[order]), mag[order], grid_params])
     sizes = [n_stars, cell_start.shape[0], band_offset.shape[0], band_nra.shape[0]]
-    parts = [sizes, cell_start, cell_star, band_offset, band_nra, hip]
+    parts = [sizes, cell_start, np.arange(n_stars), band_offset, band_nra, hip[order]]
     ints = np.concatenate([np.asarray(a, dtype=np.int64) for a in parts])
-    return floats, ints
+    return floats.astype(np.float64), ints
 
 
 @njit(cache=True, nogil=True)
-def _unpack_catalog(vectors, cat_f, cat_i):
+def _unpack_catalog(cat_f, cat_i):
     """The kernel catalog and HIP numbers of :func:`tracking_catalog`'s arrays (views)."""
     n_stars, n_start, n_offset, n_nra = cat_i[0], cat_i[1], cat_i[2], cat_i[3]
     o = 4
@@ -289,8 +292,9 @@ def _unpack_catalog(vectors, cat_f, cat_i):
     band_nra = cat_i[o : o + n_nra]
     o += n_nra
     hip = cat_i[o : o + n_stars]
-    grid = (cell_start, cell_star, band_offset, band_nra, cat_f[n_stars : n_stars + 2])
-    return (vectors, cat_f[:n_stars], grid), hip
+    grid = (cell_start, cell_star, band_offset, band_nra, cat_f[4 * n_stars : 4 * n_stars + 2])
+    vectors = cat_f[: 3 * n_stars].reshape((n_stars, 3))
+    return (vectors, cat_f[3 * n_stars : 4 * n_stars], grid), hip
 
 
 @njit(cache=True, nogil=True)
@@ -304,7 +308,7 @@ def _param_block(params, start, n):
 
 @njit(cache=True, nogil=True)
 def track_frame(
-    x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, directions, vectors, cat_f, cat_i
+    x, y, sigma, flux, q_raw, params, prior, prior_sigma_rad, apparent, icrs, cat_f, cat_i
 ):
     """One frame tracked from its raw centroid columns to the result's arrays, in one call.
 
@@ -329,26 +333,30 @@ def track_frame(
         :func:`tracking_params` of the camera, configuration and stage.
     prior : ndarray (3, 3)
         Prior ``R_cam_from_icrs``; ``prior_sigma_rad`` its uncertainty.
-    directions, vectors : ndarray (S, 3)
-        Directions of the database stars matched against (catalog or
-        apparent) and their ICRS directions (the same array when catalog).
+    apparent, icrs : ndarray (S, 3) or (0, 3)
+        With ``want_apparent``: the apparent directions of the database stars
+        matched against and their ICRS directions, in the order of
+        :func:`tracking_catalog`
+        (:attr:`~startrack.identify.database.PairDatabase.tracking_stars`); else empty (the
+        catalog directions of ``cat_f`` are matched).
     cat_f, cat_i : ndarray
-        The rest of the database (:func:`tracking_catalog`).
+        The database (:func:`tracking_catalog`).
 
     Returns
     -------
-    tuple
-        ``(code, floats, ints)``; ``code`` 1 identified, 2 tracking failed, 0
-        fewer than 3 centroids.  ``floats`` holds the header (:data:`_HEADER`
-        values: the search state (4; after a failure, the hypotheses counted
-        against lost-in-space's answer), fmp, k, n_predicted, n_centroids,
-        n_matches, ``M`` (9, row major), its ``ra, dec, roll`` (deg,
-        :func:`radec_roll_deg`)), then per match ``x_px, y_px,
-        sigma_px, residual_arcsec`` (M each), the ICRS, apparent (only with
-        ``want_apparent``) and camera vectors ((M, 3) each, row major);
-        ``ints`` the centroid indices and HIP numbers (M each).
+    ndarray
+        One float64 array (one array to box and hand back, not a tuple of
+        three): the header (:data:`_HEADER` values: the search state (4;
+        after a failure, the hypotheses counted against lost-in-space's
+        answer), fmp, k, n_predicted, n_centroids, n_matches, ``M`` (9, row
+        major), its ``ra, dec, roll`` (deg, :func:`radec_roll_deg`), the code:
+        1 identified, 2 tracking failed, 0 fewer than 3 centroids), then per
+        match ``x_px, y_px, sigma_px, residual_arcsec`` (M each), the ICRS,
+        apparent (only with ``want_apparent``) and camera vectors ((M, 3)
+        each, row major), the centroid indices and the HIP numbers (M each,
+        integers, exact in float64).
     """
-    cat, hip = _unpack_catalog(directions, cat_f, cat_i)
+    cat, hip = _unpack_catalog(cat_f, cat_i)
     inv_aff = _param_block(params, _P_INV_AFF, 6).reshape((2, 3))
     aff = _param_block(params, _P_AFF, 6).reshape((2, 3))
     geo4 = _param_block(params, _P_GEO, 4)
@@ -359,6 +367,10 @@ def track_frame(
     n_search = int(params[_P_FLAGS + 1])
     default_sigma = params[_P_FLAGS + 2]
     want_apparent = params[_P_FLAGS + 3] != 0.0
+    vectors = cat[0]
+    if want_apparent:
+        vectors = icrs
+        cat = (apparent, cat[1], cat[2])
     has_sigma = sigma.shape[0] > 0
     has_flux = flux.shape[0] > 0
     idx, xs, ys, ss, fs = _clean_sort(x, y, sigma, flux, has_sigma, has_flux, default_sigma)
@@ -370,7 +382,7 @@ def track_frame(
     head[5] = 1.0
     head[7] = n_full
     if n_full < 3:
-        return 0, head, e_i
+        return head
     state = np.array([0.0, 0.0, 1.0, 0.0])
     q_in = q_raw if q_raw.shape[0] == 0 else _rows(q_raw, idx)
     q, inst, med_full = _context_arrays(xs, ys, ss, fs, has_flux, q_in, inv_aff)
@@ -385,7 +397,8 @@ def track_frame(
     if not ok:
         head[:4] = state
         head[4] = fmp
-        return 2, head, e_i
+        head[_H_CODE] = 2.0
+        return head
     _, m, k, cen, stars, res, n_pred, b = fin
     if n_full > n:
         # The fainter centroids join (the answer is kept if they lose pairs):
@@ -401,14 +414,15 @@ def track_frame(
             _, m, k, cen, stars, res, n_pred, b = full
     nm = cen.shape[0]
     n_vec = 3 if want_apparent else 2
-    floats = np.empty(_HEADER + 4 * nm + 3 * n_vec * nm)
+    floats = np.empty(_HEADER + 6 * nm + 3 * n_vec * nm)
     floats[:4] = state
     floats[4] = fmp
     floats[5] = k
     floats[6] = n_pred
     floats[7] = n_full
     floats[8] = nm
-    ints = np.empty(2 * nm, dtype=np.int64)
+    floats[_H_CODE] = 1.0
+    oi = _HEADER + 4 * nm + 3 * n_vec * nm
     for r in range(3):
         for c in range(3):
             floats[9 + 3 * r + c] = m[r, c]
@@ -420,12 +434,37 @@ def track_frame(
         floats[o + nm + t] = ys[i]
         floats[o + 2 * nm + t] = ss[i]
         floats[o + 3 * nm + t] = res[t] * _RAD_TO_ARCSEC
-        ints[t] = idx[i]
-        ints[nm + t] = hip[j]
+        floats[oi + t] = idx[i]
+        floats[oi + nm + t] = hip[j]
         v = o + 4 * nm + 3 * t
         for d in range(3):
             floats[v + d] = vectors[j, d]
             floats[v + 3 * nm + d] = cat[0][j, d] if want_apparent else b[t, d]
             if want_apparent:
                 floats[v + 6 * nm + d] = b[t, d]
-    return 1, floats, ints
+    return floats
+
+
+def tracked_arrays(floats: np.ndarray, apparent: bool) -> dict:
+    """The result's per-match arrays of :func:`track_frame`'s answer (views, and two int64).
+
+    The :data:`~startrack.identify.result.MATCH_ARRAYS` fields, the apparent
+    vectors empty unless ``apparent`` (the call's ``want_apparent``).
+    """
+    nm = int(floats[8])
+    o = _HEADER + 4 * nm
+    v = 3 * nm
+    oi = o + (3 if apparent else 2) * v
+    return {
+        "centroid_index": floats[oi : oi + nm].astype(np.int64),
+        "hip": floats[oi + nm : oi + 2 * nm].astype(np.int64),
+        "x_px": floats[_HEADER : _HEADER + nm],
+        "y_px": floats[_HEADER + nm : _HEADER + 2 * nm],
+        "sigma_px": floats[_HEADER + 2 * nm : o - nm],
+        "residual_arcsec": floats[o - nm : o],
+        "icrs_vectors": floats[o : o + v].reshape(nm, 3),
+        "cam_vectors": floats[o + 2 * v : o + 3 * v].reshape(nm, 3)
+        if apparent
+        else floats[o + v : o + 2 * v].reshape(nm, 3),
+        "apparent_vectors": floats[o + v : o + 2 * v].reshape(nm, 3) if apparent else _EMPTY_V,
+    }
