@@ -64,7 +64,11 @@ _QUIET_CLUSTER = {
 
 @contextlib.contextmanager
 def dask_client(
-    *, workers: int = 1, scheduler: str | None = None, client: Any = None
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    client: Any = None,
+    pin_workers: bool = True,
 ) -> Iterator[Any]:
     """Yield a ``distributed.Client`` (or ``None`` for in-process execution).
 
@@ -78,6 +82,10 @@ def dask_client(
     client : distributed.Client, optional
         A client the caller already holds: yielded as it is (and left open),
         whatever ``workers`` and ``scheduler`` say.
+    pin_workers : bool
+        Pin each local worker process to a core of its own (Linux, when the
+        workers fit on the CPUs this process may use; default True).  A
+        scheduler's or a caller's workers are never pinned.
 
     Raises
     ------
@@ -147,6 +155,14 @@ def dask_client(
     # scheduler (two messages less per task on the cores the workers share).
     client = Client(cluster, direct_to_workers=True)
     try:
+        from startrack.pipeline._pinning import PinWorkersToCores, pinnable_cpus
+
+        cpus = pinnable_cpus(workers) if pin_workers else ()
+        if cpus:
+            # One core per worker: unpinned, the busy workers are moved between
+            # the cores each time the nannies or this process wake (a cold cache
+            # each time: +1-2.5 ms CPU per frame; see startrack.pipeline._pinning).
+            client.register_plugin(PinWorkersToCores(cpus))
         yield client
     finally:
         client.close()

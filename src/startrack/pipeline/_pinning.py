@@ -1,0 +1,55 @@
+"""One core per local Dask worker: worker ``k``'s threads on the ``k``-th CPU this process may use.
+
+Measured on 2 cores (``benchmarks/pipeline.py``, results in
+``benchmarks/README.md``): two unpinned single-threaded workers each spend
+more CPU per frame than one alone (render and centroid alike, +1 to +2.5 ms
+of 28), while two pinned ones spend what one does.  The frames do not
+contend for the shared L3 or memory; the OS moves the busy workers between
+the cores whenever the nannies, the scheduler or the client wake, and each
+move costs a cold L1/L2.  Linux only (``os.sched_setaffinity``); elsewhere,
+with more workers than CPUs, or for a worker without an integer name (not
+started by :func:`~startrack.pipeline._cluster.dask_client`), nothing is pinned.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Sequence
+from typing import Any
+
+from distributed.diagnostics.plugin import WorkerPlugin
+
+__all__ = ["PinWorkersToCores", "pin_process_to_cpu", "pinnable_cpus"]
+
+
+def pinnable_cpus(n_workers: int) -> tuple[int, ...]:
+    """The CPUs this process may run on when ``n_workers`` fit on them one each, else ()."""
+    if not hasattr(os, "sched_getaffinity") or not os.path.isdir("/proc/self/task"):
+        return ()
+    cpus = tuple(sorted(os.sched_getaffinity(0)))
+    return cpus if 1 < n_workers <= len(cpus) else ()
+
+
+def pin_process_to_cpu(cpu: int) -> None:
+    """Pin every thread of this process to ``cpu`` (threads started later inherit it)."""
+    for tid in os.listdir("/proc/self/task"):
+        # A thread that ended meanwhile, or a restricted one: left as it is.
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.sched_setaffinity(int(tid), {cpu})
+
+
+class PinWorkersToCores(WorkerPlugin):
+    """Pin worker ``k`` (its ``name``, as :class:`distributed.LocalCluster` numbers
+    them) to ``cpus[k]``, on start and on every restart by its nanny."""
+
+    idempotent = True
+    name = "startrack-pin-workers-to-cores"
+
+    def __init__(self, cpus: Sequence[int]) -> None:
+        self.cpus = tuple(int(c) for c in cpus)
+
+    def setup(self, worker: Any) -> None:
+        index = worker.name
+        if isinstance(index, int) and 0 <= index < len(self.cpus):
+            pin_process_to_cpu(self.cpus[index])
