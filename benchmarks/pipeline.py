@@ -147,6 +147,7 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
             with get_task_stream(client) as stream:
                 res = run_pipeline(cfg, client=client, progress=False, on_frame=stamp)
             w1, c1 = sum(client.run(time.process_time).values()), time.process_time()
+            worker_cpus = sorted(map(tuple, client.run(_affinity).values()))
         cpu_all_ms = 1e3 * ((w1 - w0) + (c1 - c0)) * n_frames / (n_frames + workers)
         split = {
             # Per frame, the workers' warm-up frame (one each) counted as the others.
@@ -155,6 +156,7 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
             "idle": idle,
             "busy": _busy_fractions(stream.data, res.wall_s),
             "tasks": len(stream.data),
+            "worker_cpus": worker_cpus,
             "result_kb": len(pickle.dumps(res.frames)) / 1e3 / len(res.frames),
         }
     total = time.perf_counter() - t0
@@ -196,6 +198,71 @@ def _busy_fractions(tasks: list[dict], loop_s: float) -> dict[str, float]:
             if ss["action"] == "compute":
                 busy[task["worker"]] = busy.get(task["worker"], 0.0) + ss["stop"] - ss["start"]
     return {w: v / loop_s for w, v in sorted(busy.items())}
+
+
+def _affinity() -> list[int]:
+    """The CPUs this thread may run on."""
+    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+
+
+def _set_affinity(cpus: list[int]) -> None:
+    """Every thread of this process on ``cpus`` (a worker: pinned, or left free)."""
+    for tid in os.listdir("/proc/self/task"):
+        os.sched_setaffinity(int(tid), set(cpus))
+
+
+def bench_contention(rounds: int, n_frames: int) -> list[str]:
+    """Per-stage CPU of one worker alone against two at once, pinned and not.
+
+    On a 2-worker cluster, round after round (the order rotating): one worker
+    runs the stage loop of ``bench_stages`` while the other idles ("alone"),
+    then both at once, once with every thread of each worker free to run on
+    either core ("both, free": the OS's choice) and once with worker k on
+    core k ("both, pinned").  The growth from "alone" to "both" is what the
+    second core costs the frames' own work; "pinned" against "free" is what
+    the OS's moving the workers between the cores costs.
+    """
+    import statistics
+
+    from startrack.pipeline._cluster import dask_client
+
+    cpus = _affinity()
+    modes = ["alone", "both, free", "both, pinned"]
+    rows: dict[str, list[dict]] = {m: [] for m in modes}
+    with dask_client(workers=2) as client:
+        workers = sorted(client.scheduler_info()["workers"])
+        for r in range(rounds):
+            for mode in modes[r % 3 :] + modes[: r % 3]:
+                for k, w in enumerate(workers):
+                    pin = [cpus[k % len(cpus)]] if mode == "both, pinned" else cpus
+                    client.run(_set_affinity, pin, workers=[w])
+                use = [workers[r % 2]] if mode == "alone" else workers
+                futures = [
+                    client.submit(bench_stages, n_frames, 100 + r, workers=[w], pure=False)
+                    for w in use
+                ]
+                rows[mode] += [f.result() for f in futures]
+    stages = ("render", "centroid", "identify", "else")
+    med = {m: {k: statistics.median(x[k] for x in rows[m]) for k in stages} for m in modes}
+    lines = [
+        f"### Contention: CPU ms per frame and stage, one worker alone or two at once "
+        f"({rounds} rounds of {n_frames} frames, medians over workers and rounds)",
+        "",
+        "| stage | " + " | ".join(modes) + " | both, free - alone | both, pinned - alone |",
+        "|---|" + "---|" * (len(modes) + 2),
+    ]
+    for k in (*stages, "total"):
+        v = (
+            {m: sum(med[m].values()) for m in modes}
+            if k == "total"
+            else {m: med[m][k] for m in modes}
+        )
+        lines.append(
+            f"| {k} | "
+            + " | ".join(f"{v[m]:.2f}" for m in modes)
+            + f" | {v['both, free'] - v['alone']:+.2f} | {v['both, pinned'] - v['alone']:+.2f} |"
+        )
+    return lines
 
 
 def bench_dataset(n_frames: int, workers: int, seed: int, fmt: str) -> dict:
@@ -273,6 +340,8 @@ def _scaling_lines(runs: dict) -> list[str]:
         f"end). Worker tasks in the loop: {sp['tasks']} ({r2['frames']} frames; each costs "
         "~10 ms of CPU in the client, the scheduler and its worker). "
         f"Results travel back at {sp['result_kb']:.0f} kB per frame (pickled). "
+        f"Workers' CPUs: {', '.join(str(list(c)) for c in sp['worker_cpus'])} (one each: "
+        "pinned). "
         f"CPU-bound ceiling of the scaling: {100 * base / total:.0f} % "
         "(1-worker CPU per frame over the 2-worker run's, every process).",
     ]
@@ -289,6 +358,14 @@ def main() -> None:
         help="only the end-to-end runs (1 and 2 workers) and where the scaling goes; "
         "printed, no results file (A/B runs)",
     )
+    parser.add_argument(
+        "--contention",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="only the contention study (per-stage CPU, one worker alone or two at once, "
+        "pinned and not), ROUNDS rounds of --frames (default 40) frames; printed",
+    )
     parser.add_argument("--seed", type=int, default=300, help=argparse.SUPPRESS)
     parser.add_argument(
         "--batch", type=int, default=None, help="most frames per worker task (default: 32)"
@@ -302,6 +379,9 @@ def main() -> None:
         import json
 
         print(json.dumps(bench_run(args.frames or 40, 1, seed=args.seed)))
+        return
+    if args.contention:
+        print("\n".join(bench_contention(args.contention, args.frames or 40)))
         return
     n = args.frames or (24 if args.quick else 120)
     n_ds = max(8, n // 4)
