@@ -30,9 +30,16 @@ up to ``MAX_BATCH_FRAMES`` per task, shrinking to one frame at the end,
 ``batch_bounds``), submitted as one graph: ``--batch 1`` measures one task
 per frame, the first path.
 
+Local workers are pinned one to a core (``startrack.pipeline._pinning``);
+``--contention ROUNDS`` measures why: the per-stage CPU of one worker alone
+against two at once, with the workers free to move between the cores and
+pinned, alternated (the table of ``bench_contention``).
+
 Usage::
 
     .venv/bin/python benchmarks/pipeline.py [--quick] [--frames N]
+    .venv/bin/python benchmarks/pipeline.py --run-only      # the end-to-end runs only
+    .venv/bin/python benchmarks/pipeline.py --contention 6  # one worker alone vs two
 
 Writes ``benchmarks/results/pipeline.md``.
 """
@@ -319,8 +326,8 @@ def _scaling_lines(runs: dict) -> list[str]:
         ("1-worker loop (in this process)", base),
         ("2 workers: the frames' own work (in the worker tasks)", in_task),
         (
-            "  of which more than the 1-worker loop (both cores busy: shared L3 "
-            "and memory; results pickled)",
+            "  of which more than the 1-worker loop (both cores busy: caches "
+            "refilled after the other tenants' processes; results pickled)",
             in_task - base,
         ),
         ("2 workers: the workers' standing cost (event loops, heartbeats)", standing_ms),
