@@ -161,7 +161,7 @@ def dask_client(
         if cpus:
             # One core per worker: unpinned, the busy workers are moved between
             # the cores each time the nannies or this process wake (a cold cache
-            # each time: +1-2.5 ms CPU per frame; see startrack.pipeline._pinning).
+            # each time: up to +4.5 ms CPU per frame; see startrack.pipeline._pinning).
             client.register_plugin(PinWorkersToCores(cpus))
         yield client
     finally:

@@ -1,12 +1,13 @@
 """One core per local Dask worker: worker ``k``'s threads on the ``k``-th CPU this process may use.
 
-Measured on 2 cores (``benchmarks/pipeline.py``, results in
-``benchmarks/README.md``): two unpinned single-threaded workers each spend
-more CPU per frame than one alone (render and centroid alike, +1 to +2.5 ms
-of 28), while two pinned ones spend what one does.  The frames do not
-contend for the shared L3 or memory; the OS moves the busy workers between
-the cores whenever the nannies, the scheduler or the client wake, and each
-move costs a cold L1/L2.  Linux only (``os.sched_setaffinity``); elsewhere,
+Measured on 2 cores (``benchmarks/pipeline.py --contention``, results in
+``benchmarks/README.md``): two unpinned single-threaded workers at once
+spend, in some windows, more CPU per frame than one alone (up to +4.5 ms of
+30, render most), while two pinned ones spend what one does.  The frames do
+not contend for the shared L3 or memory (two pinned plain processes cost
+what one does); the OS moves the busy workers between the cores whenever the
+nannies, the scheduler or the client wake, and each move presumably costs a
+cold L1/L2.  Linux only (``os.sched_setaffinity``); elsewhere,
 with more workers than CPUs, or for a worker without an integer name (not
 started by :func:`~startrack.pipeline._cluster.dask_client`), nothing is pinned.
 """
