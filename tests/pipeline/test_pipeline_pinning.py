@@ -20,12 +20,15 @@ def _thread_cpus() -> list[list[int]]:
 
 
 @linux_affinity
-def test_pinnable_cpus_only_when_the_workers_fit(monkeypatch):
+def test_pinnable_cpus_only_when_the_workers_fill_the_cpus(monkeypatch):
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {3, 1})
     assert pinnable_cpus(2) == (1, 3)
     # One worker is this process (nothing to pin); three do not fit on two CPUs.
     assert pinnable_cpus(1) == ()
     assert pinnable_cpus(3) == ()
+    # Two workers on four CPUs are left free: a second job would pin to the same two.
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    assert pinnable_cpus(2) == ()
 
 
 @linux_affinity

@@ -84,7 +84,7 @@ def dask_client(
         whatever ``workers`` and ``scheduler`` say.
     pin_workers : bool
         Pin each local worker process to a core of its own (Linux, when the
-        workers fit on the CPUs this process may use; default True).  A
+        workers are as many as the CPUs this process may use; default True).  A
         scheduler's or a caller's workers are never pinned.
 
     Raises

@@ -7,8 +7,9 @@ spend, in some windows, more CPU per frame than one alone (up to +4.5 ms of
 not contend for the shared L3 or memory (two pinned plain processes cost
 what one does); the OS moves the busy workers between the cores whenever the
 nannies, the scheduler or the client wake, and each move presumably costs a
-cold L1/L2.  Linux only (``os.sched_setaffinity``); elsewhere,
-with more workers than CPUs, or for a worker without an integer name (not
+cold L1/L2.  Linux only (``os.sched_setaffinity``), and only when the
+workers are as many as the CPUs this process may use; elsewhere, with fewer
+or more workers than CPUs, or for a worker without an integer name (not
 started by :func:`~startrack.pipeline._cluster.dask_client`), nothing is pinned.
 """
 
@@ -25,11 +26,16 @@ __all__ = ["PinWorkersToCores", "pin_process_to_cpu", "pinnable_cpus"]
 
 
 def pinnable_cpus(n_workers: int) -> tuple[int, ...]:
-    """The CPUs this process may run on when ``n_workers`` fit on them one each, else ()."""
+    """The CPUs this process may run on when ``n_workers`` take exactly all of them, else ().
+
+    Only a cluster that fills the machine is pinned: with fewer workers than
+    CPUs, two jobs started side by side would both pin to the first CPUs and
+    leave the others idle, which is worse than what the OS scheduler does.
+    """
     if not hasattr(os, "sched_getaffinity") or not os.path.isdir("/proc/self/task"):
         return ()
     cpus = tuple(sorted(os.sched_getaffinity(0)))
-    return cpus if 1 < n_workers <= len(cpus) else ()
+    return cpus if 1 < n_workers == len(cpus) else ()
 
 
 def pin_process_to_cpu(cpu: int) -> None:
