@@ -290,6 +290,7 @@ def residual_candidates(
         float(psf_sigma_px),
         pairs,
         float(gain),
+        max(float(threshold_sigma), 0.0),
         peaks,
     )
     zmax, k = peaks[0], peaks[1].astype(np.int64)

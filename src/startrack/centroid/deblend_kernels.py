@@ -21,7 +21,6 @@ import math
 import numba
 import numpy as np
 
-from startrack.centroid.binomial import horizontal_sums, vertical_sums
 from startrack.centroid.iwcog import _fixed_point, _matched_flux, _start
 from startrack.pixel_gaussian import fill_fractions_tabulated
 
@@ -88,8 +87,29 @@ def subtract_models(
 
 
 @numba.njit(**_JIT)
+def _any(mask):  # pragma: no cover - compiled
+    """``mask.any()`` of a 2-D boolean array, without branches (it vectorises)."""
+    hit = False
+    for i in range(mask.shape[0]):
+        for j in range(mask.shape[1]):
+            hit |= mask[i, j]
+    return hit
+
+
+@numba.njit(**_JIT)
+def _binomial_at(a, i, j):  # pragma: no cover - compiled
+    """The 3 x 3 binomial sum of ``a`` centred on ``(i + 1, j + 1)``, in the order
+    of :func:`~startrack.centroid.binomial.vertical_sums` then
+    :func:`~startrack.centroid.binomial.horizontal_sums`."""
+    v0 = (a[i, j] + a[i + 2, j]) + 2.0 * a[i + 1, j]
+    v1 = (a[i, j + 1] + a[i + 2, j + 1]) + 2.0 * a[i + 1, j + 1]
+    v2 = (a[i, j + 2] + a[i + 2, j + 2]) + 2.0 * a[i + 1, j + 2]
+    return (v0 + v2) + 2.0 * v1
+
+
+@numba.njit(**_JIT)
 def residual_peaks(
-    data, valid, saturated, noise, x_img, y_img, dx, dy, flux, width, psf, pairs, gain, out
+    data, valid, saturated, noise, x_img, y_img, dx, dy, flux, width, psf, pairs, gain, z_min, out
 ):  # pragma: no cover - compiled
     """The most significant residual peak of each stamp: ``out`` (2, N) = (z, flat index).
 
@@ -101,8 +121,10 @@ def residual_peaks(
     with ``var = n^2 + model / g``.  Only where the model is well inside the
     stamp, away from the star's own centre (closer than 1.5 px is
     unresolved), and clearly above the model's own imperfections (10 % of
-    the local model); ``-inf`` (index -1) for stars without a measurement
-    or with a saturated pixel.  Indices are flat over the ``(S - 2)^2`` inside.
+    the local model); ``-inf`` (index -1) for stars without a measurement,
+    with a saturated pixel or without a peak above ``z_min`` (``z_min >= 0``:
+    where the peak is below ``z_min``, ``out`` may hold a lower one or none).
+    Indices are flat over the ``(S - 2)^2`` inside.
     """
     n, s = data.shape[0], data.shape[1]
     h = s // 2
@@ -125,37 +147,36 @@ def residual_peaks(
             cx = (x_img[j] + dx[j]) - x_img[i]
             cy = (y_img[j] + dy[j]) - y_img[i]
             _add_model(model[i], edges, cx, cy, flux[j], w, 1.0, all_valid, ex, ey)
-    # Per stamp: the binomial sums of the residual and of the model, and the
-    # squared offsets from the star once per column (and per row).
+    # Per stamp: the residual, and the squared offsets from the star once per
+    # column.  The binomial sum of the residual is taken only at the pixels
+    # that can still be a peak (off the centre, valid), that of the model
+    # only where the residual's is above half of ``z_min``'s least value
+    # (``var >= n^2``): the peaks above ``z_min`` are the same bits.
     resid = np.empty((s, s))
-    v = np.empty(s)
-    rf = np.empty((s - 2, s - 2))
-    mf = np.empty((s - 2, s - 2))
     ax = np.empty(s - 2)
     for k in range(n):
         out[0, k] = -np.inf
         out[1, k] = -1.0
-        if not ok[k] or saturated[k].any():
+        if not ok[k] or _any(saturated[k]):
             continue
         mk, vk = model[k], valid[k]
         for i in range(s):
             for j in range(s):
                 resid[i, j] = data[k, i, j] - mk[i, j] if vk[i, j] else 0.0
-        for i in range(s - 2):
-            vertical_sums(resid, i + 1, 0, 1, v)
-            horizontal_sums(v, 1, rf[i])
-            vertical_sums(mk, i + 1, 0, 1, v)
-            horizontal_sums(v, 1, mf[i])
         for j in range(s - 2):
             ax[j] = (j + 1 - h - dx[k]) ** 2
         n2 = noise[k] ** 2
+        rf_min = 0.5 * 6.0 * z_min * abs(noise[k])
         for i in range(s - 2):
             ay = (i + 1 - h - dy[k]) ** 2
             for j in range(s - 2):
-                if not (ax[j] + ay > 2.25 and rf[i, j] > 0.1 * mf[i, j] and vk[i + 1, j + 1]):
+                if not (ax[j] + ay > 2.25 and vk[i + 1, j + 1]):
+                    continue
+                rf = _binomial_at(resid, i, j)
+                if not (rf > rf_min and rf > 0.1 * _binomial_at(mk, i, j)):
                     continue
                 var = n2 + max(mk[i + 1, j + 1], 0.0) / gain
-                z = rf[i, j] / (6.0 * math.sqrt(var))
+                z = rf / (6.0 * math.sqrt(var))
                 if z > out[0, k]:
                     out[0, k] = z
                     out[1, k] = i * (s - 2) + j
