@@ -57,6 +57,20 @@ def _add_model(out, edges, cx, cy, flux, sigma, sign, valid, ex, ey):  # pragma:
 
 
 @numba.njit(**_JIT)
+def _add_model_everywhere(out, edges, cx, cy, flux, sigma, ex, ey):  # pragma: no cover
+    """``out += flux * E(v - cy) E(u - cx)`` on every pixel (:func:`_add_model`
+    without the mask: the loop vectorises)."""
+    fill_fractions_tabulated(edges, cx, sigma, ex)
+    fill_fractions_tabulated(edges, cy, sigma, ey)
+    s = ex.size
+    for i in range(s):
+        fy = flux * ey[i]
+        row = out[i]
+        for j in range(s):
+            row[j] += fy * ex[j]
+
+
+@numba.njit(**_JIT)
 def subtract_models(
     data, slot, valid, a, x_img, y_img, x_b, y_b, flux_b, sigma_px
 ):  # pragma: no cover
@@ -132,7 +146,6 @@ def residual_peaks(
     ex = np.empty(s)
     ey = np.empty(s)
     model = np.zeros((n, s, s))
-    all_valid = np.ones((s, s), np.bool_)
     ok = np.empty(n, np.bool_)
     for k in range(n):
         ok[k] = math.isfinite(x_img[k] + dx[k]) and math.isfinite(y_img[k] + dy[k])
@@ -146,7 +159,7 @@ def residual_peaks(
             w = width[j] if math.isfinite(width[j]) and width[j] > 0.3 else psf
             cx = (x_img[j] + dx[j]) - x_img[i]
             cy = (y_img[j] + dy[j]) - y_img[i]
-            _add_model(model[i], edges, cx, cy, flux[j], w, 1.0, all_valid, ex, ey)
+            _add_model_everywhere(model[i], edges, cx, cy, flux[j], w, ex, ey)
     # Per stamp: the residual, and the squared offsets from the star once per
     # column.  The binomial sum of the residual is taken only at the pixels
     # that can still be a peak (off the centre, valid), that of the model
@@ -159,10 +172,11 @@ def residual_peaks(
         out[1, k] = -1.0
         if not ok[k] or _any(saturated[k]):
             continue
-        mk, vk = model[k], valid[k]
+        mk, vk, dk = model[k], valid[k], data[k]
         for i in range(s):
+            d_row, m_row, v_row, r_row = dk[i], mk[i], vk[i], resid[i]
             for j in range(s):
-                resid[i, j] = data[k, i, j] - mk[i, j] if vk[i, j] else 0.0
+                r_row[j] = d_row[j] - m_row[j] if v_row[j] else 0.0
         for j in range(s - 2):
             ax[j] = (j + 1 - h - dx[k]) ** 2
         n2 = noise[k] ** 2
