@@ -20,7 +20,37 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["median", "median_of", "median_of_sorted", "row_medians"]
+__all__ = ["median", "median_of", "median_of_9", "median_of_sorted", "row_medians"]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _order(a, b):  # pragma: no cover - compiled
+    return min(a, b), max(a, b)
+
+
+@numba.njit(cache=True, nogil=True)
+def median_of_9(p0, p1, p2, p3, p4, p5, p6, p7, p8):  # pragma: no cover - compiled
+    """The median of nine finite values by a fixed network (Paeth, Graphics Gems,
+    1990: 19 compare-exchanges, no branch to mispredict)."""
+    p1, p2 = _order(p1, p2)
+    p4, p5 = _order(p4, p5)
+    p7, p8 = _order(p7, p8)
+    p0, p1 = _order(p0, p1)
+    p3, p4 = _order(p3, p4)
+    p6, p7 = _order(p6, p7)
+    p1, p2 = _order(p1, p2)
+    p4, p5 = _order(p4, p5)
+    p7, p8 = _order(p7, p8)
+    p3 = max(p0, p3)
+    p5 = min(p5, p8)
+    p4, p7 = _order(p4, p7)
+    p6 = max(p3, p6)
+    p4 = max(p1, p4)
+    p2 = min(p2, p5)
+    p4 = min(p4, p7)
+    p4, p2 = _order(p4, p2)
+    p4 = max(p6, p4)
+    return min(p4, p2)
 
 
 @numba.njit(cache=True, nogil=True)

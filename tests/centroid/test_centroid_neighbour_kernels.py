@@ -76,6 +76,22 @@ def test_local_reference_matches_sorted_distances(n, n_ref):
     assert np.all(got[:, [3, 7]] == 0.0)
 
 
+def test_local_reference_ties_keep_the_first_references():
+    # Stars on integer positions: many references at exactly equal distances,
+    # so which of them are kept (the first in index order) sets the medians.
+    rng = np.random.default_rng(12)
+    gx, gy = np.meshgrid(np.arange(12.0), np.arange(12.0))
+    pick = rng.choice(144, 60, replace=False)
+    x, y = gx.ravel()[pick] * 4.0, gy.ravel()[pick] * 4.0
+    ref = rng.random(60) < 0.7
+    for trial in range(20):
+        values = rng.normal(size=(3, 60))
+        got = _local_reference(x, y, values, ref)
+        np.testing.assert_array_equal(
+            got, _brute_reference(x, y, values, ref, 9), f"trial {trial}"
+        )
+
+
 def test_local_reference_needs_five_references():
     rng = np.random.default_rng(1)
     x, y = rng.uniform(0, 100, (2, 20))

@@ -264,3 +264,24 @@ def test_tracked_result_arrays_agree_with_the_input_and_the_catalog(catalog, see
         assert np.allclose(r.residual_arcsec, np.degrees(angle) * 3600.0, atol=1e-6, rtol=0)
         assert r.sigma_px.shape == r.hip.shape and np.all(r.sigma_px > 0)
         assert r.apparent_vectors.shape == (0, 3) and r.observer is None
+
+
+def test_a_changed_camera_is_not_solved_with_the_last_calls_geometry(
+    catalog, seed_camera, seed_db
+):
+    # identify memoises the last call's camera checks and geometry: a call with
+    # another camera (the principal point 0.5 mm off, 91 px on this pitch) must
+    # use its own, or the stars land 91 px from where the solve puts them.
+    import dataclasses
+
+    shifted = dataclasses.replace(seed_camera, x0_mm=seed_camera.x0_mm + 0.5)
+    truth = from_radec_roll(210.0, 15.0, 40.0)
+    for camera in (seed_camera, shifted, seed_camera, shifted):
+        field = simulate_field(catalog, camera, truth, config=CLEAN, rng=5)
+        prior = Rotation.from_rotvec(np.radians(0.5) * np.array([0.0, 0.6, 0.8])) * truth
+        r = identify(field.to_table(), camera, database=seed_db, prior=prior, prior_sigma_deg=1)
+        assert r.identified and np.all(field.hip[r.centroid_index] == r.hip)
+        # 0.1 px centroids of >= 10 stars: the boresight within a few arcsec;
+        # the other camera's geometry would put it ~1.2 deg away.
+        err_arcsec = np.degrees((r.attitude * truth.inv()).magnitude()) * 3600
+        assert err_arcsec < 30, (camera.x0_mm, err_arcsec)

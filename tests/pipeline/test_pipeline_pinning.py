@@ -7,6 +7,8 @@ import os
 import pytest
 
 from startrack.pipeline._cluster import dask_client
+
+pytest.importorskip("distributed")  # the `dist` extra; the plugin subclasses its WorkerPlugin
 from startrack.pipeline._pinning import pinnable_cpus
 
 linux_affinity = pytest.mark.skipif(
@@ -32,11 +34,14 @@ def test_pinnable_cpus_only_when_the_workers_fill_the_cpus(monkeypatch):
 
 
 @linux_affinity
-@pytest.mark.skipif(len(getattr(os, "sched_getaffinity", lambda p: ())(0)) < 2, reason="1 CPU")
+@pytest.mark.skipif(
+    not 2 <= len(getattr(os, "sched_getaffinity", lambda p: ())(0)) <= 4,
+    reason="pins only a cluster that fills the CPUs: run where that is 2-4 workers",
+)
 @pytest.mark.xdist_group("dask")
 def test_each_local_worker_runs_on_a_core_of_its_own():
     allowed = sorted(os.sched_getaffinity(0))
-    with dask_client(workers=2) as client:
+    with dask_client(workers=len(allowed)) as client:
         per_worker = client.run(_thread_cpus)
         in_task = client.submit(lambda: sorted(os.sched_getaffinity(0)), pure=False).result()
     cpus = []
@@ -44,7 +49,7 @@ def test_each_local_worker_runs_on_a_core_of_its_own():
         # Every thread of a worker (event loop, task thread...) on the same one CPU.
         assert all(t == threads[0] and len(t) == 1 for t in threads)
         cpus.append(threads[0][0])
-    assert sorted(cpus) == allowed[:2]
+    assert sorted(cpus) == allowed
     assert len(in_task) == 1 and in_task[0] in cpus
     # This process (client, scheduler) is left free.
     assert sorted(os.sched_getaffinity(0)) == allowed

@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
 from startrack.errors import ConfigError, FrameFormatError
-from startrack.medians import median
+from startrack.medians import median, median_of_9
 
 __all__ = ["Background", "apply_dark_flat", "axis_geometry", "estimate_background"]
 
@@ -286,15 +286,9 @@ def _mesh_at(level, noise, by, bx, x, y, out):  # pragma: no cover - compiled
         out[1, k] = (1.0 - ty) * top + ty * bottom
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _order(a, b):  # pragma: no cover - compiled
-    return min(a, b), max(a, b)
-
-
 @numba.njit(cache=True, nogil=True)
 def _median3x3(mesh, out):  # pragma: no cover - compiled
-    """The 3 x 3 case of :func:`_median_filter_odd` by a median-of-9 network
-    (Paeth, Graphics Gems, 1990: 19 compare-exchanges, no branch to mispredict)."""
+    """The 3 x 3 case of :func:`_median_filter_odd` by the median-of-9 network."""
     ny, nx = mesh.shape
     for j in range(ny):
         r0, r1, r2 = mesh[max(j - 1, 0)], mesh[j], mesh[min(j + 1, ny - 1)]
@@ -303,25 +297,7 @@ def _median3x3(mesh, out):  # pragma: no cover - compiled
             p0, p1, p2 = r0[a], r0[i], r0[b]
             p3, p4, p5 = r1[a], r1[i], r1[b]
             p6, p7, p8 = r2[a], r2[i], r2[b]
-            p1, p2 = _order(p1, p2)
-            p4, p5 = _order(p4, p5)
-            p7, p8 = _order(p7, p8)
-            p0, p1 = _order(p0, p1)
-            p3, p4 = _order(p3, p4)
-            p6, p7 = _order(p6, p7)
-            p1, p2 = _order(p1, p2)
-            p4, p5 = _order(p4, p5)
-            p7, p8 = _order(p7, p8)
-            p3 = max(p0, p3)
-            p5 = min(p5, p8)
-            p4, p7 = _order(p4, p7)
-            p6 = max(p3, p6)
-            p4 = max(p1, p4)
-            p2 = min(p2, p5)
-            p4 = min(p4, p7)
-            p4, p2 = _order(p4, p2)
-            p4 = max(p6, p4)
-            out[j, i] = min(p4, p2)
+            out[j, i] = median_of_9(p0, p1, p2, p3, p4, p5, p6, p7, p8)
 
 
 @numba.njit(cache=True, nogil=True)

@@ -5,8 +5,9 @@ doubling per axis.  One implementation, the compiled row kernels
 :func:`vertical_sums` and :func:`horizontal_sums`, serves the full-frame
 detection pass (one row at a time, fused with the threshold), the noise
 ratio of the filtered image (on a sub-grid of pixels), the saddle points of
-blends (:func:`binomial16_at`, single pixels) and the residual stamps of the
-deblending; :func:`binomial_sum` is the array form.
+blends (:func:`binomial16_at`, single pixels), the residual stamps of the
+deblending (:func:`binomial_at`, single pixels in the array's type);
+:func:`binomial_sum` is the array form.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from numpy.typing import DTypeLike, NDArray
 __all__ = [
     "WHITE_NOISE_RATIO",
     "binomial16_at",
+    "binomial_at",
     "binomial_filter",
     "binomial_sum",
     "horizontal_sums",
@@ -56,6 +58,16 @@ def horizontal_sums(v, step, out):  # pragma: no cover - compiled
     for j in range(out.size):
         i = 1 + j * step
         out[j] = (v[i - 1] + v[i + 1]) + two * v[i]
+
+
+@numba.njit(cache=True, nogil=True)
+def binomial_at(a, r, c):  # pragma: no cover - compiled
+    """The 16x binomial sum of ``a`` at pixel ``(r, c)`` (not on the border), in
+    ``a``'s type and in the order of :func:`vertical_sums` then :func:`horizontal_sums`."""
+    v0 = (a[r - 1, c - 1] + a[r + 1, c - 1]) + 2.0 * a[r, c - 1]
+    v1 = (a[r - 1, c] + a[r + 1, c]) + 2.0 * a[r, c]
+    v2 = (a[r - 1, c + 1] + a[r + 1, c + 1]) + 2.0 * a[r, c + 1]
+    return (v0 + v2) + 2.0 * v1
 
 
 @numba.njit(cache=True, nogil=True)

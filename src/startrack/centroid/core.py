@@ -40,7 +40,7 @@ from startrack.centroid.deblend import (
     residual_candidates,
     undo_dropped,
 )
-from startrack.centroid.detect import Detections, detect_sources
+from startrack.centroid.detect import Detections, detect_sources, selection_indices
 from startrack.centroid.flags import FLAG_BLENDED, FLAG_SHARP
 from startrack.centroid.frame_input import check_image, frame_defaults, to_luminance
 from startrack.centroid.measure import DEFAULT_PSF_SIGMA_PX, measure_stars
@@ -102,8 +102,7 @@ class _Candidates:
         return len(self.det)
 
     def select(self, keep: NDArray[np.bool_] | slice) -> _Candidates:
-        if not isinstance(keep, slice) and np.asarray(keep).dtype == np.bool_:
-            keep = np.flatnonzero(keep)  # the mask's indices once for every field
+        keep = selection_indices(keep, len(self))
         return _Candidates(self.det.select(keep), self.extra_flags[keep], self.mask_peak[keep])
 
 

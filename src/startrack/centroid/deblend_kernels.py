@@ -21,6 +21,7 @@ import math
 import numba
 import numpy as np
 
+from startrack.centroid.binomial import binomial_at
 from startrack.centroid.iwcog import _fixed_point, _matched_flux, _start
 from startrack.pixel_gaussian import fill_fractions_tabulated
 
@@ -111,17 +112,6 @@ def _any(mask):  # pragma: no cover - compiled
 
 
 @numba.njit(**_JIT)
-def _binomial_at(a, i, j):  # pragma: no cover - compiled
-    """The 3 x 3 binomial sum of ``a`` centred on ``(i + 1, j + 1)``, in the order
-    of :func:`~startrack.centroid.binomial.vertical_sums` then
-    :func:`~startrack.centroid.binomial.horizontal_sums`."""
-    v0 = (a[i, j] + a[i + 2, j]) + 2.0 * a[i + 1, j]
-    v1 = (a[i, j + 1] + a[i + 2, j + 1]) + 2.0 * a[i + 1, j + 1]
-    v2 = (a[i, j + 2] + a[i + 2, j + 2]) + 2.0 * a[i + 1, j + 2]
-    return (v0 + v2) + 2.0 * v1
-
-
-@numba.njit(**_JIT)
 def residual_peaks(
     data, valid, saturated, noise, x_img, y_img, dx, dy, flux, width, psf, pairs, gain, z_min, out
 ):  # pragma: no cover - compiled
@@ -186,8 +176,8 @@ def residual_peaks(
             for j in range(s - 2):
                 if not (ax[j] + ay > 2.25 and vk[i + 1, j + 1]):
                     continue
-                rf = _binomial_at(resid, i, j)
-                if not (rf > rf_min and rf > 0.1 * _binomial_at(mk, i, j)):
+                rf = binomial_at(resid, i + 1, j + 1)
+                if not (rf > rf_min and rf > 0.1 * binomial_at(mk, i + 1, j + 1)):
                     continue
                 var = n2 + max(mk[i + 1, j + 1], 0.0) / gain
                 z = rf / (6.0 * math.sqrt(var))

@@ -52,7 +52,23 @@ from startrack.centroid.sharpness import neighbour_ratios
 from startrack.errors import ConfigError
 from startrack.medians import median
 
-__all__ = ["Detections", "detect_sources"]
+__all__ = ["Detections", "detect_sources", "selection_indices"]
+
+
+def selection_indices(keep: NDArray | slice, n: int) -> NDArray[np.intp] | slice:
+    """``keep`` (a boolean mask of ``n``, indices or a slice) as indices or the slice.
+
+    A mask is turned into indices once, so that selecting every field of a
+    record of arrays costs one ``take`` each, not one mask scan each.
+    """
+    if isinstance(keep, slice):
+        return keep
+    keep = np.asarray(keep)
+    if keep.dtype == np.bool_:
+        if keep.shape != (n,):
+            raise IndexError(f"boolean selection of shape {keep.shape} for {n}")
+        return np.flatnonzero(keep)
+    return keep
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -107,14 +123,10 @@ class Detections:
 
     def select(self, keep: NDArray | slice) -> Detections:
         """The candidates ``keep`` (boolean mask, indices or a slice)."""
+        keep = selection_indices(keep, len(self))
         if isinstance(keep, slice):
             fields = {name: getattr(self, name)[keep] for name in _DETECTION_ARRAYS}
         else:
-            keep = np.asarray(keep)
-            if keep.dtype == np.bool_:
-                if keep.shape != (len(self),):
-                    raise IndexError(f"boolean selection of shape {keep.shape} for {len(self)}")
-                keep = np.flatnonzero(keep)  # once, not once per field
             fields = {name: getattr(self, name).take(keep) for name in _DETECTION_ARRAYS}
         return Detections(
             **fields, filtered_background=self.filtered_background, n_regions=self.n_regions

@@ -229,9 +229,8 @@ def _local_reference(x: NDArray, y: NDArray, values: NDArray, ref: NDArray[np.bo
     good = np.flatnonzero(np.isfinite(x) & np.isfinite(y))
     if good.size * idx.size <= _BRUTE_FORCE_PAIRS:
         # A few hundred stars: a compiled loop over the pairs beats a tree
-        # (positionless references last).
-        by_x = idx[np.argsort(np.where(np.isfinite(y[idx]), x[idx], np.nan), kind="stable")]
-        nearest_medians(x, y, values, by_x, good, k, out)
+        # (positionless references count as infinitely far).
+        nearest_medians(x, y, values, idx, good, k, out)
         return out
     _, nn = cKDTree(np.column_stack([x[idx], y[idx]])).query(
         np.column_stack([x[good], y[good]]), k=k

@@ -24,7 +24,7 @@ import math
 import numba
 import numpy as np
 
-from startrack.medians import median_of_sorted
+from startrack.medians import median_of_9, median_of_sorted
 from startrack.pixel_gaussian import fill_fractions_and_derivatives_tabulated
 
 __all__ = [
@@ -227,41 +227,10 @@ def star_terms_kernel(
 
 
 @numba.njit(cache=True, nogil=True)
-def _sorted_pair(a, b):  # pragma: no cover - compiled
-    return min(a, b), max(a, b)
-
-
-@numba.njit(cache=True, nogil=True)
-def _median_of_9(p0, p1, p2, p3, p4, p5, p6, p7, p8):  # pragma: no cover - compiled
-    """The median of nine finite values by a fixed exchange network (19 min/max
-    pairs, no branch: sorting nine mispredicts most of its branches)."""
-    p1, p2 = _sorted_pair(p1, p2)
-    p4, p5 = _sorted_pair(p4, p5)
-    p7, p8 = _sorted_pair(p7, p8)
-    p0, p1 = _sorted_pair(p0, p1)
-    p3, p4 = _sorted_pair(p3, p4)
-    p6, p7 = _sorted_pair(p6, p7)
-    p1, p2 = _sorted_pair(p1, p2)
-    p4, p5 = _sorted_pair(p4, p5)
-    p7, p8 = _sorted_pair(p7, p8)
-    p0, p3 = _sorted_pair(p0, p3)
-    p5, p8 = _sorted_pair(p5, p8)
-    p4, p7 = _sorted_pair(p4, p7)
-    p3, p6 = _sorted_pair(p3, p6)
-    p1, p4 = _sorted_pair(p1, p4)
-    p2, p5 = _sorted_pair(p2, p5)
-    p4, p7 = _sorted_pair(p4, p7)
-    p4, p2 = _sorted_pair(p4, p2)
-    p6, p4 = _sorted_pair(p6, p4)
-    p4, p2 = _sorted_pair(p4, p2)
-    return p4
-
-
-@numba.njit(cache=True, nogil=True)
 def _median_at(v, at, k, vals):  # pragma: no cover - compiled
     """The median of ``v[at[:k]]`` (finite values; ``vals``: a work array of ``k``)."""
     if k == 9:
-        return _median_of_9(v[at[0]], v[at[1]], v[at[2]], v[at[3]], v[at[4]],
+        return median_of_9(v[at[0]], v[at[1]], v[at[2]], v[at[3]], v[at[4]],
                             v[at[5]], v[at[6]], v[at[7]], v[at[8]])  # fmt: skip
     for q in range(k):  # insertion sort: k is a handful
         val = v[at[q]]
@@ -274,12 +243,24 @@ def _median_at(v, at, k, vals):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _farthest(best_d, best_p, k):  # pragma: no cover - compiled
+    """The slot of the largest ``(best_d, best_p)``: the farthest kept star, of
+    equal distances the latest in ``idx`` (the one a nearer star displaces)."""
+    far = 0
+    for q in range(1, k):
+        d, f = best_d[q], best_d[far]
+        far = q if d > f or (d == f and best_p[q] > best_p[far]) else far
+    return far
+
+
+@numba.njit(cache=True, nogil=True)
 def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - compiled
     """``out[:, g]``: per row of ``values`` (finite), the median over the ``k``
     stars of ``idx`` nearest to each star ``g`` of ``good``.
 
-    ``idx``: the reference stars, positionless ones last (at infinite
-    distance; of equal distances the first in ``idx`` counts).  Every
+    ``idx``: the reference stars (positionless ones at infinite distance; of
+    equal distances the first in ``idx`` counts: the kept set is the ``k``
+    smallest ``(distance, position in idx)``; ``k <= idx.size``).  Every
     distance is computed (a few hundred stars: one vectorised loop per star),
     and the k nearest are kept unsorted, the farthest replaced when a nearer
     one comes: few branches, most of them foreseeable (a sweep along x with
@@ -290,6 +271,7 @@ def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - comp
     d2 = np.empty(m)
     best_d = np.empty(k)
     best_i = np.empty(k, np.int64)
+    best_p = np.empty(k, np.int64)
     vals = np.empty(k)
     for g in good:
         xg, yg = x[g], y[g]
@@ -297,16 +279,15 @@ def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - comp
             d2[q] = (xg - xs[q]) ** 2 + (yg - ys[q]) ** 2
         for q in range(k):
             best_d[q] = d2[q] if d2[q] < math.inf else math.inf
-            best_i[q] = idx[q]
-        far = 0
-        for q in range(1, k):
-            far = q if best_d[q] >= best_d[far] else far
+            best_p[q] = q
+        far = _farthest(best_d, best_p, k)
         for q in range(k, m):
+            # A later star of equal distance never displaces an earlier one.
             if d2[q] < best_d[far]:
-                best_d[far], best_i[far] = d2[q], idx[q]
-                far = 0
-                for p in range(1, k):
-                    far = p if best_d[p] >= best_d[far] else far
+                best_d[far], best_p[far] = d2[q], q
+                far = _farthest(best_d, best_p, k)
+        for q in range(k):
+            best_i[q] = idx[best_p[q]]
         for row in range(values.shape[0]):
             out[row, g] = _median_at(values[row], best_i, k, vals)
 
