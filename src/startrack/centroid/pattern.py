@@ -145,7 +145,10 @@ def _significant(sums: NDArray, noise2_adu2: NDArray) -> NDArray[np.float32] | N
     # Variance of a clipped mean of white noise: sigma^2 / n (the clip's own
     # loss of variance, 0.9865^2, is neglected: it only makes the test stricter).
     expected = noise2_adu2[ok] / n[ok]
-    chi2 = float(np.sum(mean[ok] ** 2 / expected))
+    # A noiseless frame (expected 0): any offset is infinitely significant,
+    # and 0 / 0 lines (NaN) remove nothing; neither is worth a warning.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        chi2 = float(np.sum(mean[ok] ** 2 / expected))
     dof = int(ok.sum()) - 1
     if chi2 <= dof + _SIGNIFICANCE * math.sqrt(2.0 * dof):
         return None
