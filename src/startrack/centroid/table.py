@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numba
 import numpy as np
 from astropy.table import Table
 from numpy.typing import NDArray
@@ -80,50 +79,6 @@ def final_flags_and_snr(
     return flags, s
 
 
-@numba.njit(cache=True, nogil=True)
-def _table_rows(x_img, y_img, floats, ints, sort_by_flux, out_f, out_i):  # pragma: no cover
-    """The table's columns in their final order, in one pass.
-
-    ``floats`` (10, N): dx, dy, then the float columns after ``y_px``
-    (:data:`_FLOAT_ROWS`, flux first); ``ints`` (3, N): :data:`_INT_ROWS`.
-    ``out_f`` (10, N) gets ``x_img + dx``, ``y_img + dy`` and the other float
-    rows, ``out_i`` the integer rows; with ``sort_by_flux`` brightest first,
-    NaN last, ties in their order (numpy's
-    ``argsort(-nan_to_num(flux, nan=-inf), kind="stable")``).
-    """
-    n = x_img.size
-    if sort_by_flux:
-        key = np.empty(n)
-        big = np.finfo(np.float64).max
-        for k in range(n):
-            f = floats[2, k]
-            if math.isnan(f):
-                f = -math.inf
-            elif f == math.inf:
-                f = big
-            elif f == -math.inf:
-                f = -big
-            key[k] = -f
-        order = np.argsort(key, kind="mergesort")  # stable
-    else:
-        order = np.arange(n)
-    for r in range(n):
-        k = order[r]
-        out_f[0, r] = x_img[k] + floats[0, k]
-        out_f[1, r] = y_img[k] + floats[1, k]
-        for q in range(2, floats.shape[0]):
-            out_f[q, r] = floats[q, k]
-        for q in range(ints.shape[0]):
-            out_i[q, r] = ints[q, k]
-
-
-# The float columns after x and y, and the integer ones, as rows of the table's
-# two blocks (``_table_rows``), and the order of every column.
-_FLOAT_ROWS = ("flux", "background", "width_px", "snr", "sigma_px", "peak_adu",
-               "sigma_x_px", "sigma_y_px")  # fmt: skip
-_INT_ROWS = ("flags", "area_px", "n_iter")
-
-
 def star_table(
     res: MethodResult,
     stamps: Stamps,
@@ -134,31 +89,25 @@ def star_table(
     area_px: NDArray,
     sort_by_flux: bool,
 ) -> Table:
-    """The centroid table of measured stars (image positions, brightest first if sorted).
-
-    The columns are fresh rows of two blocks (floats and integers) filled in
-    one compiled pass: no per-column conversions, sorts or copies.
-    """
-    n = len(stamps)
-    floats = np.empty((10, n))
-    for q, value in enumerate(
-        (res.dx_px, res.dy_px, res.flux_adu, res.background_adu, res.width_px, snr,
-         res.sigma_px, peak_adu, res.sigma_x_px, res.sigma_y_px)
-    ):  # fmt: skip
-        floats[q] = value
-    ints = np.empty((3, n), np.int64)
-    ints[0], ints[1], ints[2] = flags, area_px, res.n_iter
-    out_f = np.empty((10, n))
-    out_i = np.empty((3, n), np.int64)
-    _table_rows(
-        np.asarray(stamps.x_px, dtype=np.int64),
-        np.asarray(stamps.y_px, dtype=np.int64),
-        floats,
-        ints,
-        bool(sort_by_flux),
-        out_f,
-        out_i,
-    )
-    rows = dict(zip(("x_px", "y_px", *_FLOAT_ROWS), out_f, strict=True))
-    rows.update(zip(_INT_ROWS, out_i, strict=True))
-    return table_of_columns({name: rows[name] for name in COLUMNS + _EXTRA}, copy=False)
+    """The centroid table of measured stars (image positions, brightest first if sorted)."""
+    columns = {
+        "x_px": stamps.x_px + res.dx_px,
+        "y_px": stamps.y_px + res.dy_px,
+        "flux": res.flux_adu,
+        "background": res.background_adu,
+        "width_px": res.width_px,
+        "snr": snr,
+        "sigma_px": res.sigma_px,
+        "flags": np.asarray(flags, dtype=np.int64),
+        "peak_adu": np.asarray(peak_adu, dtype=float),
+        "area_px": np.asarray(area_px, dtype=np.int64),
+        "sigma_x_px": res.sigma_x_px,
+        "sigma_y_px": res.sigma_y_px,
+        "n_iter": res.n_iter.astype(np.int64),
+    }
+    if sort_by_flux:
+        order = np.argsort(-np.nan_to_num(res.flux_adu, nan=-np.inf), kind="stable")
+        columns = {k: v[order] for k, v in columns.items()}
+    else:
+        columns = {k: np.array(v) for k, v in columns.items()}  # own copies
+    return table_of_columns(columns, copy=False)
