@@ -21,7 +21,7 @@ from scipy import ndimage
 from startrack.centroid import find_stars
 from startrack.centroid.background import _median_filter
 from startrack.centroid.deblend import close_pairs, residual_candidates
-from startrack.centroid.stamps import PIXEL_VAR, MethodResult, extract_stamps
+from startrack.centroid.stamps import PIXEL_VAR, RESULT_FIELDS, MethodResult, extract_stamps
 from startrack.centroid.uncertainty import _local_reference
 
 
@@ -39,12 +39,11 @@ def test_close_pairs_match_distance_matrix(n, seed):
     got = close_pairs(stamps, psf)
     assert got.shape == (i.size, 2)
     np.testing.assert_array_equal(got, np.column_stack([i, j]))  # sorted (i, j), i < j
-    # Stamps appended to known ones (the residual stars): only their pairs are
-    # searched, the known pairs of the first ones are kept.
-    n_known = n - n // 7
-    first = SimpleNamespace(x_px=x[:n_known], y_px=y[:n_known], half_px=4)
-    known = close_pairs(first, psf)
-    both = close_pairs(stamps, psf, known=known, n_known=n_known)
+    # Stamps appended to others (the residual stars) are numbered after them.
+    n_first = n - n // 7
+    first = SimpleNamespace(x_px=x[:n_first], y_px=y[:n_first], half_px=4)
+    rest = SimpleNamespace(x_px=x[n_first:], y_px=y[n_first:])
+    both = close_pairs(first, psf, added=rest)
     np.testing.assert_array_equal(both, np.column_stack([i, j]))
 
 
@@ -151,3 +150,44 @@ def test_find_stars_rows_are_distinct(render_frames):
     xy = xy[np.isfinite(xy).all(axis=1)]
     assert len(xy) > 300
     assert len(np.unique(xy, axis=0)) == len(xy)
+
+
+def test_residual_round_restricted_to_its_stars(render_frames, monkeypatch):
+    """The second deblending round on the new residual stars and their close
+    pairs alone (:class:`~startrack.centroid.deblend.ResidualRound`) gives the
+    whole frame's round bit for bit."""
+    from startrack.centroid import core
+    from startrack.centroid.deblend import deblend_neighbours, residual_round
+
+    seen = []
+    monkeypatch.setattr(core, "residual_round", lambda *a: seen.append(a) or residual_round(*a))
+    (frame,) = render_frames(1, seed=2026)
+    config = []
+    real = core.deblend_neighbours
+    monkeypatch.setattr(
+        core, "deblend_neighbours", lambda *a, **k: config.append(a[2]) or real(*a, **k)
+    )
+    find_stars(frame)
+    assert seen, "the frame has residual candidates"
+    stamps, res, new_stamps, new_res, pairs = seen[0]
+    n_old, n_new = len(stamps), len(new_stamps)
+    whole = deblend_neighbours(
+        res.concat(new_res),
+        stamps.concat(new_stamps),
+        config[-1],
+        fresh=np.arange(n_old + n_new) >= n_old,
+        pairs=pairs,
+    )
+    rnd = residual_round(stamps, res, new_stamps, new_res, pairs)
+    assert 0 < rnd.old.size < n_old
+    local = deblend_neighbours(
+        rnd.first,
+        rnd.stamps,
+        config[-1],
+        fresh=rnd.fresh,
+        pairs=rnd.pairs,
+        measured_outside=rnd.measured_outside,
+    )
+    got = rnd.result(res, local, np.arange(n_new))
+    for name in RESULT_FIELDS:
+        np.testing.assert_array_equal(getattr(got, name), getattr(whole, name), err_msg=name)

@@ -38,8 +38,11 @@ from startrack.centroid.deblend import (
     close_pairs,
     deblend_neighbours,
     residual_candidates,
+    residual_detections,
+    residual_round,
     undo_dropped,
 )
+from startrack.centroid.deblend_kernels import kept_pairs
 from startrack.centroid.detect import Detections, detect_sources, selection_indices
 from startrack.centroid.flags import FLAG_BLENDED, FLAG_SHARP
 from startrack.centroid.frame_input import check_image, frame_defaults, to_luminance
@@ -304,41 +307,49 @@ def _add_residual_stars(
     if new_x.size == 0:
         return cand, stamps, res, 0, pairs
     n_new = new_x.size
-    extra = cand.extra_flags.copy()
-    extra[parents] |= FLAG_BLENDED
-    n_old = len(cand)
-    cand = _Candidates(
-        append_candidates(cand.det, new_x, new_y, pix.img, bkg, gain),
-        np.concatenate([extra, np.full(n_new, FLAG_BLENDED, dtype=np.int64)]),
-        np.concatenate([cand.mask_peak, np.zeros(n_new, dtype=bool)]),
+    det = residual_detections(cand.det, new_x, new_y, pix.img, bkg, gain)
+    new_cand = _Candidates(
+        det, np.full(n_new, FLAG_BLENDED, dtype=np.int64), np.zeros(n_new, dtype=bool)
     )
-    # Only the new candidates are measured; the previous round's results stay
-    # (the new ones start unsubtracted in the deblending).
-    new = slice(n_old, None)
-    new_cand = cand.select(new)
+    # Only the new candidates are measured, and only they and their close
+    # pairs deblended again (the others' results stay; the new ones start
+    # unsubtracted).
     new_stamps = _cut_stamps(pix, bkg, new_cand, stamps.half_px)
-    first = res.concat(config.run(new_stamps))
-    stamps = stamps.concat(new_stamps)
-    fresh = np.arange(len(stamps)) >= n_old
-    pairs = close_pairs(stamps, psf, known=pairs, n_known=n_old)
-    res = deblend_neighbours(first, stamps, config, fresh=fresh, pairs=pairs)
-    # The new candidates' verdicts (views of their rows only).
-    det, noise = new_cand.det, stamps.noise_adu[new]
-    snr = optimal_snr(res.flux_adu[new], np.full(n_new, psf), noise, gain)
-    peak_excess = det.peak_adu - stamps.background_adu[new]
+    all_pairs = close_pairs(stamps, psf, added=new_stamps)
+    rnd = residual_round(stamps, res, new_stamps, config.run(new_stamps), all_pairs)
+    local = deblend_neighbours(
+        rnd.first,
+        rnd.stamps,
+        config,
+        fresh=rnd.fresh,
+        pairs=rnd.pairs,
+        measured_outside=rnd.measured_outside,
+    )
+    # The new candidates' verdicts.
+    new, noise = rnd.new, new_stamps.noise_adu
+    snr = optimal_snr(local.flux_adu[new], np.full(n_new, psf), noise, gain)
+    peak_excess = det.peak_adu - new_stamps.background_adu
     sharp = sharp_mask(det, psf, saturation_adu=pix.saturation_adu)
     significant = (
         (snr >= threshold_sigma)
-        & (np.hypot(res.dx_px[new], res.dy_px[new]) <= 1.0)
+        & (np.hypot(local.dx_px[new], local.dy_px[new]) <= 1.0)
         & (peak_excess >= 2.0 * noise)
     )
-    drop = np.zeros(len(stamps), dtype=bool)
-    drop[new] = sharp | ~significant
-    if drop.any():
-        res, pairs = undo_dropped(config, stamps, first, res, fresh, drop, pairs)
-        keep = ~drop
-        cand, stamps, res = cand.select(keep), stamps.select(keep), res.select(keep)
-    return cand, stamps, res, int(n_new - drop.sum()), pairs
+    drop = sharp | ~significant
+    kept = np.flatnonzero(~drop)
+    if kept.size < n_new:
+        drop_all = np.concatenate([np.zeros(rnd.old.size, dtype=bool), drop])
+        local = undo_dropped(config, rnd, local, drop_all)
+        all_pairs = kept_pairs(all_pairs, np.concatenate([np.ones(len(stamps), bool), ~drop]))
+    extra = np.concatenate([cand.extra_flags, np.full(kept.size, FLAG_BLENDED, dtype=np.int64)])
+    extra[parents] |= FLAG_BLENDED
+    cand = _Candidates(
+        append_candidates(cand.det, det, kept),
+        extra,
+        np.concatenate([cand.mask_peak, np.zeros(kept.size, dtype=bool)]),
+    )
+    res = rnd.result(res, local, kept)
+    return cand, stamps.concat(new_stamps, other_rows=kept), res, int(kept.size), all_pairs
 
 
 def find_stars(

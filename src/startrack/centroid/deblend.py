@@ -15,6 +15,7 @@ Two steps of :func:`~startrack.centroid.core.find_stars`:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,25 +25,36 @@ from startrack.centroid.deblend_kernels import (
     CONVERGED_PX,
     bare_passes,
     distinct_candidates,
+    kept_pairs,
     measured_and_unsure,
     neighbour_pairs,
-    pairs_with_later,
+    off_centre_peaks,
     pairs_within,
     quantile_linear,
     residual_peaks,
+    round_members,
     subtract_models,
 )
-from startrack.centroid.detect import Detections
+from startrack.centroid.detect import _DETECTION_ARRAYS, Detections
 from startrack.centroid.iwcog import remeasure_iwcog
 from startrack.centroid.methods import MethodConfig
 from startrack.centroid.sharpness import neighbour_ratios
-from startrack.centroid.stamps import PIXEL_VAR, RESULT_FIELDS, MethodResult, Stamps
+from startrack.centroid.stamps import (
+    PIXEL_VAR,
+    RESULT_FIELDS,
+    MethodResult,
+    Stamps,
+    concat_fields,
+)
 
 __all__ = [
+    "ResidualRound",
     "append_candidates",
     "close_pairs",
     "deblend_neighbours",
     "residual_candidates",
+    "residual_detections",
+    "residual_round",
     "undo_dropped",
 ]
 
@@ -53,38 +65,24 @@ def _clip(a: NDArray, lo: int, hi: int) -> NDArray:
 
 
 def close_pairs(
-    stamps: Stamps,
-    psf_sigma_px: float,
-    *,
-    known: NDArray[np.int64] | None = None,
-    n_known: int = 0,
+    stamps: Stamps, psf_sigma_px: float, *, added: Stamps | None = None
 ) -> NDArray[np.int64]:
     """Pairs ``(i, j)``, shape (K, 2), of stamps whose centres are close enough for
     one star's model to reach into the other's stamp (``half + 3 s_e``), sorted.
 
-    ``known``: the pairs of the first ``n_known`` stamps, when already known
-    (stamps appended since: only their pairs are searched).
+    ``added``: stamps appended to ``stamps`` (numbered from ``len(stamps)`` on).
     """
     reach = stamps.half_px + 3.0 * math.sqrt(psf_sigma_px**2 + PIXEL_VAR)
-    x = np.asarray(stamps.x_px, dtype=np.float64)
-    y = np.asarray(stamps.y_px, dtype=np.float64)
-    if known is None:
-        order = np.argsort(x, kind="stable")
-        out = np.empty((4 * x.size, 2), np.int64)
-        n = pairs_within(x, y, order, reach, out)
-        if n > out.shape[0]:
-            out = np.empty((n, 2), np.int64)
-            pairs_within(x, y, order, reach, out)
-    else:
-        out = np.empty((4 * (x.size - n_known), 2), np.int64)
-        n = pairs_with_later(x, y, n_known, reach, out)
-        if n > out.shape[0]:
-            out = np.empty((n, 2), np.int64)
-            pairs_with_later(x, y, n_known, reach, out)
-        out = np.concatenate([known, out[:n]])
-        n = out.shape[0]
-    out = out[:n]
-    return out[np.lexsort((out[:, 1], out[:, 0]))]
+    x, y = np.asarray(stamps.x_px), np.asarray(stamps.y_px)
+    if added is not None:
+        x = np.concatenate([x, added.x_px])
+        y = np.concatenate([y, added.y_px])
+    out = np.empty((4 * x.size, 2), np.int64)
+    n = pairs_within(x, y, reach, out)
+    if n > out.shape[0]:
+        out = np.empty((n, 2), np.int64)
+        pairs_within(x, y, reach, out)
+    return out[:n]
 
 
 def _merge(out: MethodResult, targets: NDArray, again: MethodResult) -> MethodResult:
@@ -108,6 +106,7 @@ def deblend_neighbours(
     n_pass: int = 3,
     fresh: NDArray[np.bool_] | None = None,
     pairs: NDArray[np.int64] | None = None,
+    measured_outside: int = 0,
 ) -> MethodResult:
     """Re-measure stars with neighbours after subtracting the neighbours' PSF models.
 
@@ -125,6 +124,10 @@ def deblend_neighbours(
         with one of them are deblended again, and they start unsubtracted.
     pairs : ndarray, shape (K, 2), optional
         :func:`close_pairs` of ``stamps`` when already known.
+    measured_outside : int
+        Measured stars of the frame left out of ``stamps`` (a second round
+        restricted to the stars it can change, :class:`ResidualRound`): they
+        count toward the two measured stars the deblending needs.
 
     Returns
     -------
@@ -139,7 +142,8 @@ def deblend_neighbours(
     # neighbours in the first pass.
     unsure = np.empty(n, dtype=bool)
     xi, yi = stamps.x_px, stamps.y_px
-    if measured_and_unsure(xi, yi, res.dx_px, res.dy_px, res.flux_adu, is_new, unsure) < 2:
+    n_ok = measured_and_unsure(xi, yi, res.dx_px, res.dy_px, res.flux_adu, is_new, unsure)
+    if n_ok + measured_outside < 2:
         return res
     if pairs is None:
         pairs = close_pairs(stamps, psf_sigma_px)
@@ -190,8 +194,8 @@ def _deblend_bare(res, stamps, config, a, b, targets, unsure, n_pass) -> MethodR
     bare_passes(
         stamps.data,
         stamps.valid,
-        stamps.x_px.astype(np.float64),
-        stamps.y_px.astype(np.float64),
+        stamps.x_px,
+        stamps.y_px,
         stamps.noise_adu**2,
         float(config.psf_sigma_px),
         float(config.gain_e_per_adu),
@@ -281,8 +285,8 @@ def residual_candidates(
         stamps.valid,
         stamps.saturated,
         stamps.noise_adu,
-        stamps.x_px.astype(np.float64),
-        stamps.y_px.astype(np.float64),
+        stamps.x_px,
+        stamps.y_px,
         res.dx_px,
         res.dy_px,
         res.flux_adu,
@@ -293,39 +297,32 @@ def residual_candidates(
         max(float(threshold_sigma), 0.0),
         peaks,
     )
-    zmax, k = peaks[0], peaks[1].astype(np.int64)
-    hit = np.flatnonzero(zmax > threshold_sigma)
-    if hit.size == 0:
-        return empty
-    iy, ix = np.divmod(k[hit], stamps.data.shape[2] - 2)
-    nx = stamps.x_px[hit] + ix + 1 - h
-    ny = stamps.y_px[hit] + iy + 1 - h
     # Not on a stamp's own centre pixel: a star measured more than 1.5 px
     # from its detection pixel leaves a residual there, and a candidate there
     # would get the same stamp, be measured to the same star and duplicate it.
     rows, cols = stamps._image_shape
-    key = _clip(ny, 1, rows - 2) * cols + _clip(nx, 1, cols - 2)  # as appended
-    # Looked up in the sorted stamp keys (np.isin costs some 0.15 ms on these
-    # keys; a comparison with every stamp grows as hits x stamps).
-    centres = np.sort(stamps.y_px * cols + stamps.x_px)
-    at = np.minimum(np.searchsorted(centres, key), centres.size - 1)
-    free = centres[at] != key
-    hit, nx, ny = hit[free], nx[free], ny[free]
-    if hit.size == 0:
+    found = np.empty((3, len(stamps)), np.int64)
+    z = np.empty(len(stamps))
+    n = off_centre_peaks(
+        peaks, float(threshold_sigma), stamps.x_px, stamps.y_px, h, pairs, rows, cols, found, z
+    )
+    if n == 0:
         return empty
+    hit, nx, ny = found[0, :n], found[1, :n], found[2, :n]
     # Drop duplicates (found from two stamps) and anything near a known star.
-    order = np.argsort(-zmax[hit])
-    x = stamps.x_px[ok] + res.dx_px[ok]
-    y = stamps.y_px[ok] + res.dy_px[ok]
-    keep = distinct_candidates(nx[order], ny[order], x, y)
+    order = np.argsort(-z[:n])
+    keep = distinct_candidates(
+        nx[order], ny[order], stamps.x_px, stamps.y_px, res.dx_px, res.dy_px, ok
+    )
     keep = order[keep]
-    return nx[keep].astype(np.int64), ny[keep].astype(np.int64), hit[keep]
+    return nx[keep], ny[keep], hit[keep]
 
 
-def append_candidates(
+def residual_detections(
     det: Detections, x_px: NDArray, y_px: NDArray, img: NDArray, bkg: Background, gain: float
 ) -> Detections:
-    """``det`` plus candidates at integer pixels (area 0, blended) with their sharpness."""
+    """Candidates at integer pixels (area 0, blended) with their sharpness, as
+    detections of ``det``'s frame (to be appended to it)."""
     h, w = img.shape
     xs = _clip(x_px, 1, w - 2)
     ys = _clip(y_px, 1, h - 2)
@@ -334,48 +331,126 @@ def append_candidates(
     r_axis, r_diag, r_noise, r_ring, ring_noise = neighbour_ratios(
         img, xs, ys, peak, level, noise, gain
     )
-    add = {
+    n = xs.size
+    fields = {
         "x_px": xs,
         "y_px": ys,
         "peak_adu": peak,
         "peak_x_px": xs,
         "peak_y_px": ys,
-        "filtered_snr": np.full(xs.size, np.nan),
-        "area_px": np.zeros(xs.size, dtype=np.int64),
-        "region": np.full(xs.size, -1, dtype=np.int64),
-        "blended": np.ones(xs.size, dtype=bool),
+        "filtered_snr": np.full(n, np.nan),
+        "area_px": np.zeros(n, dtype=np.int64),
+        "region": np.full(n, -1, dtype=np.int64),
+        "blended": np.ones(n, dtype=bool),
         "ratio_axis": r_axis,
         "ratio_diag": r_diag,
         "ratio_noise": r_noise,
         "ratio_ring": r_ring,
         "ring_noise": ring_noise,
     }
-    fields = {k: np.concatenate([getattr(det, k), v]) for k, v in add.items()}
     return Detections(
         **fields, filtered_background=det.filtered_background, n_regions=det.n_regions
     )
 
 
-def undo_dropped(
-    config: MethodConfig,
+def append_candidates(det: Detections, added: Detections, rows: NDArray) -> Detections:
+    """``det`` followed by the candidates ``rows`` (indices) of ``added``
+    (:func:`residual_detections`)."""
+    fields = concat_fields(det, added, _DETECTION_ARRAYS, other_rows=rows)
+    return Detections(
+        **fields, filtered_background=det.filtered_background, n_regions=det.n_regions
+    )
+
+
+@dataclass(frozen=True)
+class ResidualRound:
+    """The stars a round of residual candidates can change: the new ones and the
+    earlier stars paired with them (:func:`residual_round`).
+
+    The second round deblends only pairs with a new star (:func:`neighbour_pairs`),
+    so no other star gives or receives a model, and every star is measured on
+    its own stamp: deblending these stars alone (the pairs in their order)
+    gives the values of the whole frame's round, bit for bit.
+
+    Attributes
+    ----------
+    old : ndarray of int
+        The earlier stars paired with a new one (ascending indices).
+    stamps : Stamps
+        Their stamps, then the new stars'.
+    first : MethodResult
+        Their measurements before the round (the new stars' unsubtracted).
+    pairs : ndarray, shape (K, 2)
+        The close pairs with a new star, in indices of ``stamps`` (sorted).
+    fresh : ndarray of bool
+        The new stars (the last ones).
+    measured_outside : int
+        Measured earlier stars left out (see :func:`deblend_neighbours`).
+    """
+
+    old: NDArray[np.int64]
+    stamps: Stamps
+    first: MethodResult
+    pairs: NDArray[np.int64]
+    fresh: NDArray[np.bool_]
+    measured_outside: int
+
+    @property
+    def new(self) -> slice:
+        """The new stars' rows."""
+        return slice(self.old.size, None)
+
+    def result(self, res: MethodResult, local: MethodResult, kept: NDArray) -> MethodResult:
+        """The frame's result: ``res`` (the earlier stars) with the rows of
+        :attr:`old` from ``local`` (a result of :attr:`stamps`), then the new
+        stars ``kept`` (indices among the new stars) of ``local``."""
+        # One gather of ``res`` followed by ``local``: the earlier stars, those
+        # of :attr:`old` from ``local``, then the new stars kept.
+        n_old, k = res.dx_px.size, self.old.size
+        idx = np.concatenate([np.arange(n_old), n_old + k + kept])
+        idx[self.old] = n_old + np.arange(k)
+        return MethodResult(**concat_fields(res, local, RESULT_FIELDS, index=idx))
+
+
+def residual_round(
     stamps: Stamps,
-    first: MethodResult,
     res: MethodResult,
-    fresh: NDArray[np.bool_],
-    drop: NDArray[np.bool_],
+    new_stamps: Stamps,
+    new_res: MethodResult,
     pairs: NDArray[np.int64],
-) -> tuple[MethodResult, NDArray[np.int64]]:
-    """The deblending without the dropped residual candidates.
+) -> ResidualRound:
+    """The :class:`ResidualRound` of the stars ``stamps`` (measured ``res``) and
+    the new ones ``new_stamps`` (``new_res``); ``pairs``: the :func:`close_pairs`
+    of all of them, the new stars numbered after the others."""
+    local = np.empty((pairs.shape[0], 2), np.int64)
+    old, n, outside = round_members(
+        pairs, len(stamps), stamps.x_px, stamps.y_px, res.dx_px, res.dy_px, res.flux_adu, local
+    )
+    return ResidualRound(
+        old=old,
+        stamps=stamps.concat(new_stamps, rows=old),
+        first=res.concat(new_res, rows=old),
+        pairs=local[:n],
+        fresh=np.arange(old.size + len(new_stamps)) >= old.size,
+        measured_outside=int(outside),
+    )
+
+
+def undo_dropped(
+    config: MethodConfig, rnd: ResidualRound, res: MethodResult, drop: NDArray[np.bool_]
+) -> MethodResult:
+    """The round ``rnd`` (its result ``res``) without the dropped residual candidates.
 
     The stars next to a dropped candidate were deblended against it (a
     spurious candidate in a bright star's core takes its flux and moves it):
     those without a kept new neighbour go back to their state before the
-    round (``first``); where a kept candidate is involved, the round is run
-    again without the dropped ones.  Returns the result (all stars) and the
-    pairs among the stars kept, re-indexed.
+    round (``rnd.first``); where a kept candidate is involved, the round is
+    run again without the dropped ones.  Returns the result of all of
+    ``rnd``'s stars (the dropped ones' rows unchanged).
     """
+    fresh, pairs = rnd.fresh, rnd.pairs
     i, j = pairs[:, 0], pairs[:, 1]
-    n = len(stamps)
+    n = len(rnd.stamps)
     hit = np.zeros(n, dtype=bool)
     hit[i[drop[j]]] = True
     hit[j[drop[i]]] = True
@@ -384,14 +459,16 @@ def undo_dropped(
     near_new[i[kept_new[j]]] = True
     near_new[j[kept_new[i]]] = True
     hit &= ~drop
-    keep = ~drop
-    index = np.cumsum(keep) - 1
-    both = keep[i] & keep[j]
-    kept_pairs = np.column_stack([index[i[both]], index[j[both]]]).astype(np.int64)
     if (hit & (near_new | fresh)).any():
+        keep = ~drop
         again = deblend_neighbours(
-            first.select(keep), stamps.select(keep), config, fresh=fresh[keep], pairs=kept_pairs
+            rnd.first.select(keep),
+            rnd.stamps.select(keep),
+            config,
+            fresh=fresh[keep],
+            pairs=kept_pairs(pairs, keep),
+            measured_outside=rnd.measured_outside,
         )
-        return _merge(res, np.flatnonzero(keep), again), kept_pairs
+        return _merge(res, np.flatnonzero(keep), again)
     restore = np.flatnonzero(hit)
-    return _merge(res, restore, first.select(restore)), kept_pairs
+    return _merge(res, restore, rnd.first.select(restore))

@@ -8,9 +8,8 @@
   filtered residual (stamp minus every model) away from the star itself;
 * :func:`neighbour_pairs` -- the close pairs whose models matter to each other;
 * :func:`quantile_linear` -- numpy's default (linear) quantile of a sample;
-* :func:`pairs_within` -- the stamps close enough to reach each other (a
-  sweep along x: a few hundred stars cost less than building a k-d tree);
-  :func:`pairs_with_later` those with a stamp added later;
+* :func:`pairs_within` -- the stamps close enough to reach each other (bins
+  along x: a few hundred stars cost less than building a k-d tree);
 * :func:`measured_and_unsure` -- the per-star tests that start the deblending.
 """
 
@@ -29,12 +28,14 @@ __all__ = [
     "CONVERGED_PX",
     "bare_passes",
     "distinct_candidates",
+    "kept_pairs",
     "measured_and_unsure",
     "neighbour_pairs",
-    "pairs_with_later",
+    "off_centre_peaks",
     "pairs_within",
     "quantile_linear",
     "residual_peaks",
+    "round_members",
     "subtract_models",
 ]
 
@@ -346,15 +347,72 @@ def bare_passes(
 
 
 @numba.njit(**_JIT)
-def distinct_candidates(nx, ny, known_x, known_y):  # pragma: no cover - compiled
+def off_centre_peaks(
+    peaks, threshold, x_img, y_img, half, pairs, rows, cols, out, z
+):  # pragma: no cover - compiled
+    """The residual peaks (``peaks`` of :func:`residual_peaks`, stamps of half-size
+    ``half`` centred on the integer pixels ``x_img, y_img``) above ``threshold``
+    and not on a stamp's centre pixel; returns how many.
+
+    Per such peak, in stamp order: ``out`` (3, N) the stamp, the image column
+    and row of the peak pixel; ``z`` its significance.  The pixel, clipped into
+    the inside of the ``rows x cols`` image as the candidate will be, lies
+    within ``(half - 1) sqrt 2`` of its stamp's centre, less than the reach of
+    :func:`pairs_within`: a stamp centred on it is that stamp or one of its
+    close ``pairs``.
+    """
+    n = x_img.size
+    # The close pairs of every stamp, both ways (by counting).
+    start = np.zeros(n + 1, np.int64)
+    for m in range(pairs.shape[0]):
+        start[pairs[m, 0] + 1] += 1
+        start[pairs[m, 1] + 1] += 1
+    for k in range(n):
+        start[k + 1] += start[k]
+    fill = start[:n].copy()
+    other = np.empty(start[n], np.int64)
+    for m in range(pairs.shape[0]):
+        i, j = pairs[m, 0], pairs[m, 1]
+        other[fill[i]] = j
+        fill[i] += 1
+        other[fill[j]] = i
+        fill[j] += 1
+    inner = 2 * half - 1  # the inside of a stamp: (S - 2)^2 pixels
+    c = 0
+    for k in range(n):
+        if not peaks[0, k] > threshold:
+            continue
+        flat = int(peaks[1, k])
+        nx = x_img[k] + flat % inner + 1 - half
+        ny = y_img[k] + flat // inner + 1 - half
+        kx = min(max(nx, 1), cols - 2)
+        ky = min(max(ny, 1), rows - 2)
+        free = not (x_img[k] == kx and y_img[k] == ky)
+        for q in range(start[k], start[k + 1]):
+            o = other[q]
+            if x_img[o] == kx and y_img[o] == ky:
+                free = False
+                break
+        if free:
+            out[0, c], out[1, c], out[2, c] = k, nx, ny
+            z[c] = peaks[0, k]
+            c += 1
+    return c
+
+
+@numba.njit(**_JIT)
+def distinct_candidates(nx, ny, x_img, y_img, dx, dy, ok):  # pragma: no cover - compiled
     """Indices of the candidates (integer pixels, most significant first) kept:
-    none within 1.5 px of a known star, none within 1 px (each axis) of a kept one."""
+    none within 1.5 px of a measured star (``ok``: at ``x_img + dx, y_img + dy``),
+    none within 1 px (each axis) of a kept one."""
     keep = np.empty(nx.size, np.int64)
     n_keep = 0
     for j in range(nx.size):
         near = False
-        for m in range(known_x.size):
-            if (nx[j] - known_x[m]) ** 2 + (ny[j] - known_y[m]) ** 2 < 2.25:
+        for m in range(x_img.size):
+            if not ok[m]:
+                continue
+            if (nx[j] - (x_img[m] + dx[m])) ** 2 + (ny[j] - (y_img[m] + dy[m])) ** 2 < 2.25:
                 near = True
                 break
         for t in range(n_keep):
@@ -369,51 +427,115 @@ def distinct_candidates(nx, ny, known_x, known_y):  # pragma: no cover - compile
 
 
 @numba.njit(cache=True, nogil=True)
-def pairs_within(x, y, order, reach, out):  # pragma: no cover - compiled
-    """Pairs ``(i, j)``, ``i < j``, of points closer than ``reach`` (``d <= reach``).
+def pairs_within(x, y, reach, out):  # pragma: no cover - compiled
+    """Pairs ``(i, j)``, ``i < j``, of points closer than ``reach`` (``d <= reach``),
+    sorted by ``i`` then ``j``.
 
-    ``order``: the points sorted by ``x``; a sweep along x stops at the
-    first point farther in x alone.  Writes up to ``out.shape[0]`` pairs into
-    ``out`` and returns how many there are (call again with room for all).
+    The points are binned along x in bins wider than ``reach`` (a few hundred
+    stars cost less than a k-d tree or a sort), and each point is compared
+    with the later points of its bin and the two next to it.  Writes up to
+    ``out.shape[0]`` pairs into ``out`` and returns how many there are (call
+    again with room for all).
     """
+    n = x.size
+    if n == 0:
+        return 0
     r2 = reach * reach
-    n = order.size
+    lo = x.min()
+    width = reach + 1.0  # a margin over the rounding of the bin positions
+    n_bins = int((x.max() - lo) / width) + 1
+    b = np.empty(n, np.int64)
+    start = np.zeros(n_bins + 2, np.int64)
+    for i in range(n):
+        b[i] = int((x[i] - lo) / width)
+        start[b[i] + 2] += 1
+    for k in range(n_bins):
+        start[k + 2] += start[k + 1]
+    members = np.empty(n, np.int64)  # by bin, ascending within a bin
+    for i in range(n):
+        members[start[b[i] + 1]] = i
+        start[b[i] + 1] += 1
+    # start[k] is now where bin k begins, start[k + 1] where it ends.
+    near = np.empty(n, np.int64)
     k = 0
-    for p in range(n):
-        i = order[p]
-        for q in range(p + 1, n):
-            j = order[q]
-            dx = x[j] - x[i]
-            if dx > reach:
-                break
-            dy = y[j] - y[i]
-            if dx * dx + dy * dy <= r2:
-                if k < out.shape[0]:
-                    out[k, 0], out[k, 1] = min(i, j), max(i, j)
-                k += 1
+    for i in range(n):
+        m = 0
+        for bb in range(max(b[i] - 1, 0), min(b[i] + 2, n_bins)):
+            for q in range(start[bb], start[bb + 1]):
+                j = members[q]
+                if j <= i:
+                    continue
+                dx = float(x[j] - x[i])
+                dy = float(y[j] - y[i])
+                if dx * dx + dy * dy <= r2:
+                    # Insertion into the sorted neighbours of i.
+                    p = m
+                    while p > 0 and near[p - 1] > j:
+                        near[p] = near[p - 1]
+                        p -= 1
+                    near[p] = j
+                    m += 1
+        for p in range(m):
+            if k < out.shape[0]:
+                out[k, 0], out[k, 1] = i, near[p]
+            k += 1
     return k
 
 
 @numba.njit(cache=True, nogil=True)
-def pairs_with_later(x, y, first, reach, out):  # pragma: no cover - compiled
-    """The pairs ``(i, j)``, ``i < j``, ``j >= first``, of points closer than ``reach``
-    (``d <= reach``, the test of :func:`pairs_within`: the squares of the
-    differences are the same either way round), ``j`` then ``i`` ascending.
+def round_members(pairs, n_old, x_img, y_img, dx, dy, flux, local):  # pragma: no cover
+    """The stars of a residual round (new stars numbered from ``n_old`` on in the
+    sorted close ``pairs``): returns ``(old, n, outside)``.
 
-    Writes up to ``out.shape[0]`` pairs into ``out`` and returns how many
-    there are (call again with room for all).
+    ``old``: the earlier stars paired with a new one (ascending); ``local[:n]``
+    the pairs with a new star, re-numbered as those stars followed by the new
+    ones (the order kept); ``outside``: how many of the other earlier stars
+    are measured (the test of :func:`measured_and_unsure`).
     """
-    r2 = reach * reach
+    member = np.zeros(n_old, np.bool_)
+    for m in range(pairs.shape[0]):
+        if pairs[m, 1] >= n_old and pairs[m, 0] < n_old:
+            member[pairs[m, 0]] = True
+    rank = np.empty(n_old, np.int64)
     k = 0
-    for j in range(first, x.size):
-        for i in range(j):
-            dx = x[j] - x[i]
-            dy = y[j] - y[i]
-            if dx * dx + dy * dy <= r2:
-                if k < out.shape[0]:
-                    out[k, 0], out[k, 1] = i, j
-                k += 1
-    return k
+    outside = 0
+    for i in range(n_old):
+        rank[i] = k
+        if member[i]:
+            k += 1
+        elif math.isfinite(x_img[i] + dx[i]) and math.isfinite(y_img[i] + dy[i]):
+            outside += flux[i] > 0
+    old = np.empty(k, np.int64)
+    for i in range(n_old):
+        if member[i]:
+            old[rank[i]] = i
+    n = 0
+    for m in range(pairs.shape[0]):
+        i, j = pairs[m, 0], pairs[m, 1]
+        if j >= n_old:
+            local[n, 0] = rank[i] if i < n_old else i - n_old + k
+            local[n, 1] = j - n_old + k
+            n += 1
+    return old, n, outside
+
+
+@numba.njit(cache=True, nogil=True)
+def kept_pairs(pairs, keep):  # pragma: no cover - compiled
+    """The ``pairs`` (K, 2) of stars both in ``keep`` (a mask), re-numbered among
+    the stars kept (the order kept)."""
+    index = np.empty(keep.size, np.int64)
+    c = 0
+    for i in range(keep.size):
+        index[i] = c
+        c += keep[i]
+    out = np.empty((pairs.shape[0], 2), np.int64)
+    n = 0
+    for m in range(pairs.shape[0]):
+        i, j = pairs[m, 0], pairs[m, 1]
+        if keep[i] and keep[j]:
+            out[n, 0], out[n, 1] = index[i], index[j]
+            n += 1
+    return out[:n]
 
 
 @numba.njit(cache=True, nogil=True)

@@ -26,6 +26,7 @@ __all__ = [
     "RESULT_FIELDS",
     "MethodResult",
     "Stamps",
+    "concat_fields",
     "extract_stamps",
     "finish_result",
     "per_star",
@@ -54,6 +55,22 @@ def _select_fields(obj, names: tuple[str, ...], keep, changes: dict) -> dict:
             idx = np.flatnonzero(keep)
         out = {name: getattr(obj, name).take(idx, axis=0) for name in names if name not in changes}
     out.update(changes)
+    return out
+
+
+def concat_fields(
+    first, second, names: tuple[str, ...], rows=None, other_rows=None, *, index=None
+) -> dict:
+    """The array fields ``names`` of two dataclasses, ``first``'s rows then ``second``'s
+    (only the rows ``rows``, ``other_rows`` of them when given: indices); ``index``:
+    the rows (indices) of that concatenation to keep."""
+    out = {}
+    for name in names:
+        a, b = getattr(first, name), getattr(second, name)
+        a = a if rows is None else a.take(rows, axis=0)
+        b = b if other_rows is None else b.take(other_rows, axis=0)
+        both = np.concatenate([a, b])
+        out[name] = both if index is None else both.take(index, axis=0)
     return out
 
 
@@ -118,12 +135,10 @@ class Stamps:
         fields = {"half_px": self.half_px, "_image_shape": self._image_shape}
         return Stamps(**fields, **_select_fields(self, _STAMP_ARRAYS, keep, changes))
 
-    def concat(self, other: Stamps) -> Stamps:
-        """These stamps followed by ``other``'s (same size and image)."""
-        fields = {
-            name: np.concatenate([getattr(self, name), getattr(other, name)])
-            for name in _STAMP_ARRAYS
-        }
+    def concat(self, other: Stamps, *, rows=None, other_rows=None) -> Stamps:
+        """These stamps followed by ``other``'s (same size and image); ``rows``,
+        ``other_rows``: only those (indices) of each."""
+        fields = concat_fields(self, other, _STAMP_ARRAYS, rows, other_rows)
         return Stamps(**fields, half_px=self.half_px, _image_shape=self._image_shape)
 
 
@@ -163,14 +178,10 @@ class MethodResult:
         """The stars ``keep`` (boolean mask or indices); ``changes`` replace fields as given."""
         return MethodResult(**_select_fields(self, RESULT_FIELDS, keep, changes))
 
-    def concat(self, other: MethodResult) -> MethodResult:
-        """This result followed by ``other``'s stars."""
-        return MethodResult(
-            **{
-                name: np.concatenate([getattr(self, name), getattr(other, name)])
-                for name in RESULT_FIELDS
-            }
-        )
+    def concat(self, other: MethodResult, *, rows=None, other_rows=None) -> MethodResult:
+        """This result followed by ``other``'s stars; ``rows``, ``other_rows``: only
+        those (indices) of each."""
+        return MethodResult(**concat_fields(self, other, RESULT_FIELDS, rows, other_rows))
 
 
 #: The per-star fields of :class:`MethodResult`, in order.
