@@ -188,6 +188,6 @@ def test_residual_round_restricted_to_its_stars(render_frames, monkeypatch):
         pairs=rnd.pairs,
         measured_outside=rnd.measured_outside,
     )
-    got = rnd.result(res, local, np.arange(n_new))
+    got = rnd.result(res, local, np.arange(n_new), np.zeros(0, np.int64))
     for name in RESULT_FIELDS:
         np.testing.assert_array_equal(getattr(got, name), getattr(whole, name), err_msg=name)

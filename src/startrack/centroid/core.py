@@ -337,9 +337,10 @@ def _add_residual_stars(
     )
     drop = sharp | ~significant
     kept = np.flatnonzero(~drop)
+    back = np.zeros(0, dtype=np.int64)  # stars back to their state before the round
     if kept.size < n_new:
         drop_all = np.concatenate([np.zeros(rnd.old.size, dtype=bool), drop])
-        local = undo_dropped(config, rnd, local, drop_all)
+        local, back = undo_dropped(config, rnd, local, drop_all)
         all_pairs = kept_pairs(all_pairs, np.concatenate([np.ones(len(stamps), bool), ~drop]))
     extra = np.concatenate([cand.extra_flags, np.full(kept.size, FLAG_BLENDED, dtype=np.int64)])
     extra[parents] |= FLAG_BLENDED
@@ -348,7 +349,7 @@ def _add_residual_stars(
         extra,
         np.concatenate([cand.mask_peak, np.zeros(kept.size, dtype=bool)]),
     )
-    res = rnd.result(res, local, kept)
+    res = rnd.result(res, local, kept, back)
     return cand, stamps.concat(new_stamps, other_rows=kept), res, int(kept.size), all_pairs
 
 

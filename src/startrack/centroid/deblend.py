@@ -9,7 +9,11 @@ Two steps of :func:`~startrack.centroid.core.find_stars`:
   neighbours.
 * :func:`residual_candidates` -- faint neighbours hidden in bright stars'
   wings: significant peaks of the residual (stamps minus the PSF models of
-  all measured stars); :func:`append_candidates` adds them to the detections.
+  all measured stars); :func:`residual_detections` makes them candidates,
+  :func:`residual_round` the part of the frame a second deblending round
+  can change (they and their close pairs, :class:`ResidualRound`),
+  :func:`undo_dropped` takes back what the candidates dropped did, and
+  :func:`append_candidates` adds the kept ones to the detections.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from startrack.centroid.deblend_kernels import (
     CONVERGED_PX,
     bare_passes,
     distinct_candidates,
+    dropped_neighbours,
     kept_pairs,
     measured_and_unsure,
     neighbour_pairs,
@@ -400,16 +405,27 @@ class ResidualRound:
         """The new stars' rows."""
         return slice(self.old.size, None)
 
-    def result(self, res: MethodResult, local: MethodResult, kept: NDArray) -> MethodResult:
+    def result(
+        self, res: MethodResult, local: MethodResult, kept: NDArray, back: NDArray
+    ) -> MethodResult:
         """The frame's result: ``res`` (the earlier stars) with the rows of
         :attr:`old` from ``local`` (a result of :attr:`stamps`), then the new
-        stars ``kept`` (indices among the new stars) of ``local``."""
-        # One gather of ``res`` followed by ``local``: the earlier stars, those
-        # of :attr:`old` from ``local``, then the new stars kept.
-        n_old, k = res.dx_px.size, self.old.size
-        idx = np.concatenate([np.arange(n_old), n_old + k + kept])
-        idx[self.old] = n_old + np.arange(k)
-        return MethodResult(**concat_fields(res, local, RESULT_FIELDS, index=idx))
+        stars ``kept`` (indices among the new stars) of ``local``; the rows
+        ``back`` (of :attr:`stamps`) from :attr:`first` instead (see
+        :func:`undo_dropped`)."""
+        # One gather of ``res``, ``local`` and ``first`` one after the other.
+        n_old, k, n = res.dx_px.size, self.old.size, local.dx_px.size
+        src = n_old + np.arange(n)
+        src[back] += n
+        idx = np.concatenate([np.arange(n_old), src[k + kept]])
+        idx[self.old] = src[:k]
+        parts = (res, local, self.first)
+        return MethodResult(
+            **{
+                name: np.concatenate([getattr(p, name) for p in parts]).take(idx)
+                for name in RESULT_FIELDS
+            }
+        )
 
 
 def residual_round(
@@ -438,37 +454,30 @@ def residual_round(
 
 def undo_dropped(
     config: MethodConfig, rnd: ResidualRound, res: MethodResult, drop: NDArray[np.bool_]
-) -> MethodResult:
+) -> tuple[MethodResult, NDArray[np.int64]]:
     """The round ``rnd`` (its result ``res``) without the dropped residual candidates.
 
     The stars next to a dropped candidate were deblended against it (a
     spurious candidate in a bright star's core takes its flux and moves it):
     those without a kept new neighbour go back to their state before the
-    round (``rnd.first``); where a kept candidate is involved, the round is
-    run again without the dropped ones.  Returns the result of all of
-    ``rnd``'s stars (the dropped ones' rows unchanged).
+    round (``rnd.first``, where it has a position or ``res`` has none);
+    where a kept candidate is involved, the round is run again without the
+    dropped ones.  Returns the result of all of ``rnd``'s stars (the
+    dropped ones' rows unchanged) and the rows that go back (for
+    :meth:`ResidualRound.result`).
     """
-    fresh, pairs = rnd.fresh, rnd.pairs
-    i, j = pairs[:, 0], pairs[:, 1]
-    n = len(rnd.stamps)
-    hit = np.zeros(n, dtype=bool)
-    hit[i[drop[j]]] = True
-    hit[j[drop[i]]] = True
-    kept_new = fresh & ~drop
-    near_new = np.zeros(n, dtype=bool)
-    near_new[i[kept_new[j]]] = True
-    near_new[j[kept_new[i]]] = True
-    hit &= ~drop
-    if (hit & (near_new | fresh)).any():
+    hit = np.empty(len(rnd.stamps), dtype=bool)
+    if dropped_neighbours(rnd.pairs, rnd.fresh, drop, hit):
         keep = ~drop
         again = deblend_neighbours(
             rnd.first.select(keep),
             rnd.stamps.select(keep),
             config,
-            fresh=fresh[keep],
-            pairs=kept_pairs(pairs, keep),
+            fresh=rnd.fresh[keep],
+            pairs=kept_pairs(rnd.pairs, keep),
             measured_outside=rnd.measured_outside,
         )
-        return _merge(res, np.flatnonzero(keep), again)
+        return _merge(res, np.flatnonzero(keep), again), np.zeros(0, np.int64)
     restore = np.flatnonzero(hit)
-    return _merge(res, restore, rnd.first.select(restore))
+    back = np.isfinite(rnd.first.dx_px[restore]) | ~np.isfinite(res.dx_px[restore])
+    return res, restore[back]

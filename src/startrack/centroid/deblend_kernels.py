@@ -28,6 +28,7 @@ __all__ = [
     "CONVERGED_PX",
     "bare_passes",
     "distinct_candidates",
+    "dropped_neighbours",
     "kept_pairs",
     "measured_and_unsure",
     "neighbour_pairs",
@@ -113,6 +114,26 @@ def _any(mask):  # pragma: no cover - compiled
 
 
 @numba.njit(**_JIT)
+def _partners(pairs, n):  # pragma: no cover - compiled
+    """The close pairs (K, 2) of each of ``n`` stars: ``other[start[k]:start[k + 1]]``,
+    those where ``k`` is first, then those where it is second (each in pair order)."""
+    start = np.zeros(n + 1, np.int64)
+    for m in range(pairs.shape[0]):
+        start[pairs[m, 0] + 1] += 1
+        start[pairs[m, 1] + 1] += 1
+    for k in range(n):
+        start[k + 1] += start[k]
+    fill = start[:n].copy()
+    other = np.empty(start[n], np.int64)
+    for side in range(2):
+        for m in range(pairs.shape[0]):
+            i, j = pairs[m, side], pairs[m, 1 - side]
+            other[fill[i]] = j
+            fill[i] += 1
+    return start, other
+
+
+@numba.njit(**_JIT)
 def residual_peaks(
     data, valid, saturated, noise, x_img, y_img, dx, dy, flux, width, psf, pairs, gain, z_min, out
 ):  # pragma: no cover - compiled
@@ -136,26 +157,18 @@ def residual_peaks(
     edges = np.arange(-h, h + 2).astype(np.float64) - 0.5
     ex = np.empty(s)
     ey = np.empty(s)
-    model = np.zeros((n, s, s))
     ok = np.empty(n, np.bool_)
     for k in range(n):
         ok[k] = math.isfinite(x_img[k] + dx[k]) and math.isfinite(y_img[k] + dy[k])
         ok[k] = ok[k] and flux[k] > 0
-    # A star's own model first, then the pairs one way, then the other.
-    for side in range(-1, 2):
-        for m in range(n if side < 0 else pairs.shape[0]):
-            i, j = (m, m) if side < 0 else (pairs[m, side], pairs[m, 1 - side])
-            if not ok[j]:
-                continue
-            w = width[j] if math.isfinite(width[j]) and width[j] > 0.3 else psf
-            cx = (x_img[j] + dx[j]) - x_img[i]
-            cy = (y_img[j] + dy[j]) - y_img[i]
-            _add_model_everywhere(model[i], edges, cx, cy, flux[j], w, ex, ey)
-    # Per stamp: the residual, and the squared offsets from the star once per
-    # column.  The binomial sum of the residual is taken only at the pixels
-    # that can still be a peak (off the centre, valid), that of the model
-    # only where the residual's is above half of ``z_min``'s least value
-    # (``var >= n^2``): the peaks above ``z_min`` are the same bits.
+    start, other = _partners(pairs, n)
+    # Per stamp: the models (its own star's, then its pairs', in the order of
+    # :func:`_partners`), the residual, and the squared offsets from the star
+    # once per column.  The binomial sum of the residual is taken only at the
+    # pixels that can still be a peak (off the centre, valid), that of the
+    # model only where the residual's is above half of ``z_min``'s least
+    # value (``var >= n^2``): the peaks above ``z_min`` are the same bits.
+    mk = np.empty((s, s))
     resid = np.empty((s, s))
     ax = np.empty(s - 2)
     for k in range(n):
@@ -163,7 +176,16 @@ def residual_peaks(
         out[1, k] = -1.0
         if not ok[k] or _any(saturated[k]):
             continue
-        mk, vk, dk = model[k], valid[k], data[k]
+        mk[:] = 0.0
+        for q in range(start[k] - 1, start[k + 1]):
+            j = k if q < start[k] else other[q]
+            if not ok[j]:
+                continue
+            w = width[j] if math.isfinite(width[j]) and width[j] > 0.3 else psf
+            cx = (x_img[j] + dx[j]) - x_img[k]
+            cy = (y_img[j] + dy[j]) - y_img[k]
+            _add_model_everywhere(mk, edges, cx, cy, flux[j], w, ex, ey)
+        vk, dk = valid[k], data[k]
         for i in range(s):
             d_row, m_row, v_row, r_row = dk[i], mk[i], vk[i], resid[i]
             for j in range(s):
@@ -361,25 +383,10 @@ def off_centre_peaks(
     :func:`pairs_within`: a stamp centred on it is that stamp or one of its
     close ``pairs``.
     """
-    n = x_img.size
-    # The close pairs of every stamp, both ways (by counting).
-    start = np.zeros(n + 1, np.int64)
-    for m in range(pairs.shape[0]):
-        start[pairs[m, 0] + 1] += 1
-        start[pairs[m, 1] + 1] += 1
-    for k in range(n):
-        start[k + 1] += start[k]
-    fill = start[:n].copy()
-    other = np.empty(start[n], np.int64)
-    for m in range(pairs.shape[0]):
-        i, j = pairs[m, 0], pairs[m, 1]
-        other[fill[i]] = j
-        fill[i] += 1
-        other[fill[j]] = i
-        fill[j] += 1
+    start, other = _partners(pairs, x_img.size)
     inner = 2 * half - 1  # the inside of a stamp: (S - 2)^2 pixels
     c = 0
-    for k in range(n):
+    for k in range(x_img.size):
         if not peaks[0, k] > threshold:
             continue
         flat = int(peaks[1, k])
@@ -517,6 +524,26 @@ def round_members(pairs, n_old, x_img, y_img, dx, dy, flux, local):  # pragma: n
             local[n, 1] = j - n_old + k
             n += 1
     return old, n, outside
+
+
+@numba.njit(cache=True, nogil=True)
+def dropped_neighbours(pairs, fresh, drop, hit):  # pragma: no cover - compiled
+    """``hit``: the stars not in ``drop`` with a close pair (``pairs``) in it; returns
+    whether one of them is ``fresh`` or paired with a kept fresh star."""
+    n = fresh.size
+    near_new = np.zeros(n, np.bool_)
+    hit[:] = False
+    for m in range(pairs.shape[0]):
+        i, j = pairs[m, 0], pairs[m, 1]
+        hit[i] |= drop[j]
+        hit[j] |= drop[i]
+        near_new[i] |= fresh[j] and not drop[j]
+        near_new[j] |= fresh[i] and not drop[i]
+    again = False
+    for k in range(n):
+        hit[k] = hit[k] and not drop[k]
+        again |= hit[k] and (near_new[k] or fresh[k])
+    return again
 
 
 @numba.njit(cache=True, nogil=True)

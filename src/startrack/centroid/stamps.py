@@ -58,19 +58,15 @@ def _select_fields(obj, names: tuple[str, ...], keep, changes: dict) -> dict:
     return out
 
 
-def concat_fields(
-    first, second, names: tuple[str, ...], rows=None, other_rows=None, *, index=None
-) -> dict:
+def concat_fields(first, second, names: tuple[str, ...], rows=None, other_rows=None) -> dict:
     """The array fields ``names`` of two dataclasses, ``first``'s rows then ``second``'s
-    (only the rows ``rows``, ``other_rows`` of them when given: indices); ``index``:
-    the rows (indices) of that concatenation to keep."""
+    (only the rows ``rows``, ``other_rows`` of them when given: indices)."""
     out = {}
     for name in names:
         a, b = getattr(first, name), getattr(second, name)
         a = a if rows is None else a.take(rows, axis=0)
         b = b if other_rows is None else b.take(other_rows, axis=0)
-        both = np.concatenate([a, b])
-        out[name] = both if index is None else both.take(index, axis=0)
+        out[name] = np.concatenate([a, b])
     return out
 
 
