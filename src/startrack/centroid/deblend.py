@@ -373,9 +373,11 @@ class ResidualRound:
     earlier stars paired with them (:func:`residual_round`).
 
     The second round deblends only pairs with a new star (:func:`neighbour_pairs`),
-    so no other star gives or receives a model, and every star is measured on
-    its own stamp: deblending these stars alone (the pairs in their order)
-    gives the values of the whole frame's round, bit for bit.
+    so no other star gives or receives a model, every star is measured on
+    its own stamp and the passes' convergence test sees the same targets:
+    deblending these stars alone (the pairs in their order, the measured
+    stars left out counted) gives the values of the whole frame's round,
+    bit for bit.
 
     Attributes
     ----------
