@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping, Sequence
+from functools import lru_cache
 from typing import Any, TypeVar
 
 import numpy as np
@@ -108,10 +109,14 @@ def _shared_table(columns: Mapping[str, Any]) -> Any:
         type(v) is np.ndarray and v.ndim == 1 and len(v) == len(values[0]) for v in values
     ):
         return None
+    state = _view_column_state(Column)
     cols = []
     for name, v in columns.items():
-        col = v.view(Column)
-        col.name = name  # the property (info.name would make the info object first)
+        if state is None or not v.flags.c_contiguous or v.dtype.hasobject:
+            col = v.view(Column)
+            col.name = name  # the property (info.name would make the info object first)
+        else:
+            col = _column_of(Column, v, state, name)
         cols.append(col)
     table = Table()
     try:
@@ -119,6 +124,40 @@ def _shared_table(columns: Mapping[str, Any]) -> Any:
     except TypeError:  # the private signature changed: the public constructor serves
         return None
     return table
+
+
+def _column_of(column_type: type, v: np.ndarray, state: dict[str, Any], name: str) -> Any:
+    """``v.view(column_type)`` named ``name``, with the attributes the view cast
+    and the name property would set (``state``) written directly.
+
+    The view cast runs astropy's ``__array_finalize__``, which sets six
+    attributes one by one through ``Column.__setattr__`` (~10 us a column, most
+    of a centroid table's cost); the explicit constructor skips it (astropy's
+    hook returns at once for it), and the state is copied in one update.
+    """
+    col = np.ndarray.__new__(column_type, v.shape, v.dtype, buffer=v)
+    col.__dict__.update(state)
+    col.__dict__.update(_name=name, indices=[])
+    return col
+
+
+@lru_cache(maxsize=2)
+def _view_column_state(column_type: type) -> dict[str, Any] | None:
+    """The attributes of a fresh view-cast Column (None unless they are the six
+    plain values :func:`_column_of` can copy: a future astropy's view casts serve)."""
+    probe = np.zeros(2)
+    ref = probe.view(column_type)
+    ref.name = "probe"
+    state = dict(ref.__dict__)
+    bare = np.ndarray.__new__(column_type, probe.shape, probe.dtype, buffer=probe)
+    plain = {"_parent_table": None, "indices": [], "_name": "probe"}
+    if bare.__dict__ or set(state) != {*plain, "_unit", "_format", "description"}:
+        return None
+    if any(state[k] != v for k, v in plain.items()) or any(
+        state[k] is not None for k in ("_unit", "_format", "description")
+    ):
+        return None
+    return state
 
 
 class LazyTable:

@@ -73,3 +73,26 @@ def test_shared_table_is_the_public_constructors_table():
         assert np.all(np.diff(t["x_px"]) >= 0)
         t["snr"] = np.ones(7)
         assert t.colnames[-1] == "snr"
+
+
+def test_shared_columns_carry_the_view_casts_state():
+    """The columns made without astropy's view-cast hook have the state a view cast
+    named through the property gives (the same attributes, values and data)."""
+    from astropy.table import Column
+
+    from startrack.columns import _view_column_state
+
+    cols = _truth(6)
+    cols["name"] = np.array(list("abcdef"))
+    assert _view_column_state(Column) is not None  # this astropy takes the fast path
+    fast = table_of_columns({k: v.copy() for k, v in cols.items()}, copy=False)
+    for name, v in cols.items():
+        ref = v.copy().view(Column)
+        ref.name = name
+        col = fast[name]
+        assert type(col) is Column and col.dtype == v.dtype and col.flags.writeable
+        state = {k: x for k, x in col.__dict__.items() if k != "_parent_table"}
+        assert state == {k: x for k, x in ref.__dict__.items() if k != "_parent_table"}
+        assert col.parent_table is fast and col.info.name == name
+        np.testing.assert_array_equal(col, v)
+    assert fast.pformat() == Table({k: v.copy() for k, v in cols.items()}).pformat()

@@ -20,6 +20,7 @@ the median filter) and costs ~0.5 ms on a 1024 x 1024 frame of integers.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -134,13 +135,27 @@ _HIST_LEVELS = 4096
 
 
 @numba.njit(cache=True, nogil=True)
-def _gather_box(flat, w, j, i, sy, sx, step, sample):  # pragma: no cover - compiled
+def _gather_box(flat, w, j, i, sy, sx, step, sample, pairs):  # pragma: no cover - compiled
     """Box ``(j, i)``'s sample of a C-contiguous image (flattened, ``w`` wide) into
-    ``sample``; returns its minimum and maximum."""
+    ``sample``; returns its minimum and maximum.
+
+    ``pairs``: the image as 32-bit words (16-bit pixels, step 2, little-endian;
+    else empty): each sample is the low half of a word, a unit stride that
+    vectorises (a stride of two 16-bit pixels does not: -40 %).
+    """
     lo = hi = flat[(j * sy * step) * w + i * sx * step]
+    t = sample.dtype.type
     for a in range(sy):
         base = ((j * sy + a) * step) * w + i * sx * step
         out = sample[a * sx : (a + 1) * sx]
+        if pairs.size:
+            src32 = pairs[base >> 1 : (base >> 1) + sx]
+            for b in range(sx):
+                x = t(src32[b])  # the low 16 bits: the even pixel
+                out[b] = x
+                lo = min(lo, x)
+                hi = max(hi, x)
+            continue
         if step <= 2:  # the default, and every pixel: a constant stride vectorises (-30 %)
             src = flat[base : base + step * sx]
             for b in range(sx):
@@ -166,7 +181,7 @@ def _level(x, lo, top):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no cover
+def _integer_box_stats(image, ny, nx, sy, sx, step, pairs, mean, std):  # pragma: no cover
     """:func:`_box_stats` of integer pixels (C-contiguous), from a histogram of each
     box's sample.
 
@@ -189,7 +204,7 @@ def _integer_box_stats(image, ny, nx, sy, sx, step, mean, std):  # pragma: no co
     sub = np.zeros((4, top + 1), np.int32)
     for j in range(ny):
         for i in range(nx):
-            lo_px, hi_px = _gather_box(flat, w, j, i, sy, sx, step, sample)
+            lo_px, hi_px = _gather_box(flat, w, j, i, sy, sx, step, sample, pairs)
             lo = np.int64(lo_px)
             hi = min(np.int64(hi_px) - lo, top)
             # Four interleaved histograms: background values fall in a few
@@ -335,6 +350,21 @@ def _median_filter(mesh: NDArray[np.float64], size: int) -> NDArray[np.float64]:
     return out
 
 
+def _pixel_pairs(image: NDArray, columns: int, step: int) -> NDArray:
+    """The image as 32-bit words for :func:`_gather_box` (empty where it does not apply:
+    not 16-bit pixels at step 2 on a little-endian machine, or the last sampled
+    pixel of a row the last of the row)."""
+    if image.dtype.itemsize != 2 or step != 2 or sys.byteorder != "little":
+        return np.empty(0, np.uint32)
+    if 2 * columns > image.shape[1]:
+        return np.empty(0, np.uint32)
+    flat = image.reshape(-1)
+    words = flat[: flat.size - flat.size % 2].view(
+        np.int32 if image.dtype.kind == "i" else np.uint32
+    )
+    return words
+
+
 def _box_stats(
     image: NDArray, ny: int, nx: int, by: int, bx: int, step: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -349,7 +379,10 @@ def _box_stats(
     mean = np.empty((ny, nx))
     std = np.empty((ny, nx))
     if np.issubdtype(image.dtype, np.integer):
-        _integer_box_stats(np.ascontiguousarray(image), ny, nx, sy, sx, step, mean, std)
+        image = np.ascontiguousarray(image)
+        _integer_box_stats(
+            image, ny, nx, sy, sx, step, _pixel_pairs(image, nx * sx, step), mean, std
+        )
         return mean, std
     sub = image[: ny * sy * step : step, : nx * sx * step : step]
     blocks = (sub.reshape(ny, sy, nx, sx).transpose(0, 2, 1, 3).reshape(ny, nx, sy * sx)).astype(

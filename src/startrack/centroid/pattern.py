@@ -55,12 +55,27 @@ class ReadoutPattern:
 @numba.njit(cache=True, nogil=True)
 def _mesh_along_columns(level, noise, cx0, cx1, tx, clip, levx, cutx):  # pragma: no cover
     """Each mesh row's level interpolated along the columns and the clip (the
-    nearest box's noise times ``clip``), in float64 and stored as float32."""
-    for j in range(level.shape[0]):
-        for c in range(tx.size):
-            t = tx[c]
-            levx[j, c] = (1.0 - t) * level[j, cx0[c]] + t * level[j, cx1[c]]
-            cutx[j, c] = clip * (noise[j, cx0[c]] if t < 0.5 else noise[j, cx1[c]])
+    nearest box's noise times ``clip``), in float64 and stored as float32.
+
+    Column by column in runs of one pair of boxes (``cx0``, ``cx1`` constant):
+    in a run the two boxes' values are constants and the loop vectorises.
+    """
+    w = tx.size
+    c = 0
+    while c < w:
+        i0, i1 = cx0[c], cx1[c]
+        e = c + 1
+        while e < w and cx0[e] == i0 and cx1[e] == i1:
+            e += 1
+        for j in range(level.shape[0]):
+            a, b = level[j, i0], level[j, i1]
+            na, nb = clip * noise[j, i0], clip * noise[j, i1]
+            lev, cut = levx[j], cutx[j]
+            for k in range(c, e):
+                t = tx[k]
+                lev[k] = (1.0 - t) * a + t * b
+                cut[k] = na if t < 0.5 else nb
+        c = e
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
