@@ -97,9 +97,11 @@ def _shared_table(columns: Mapping[str, Any]) -> Any:
     columns, as much as measuring its stars; it converts and verifies every
     column again. A view cast (``v.view(Column)``, the way astropy makes a
     column of an array) handed to the Table's own column installer costs a
-    fraction of that. That installer is private astropy API, so this is the one
-    place that uses it, for plain 1-D arrays only; without it (a future astropy)
-    the public constructor serves, and a test checks both give the same Table.
+    fraction of that, and a contiguous array's column made with the view cast's
+    attributes copied (:func:`_column_of`) a fraction of the view cast. That
+    installer is private astropy API, so this is the one place that uses it, for
+    plain 1-D arrays only; without it (a future astropy) the public constructor
+    serves, and tests check both give the same Table and columns.
     """
     from astropy.table import Column, Table
 

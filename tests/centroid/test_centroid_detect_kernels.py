@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from startrack.centroid.background import _box_stats
+from startrack.centroid.background import _box_stats, _integer_box_stats, _pixel_pairs
 from startrack.centroid.binomial import _binomial_stack
 from startrack.centroid.detect import _column_thresholds, _small_integers
 from startrack.centroid.detect_kernels import (
@@ -266,6 +266,33 @@ def test_integer_box_statistics_on_adversarial_frames(dtype):
             m_ref, s_ref = _reference_clipped(img[rows, cols].astype(np.float32))
             assert mean[j, i] == pytest.approx(m_ref, rel=1e-9, abs=1e-12)
             assert std[j, i] == pytest.approx(s_ref, rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [np.int16, np.uint16])
+def test_box_samples_read_as_word_halves_are_the_strided_samples(dtype):
+    """16-bit pixels at step 2 are read as the low halves of 32-bit words: the
+    statistics equal the strided gather's exactly (negative and full-range
+    values, odd sizes, a star), and a row whose last sample is its last pixel
+    keeps the strided gather."""
+    rng = np.random.default_rng(12)
+    info = np.iinfo(dtype)
+    for h, w, spread in ((130, 198, 30.0), (97, 161, 3000.0), (64, 64, 1e9)):
+        img = rng.normal(0.0 if info.min < 0 else 500.0, spread, size=(h, w))
+        img[20:25, 30:35] += 20000.0
+        img = np.clip(np.rint(img), info.min, info.max).astype(dtype)
+        box = 32
+        ny, nx = h // box, w // box
+        by, bx = h // ny, w // nx
+        sy, sx = -(-ny * by // 2) // ny, -(-nx * bx // 2) // nx
+        stats = []
+        for pairs in (_pixel_pairs(img, nx * sx, 2), np.empty(0, np.uint32)):
+            mean, std = np.empty((ny, nx)), np.empty((ny, nx))
+            _integer_box_stats(img, ny, nx, sy, sx, 2, pairs, mean, std)
+            stats.append((mean, std))
+        assert _pixel_pairs(img, nx * sx, 2).size  # the word path was taken
+        np.testing.assert_array_equal(stats[0][0], stats[1][0])
+        np.testing.assert_array_equal(stats[0][1], stats[1][1])
+    assert _pixel_pairs(np.zeros((4, 9), dtype), 5, 2).size == 0
 
 
 @pytest.mark.parametrize("max_area", [-1, 6])

@@ -351,18 +351,18 @@ def _median_filter(mesh: NDArray[np.float64], size: int) -> NDArray[np.float64]:
 
 
 def _pixel_pairs(image: NDArray, columns: int, step: int) -> NDArray:
-    """The image as 32-bit words for :func:`_gather_box` (empty where it does not apply:
-    not 16-bit pixels at step 2 on a little-endian machine, or the last sampled
-    pixel of a row the last of the row)."""
+    """The C-contiguous ``image`` as 32-bit words for :func:`_gather_box`, whose
+    boxes sample ``columns`` columns of every row; empty where that does not
+    apply: pixels not of 16 bits, a step other than 2, a big-endian machine,
+    or a row whose last sample is its last pixel (the word would run past it)."""
     if image.dtype.itemsize != 2 or step != 2 or sys.byteorder != "little":
         return np.empty(0, np.uint32)
     if 2 * columns > image.shape[1]:
         return np.empty(0, np.uint32)
     flat = image.reshape(-1)
-    words = flat[: flat.size - flat.size % 2].view(
+    return flat[: flat.size - flat.size % 2].view(
         np.int32 if image.dtype.kind == "i" else np.uint32
     )
-    return words
 
 
 def _box_stats(

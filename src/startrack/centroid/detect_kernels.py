@@ -165,6 +165,20 @@ def _find(parent, i):  # pragma: no cover - compiled
     return root
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _join(parent, ra, other):  # pragma: no cover - compiled
+    """The tree of root ``ra`` joined with node ``other - 1``'s (none if ``other``
+    is 0), under the smaller root; returns that root."""
+    if other == 0:
+        return ra
+    rb = _find(parent, other - 1)
+    if rb < ra:
+        parent[ra] = rb
+        return rb
+    parent[rb] = ra
+    return ra
+
+
 @numba.njit(cache=True, nogil=True)
 def label_regions(idx, h, w):  # pragma: no cover - compiled
     """Region label of each detected pixel (flat indices ``idx``) and the areas.
@@ -207,12 +221,16 @@ def label_regions(idx, h, w):  # pragma: no cover - compiled
             if r >> 1 != row:
                 break
             cx = ((idx[k] - r * w) >> 1) + 1
-            if cur[cx] == 0:
-                cell[m] = row * cw + cx - 1
-                parent[m] = m
-                m += 1
-                cur[cx] = m
-            pixel_node[k] = cur[cx] - 1
+            # A new cell or not is a coin toss: no branch; the next node's
+            # entries are written either way and kept only for a new cell
+            # (m <= k: within the arrays).
+            node = cur[cx]
+            cell[m] = row * cw + cx - 1
+            parent[m] = m
+            m += node == 0
+            node = node if node else m
+            cur[cx] = node
+            pixel_node[k] = node - 1
             k += 1
         if row != prev_row + 1:  # the previous row is not a neighbour: forget it
             for q in range(prev_first, prev_last):
@@ -220,29 +238,56 @@ def label_regions(idx, h, w):  # pragma: no cover - compiled
             prev_first = prev_last
         for q in range(first, m):
             cx = cell[q] - row * cw + 1
-            # West, and north-west, north, north-east: every adjacent pair once.
-            for other in (cur[cx - 1], prev[cx - 1], prev[cx], prev[cx + 1]):
-                if other == 0:
-                    continue
-                ra, rb = _find(parent, q), _find(parent, other - 1)
-                if ra != rb:
-                    parent[max(ra, rb)] = min(ra, rb)
+            # West, and north (whose own west and east neighbours are joined
+            # to it already), else north-west (unless joined through the west
+            # neighbour) and north-east.
+            west, north = cur[cx - 1], prev[cx]
+            ra = _join(parent, _find(parent, q), west)
+            if north:
+                _join(parent, ra, north)
+            else:
+                if west == 0:
+                    ra = _join(parent, ra, prev[cx - 1])
+                _join(parent, ra, prev[cx + 1])
         for q in range(prev_first, prev_last):
             prev[cell[q] - prev_row * cw + 1] = 0
         prev, cur = cur, prev
         prev_row, prev_first, prev_last = row, first, m
-    first_cell = np.full(m, np.iinfo(np.int64).max, np.int64)
+    # Every parent is at most its node (the smaller root wins, compression
+    # points at roots): one forward pass finds the roots.
     root = np.empty(m, np.int64)
+    first_cell = np.empty(m, np.int64)
+    n_roots = 0
     for q in range(m):
-        root[q] = _find(parent, q)
-        first_cell[root[q]] = min(first_cell[root[q]], cell[q])
-    roots = np.flatnonzero(root == np.arange(m))
-    order = roots[np.argsort(first_cell[roots])]
+        p = parent[q]
+        if p == q:
+            root[q] = q
+            first_cell[q] = cell[q]
+            n_roots += 1
+        else:
+            root[q] = root[p]
+            first_cell[root[q]] = min(first_cell[root[q]], cell[q])
+    order = np.empty(n_roots, np.int64)
+    keys = np.empty(n_roots, np.int64)
+    t = 0
+    for q in range(m):
+        if root[q] == q:
+            order[t], keys[t] = q, first_cell[q]
+            t += 1
+    # The roots in node order come row by row (a region's smallest node is in
+    # its first row): sorted by their first cell with few moves (insertion).
+    for t in range(1, n_roots):
+        kt, rt = keys[t], order[t]
+        p = t
+        while p > 0 and keys[p - 1] > kt:
+            keys[p], order[p] = keys[p - 1], order[p - 1]
+            p -= 1
+        keys[p], order[p] = kt, rt
     label_of_root = np.zeros(m, np.int64)
-    for i in range(order.size):
+    for i in range(n_roots):
         label_of_root[order[i]] = i + 1
     lab = np.empty(n, np.int64)
-    area = np.zeros(order.size + 1, np.int64)
+    area = np.zeros(n_roots + 1, np.int64)
     for k in range(n):
         lab[k] = label_of_root[root[pixel_node[k]]]
         area[lab[k]] += 1
