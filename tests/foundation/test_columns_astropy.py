@@ -7,6 +7,7 @@ frame's field state (columns stay columns until the Table is asked for).
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from astropy.table import Table
 
 from startrack.columns import table_of_columns
@@ -84,7 +85,8 @@ def test_shared_columns_carry_the_view_casts_state():
 
     cols = _truth(6)
     cols["name"] = np.array(list("abcdef"))
-    assert _view_column_state(Column) is not None  # this astropy takes the fast path
+    if _view_column_state(Column) is None:
+        pytest.skip("this astropy's view casts set other attributes: the view casts serve")
     fast = table_of_columns({k: v.copy() for k, v in cols.items()}, copy=False)
     for name, v in cols.items():
         ref = v.copy().view(Column)
