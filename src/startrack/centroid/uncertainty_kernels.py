@@ -65,6 +65,8 @@ _NOISE_ROWS = (14, 10, 11)
 _REFERENCE_SNR, _REFERENCE_MIN = 30.0, 5
 # Weighted moments saturate at the weight's own variance: cap the inversion.
 _MAX_MOMENT_FRACTION = 0.95
+# Band height of the sweep over the stars in :func:`nearest_medians` (px).
+_SWEEP_BAND_PX = 64.0
 # Robust standard deviation of a normal sample from its median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
 
@@ -254,6 +256,23 @@ def _farthest(best_d, best_p, k):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _sweep_order(x, y, good):  # pragma: no cover - compiled
+    """``good`` in bands of :data:`_SWEEP_BAND_PX` rows, along x and back (a
+    boustrophedon): consecutive stars are neighbours."""
+    lo, hi = np.inf, -np.inf
+    for g in good:
+        lo, hi = min(lo, x[g]), max(hi, x[g])
+    span = hi - lo + 1.0
+    key = np.empty(good.size)
+    for q in range(good.size):
+        g = good[q]
+        band = math.floor(y[g] / _SWEEP_BAND_PX)
+        along = x[g] - lo if band % 2 == 0 else hi - x[g]
+        key[q] = band * span + along
+    return good[np.argsort(key)]
+
+
+@numba.njit(cache=True, nogil=True)
 def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - compiled
     """``out[:, g]``: per row of ``values`` (finite), the median over the ``k``
     stars of ``idx`` nearest to each star ``g`` of ``good``.
@@ -263,28 +282,31 @@ def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - comp
     smallest ``(distance, position in idx)``; ``k <= idx.size``).  Every
     distance is computed (a few hundred stars: one vectorised loop per star),
     and the k nearest are kept unsorted, the farthest replaced when a nearer
-    one comes: few branches, most of them foreseeable (a sweep along x with
-    a sorted insertion mispredicts several per star met).
+    one comes.  The stars are visited in a sweep (:func:`_sweep_order`) and
+    each starts from its predecessor's set: nearly always close to its own,
+    so few references displace one (every displacement a mispredicted
+    branch); the set, and so the median, does not depend on the start.
     """
     m = idx.size
     xs, ys = x[idx], y[idx]
     d2 = np.empty(m)
     best_d = np.empty(k)
     best_i = np.empty(k, np.int64)
-    best_p = np.empty(k, np.int64)
+    best_p = np.arange(k)
     vals = np.empty(k)
-    for g in good:
+    for g in _sweep_order(x, y, good):
         xg, yg = x[g], y[g]
         for q in range(m):
-            d2[q] = (xg - xs[q]) ** 2 + (yg - ys[q]) ** 2
+            dist = (xg - xs[q]) ** 2 + (yg - ys[q]) ** 2
+            d2[q] = dist if dist < math.inf else math.inf
         for q in range(k):
-            best_d[q] = d2[q] if d2[q] < math.inf else math.inf
-            best_p[q] = q
+            best_d[q] = d2[best_p[q]]
+            d2[best_p[q]] = math.nan  # in the set: never compared again
         far = _farthest(best_d, best_p, k)
-        for q in range(k, m):
-            # A later star of equal distance never displaces an earlier one.
-            if d2[q] < best_d[far]:
-                best_d[far], best_p[far] = d2[q], q
+        for q in range(m):
+            d, f = d2[q], best_d[far]
+            if d < f or (d == f and q < best_p[far]):
+                best_d[far], best_p[far] = d, q
                 far = _farthest(best_d, best_p, k)
         for q in range(k):
             best_i[q] = idx[best_p[q]]
