@@ -370,25 +370,37 @@ def measure_into(
 _RESULT_ROWS = ("dx_px", "dy_px", "flux_adu", "width_px", "sigma_px", "sigma_x_px", "sigma_y_px")
 
 
+def _nan_rows(rows: int, n: int) -> NDArray[np.float64]:
+    """A (rows, n) array of NaN (``numpy.full`` costs twice as much, per call)."""
+    out = np.empty((rows, n))
+    out.fill(np.nan)
+    return out
+
+
 def _result(rows: NDArray, background: NDArray, flags: NDArray, n_iter: NDArray) -> MethodResult:
-    """A MethodResult of :func:`measure_into`'s arrays."""
-    fields = dict(zip(_RESULT_ROWS, rows, strict=True))
-    return MethodResult(**fields, background_adu=background, flags=flags, n_iter=n_iter)
+    """A MethodResult of :func:`measure_into`'s arrays (rows :data:`_RESULT_ROWS`)."""
+    dx, dy, flux, width, sigma, sigma_x, sigma_y = rows
+    return MethodResult(
+        dx_px=dx, dy_px=dy, flux_adu=flux, width_px=width, sigma_px=sigma,
+        sigma_x_px=sigma_x, sigma_y_px=sigma_y, background_adu=background,
+        flags=flags, n_iter=n_iter,
+    )  # fmt: skip
 
 
 def _measure_stamps(stamps, data, psf_sigma_px, gain_e_per_adu, start, settings, *into) -> None:
     """:func:`measure_into` of the stamps' arrays (``data`` for their pixels);
-    ``into``: its ``(stamp_of, merge, res, flags, n_iter)``."""
-    n = len(stamps)
+    ``into``: its ``(stamp_of, merge, res, flags, n_iter)``.  (A few microseconds
+    of argument conversions per call: it runs several times per frame.)"""
+    rows, cols = stamps._image_shape
     measure_into(
         np.ascontiguousarray(data, dtype=np.float64),
         np.ascontiguousarray(stamps.valid),
         np.ascontiguousarray(stamps.saturated),
         np.asarray(stamps.x_px, dtype=np.int64),
         np.asarray(stamps.y_px, dtype=np.int64),
-        tuple(int(v) for v in stamps._image_shape),
-        np.asarray(stamps.noise_adu, dtype=np.float64) ** 2,
-        per_star(psf_sigma_px, n),
+        (int(rows), int(cols)),
+        np.square(np.asarray(stamps.noise_adu, dtype=np.float64)),
+        per_star(psf_sigma_px, len(stamps)),
         float(gain_e_per_adu),
         start,
         settings,
@@ -406,11 +418,12 @@ def iwcog_positions(
     of iterative deblending, where only the neighbours' model positions matter.
     """
     n = len(stamps)
-    out = np.full((7, n), np.nan)
+    out = _nan_rows(7, n)
     settings = (int(max_iter), _TOL_PX, True, False, False)
+    flags, n_iter = np.zeros((2, n), np.int64)
     _measure_stamps(
-        stamps, stamps.data, psf_sigma_px, gain_e_per_adu, np.full((2, n), np.nan), settings,
-        np.arange(n), False, out, np.zeros(n, np.int64), np.zeros(n, np.int64),
+        stamps, stamps.data, psf_sigma_px, gain_e_per_adu, _nan_rows(2, n), settings,
+        np.arange(n), False, out, flags, n_iter,
     )  # fmt: skip
     dx, dy, flux = out[0], out[1], out[2]
     bad = ~np.isfinite(dx) | ~(flux > 0)
@@ -444,11 +457,10 @@ def measure_iwcog(
     fixed point under the variance model.
     """
     n = len(stamps)
-    res = np.full((7, n), np.nan)
-    flags = np.zeros(n, np.int64)
-    n_iter = np.zeros(n, np.int64)
+    res = _nan_rows(7, n)
+    flags, n_iter = np.zeros((2, n), np.int64)
     if n:
-        first = np.full((2, n), np.nan)
+        first = _nan_rows(2, n)
         if start is not None:
             # NaN in ``first`` means "from the central 3 x 3": a given start's
             # non-finite values become finite (numpy.nan_to_num) first.
@@ -472,7 +484,7 @@ def remeasure_iwcog(
     n = len(stamps)
     rows = np.vstack([getattr(res, name) for name in _RESULT_ROWS])
     flags, n_iter = res.flags.astype(np.int64), res.n_iter.astype(np.int64)
-    start = np.full((2, n), np.nan)
+    start = _nan_rows(2, n)
     settings = (_MAX_ITER, _TOL_PX, True, True, True)
     stamp_of = np.asarray(targets, dtype=np.int64)
     _measure_stamps(

@@ -183,8 +183,11 @@ _STAMP_ARRAYS = tuple(
 
 def per_star(value: NDArray | float, n: int) -> NDArray[np.float64]:
     """A scalar or per-star value as a float array of shape ``(n,)`` (a copy)."""
-    if np.ndim(value) == 0:
-        return np.full(n, float(value))  # a fifth of broadcast_to's cost
+    if isinstance(value, float | int) or np.ndim(value) == 0:
+        # A fifth of broadcast_to's cost (empty + fill: half of numpy.full's).
+        out = np.empty(n)
+        out.fill(float(value))
+        return out
     return np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
 
 

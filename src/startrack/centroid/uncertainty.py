@@ -190,20 +190,32 @@ def _terms_array(
 ) -> NDArray[np.float64]:
     """The per-star terms array (15, N) of :func:`star_terms`."""
     n = len(stamps)
-    data = np.array(stamps.data, dtype=np.float64)
-    x = stamps.x_px + res.dx_px
-    y = stamps.y_px + res.dy_px
+    data = np.ascontiguousarray(stamps.data, dtype=np.float64)
+    # Only the stamps with a neighbour are copied (into ``sub``, star k's at
+    # ``sub_of[k]``, -1 for none): a copy of every stamp is a fresh block of
+    # some hundred kB, paid again in page faults.
+    sub_of = np.full(n, -1)
+    sub = data[:0]
     if pairs is not None and pairs.size:
+        x = stamps.x_px + res.dx_px
+        y = stamps.y_px + res.dy_px
         a = np.concatenate([pairs[:, 0], pairs[:, 1]])
         b = np.concatenate([pairs[:, 1], pairs[:, 0]])
         use = np.isfinite(x[b]) & np.isfinite(y[b]) & (res.flux_adu[b] > 0)
         a, b = a[use], b[use]
+        sub_of[a] = 0
+        touched = np.flatnonzero(sub_of == 0)
+        sub_of[touched] = np.arange(touched.size)
+        sub = data[touched]
         cx, cy = stamps.x_px.astype(np.float64), stamps.y_px.astype(np.float64)
         width = np.full(a.size, config.psf_sigma_px)
-        subtract_models(data, a, stamps.valid, a, cx, cy, x[b], y[b], res.flux_adu[b], width)
+        flux = res.flux_adu[b]
+        subtract_models(sub, sub_of[a], stamps.valid, a, cx, cy, x[b], y[b], flux, width)
     out = np.empty((15, n))
     star_terms_kernel(
         data,
+        sub,
+        sub_of,
         np.ascontiguousarray(stamps.valid),
         np.ascontiguousarray(stamps.saturated),
         np.ascontiguousarray(stamps.noise_adu**2, dtype=np.float64),

@@ -192,10 +192,14 @@ def _one_star(
 
 @numba.njit(**_JIT)
 def star_terms_kernel(
-    data, valid, saturated, noise2, psf, gain, q2, dx, dy, flux, out
+    data, sub, sub_of, valid, saturated, noise2, psf, gain, q2, dx, dy, flux, out
 ):  # pragma: no cover
     """The terms of every star (rows :data:`TERM_ROWS`) into ``out`` (15, N);
-    NaN for a star without a finite position and a positive flux."""
+    NaN for a star without a finite position and a positive flux.
+
+    Star ``k``'s stamp is ``data[k]``, or ``sub[sub_of[k]]`` where ``sub_of[k]
+    >= 0`` (a version with its neighbours subtracted).
+    """
     n, s = data.shape[0], data.shape[1]
     h = s // 2
     u = np.arange(-h, h + 1).astype(np.float64)
@@ -209,7 +213,7 @@ def star_terms_kernel(
             out[:, k] = np.nan
             continue
         _one_star(
-            data[k],
+            data[k] if sub_of[k] < 0 else sub[sub_of[k]],
             valid[k],
             saturated[k],
             edges,
@@ -285,7 +289,8 @@ def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - comp
     one comes.  The stars are visited in a sweep (:func:`_sweep_order`) and
     each starts from its predecessor's set: nearly always close to its own,
     so few references displace one (every displacement a mispredicted
-    branch); the set, and so the median, does not depend on the start.
+    branch), and where none does, its medians are the predecessor's; the
+    set, and so the median, does not depend on the start.
     """
     m = idx.size
     xs, ys = x[idx], y[idx]
@@ -294,6 +299,7 @@ def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - comp
     best_i = np.empty(k, np.int64)
     best_p = np.arange(k)
     vals = np.empty(k)
+    prev = -1
     for g in _sweep_order(x, y, good):
         xg, yg = x[g], y[g]
         for q in range(m):
@@ -303,15 +309,22 @@ def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - comp
             best_d[q] = d2[best_p[q]]
             d2[best_p[q]] = math.nan  # in the set: never compared again
         far = _farthest(best_d, best_p, k)
+        same = prev >= 0
         for q in range(m):
             d, f = d2[q], best_d[far]
             if d < f or (d == f and q < best_p[far]):
                 best_d[far], best_p[far] = d, q
                 far = _farthest(best_d, best_p, k)
-        for q in range(k):
-            best_i[q] = idx[best_p[q]]
-        for row in range(values.shape[0]):
-            out[row, g] = _median_at(values[row], best_i, k, vals)
+                same = False
+        if same:  # the predecessor's set: its medians
+            for row in range(values.shape[0]):
+                out[row, g] = out[row, prev]
+        else:
+            for q in range(k):
+                best_i[q] = idx[best_p[q]]
+            for row in range(values.shape[0]):
+                out[row, g] = _median_at(values[row], best_i, k, vals)
+        prev = g
 
 
 @numba.njit(**_EXACT)
@@ -441,7 +454,7 @@ def combine_terms(
         sat = False
         for i in range(s):
             for j in range(s):
-                sat = sat or saturated[k, i, j]
+                sat |= saturated[k, i, j]  # no branch per pixel: it vectorises
         vx, vy = sigma_x[k] ** 2, sigma_y[k] ** 2
         if use_prnu:
             vx *= t[0, k] if math.isfinite(t[0, k]) else 1.0
