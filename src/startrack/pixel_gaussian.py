@@ -58,6 +58,10 @@ __all__ = [
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 _SQRT1_2 = math.sqrt(0.5)
+# The centroid iterations' profiles allocate nothing: compiled without numba's
+# reference counting, whose atomic increments of every array argument (one
+# call per profile, some fifteen profiles per star) cost more than the profile.
+_NO_NRT = {"cache": True, "nogil": True, "_nrt": False}
 
 
 # ------------------------------------------------------------------ kernels
@@ -133,7 +137,7 @@ def _tail_coefficients() -> NDArray[np.float64]:
 _TAIL_COEF = _tail_coefficients()
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_NO_NRT)
 def tabulated_tail(z: float) -> float:  # pragma: no cover - compiled
     """:func:`normal_tail` from the table (absolute error < 6e-12; 0 beyond 9 sigma)."""
     a = abs(z) * _TAIL_PER_SIGMA
@@ -146,7 +150,7 @@ def tabulated_tail(z: float) -> float:  # pragma: no cover - compiled
     )
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_NO_NRT)
 def fill_fractions_tabulated(edges, centre, sigma, out):  # pragma: no cover - compiled
     """:func:`fill_fractions` with :func:`tabulated_tail` (the centroid iterations' profile)."""
     inv = 1.0 / sigma
@@ -159,7 +163,7 @@ def fill_fractions_tabulated(edges, centre, sigma, out):  # pragma: no cover - c
         za, ta = zb, tb
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_NO_NRT)
 def _tabulated_tail_and_density(z):  # pragma: no cover - compiled
     """``Phi(-|z|)`` and the normal density ``phi(z)`` from the table (the density
     is the interpolant's slope: error < 3e-9; 0 beyond 9 sigma)."""
@@ -173,7 +177,7 @@ def _tabulated_tail_and_density(z):  # pragma: no cover - compiled
     return tail, -(c1 + t * (2.0 * c2 + 3.0 * t * c3)) * _TAIL_PER_SIGMA
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(**_NO_NRT)
 def fill_fractions_and_derivatives_tabulated(
     edges, centre, sigma, e, de_dc, de_ds
 ):  # pragma: no cover - compiled

@@ -47,9 +47,13 @@ _MAX_ITER, _TOL_PX = 12, 1e-4
 
 # Reassociation lets the per-pixel sums vectorise (results change by rounding only).
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"reassoc", "contract"}}
+# The per-star kernels allocate nothing: without numba's reference counting
+# (an atomic increment and decrement of every array argument and view, some
+# hundred per star, were a fifth of the measurement's time).
+_KERNEL = {**_JIT, "_nrt": False}
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_KERNEL)
 def _matched_flux(d, v, edges, x, y, psf, ex, ey):  # pragma: no cover - compiled
     """Matched-filter flux ``sum P S / sum P^2`` of a star at ``(x, y)``."""
     fill_fractions_tabulated(edges, x, psf, ex)
@@ -65,7 +69,7 @@ def _matched_flux(d, v, edges, x, y, psf, ex, ey):  # pragma: no cover - compile
     return _finite(num / den)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_KERNEL)
 def _fixed_point(
     d, v, edges, u, x, y, psf, n2, inv_gain, nw, max_iter, tol, lim, flux, ex, ey, ready
 ):  # pragma: no cover - compiled
@@ -141,7 +145,7 @@ def _fixed_point(
     return x, y, flux, n_iter, live, failed
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_KERNEL)
 def _start(d, h):  # pragma: no cover - compiled
     """Centre of gravity of the central 3 x 3 (saves ~2 iterations)."""
     tot = sx = sy = 0.0
@@ -155,7 +159,7 @@ def _start(d, h):  # pragma: no cover - compiled
     return (x if math.isfinite(x) else 0.0), (y if math.isfinite(y) else 0.0)
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_KERNEL)
 def _sandwich(d, v, edges, u, x, y, psf, n2, gain, flux, nw, bufs):  # pragma: no cover
     """Sandwich variances of the fixed point, ``sum w S``, and the width moment.
 
@@ -215,7 +219,7 @@ def _sandwich(d, v, edges, u, x, y, psf, n2, gain, flux, nw, bufs):  # pragma: n
     return vx / (den_x * den_x), vy / (den_y * den_y), sws, 0.5 * (gx + gy) / sg
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_KERNEL)
 def _measure_star(
     d, v, vf, edges, u, psf, n2, gain, x0, y0, has_start, max_iter, tol, nw, full, phase, work
 ):  # pragma: no cover - compiled
