@@ -93,15 +93,28 @@ def _one_star(
     fill_fractions_and_derivatives_tabulated(edges, y, psf, ey, dey, dsy)
     s = u.size
     f = max(flux, 0.0)
-    c = 0
+    # Row by row, one quantity at a time: short loops without branches that
+    # vectorise (one loop storing all eight kept them in memory).
     for i in range(s):
+        c = i * s
+        eyi, deyi, uyi = ey[i], dey[i], u[i] - y
         for j in range(s):
-            flat[0, c], flat[1, c], flat[2, c], flat[3, c] = ex[j], dex[j], ey[i], dey[i]
-            flat[4, c], flat[5, c] = u[j] - x, u[i] - y
-            # A masked pixel has p = 0.
-            flat[6, c] = 1.0 if v[i, j] and not sat[i, j] else 0.0
-            flat[7, c] = d[i, j]
-            c += 1
+            flat[0, c + j] = ex[j]
+        for j in range(s):
+            flat[1, c + j] = dex[j]
+        for j in range(s):
+            flat[2, c + j] = eyi
+        for j in range(s):
+            flat[3, c + j] = deyi
+        for j in range(s):
+            flat[4, c + j] = u[j] - x
+        for j in range(s):
+            flat[5, c + j] = uyi
+        for j in range(s):
+            # A masked pixel has p = 0 (valid and not saturated: v > sat).
+            flat[6, c + j] = np.float64(v[i, j] > sat[i, j])
+        for j in range(s):
+            flat[7, c + j] = d[i, j]
     ixx = iyy = iff = 0.0
     a0x = a0y = aqx = aqy = sx4 = sy4 = 0.0
     r0x = rxx = rxy = rxf = r0y = ryx = ryy = ryf = 0.0
