@@ -39,6 +39,9 @@ __all__ = [
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"reassoc", "contract"}}
 # The per-star combination: exact IEEE arithmetic (NaN tests must hold).
 _EXACT = {"cache": True, "nogil": True, "error_model": "numpy"}
+# Per-star helpers that allocate nothing: without numba's reference counting
+# (atomic increments of every array argument; see startrack.pixel_gaussian).
+_NO_NRT = {"_nrt": False}
 
 #: Rows of the per-star terms array (see :class:`~startrack.centroid.uncertainty.StarTerms`).
 TERM_ROWS = (
@@ -65,11 +68,13 @@ _NOISE_ROWS = (14, 10, 11)
 _REFERENCE_SNR, _REFERENCE_MIN = 30.0, 5
 # Weighted moments saturate at the weight's own variance: cap the inversion.
 _MAX_MOMENT_FRACTION = 0.95
+# Band height of the sweep over the stars in :func:`nearest_medians` (px).
+_SWEEP_BAND_PX = 64.0
 # Robust standard deviation of a normal sample from its median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_JIT, **_NO_NRT)
 def _one_star(
     d, v, sat, edges, u, x, y, psf, flux, n2, inv_gain, q2, bufs, flat, out, k
 ):  # pragma: no cover
@@ -88,15 +93,28 @@ def _one_star(
     fill_fractions_and_derivatives_tabulated(edges, y, psf, ey, dey, dsy)
     s = u.size
     f = max(flux, 0.0)
-    c = 0
+    # Row by row, one quantity at a time: short loops without branches that
+    # vectorise (one loop storing all eight kept them in memory).
     for i in range(s):
+        c = i * s
+        eyi, deyi, uyi = ey[i], dey[i], u[i] - y
         for j in range(s):
-            flat[0, c], flat[1, c], flat[2, c], flat[3, c] = ex[j], dex[j], ey[i], dey[i]
-            flat[4, c], flat[5, c] = u[j] - x, u[i] - y
-            # A masked pixel has p = 0.
-            flat[6, c] = 1.0 if v[i, j] and not sat[i, j] else 0.0
-            flat[7, c] = d[i, j]
-            c += 1
+            flat[0, c + j] = ex[j]
+        for j in range(s):
+            flat[1, c + j] = dex[j]
+        for j in range(s):
+            flat[2, c + j] = eyi
+        for j in range(s):
+            flat[3, c + j] = deyi
+        for j in range(s):
+            flat[4, c + j] = u[j] - x
+        for j in range(s):
+            flat[5, c + j] = uyi
+        for j in range(s):
+            # A masked pixel has p = 0 (valid and not saturated: v > sat).
+            flat[6, c + j] = np.float64(v[i, j] > sat[i, j])
+        for j in range(s):
+            flat[7, c + j] = d[i, j]
     ixx = iyy = iff = 0.0
     a0x = a0y = aqx = aqy = sx4 = sy4 = 0.0
     r0x = rxx = rxy = rxf = r0y = ryx = ryy = ryf = 0.0
@@ -190,10 +208,14 @@ def _one_star(
 
 @numba.njit(**_JIT)
 def star_terms_kernel(
-    data, valid, saturated, noise2, psf, gain, q2, dx, dy, flux, out
+    data, sub, sub_of, valid, saturated, noise2, psf, gain, q2, dx, dy, flux, out
 ):  # pragma: no cover
     """The terms of every star (rows :data:`TERM_ROWS`) into ``out`` (15, N);
-    NaN for a star without a finite position and a positive flux."""
+    NaN for a star without a finite position and a positive flux.
+
+    Star ``k``'s stamp is ``data[k]``, or ``sub[sub_of[k]]`` where ``sub_of[k]
+    >= 0`` (a version with its neighbours subtracted).
+    """
     n, s = data.shape[0], data.shape[1]
     h = s // 2
     u = np.arange(-h, h + 1).astype(np.float64)
@@ -207,7 +229,7 @@ def star_terms_kernel(
             out[:, k] = np.nan
             continue
         _one_star(
-            data[k],
+            data[k] if sub_of[k] < 0 else sub[sub_of[k]],
             valid[k],
             saturated[k],
             edges,
@@ -226,7 +248,7 @@ def star_terms_kernel(
         )
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, **_NO_NRT)
 def _median_at(v, at, k, vals):  # pragma: no cover - compiled
     """The median of ``v[at[:k]]`` (finite values; ``vals``: a work array of ``k``)."""
     if k == 9:
@@ -242,7 +264,7 @@ def _median_at(v, at, k, vals):  # pragma: no cover - compiled
     return 0.5 * (vals[(k - 1) // 2] + vals[k // 2])
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, **_NO_NRT)
 def _farthest(best_d, best_p, k):  # pragma: no cover - compiled
     """The slot of the largest ``(best_d, best_p)``: the farthest kept star, of
     equal distances the latest in ``idx`` (the one a nearer star displaces)."""
@@ -251,6 +273,23 @@ def _farthest(best_d, best_p, k):  # pragma: no cover - compiled
         d, f = best_d[q], best_d[far]
         far = q if d > f or (d == f and best_p[q] > best_p[far]) else far
     return far
+
+
+@numba.njit(cache=True, nogil=True)
+def _sweep_order(x, y, good):  # pragma: no cover - compiled
+    """``good`` in bands of :data:`_SWEEP_BAND_PX` rows, along x and back (a
+    boustrophedon): consecutive stars are neighbours."""
+    lo, hi = np.inf, -np.inf
+    for g in good:
+        lo, hi = min(lo, x[g]), max(hi, x[g])
+    span = hi - lo + 1.0
+    key = np.empty(good.size)
+    for q in range(good.size):
+        g = good[q]
+        band = math.floor(y[g] / _SWEEP_BAND_PX)
+        along = x[g] - lo if band % 2 == 0 else hi - x[g]
+        key[q] = band * span + along
+    return good[np.argsort(key)]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -263,33 +302,45 @@ def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - comp
     smallest ``(distance, position in idx)``; ``k <= idx.size``).  Every
     distance is computed (a few hundred stars: one vectorised loop per star),
     and the k nearest are kept unsorted, the farthest replaced when a nearer
-    one comes: few branches, most of them foreseeable (a sweep along x with
-    a sorted insertion mispredicts several per star met).
+    one comes.  The stars are visited in a sweep (:func:`_sweep_order`) and
+    each starts from its predecessor's set: nearly always close to its own,
+    so few references displace one (every displacement a mispredicted
+    branch), and where none does, its medians are the predecessor's; the
+    set, and so the median, does not depend on the start.
     """
     m = idx.size
     xs, ys = x[idx], y[idx]
     d2 = np.empty(m)
     best_d = np.empty(k)
     best_i = np.empty(k, np.int64)
-    best_p = np.empty(k, np.int64)
+    best_p = np.arange(k)
     vals = np.empty(k)
-    for g in good:
+    prev = -1
+    for g in _sweep_order(x, y, good):
         xg, yg = x[g], y[g]
         for q in range(m):
-            d2[q] = (xg - xs[q]) ** 2 + (yg - ys[q]) ** 2
+            dist = (xg - xs[q]) ** 2 + (yg - ys[q]) ** 2
+            d2[q] = dist if dist < math.inf else math.inf
         for q in range(k):
-            best_d[q] = d2[q] if d2[q] < math.inf else math.inf
-            best_p[q] = q
+            best_d[q] = d2[best_p[q]]
+            d2[best_p[q]] = math.nan  # in the set: never compared again
         far = _farthest(best_d, best_p, k)
-        for q in range(k, m):
-            # A later star of equal distance never displaces an earlier one.
-            if d2[q] < best_d[far]:
-                best_d[far], best_p[far] = d2[q], q
+        same = prev >= 0
+        for q in range(m):
+            d, f = d2[q], best_d[far]
+            if d < f or (d == f and q < best_p[far]):
+                best_d[far], best_p[far] = d, q
                 far = _farthest(best_d, best_p, k)
-        for q in range(k):
-            best_i[q] = idx[best_p[q]]
-        for row in range(values.shape[0]):
-            out[row, g] = _median_at(values[row], best_i, k, vals)
+                same = False
+        if same:  # the predecessor's set: its medians
+            for row in range(values.shape[0]):
+                out[row, g] = out[row, prev]
+        else:
+            for q in range(k):
+                best_i[q] = idx[best_p[q]]
+            for row in range(values.shape[0]):
+                out[row, g] = _median_at(values[row], best_i, k, vals)
+        prev = g
 
 
 @numba.njit(**_EXACT)
@@ -419,7 +470,7 @@ def combine_terms(
         sat = False
         for i in range(s):
             for j in range(s):
-                sat = sat or saturated[k, i, j]
+                sat |= saturated[k, i, j]  # no branch per pixel: it vectorises
         vx, vy = sigma_x[k] ** 2, sigma_y[k] ** 2
         if use_prnu:
             vx *= t[0, k] if math.isfinite(t[0, k]) else 1.0
