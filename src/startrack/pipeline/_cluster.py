@@ -20,7 +20,14 @@ from typing import Any
 
 from startrack.errors import ConfigError, SchedulerError
 
-__all__ = ["dask_client", "map_tasks", "progress_enabled", "worker_count"]
+__all__ = [
+    "dask_client",
+    "frozen_heap",
+    "frozen_worker_heaps",
+    "map_tasks",
+    "progress_enabled",
+    "worker_count",
+]
 
 # How long to wait for an existing scheduler before calling it unreachable.
 _CONNECT_TIMEOUT_S = 5.0
@@ -191,12 +198,29 @@ def map_tasks(
     costs ~2 ms of CPU here, on cores the workers share); an iterator's calls
     are submitted as it yields them (a live source's frames are processed
     while the next ones are read).  A task's exception is raised here.
+
+    A result travels back pickled into one ``bytes`` object (:func:`_apply`):
+    Dask would send each numpy array in it as a frame of its own, with a
+    compression attempt, a header and a read for each (a batch of frame
+    results holds some 400 arrays).
     """
-    if client is None:
-        for args, kwargs in calls:
-            on_result(function(*args, **kwargs))
-        return
+    with frozen_heap():
+        if client is None:
+            for args, kwargs in calls:
+                on_result(function(*args, **kwargs))
+        else:
+            _map_on_client(client, function, calls, on_result)
+
+
+def _map_on_client(
+    client: Any,
+    function: Callable[..., Any],
+    calls: Iterable[tuple[tuple, Mapping[str, Any]]],
+    on_result: Callable[[Any], None],
+) -> None:
+    """:func:`map_tasks` on the workers of ``client``."""
     from distributed import as_completed
+    from distributed.protocol.pickle import loads
 
     if isinstance(calls, (list, tuple)):
         if not calls:
@@ -213,14 +237,86 @@ def map_tasks(
             pure=False,
         )
     else:
-        futures = [client.submit(function, *args, pure=False, **kwargs) for args, kwargs in calls]
+        futures = [
+            client.submit(_apply, function, args, kwargs, key=_task_key(function), pure=False)
+            for args, kwargs in calls
+        ]
     for future in as_completed(futures):
-        on_result(future.result())
+        on_result(loads(future.result()))
 
 
-def _apply(function: Callable[..., Any], args: tuple, kwargs: Mapping[str, Any]) -> Any:
-    """``function(*args, **kwargs)`` (one task of a graph :func:`map_tasks` submits)."""
-    return function(*args, **kwargs)
+def _apply(function: Callable[..., Any], args: tuple, kwargs: Mapping[str, Any]) -> bytes:
+    """``function(*args, **kwargs)`` pickled (one task :func:`map_tasks` submits).
+
+    In-band: the arrays inside are copied into the one ``bytes`` object
+    (about 0.1 ms per frame result), not handed to Dask one by one.
+    """
+    from distributed.protocol.pickle import dumps
+
+    return dumps(function(*args, **kwargs))
+
+
+def _task_key(function: Callable[..., Any]) -> str:
+    """A unique task key named after ``function`` (what the dashboard shows)."""
+    import uuid
+
+    return f"{function.__name__}-{uuid.uuid4().hex}"
+
+
+@contextlib.contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Keep the objects alive now out of the garbage collector's passes, for a loop.
+
+    This process's heap (the modules, and for a local cluster the scheduler,
+    a warm run's catalogs and database) outlives the loop; a full collection
+    during it would walk all of it (measured: 85 ms of CPU, 0.7 ms a frame of
+    a 120-frame run, on the cores the workers share) to free only what the
+    loop made.  ``gc.freeze`` and ``gc.unfreeze`` cost nothing; objects the
+    loop makes are collected as usual.  A caller's own freeze is left alone.
+    """
+    froze = _freeze_heap()
+    try:
+        yield
+    finally:
+        if froze:
+            _thaw_heap()
+
+
+@contextlib.contextmanager
+def frozen_worker_heaps(client: Any) -> Iterator[None]:
+    """:func:`frozen_heap` in each worker of ``client`` (none: nothing to do).
+
+    For a loop after a warm-up: a worker's heap then holds the catalogs, the
+    identification database and the renderer's maps, which a full
+    collection (about 100 ms of CPU each, measured: one per worker in its
+    first few hundred frames) would walk to free nothing.  A worker frozen by
+    someone else is left as it is.
+    """
+    if client is None:
+        yield
+        return
+    frozen = [w for w, ok in client.run(_freeze_heap).items() if ok]
+    try:
+        yield
+    finally:
+        if frozen:
+            client.run(_thaw_heap, workers=frozen)
+
+
+def _freeze_heap() -> bool:
+    """``gc.freeze()`` unless something is frozen already; whether it froze."""
+    import gc
+
+    if gc.get_freeze_count():
+        return False
+    gc.freeze()
+    return True
+
+
+def _thaw_heap() -> None:
+    import gc
+
+    gc.unfreeze()
 
 
 def progress_enabled(progress: bool | None) -> bool:

@@ -386,10 +386,10 @@ def run_pipeline(
 
     try:
         with dask_client(workers=workers, scheduler=scheduler, client=client) as active:
-            n_workers, t_loop = process_frames(
+            n_workers, t_loop, t_end = process_frames(
                 active, config, source, done, workers=workers, tracking=tracking
             )
-            wall_s = time.perf_counter() - t_loop
+            wall_s = t_end - t_loop
     finally:
         bar.close()
     frames = [results[i] for i in sorted(results)]

@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from startrack.camera import Camera
-from startrack.pipeline._cluster import map_tasks, worker_count
+from startrack.pipeline._cluster import frozen_worker_heaps, map_tasks, worker_count
 from startrack.pipeline.run.frame import FrameResult, process_frame, process_simulated_frame
 from startrack.pipeline.run.tracking import TrackingConfig, chunk_bounds
 
@@ -148,7 +148,7 @@ def process_frames(
     *,
     workers: int = 1,
     tracking: TrackingConfig | None = None,
-) -> tuple[int, float]:
+) -> tuple[int, float, float]:
     """Process the frames of a run, calling ``done`` with each result.
 
     Parameters
@@ -168,8 +168,9 @@ def process_frames(
     Returns
     -------
     n_workers : int
-    t_loop : float
-        ``time.perf_counter()`` when the frame loop started (after the warm-up).
+    t_loop, t_end : float
+        ``time.perf_counter()`` when the frame loop started (after the warm-up)
+        and when its last result was handled.
     """
     n_workers = worker_count(client, workers)
     centroid = dict(config.centroid)
@@ -185,7 +186,7 @@ def process_frames(
         else:
             calls = _recorded_chunks(config, centroid, tracking)
             map_tasks(client, process_chunk, calls, done_chunk)
-        return n_workers, t_loop
+        return n_workers, t_loop, time.perf_counter()
     first = config.first_frame
     n = config.n_frames if source.count is None else min(config.n_frames, source.count)
     warm = (source, config.camera or source.camera, first)
@@ -193,9 +194,9 @@ def process_frames(
         warm_worker(*warm)
     else:
         client.run(warm_worker, *warm)
-    t_loop = time.perf_counter()
     if tracking is not None:
-        chunks = (
+        task, on_result = process_chunk, done_chunk
+        calls: Any = (
             (
                 (_chunk_source(source, lo, hi), range(lo, hi), config.camera),
                 {
@@ -206,9 +207,8 @@ def process_frames(
             )
             for lo, hi in chunk_bounds(first, n, tracking.chunk_frames)
         )
-        map_tasks(client, process_chunk, chunks, done_chunk)
-        return n_workers, t_loop
-    if client is None:  # here: one frame at a time (the progress bar moves per frame)
+    elif client is None:  # here: one frame at a time (the progress bar moves per frame)
+        task, on_result = process_simulated_frame, done
         calls = (
             (
                 (source, i, config.camera),
@@ -216,21 +216,27 @@ def process_frames(
             )
             for i in range(first, first + n)
         )
-        map_tasks(client, process_simulated_frame, calls, done)
-        return n_workers, t_loop
-    # On workers: batches of frames per task, so the scheduler's, the
-    # client's and the worker's cost per task (~10 ms of CPU in all, on the
-    # cores the workers share) is paid once per batch; each batch's results
-    # travel back together, and the batches go to the scheduler as one graph.
-    batches = [
-        (
-            (source, range(lo, hi), config.camera),
-            {"centroid_options": centroid, "keep_frame": config.keep_frame},
-        )
-        for lo, hi in batch_bounds(first, n, n_workers)
-    ]
-    map_tasks(client, process_simulated_frames, batches, done_chunk)
-    return n_workers, t_loop
+    else:
+        # On workers: batches of frames per task, so the scheduler's, the
+        # client's and the worker's cost per task (~5 ms of CPU in all, on the
+        # cores the workers share) is paid once per batch; each batch's results
+        # travel back together, and the batches go to the scheduler as one graph.
+        task, on_result = process_simulated_frames, done_chunk
+        calls = [
+            (
+                (source, range(lo, hi), config.camera),
+                {"centroid_options": centroid, "keep_frame": config.keep_frame},
+            )
+            for lo, hi in batch_bounds(first, n, n_workers)
+        ]
+    # What the warm-up loaded (catalogs, database, renderer maps) stays out of
+    # the workers' garbage collections until the loop ends (this process's
+    # heap: map_tasks).
+    with frozen_worker_heaps(client):
+        t_loop = time.perf_counter()
+        map_tasks(client, task, calls, on_result)
+        t_end = time.perf_counter()
+    return n_workers, t_loop, t_end
 
 
 #: Most frames in one worker task of an untracked simulated run (about 0.7 s
