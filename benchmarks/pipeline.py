@@ -150,16 +150,19 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
             client.run(warm_worker, simulated_source(cfg), None, 0)
             cluster_s = time.perf_counter() - t0
             idle = _idle_cpu(client)
-            w0, c0 = sum(client.run(time.process_time).values()), time.process_time()
+            (w0, t0_tasks), c0 = _summed(client.run(_worker_cpu)), time.process_time()
             with get_task_stream(client) as stream:
                 res = run_pipeline(cfg, client=client, progress=False, on_frame=stamp)
-            w1, c1 = sum(client.run(time.process_time).values()), time.process_time()
+            (w1, t1_tasks), c1 = _summed(client.run(_worker_cpu)), time.process_time()
             worker_cpus = sorted(map(tuple, client.run(_affinity).values()))
         cpu_all_ms = 1e3 * ((w1 - w0) + (c1 - c0)) * n_frames / (n_frames + workers)
         split = {
             # Per frame, the workers' warm-up frame (one each) counted as the others.
             "driver_ms": 1e3 * (c1 - c0) / (n_frames + workers),
             "workers_ms": 1e3 * (w1 - w0) / (n_frames + workers),
+            # The task threads run the loop's frames only (client.run warms a
+            # worker in its event loop).
+            "task_threads_ms": 1e3 * (t1_tasks - t0_tasks) / n_frames,
             "idle": idle,
             "busy": _busy_fractions(stream.data, res.wall_s),
             "tasks": len(stream.data),
@@ -183,6 +186,25 @@ def bench_run(n_frames: int, workers: int, seed: int) -> dict:
         "stage_ms": {k: v["median_ms"] for k, v in s["stage_ms"].items()},
         "split": split,
     }
+
+
+def _worker_cpu() -> tuple[float, float]:
+    """A worker's CPU time, s: its process's, and its task threads' (NaN where unknown)."""
+    import threading
+
+    tasks = 0.0
+    for thread in threading.enumerate():
+        if "Dask-Default-Threads" in thread.name and thread.ident is not None:
+            try:
+                tasks += time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+            except (AttributeError, OSError):  # not Linux, or the thread just ended
+                tasks = float("nan")
+    return time.process_time(), tasks
+
+
+def _summed(per_worker: dict) -> tuple[float, float]:
+    """Each column of ``per_worker``'s tuples summed over the workers."""
+    return tuple(map(sum, zip(*per_worker.values(), strict=True)))  # type: ignore[return-value]
 
 
 def _idle_cpu(client, seconds: float = 2.0) -> dict:
@@ -327,7 +349,7 @@ def _scaling_lines(runs: dict) -> list[str]:
         ("2 workers: the frames' own work (in the worker tasks)", in_task),
         (
             "  of which more than the 1-worker loop (both cores busy: caches "
-            "refilled after the other tenants' processes; results pickled)",
+            "refilled after the other tenants' processes; messages; results pickled)",
             in_task - base,
         ),
         ("2 workers: the workers' standing cost (event loops, heartbeats)", standing_ms),
@@ -345,8 +367,13 @@ def _scaling_lines(runs: dict) -> list[str]:
         f"each worker {sp['idle']['worker_ms_per_s']:.1f}. Worker busy fraction over the "
         f"frame loop (computing / loop wall): {busy} (1.00 = no idling at the start or the "
         f"end). Worker tasks in the loop: {sp['tasks']} ({r2['frames']} frames; each costs "
-        "~10 ms of CPU in the client, the scheduler and its worker). "
-        f"Results travel back at {sp['result_kb']:.0f} kB per frame (pickled). "
+        "~5 ms of CPU: ~2.5 in the client and the scheduler, ~2 in its worker's event loop). "
+        f"The worker task threads (the frames' stages, each batch's results pickled): "
+        f"{sp['task_threads_ms']:.2f} ms of CPU per frame ({sp['task_threads_ms'] - base:+.2f} "
+        "over the 1-worker loop); the rest of the frames' own work is the workers' event "
+        "loops (task messages, result transfers, the warm-up frame). "
+        f"Results travel back at {sp['result_kb']:.0f} kB per frame (pickled, one bytes object "
+        "per task). "
         f"Workers' CPUs: {', '.join(str(list(c)) for c in sp['worker_cpus'])} (one each: "
         "pinned). "
         f"CPU-bound ceiling of the scaling: {100 * base / total:.0f} % "

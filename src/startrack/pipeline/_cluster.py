@@ -23,9 +23,9 @@ from startrack.errors import ConfigError, SchedulerError
 __all__ = [
     "dask_client",
     "frozen_heap",
-    "frozen_worker_heaps",
     "map_tasks",
     "progress_enabled",
+    "warmed_workers",
     "worker_count",
 ]
 
@@ -208,17 +208,15 @@ def map_tasks(
         if client is None:
             for args, kwargs in calls:
                 on_result(function(*args, **kwargs))
-        else:
-            _map_on_client(client, function, calls, on_result)
+            return
+        for result in _completed(client, function, calls):
+            on_result(result)
 
 
-def _map_on_client(
-    client: Any,
-    function: Callable[..., Any],
-    calls: Iterable[tuple[tuple, Mapping[str, Any]]],
-    on_result: Callable[[Any], None],
-) -> None:
-    """:func:`map_tasks` on the workers of ``client``."""
+def _completed(
+    client: Any, function: Callable[..., Any], calls: Iterable[tuple[tuple, Mapping[str, Any]]]
+) -> Iterator[Any]:
+    """The results of :func:`map_tasks`' calls on the workers of ``client``, as they complete."""
     from distributed import as_completed
     from distributed.protocol.pickle import loads
 
@@ -242,7 +240,7 @@ def _map_on_client(
             for args, kwargs in calls
         ]
     for future in as_completed(futures):
-        on_result(loads(future.result()))
+        yield loads(future.result())
 
 
 def _apply(function: Callable[..., Any], args: tuple, kwargs: Mapping[str, Any]) -> bytes:
@@ -283,24 +281,32 @@ def frozen_heap() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def frozen_worker_heaps(client: Any) -> Iterator[None]:
-    """:func:`frozen_heap` in each worker of ``client`` (none: nothing to do).
+def warmed_workers(client: Any, warm: Callable[..., Any], *args: Any) -> Iterator[None]:
+    """Run ``warm(*args)`` in each worker of ``client`` (none: here), then a loop.
 
-    For a loop after a warm-up: a worker's heap then holds the catalogs, the
-    identification database and the renderer's maps, which a full
-    collection (about 100 ms of CPU each, measured: one per worker in its
-    first few hundred frames) would walk to free nothing.  A worker frozen by
-    someone else is left as it is.
+    Each worker's heap is then frozen (:func:`frozen_heap`) until the block
+    ends: after a warm-up it holds the catalogs, the identification database
+    and the renderer's maps, which a full collection (about 100 ms of CPU
+    each, measured: one per worker in its first few hundred frames) would
+    walk to free nothing.  One ``client.run`` for both (each costs ~3.5 ms of
+    CPU); a worker frozen by someone else is left as it is.
     """
     if client is None:
+        warm(*args)
         yield
         return
-    frozen = [w for w, ok in client.run(_freeze_heap).items() if ok]
+    frozen = [w for w, ok in client.run(_warm_and_freeze, warm, *args).items() if ok]
     try:
         yield
     finally:
         if frozen:
             client.run(_thaw_heap, workers=frozen)
+
+
+def _warm_and_freeze(warm: Callable[..., Any], *args: Any) -> bool:
+    """``warm(*args)``, then :func:`_freeze_heap` (one call of :func:`warmed_workers`)."""
+    warm(*args)
+    return _freeze_heap()
 
 
 def _freeze_heap() -> bool:

@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from startrack.camera import Camera
-from startrack.pipeline._cluster import frozen_worker_heaps, map_tasks, worker_count
+from startrack.pipeline._cluster import map_tasks, warmed_workers, worker_count
 from startrack.pipeline.run.frame import FrameResult, process_frame, process_simulated_frame
 from startrack.pipeline.run.tracking import TrackingConfig, chunk_bounds
 
@@ -190,10 +190,6 @@ def process_frames(
     first = config.first_frame
     n = config.n_frames if source.count is None else min(config.n_frames, source.count)
     warm = (source, config.camera or source.camera, first)
-    if client is None:
-        warm_worker(*warm)
-    else:
-        client.run(warm_worker, *warm)
     if tracking is not None:
         task, on_result = process_chunk, done_chunk
         calls: Any = (
@@ -229,10 +225,10 @@ def process_frames(
             )
             for lo, hi in batch_bounds(first, n, n_workers)
         ]
-    # What the warm-up loaded (catalogs, database, renderer maps) stays out of
+    # What the warm-up loads (catalogs, database, renderer maps) stays out of
     # the workers' garbage collections until the loop ends (this process's
     # heap: map_tasks).
-    with frozen_worker_heaps(client):
+    with warmed_workers(client, warm_worker, *warm):
         t_loop = time.perf_counter()
         map_tasks(client, task, calls, on_result)
         t_end = time.perf_counter()
