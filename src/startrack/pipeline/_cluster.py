@@ -202,7 +202,7 @@ def map_tasks(
     A result travels back pickled into one ``bytes`` object (:func:`_apply`):
     Dask would send each numpy array in it as a frame of its own, with a
     compression attempt, a header and a read for each (a batch of frame
-    results holds some 400 arrays).
+    results holds some 500 arrays).
     """
     with frozen_heap():
         if client is None:
