@@ -40,6 +40,8 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from startrack.jit_options import NO_REFCOUNT
+
 __all__ = [
     "centred_fractions",
     "derivatives_many",
@@ -59,9 +61,8 @@ __all__ = [
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 _SQRT1_2 = math.sqrt(0.5)
 # The centroid iterations' profiles allocate nothing: compiled without numba's
-# reference counting, whose atomic increments of every array argument (one
-# call per profile, some fifteen profiles per star) cost more than the profile.
-_NO_NRT = {"cache": True, "nogil": True, "_nrt": False}
+# reference counting, which costs more than the profile (some fifteen a star).
+_PROFILE_JIT = {"cache": True, "nogil": True, **NO_REFCOUNT}
 
 
 # ------------------------------------------------------------------ kernels
@@ -137,7 +138,7 @@ def _tail_coefficients() -> NDArray[np.float64]:
 _TAIL_COEF = _tail_coefficients()
 
 
-@numba.njit(**_NO_NRT)
+@numba.njit(**_PROFILE_JIT)
 def tabulated_tail(z: float) -> float:  # pragma: no cover - compiled
     """:func:`normal_tail` from the table (absolute error < 6e-12; 0 beyond 9 sigma)."""
     a = abs(z) * _TAIL_PER_SIGMA
@@ -150,7 +151,7 @@ def tabulated_tail(z: float) -> float:  # pragma: no cover - compiled
     )
 
 
-@numba.njit(**_NO_NRT)
+@numba.njit(**_PROFILE_JIT)
 def fill_fractions_tabulated(edges, centre, sigma, out):  # pragma: no cover - compiled
     """:func:`fill_fractions` with :func:`tabulated_tail` (the centroid iterations' profile)."""
     inv = 1.0 / sigma
@@ -163,7 +164,7 @@ def fill_fractions_tabulated(edges, centre, sigma, out):  # pragma: no cover - c
         za, ta = zb, tb
 
 
-@numba.njit(**_NO_NRT)
+@numba.njit(**_PROFILE_JIT)
 def _tabulated_tail_and_density(z):  # pragma: no cover - compiled
     """``Phi(-|z|)`` and the normal density ``phi(z)`` from the table (the density
     is the interpolant's slope: error < 3e-9; 0 beyond 9 sigma)."""
@@ -177,7 +178,7 @@ def _tabulated_tail_and_density(z):  # pragma: no cover - compiled
     return tail, -(c1 + t * (2.0 * c2 + 3.0 * t * c3)) * _TAIL_PER_SIGMA
 
 
-@numba.njit(**_NO_NRT)
+@numba.njit(**_PROFILE_JIT)
 def fill_fractions_and_derivatives_tabulated(
     edges, centre, sigma, e, de_dc, de_ds
 ):  # pragma: no cover - compiled

@@ -35,6 +35,7 @@ from startrack.centroid.stamps import (
     per_star,
     stamp_flags,
 )
+from startrack.jit_options import NO_REFCOUNT
 from startrack.pixel_gaussian import (
     fill_fractions_and_derivatives_tabulated,
     fill_fractions_tabulated,
@@ -48,9 +49,8 @@ _MAX_ITER, _TOL_PX = 12, 1e-4
 # Reassociation lets the per-pixel sums vectorise (results change by rounding only).
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"reassoc", "contract"}}
 # The per-star kernels allocate nothing: without numba's reference counting
-# (an atomic increment and decrement of every array argument and view, some
-# hundred per star, were a fifth of the measurement's time).
-_KERNEL = {**_JIT, "_nrt": False}
+# (some hundred atomic increments a star, a fifth of the measurement's time).
+_KERNEL = {**_JIT, **NO_REFCOUNT}
 
 
 @numba.njit(**_KERNEL)

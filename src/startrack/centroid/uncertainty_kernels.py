@@ -24,6 +24,7 @@ import math
 import numba
 import numpy as np
 
+from startrack.jit_options import NO_REFCOUNT
 from startrack.medians import median_of_9, median_of_sorted
 from startrack.pixel_gaussian import fill_fractions_and_derivatives_tabulated
 
@@ -39,9 +40,6 @@ __all__ = [
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy", "fastmath": {"reassoc", "contract"}}
 # The per-star combination: exact IEEE arithmetic (NaN tests must hold).
 _EXACT = {"cache": True, "nogil": True, "error_model": "numpy"}
-# Per-star helpers that allocate nothing: without numba's reference counting
-# (atomic increments of every array argument; see startrack.pixel_gaussian).
-_NO_NRT = {"_nrt": False}
 
 #: Rows of the per-star terms array (see :class:`~startrack.centroid.uncertainty.StarTerms`).
 TERM_ROWS = (
@@ -74,7 +72,7 @@ _SWEEP_BAND_PX = 64.0
 _MAD_TO_SIGMA = 1.4826
 
 
-@numba.njit(**_JIT, **_NO_NRT)
+@numba.njit(**_JIT, **NO_REFCOUNT)
 def _one_star(
     d, v, sat, edges, u, x, y, psf, flux, n2, inv_gain, q2, bufs, flat, out, k
 ):  # pragma: no cover
@@ -248,7 +246,7 @@ def star_terms_kernel(
         )
 
 
-@numba.njit(cache=True, nogil=True, **_NO_NRT)
+@numba.njit(cache=True, nogil=True, **NO_REFCOUNT)
 def _median_at(v, at, k, vals):  # pragma: no cover - compiled
     """The median of ``v[at[:k]]`` (finite values; ``vals``: a work array of ``k``)."""
     if k == 9:
@@ -264,7 +262,7 @@ def _median_at(v, at, k, vals):  # pragma: no cover - compiled
     return 0.5 * (vals[(k - 1) // 2] + vals[k // 2])
 
 
-@numba.njit(cache=True, nogil=True, **_NO_NRT)
+@numba.njit(cache=True, nogil=True, **NO_REFCOUNT)
 def _farthest(best_d, best_p, k):  # pragma: no cover - compiled
     """The slot of the largest ``(best_d, best_p)``: the farthest kept star, of
     equal distances the latest in ``idx`` (the one a nearer star displaces)."""
