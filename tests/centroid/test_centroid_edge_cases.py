@@ -183,3 +183,45 @@ def test_real_frames_keep_their_brightest_stars(realsky_dir: Path):
                 continue
             d = np.hypot(np.asarray(stars["x_px"]) - cx, np.asarray(stars["y_px"]) - cy)
             assert d.min() < 2.0, f"{path.name}: bright star at ({cx:.0f}, {cy:.0f}) missed"
+
+
+def test_residual_candidates_refuse_stamps_beyond_the_close_pairs_reach():
+    """The residual search looks for a peak's stamp among the close pairs only,
+    exact while the stamp's inside lies within their reach (half + 3 s_e): a
+    15 px stamp for a 0.3 px PSF does not, and says so; its own size serves."""
+    from startrack.centroid.deblend import residual_candidates
+    from startrack.centroid.stamps import (
+        RESULT_FIELDS,
+        MethodResult,
+        extract_stamps,
+        stamp_half_px,
+    )
+
+    img = np.zeros((41, 41), np.float32)
+
+    def stamps_of(half):
+        one = np.array([20])
+        return extract_stamps(
+            img, one, one, half, background_adu=np.zeros(1), noise_adu=np.ones(1)
+        )
+
+    res = MethodResult(
+        **{f: np.zeros(1, int if f in ("flags", "n_iter") else float) for f in RESULT_FIELDS}
+    )
+    with pytest.raises(ValueError, match="stamp_half_px"):
+        residual_candidates(stamps_of(15), res, 0.3, 1.0, 5.0)
+    nx, _, _ = residual_candidates(stamps_of(stamp_half_px(0.3)), res, 0.3, 1.0, 5.0)
+    assert nx.size == 0
+
+
+@pytest.mark.parametrize("dtype", ["uint16", "float32"])
+def test_big_endian_pixels_give_the_same_stars(seed_frames, dtype):
+    """FITS data is big-endian: find_stars measures it as the same pixels in
+    native order (the compiled kernels take native arrays only)."""
+    native = seed_frames[0].image.astype(dtype)
+    swapped = native.astype(native.dtype.newbyteorder(">" if native.dtype.isnative else "<"))
+    assert not swapped.dtype.isnative and np.array_equal(swapped, native)
+    a, b = find_stars(native, gain_e_per_adu=5.0), find_stars(swapped, gain_e_per_adu=5.0)
+    assert len(a) > 100
+    for name in ("x_px", "y_px", "flux", "sigma_px", "flags"):
+        np.testing.assert_array_equal(np.asarray(b[name]), np.asarray(a[name]))

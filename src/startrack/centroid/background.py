@@ -353,9 +353,14 @@ def _median_filter(mesh: NDArray[np.float64], size: int) -> NDArray[np.float64]:
 def _pixel_pairs(image: NDArray, columns: int, step: int) -> NDArray:
     """The C-contiguous ``image`` as 32-bit words for :func:`_gather_box`, whose
     boxes sample ``columns`` columns of every row; empty where that does not
-    apply: pixels not of 16 bits, a step other than 2, a big-endian machine,
+    apply: pixels not of 16 bits, a step other than 2, a big-endian machine or array,
     or a row whose last sample is its last pixel (the word would run past it)."""
-    if image.dtype.itemsize != 2 or step != 2 or sys.byteorder != "little":
+    if (
+        image.dtype.itemsize != 2
+        or step != 2
+        or sys.byteorder != "little"
+        or not image.dtype.isnative
+    ):
         return np.empty(0, np.uint32)
     if 2 * columns > image.shape[1]:
         return np.empty(0, np.uint32)

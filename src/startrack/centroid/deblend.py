@@ -282,6 +282,15 @@ def residual_candidates(
     """
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
     h = stamps.half_px
+    # A stamp centred on a residual peak is looked for only among the close
+    # pairs (off_centre_peaks): exact while the farthest inside pixel,
+    # (h - 1) sqrt 2 from the centre, lies within the pairs' reach.
+    if (h - 1) * math.sqrt(2.0) >= h + 3.0 * math.sqrt(psf_sigma_px**2 + PIXEL_VAR):
+        raise ValueError(
+            f"stamps of half-size {h} px are too large for psf_sigma_px={psf_sigma_px:g}: "
+            "a residual peak could lie beyond the close pairs' reach; cut the stamps "
+            "with stamp_half_px(psf_sigma_px)"
+        )
     if pairs is None:
         pairs = close_pairs(stamps, psf_sigma_px)
     peaks = np.empty((2, len(stamps)))

@@ -62,7 +62,8 @@ def _detector_saturation_adu(det: dict[str, Any], units: str) -> float | None:
 
 
 def check_image(image: Any) -> NDArray:
-    """The pixels as a 2-D integer or float array (RGB to luminance), or FrameFormatError."""
+    """The pixels as a 2-D integer or float array in native byte order (RGB to
+    luminance), or FrameFormatError."""
     img = to_luminance(np.asarray(image))
     if img.dtype == bool or not (
         np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)
@@ -70,4 +71,7 @@ def check_image(image: Any) -> NDArray:
         raise FrameFormatError(f"image must be an integer or float array, got dtype {img.dtype}")
     if img.ndim != 2:
         raise FrameFormatError(f"image must be 2-D (H, W) or RGB (H, W, 3), got shape {img.shape}")
+    if not img.dtype.isnative:
+        # FITS data is big-endian; the compiled kernels take native byte order.
+        img = img.astype(img.dtype.newbyteorder("="))
     return img

@@ -303,8 +303,10 @@ def nearest_medians(x, y, values, idx, good, k, out):  # pragma: no cover - comp
     one comes.  The stars are visited in a sweep (:func:`_sweep_order`) and
     each starts from its predecessor's set: nearly always close to its own,
     so few references displace one (every displacement a mispredicted
-    branch), and where none does, its medians are the predecessor's; the
-    set, and so the median, does not depend on the start.
+    branch), and where none does, its medians are the predecessor's.  The
+    set, and so the median's value, does not depend on the start; the slots'
+    order does, so a median of zero may come out as -0.0 or +0.0 (equal
+    values; the medians are only subtracted).
     """
     m = idx.size
     xs, ys = x[idx], y[idx]

@@ -290,17 +290,39 @@ def warmed_workers(client: Any, warm: Callable[..., Any], *args: Any) -> Iterato
     each, measured: one per worker in its first few hundred frames) would
     walk to free nothing.  One ``client.run`` for both (each costs ~3.5 ms of
     CPU); a worker frozen by someone else is left as it is.
+
+    Parameters
+    ----------
+    client : distributed.Client or None
+        The cluster's client; None runs ``warm`` in this process and freezes nothing.
+    warm : callable
+        The warm-up, run once in every worker.
+    *args
+        Its arguments.
+
+    Raises
+    ------
+    Exception
+        The first worker's warm-up error, after every worker that did freeze is
+        thawed again.  A worker lost during the loop does not hide the loop's
+        own error: the thaw skips it.
     """
     if client is None:
         warm(*args)
         yield
         return
-    frozen = [w for w, ok in client.run(_warm_and_freeze, warm, *args).items() if ok]
+    answers = client.run(_warm_and_freeze, warm, *args, on_error="return")
+    frozen = [w for w, ok in answers.items() if ok is True]
     try:
+        failed = next((a for a in answers.values() if isinstance(a, BaseException)), None)
+        if failed is not None:
+            raise failed
         yield
     finally:
         if frozen:
-            client.run(_thaw_heap, workers=frozen)
+            # A worker that died in the loop must not replace the loop's error.
+            with contextlib.suppress(OSError):
+                client.run(_thaw_heap, workers=frozen, on_error="ignore")
 
 
 def _warm_and_freeze(warm: Callable[..., Any], *args: Any) -> bool:
