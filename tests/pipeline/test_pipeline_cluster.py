@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from startrack.camera import Camera
-from startrack.pipeline._cluster import _apply, dask_client, frozen_heap, map_tasks
+from startrack.pipeline._cluster import (
+    _apply,
+    dask_client,
+    frozen_heap,
+    map_tasks,
+    warmed_workers,
+)
 from startrack.pipeline.run import RunConfig, run_pipeline
 
 
@@ -104,3 +110,23 @@ def test_two_workers_give_the_one_worker_results_field_by_field():
             assert _same(getattr(a, name), getattr(b, name)), (a.index, name)
         assert sorted(a.timings_ms) == sorted(b.timings_ms)
     assert parallel.frames[2].image is not None
+
+
+def _warm_once(path: str) -> None:
+    """The first worker to call it warms up; the next one fails (exactly one each)."""
+    import os
+
+    os.close(os.open(path, os.O_CREAT | os.O_EXCL))
+
+
+@pytest.mark.xdist_group("dask")
+def test_a_failed_warm_up_thaws_the_workers_that_froze(tmp_path):
+    pytest.importorskip("distributed")
+    with dask_client(workers=2) as client:
+        with (
+            pytest.raises(FileExistsError),
+            warmed_workers(client, _warm_once, str(tmp_path / "warm")),
+        ):
+            pytest.fail("the loop ran after a failed warm-up")
+        # The worker that warmed up froze its heap; it is collected as usual again.
+        assert set(client.run(gc.get_freeze_count).values()) == {0}
