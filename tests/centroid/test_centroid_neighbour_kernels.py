@@ -8,6 +8,9 @@ against numpy/scipy written out in the test: a full distance matrix, a
 per-star sort of the distances with ``np.median``, ``ndimage.median_filter``.
 Residual candidates are checked on noiseless erf-integrated stars (where the
 residual peaks is known) and on a rendered frame (no two rows at one position).
+The residual round restricted to its stars is checked against the whole
+frame's round as main ran it (numpy's pair masks, every star deblended), for
+every method, with and without dropped candidates.
 """
 
 from __future__ import annotations
@@ -152,42 +155,129 @@ def test_find_stars_rows_are_distinct(render_frames):
     assert len(np.unique(xy, axis=0)) == len(xy)
 
 
-def test_residual_round_restricted_to_its_stars(render_frames, monkeypatch):
-    """The second deblending round on the new residual stars and their close
-    pairs alone (:class:`~startrack.centroid.deblend.ResidualRound`) gives the
-    whole frame's round bit for bit."""
-    from startrack.centroid import core
-    from startrack.centroid.deblend import deblend_neighbours, residual_round
+@pytest.fixture(scope="module")
+def residual_frame(render_frames):
+    """A frame whose residual round has, for every method, a candidate whose
+    drop sends its neighbour back and one whose drop deblends the round again."""
+    (frame,) = render_frames(1, seed=0)
+    return frame
 
-    seen = []
-    monkeypatch.setattr(core, "residual_round", lambda *a: seen.append(a) or residual_round(*a))
-    (frame,) = render_frames(1, seed=2026)
-    config = []
-    real = core.deblend_neighbours
-    monkeypatch.setattr(
-        core, "deblend_neighbours", lambda *a, **k: config.append(a[2]) or real(*a, **k)
-    )
-    find_stars(frame)
+
+@pytest.fixture(scope="module", params=["iwcog", "cog", "wcog", "gauss"])
+def residual_inputs(request, residual_frame):
+    """The method's config and the arguments of find_stars' call of
+    :func:`~startrack.centroid.deblend.residual_round` on :func:`residual_frame`."""
+    from startrack.centroid import core
+
+    seen, config = [], []
+    real_round, real_deblend = core.residual_round, core.deblend_neighbours
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(core, "residual_round", lambda *a: seen.append(a) or real_round(*a))
+        mp.setattr(
+            core,
+            "deblend_neighbours",
+            lambda *a, **k: config.append(a[2]) or real_deblend(*a, **k),
+        )
+        find_stars(residual_frame, method=request.param)
     assert seen, "the frame has residual candidates"
-    stamps, res, new_stamps, new_res, pairs = seen[0]
+    assert config[-1].method == request.param
+    return config[-1], seen[0]
+
+
+def _main_dropped_neighbours(pairs, fresh, drop):
+    """main's test of the stars next to dropped candidates (numpy, whole frame):
+    the stars ``hit`` and whether the round is deblended again."""
+    i, j = pairs[:, 0], pairs[:, 1]
+    hit = np.zeros(fresh.size, dtype=bool)
+    hit[i[drop[j]]] = True
+    hit[j[drop[i]]] = True
+    near_new = np.zeros(fresh.size, dtype=bool)
+    kept_new = fresh & ~drop
+    near_new[i[kept_new[j]]] = True
+    near_new[j[kept_new[i]]] = True
+    hit &= ~drop
+    return hit, bool((hit & (near_new | fresh)).any())
+
+
+def _main_round(config, stamps, first, fresh, pairs, drop):
+    """The residual round on the whole frame as main ran it: every star
+    deblended, then the dropped candidates undone (the stars next to them back
+    to ``first``, or the round run again without them) and their rows removed.
+    Returns the result and whether the round was run again."""
+    from startrack.centroid.deblend import _merge, deblend_neighbours
+
+    res = deblend_neighbours(first, stamps, config, fresh=fresh, pairs=pairs)
+    hit, again = _main_dropped_neighbours(pairs, fresh, drop)
+    keep = ~drop
+    if again:
+        index = np.cumsum(keep) - 1
+        both = keep[pairs[:, 0]] & keep[pairs[:, 1]]
+        kept = index[pairs[both]].astype(np.int64)
+        rerun = deblend_neighbours(
+            first.select(keep), stamps.select(keep), config, fresh=fresh[keep], pairs=kept
+        )
+        res = _merge(res, np.flatnonzero(keep), rerun)
+    else:
+        restore = np.flatnonzero(hit)
+        res = _merge(res, restore, first.select(restore))
+    return res.select(keep), again
+
+
+def _drop_case(case, pairs, fresh):
+    """The residual candidates dropped (a mask of all stars): ``"none"``; every
+    other candidate whose drop alone sends its neighbours back
+    (``"restore"``); those and the first whose drop alone has the round run
+    again (``"again"``)."""
+    drop = np.zeros(fresh.size, dtype=bool)
+    if case == "none":
+        return drop
+    alone = {True: [], False: []}
+    for c in np.flatnonzero(fresh):
+        one = np.zeros(fresh.size, dtype=bool)
+        one[c] = True
+        alone[_main_dropped_neighbours(pairs, fresh, one)[1]].append(c)
+    assert len(alone[False]) >= 2, "candidates whose drop sends a neighbour back"
+    drop[alone[False][::2]] = True
+    if case == "again":
+        assert alone[True], "a candidate whose drop has the round run again"
+        drop[alone[True][0]] = True
+    return drop
+
+
+@pytest.mark.parametrize("case", ["none", "restore", "again"])
+def test_residual_round_restricted_to_its_stars(residual_inputs, case):
+    """The second deblending round on the new residual stars and their close
+    pairs alone (:class:`~startrack.centroid.deblend.ResidualRound`), with the
+    dropped candidates undone (:func:`~startrack.centroid.deblend.undo_dropped`),
+    gives the whole frame's round as main ran it, bit for bit."""
+    from startrack.centroid.deblend import deblend_neighbours, residual_round, undo_dropped
+
+    config, (stamps, res, new_stamps, new_res, pairs) = residual_inputs
     n_old, n_new = len(stamps), len(new_stamps)
-    whole = deblend_neighbours(
-        res.concat(new_res),
-        stamps.concat(new_stamps),
-        config[-1],
-        fresh=np.arange(n_old + n_new) >= n_old,
-        pairs=pairs,
-    )
+    fresh = np.arange(n_old + n_new) >= n_old
+    first, all_stamps = res.concat(new_res), stamps.concat(new_stamps)
+    drop = _drop_case(case, pairs, fresh)
+    whole, again = _main_round(config, all_stamps, first, fresh, pairs, drop)
+    assert again == (case == "again")
     rnd = residual_round(stamps, res, new_stamps, new_res, pairs)
     assert 0 < rnd.old.size < n_old
     local = deblend_neighbours(
         rnd.first,
         rnd.stamps,
-        config[-1],
+        config,
         fresh=rnd.fresh,
         pairs=rnd.pairs,
         measured_outside=rnd.measured_outside,
     )
-    got = rnd.result(res, local, np.arange(n_new), np.zeros(0, np.int64))
+    back = np.zeros(0, np.int64)
+    if drop.any():
+        rnd_drop = np.concatenate([np.zeros(rnd.old.size, dtype=bool), drop[n_old:]])
+        local, back = undo_dropped(config, rnd, local, rnd_drop)
+    kept = np.flatnonzero(~drop[n_old:])
+    got = rnd.result(res, local, kept, back)
     for name in RESULT_FIELDS:
         np.testing.assert_array_equal(getattr(got, name), getattr(whole, name), err_msg=name)
+    if case != "none":
+        # The undoing matters: without it some kept star would differ.
+        plain = _main_round(config, all_stamps, first, fresh, pairs, np.zeros_like(drop))[0]
+        assert not np.array_equal(plain.dx_px[~drop], whole.dx_px, equal_nan=True)

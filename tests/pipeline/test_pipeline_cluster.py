@@ -32,10 +32,15 @@ def test_a_task_result_travels_as_one_bytes_object():
 
 
 def test_frozen_heap_restores_the_collector():
-    assert gc.get_freeze_count() == 0
+    # Something earlier in this process may have frozen objects already.
+    before = gc.get_freeze_count()
     with frozen_heap():
         assert gc.get_freeze_count() > 0
-    assert gc.get_freeze_count() == 0
+    assert gc.get_freeze_count() == before
+    if before:
+        # That freeze was a caller's own and was left as it was; the check
+        # below would thaw it (gc.unfreeze takes back every freeze).
+        return
     # A caller's own freeze is left as it was.
     gc.freeze()
     try:

@@ -359,8 +359,24 @@ def residual_detections(
 
 
 def append_candidates(det: Detections, added: Detections, rows: NDArray) -> Detections:
-    """``det`` followed by the candidates ``rows`` (indices) of ``added``
-    (:func:`residual_detections`)."""
+    """``det`` followed by the candidates ``rows`` of ``added``.
+
+    Parameters
+    ----------
+    det : Detections
+        The frame's detections (N rows).
+    added : Detections
+        Residual candidates of the same frame (:func:`residual_detections`).
+    rows : ndarray of int, shape (M,)
+        The candidates of ``added`` to append (indices, in the order given).
+
+    Returns
+    -------
+    Detections
+        N + M rows: ``det``'s, then the chosen candidates' (positions in px,
+        peak values in ADU, as given); the frame-wide ``filtered_background``
+        and ``n_regions`` are ``det``'s.
+    """
     fields = concat_fields(det, added, _DETECTION_ARRAYS, other_rows=rows)
     return Detections(
         **fields, filtered_background=det.filtered_background, n_regions=det.n_regions
@@ -410,11 +426,31 @@ class ResidualRound:
     def result(
         self, res: MethodResult, local: MethodResult, kept: NDArray, back: NDArray
     ) -> MethodResult:
-        """The frame's result: ``res`` (the earlier stars) with the rows of
-        :attr:`old` from ``local`` (a result of :attr:`stamps`), then the new
-        stars ``kept`` (indices among the new stars) of ``local``; the rows
-        ``back`` (of :attr:`stamps`) from :attr:`first` instead (see
-        :func:`undo_dropped`)."""
+        """The frame's result after the round: the earlier stars, then the new
+        ones kept.
+
+        Parameters
+        ----------
+        res : MethodResult
+            The earlier stars' results before the round (N rows; offsets
+            ``dx_px``, ``dy_px`` in px, ``flux_adu`` in ADU).
+        local : MethodResult
+            The round's result, one row per star of :attr:`stamps` (the rows
+            of :attr:`old`, then the new stars').
+        kept : ndarray of int, shape (M,)
+            The new stars kept (indices among the new stars, ascending).
+        back : ndarray of int
+            Rows of :attr:`stamps` whose values come from :attr:`first`
+            instead of ``local`` (their state before the round, see
+            :func:`undo_dropped`); empty when none.
+
+        Returns
+        -------
+        MethodResult
+            N + M rows: ``res`` with the rows :attr:`old` replaced by
+            ``local``'s (or :attr:`first`'s for ``back``), then the rows of
+            the new stars ``kept`` taken the same way.
+        """
         # One gather of ``res``, ``local`` and ``first`` one after the other.
         n_old, k, n = res.dx_px.size, self.old.size, local.dx_px.size
         src = n_old + np.arange(n)
@@ -437,9 +473,30 @@ def residual_round(
     new_res: MethodResult,
     pairs: NDArray[np.int64],
 ) -> ResidualRound:
-    """The :class:`ResidualRound` of the stars ``stamps`` (measured ``res``) and
-    the new ones ``new_stamps`` (``new_res``); ``pairs``: the :func:`close_pairs`
-    of all of them, the new stars numbered after the others."""
+    """The stars a round of residual candidates can change, and their pairs.
+
+    Parameters
+    ----------
+    stamps : Stamps
+        The earlier stars' stamps (N).
+    res : MethodResult
+        Their results after the first deblending (offsets in px, flux in
+        ADU).
+    new_stamps : Stamps
+        The new residual candidates' stamps (M).
+    new_res : MethodResult
+        The new candidates' first measurement (unsubtracted).
+    pairs : ndarray of int, shape (K, 2)
+        The :func:`close_pairs` of all N + M stars, the new ones numbered
+        from N on (sorted).
+
+    Returns
+    -------
+    ResidualRound
+        The earlier stars paired with a new one and the new ones: their
+        stamps and results, the pairs with a new star re-numbered among
+        them, and the measured earlier stars left out.
+    """
     local = np.empty((pairs.shape[0], 2), np.int64)
     old, n, outside = round_members(
         pairs, len(stamps), stamps.x_px, stamps.y_px, res.dx_px, res.dy_px, res.flux_adu, local

@@ -59,8 +59,25 @@ def _select_fields(obj, names: tuple[str, ...], keep, changes: dict) -> dict:
 
 
 def concat_fields(first, second, names: tuple[str, ...], rows=None, other_rows=None) -> dict:
-    """The array fields ``names`` of two dataclasses, ``first``'s rows then ``second``'s
-    (only the rows ``rows``, ``other_rows`` of them when given: indices)."""
+    """The array fields ``names`` of two dataclasses, ``first``'s rows then ``second``'s.
+
+    Parameters
+    ----------
+    first, second : dataclass
+        Objects with the array fields ``names``, stars along the first axis
+        (:class:`Stamps`, :class:`MethodResult`, detections).
+    names : tuple of str
+        The fields to join.
+    rows, other_rows : ndarray of int, optional
+        Only these rows (indices, in the order given) of ``first`` and of
+        ``second``; all when omitted.
+
+    Returns
+    -------
+    dict
+        Field name to the joined array (the rows of ``first``, then those of
+        ``second``, along axis 0), values as in the inputs (px, ADU).
+    """
     out = {}
     for name in names:
         a, b = getattr(first, name), getattr(second, name)
