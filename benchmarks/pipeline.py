@@ -381,6 +381,32 @@ def _scaling_lines(runs: dict) -> list[str]:
     ]
 
 
+def _alternating_pairs(pairs: int, n_frames: int) -> list[str]:
+    """``pairs`` runs of 1 then 2 workers, alternated: each pair's scaling and the medians."""
+    import statistics
+
+    one, two, lines = [], [], []
+    for k in range(pairs):
+        r1, r2 = bench_run(n_frames, 1, seed=100), bench_run(n_frames, 2, seed=100)
+        one.append(r1)
+        two.append(r2)
+        lines.append(
+            f"pair {k + 1}: 1 worker {r1['fps']:.1f} frames/s ({r1['cpu_all_ms_per_frame']:.1f} "
+            f"ms CPU a frame), 2 workers {r2['fps']:.1f} ({r2['cpu_all_ms_per_frame']:.1f}, "
+            f"client and scheduler {r2['split']['driver_ms']:.2f}): scaling "
+            f"{100 * r2['fps'] / (2 * r1['fps']):.0f} %"
+        )
+    f1 = statistics.median(r["fps"] for r in one)
+    f2 = statistics.median(r["fps"] for r in two)
+    scal = statistics.median(b["fps"] / (2 * a["fps"]) for a, b in zip(one, two, strict=True))
+    lines.append(
+        f"median of {pairs} pairs: 1 worker {f1:.1f} frames/s, 2 workers {f2:.1f} frames/s "
+        f"(target >= 60); scaling: median of the pairs {100 * scal:.0f} %, of the medians "
+        f"{100 * f2 / (2 * f1):.0f} % (target >= 85 %)"
+    )
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short run (24 frames)")
@@ -399,6 +425,14 @@ def main() -> None:
         metavar="ROUNDS",
         help="only the contention study (per-stage CPU, one worker alone or two at once, "
         "pinned and not), ROUNDS rounds of --frames (default 40) frames; printed",
+    )
+    parser.add_argument(
+        "--pairs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="with --run-only: N alternating (1 worker, 2 workers) pairs and the median "
+        "scaling (the host's speed drifts between runs: one pair's ratio is noisy)",
     )
     parser.add_argument("--seed", type=int, default=300, help=argparse.SUPPRESS)
     parser.add_argument(
@@ -426,6 +460,9 @@ def main() -> None:
         f"threads pinned to 1: {', '.join(PINNED_THREADS)}"
     )
 
+    if args.run_only and args.pairs > 1:
+        print("\n".join(_alternating_pairs(args.pairs, n)))
+        return
     if args.run_only:
         runs = {w: bench_run(n, w, seed=100) for w in (1, 2)}
         for w, r in runs.items():
