@@ -250,7 +250,7 @@ def test_residual_round_restricted_to_its_stars(residual_inputs, case):
     pairs alone (:class:`~startrack.centroid.deblend.ResidualRound`), with the
     dropped candidates undone (:func:`~startrack.centroid.deblend.undo_dropped`),
     gives the whole frame's round as main ran it, bit for bit."""
-    from startrack.centroid.deblend import deblend_neighbours, residual_round, undo_dropped
+    from startrack.centroid.deblend import residual_round, undo_dropped
 
     config, (stamps, res, new_stamps, new_res, pairs) = residual_inputs
     n_old, n_new = len(stamps), len(new_stamps)
@@ -261,14 +261,7 @@ def test_residual_round_restricted_to_its_stars(residual_inputs, case):
     assert again == (case == "again")
     rnd = residual_round(stamps, res, new_stamps, new_res, pairs)
     assert 0 < rnd.old.size < n_old
-    local = deblend_neighbours(
-        rnd.first,
-        rnd.stamps,
-        config,
-        fresh=rnd.fresh,
-        pairs=rnd.pairs,
-        measured_outside=rnd.measured_outside,
-    )
+    local = rnd.deblend(config)
     back = np.zeros(0, np.int64)
     if drop.any():
         rnd_drop = np.concatenate([np.zeros(rnd.old.size, dtype=bool), drop[n_old:]])

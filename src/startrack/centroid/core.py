@@ -317,14 +317,7 @@ def _add_residual_stars(
     new_stamps = _cut_stamps(pix, bkg, new_cand, stamps.half_px)
     all_pairs = close_pairs(stamps, psf, added=new_stamps)
     rnd = residual_round(stamps, res, new_stamps, config.run(new_stamps), all_pairs)
-    local = deblend_neighbours(
-        rnd.first,
-        rnd.stamps,
-        config,
-        fresh=rnd.fresh,
-        pairs=rnd.pairs,
-        measured_outside=rnd.measured_outside,
-    )
+    local = rnd.deblend(config)
     # The new candidates' verdicts.
     new, noise = rnd.new, new_stamps.noise_adu
     snr = optimal_snr(local.flux_adu[new], np.full(n_new, psf), noise, gain)

@@ -432,6 +432,34 @@ class ResidualRound:
         """The new stars' rows."""
         return slice(self.old.size, None)
 
+    def deblend(self, config: MethodConfig, keep: NDArray[np.bool_] | None = None) -> MethodResult:
+        """The round's deblending: :func:`deblend_neighbours` of these stars alone.
+
+        Parameters
+        ----------
+        config : MethodConfig
+            The frame's method and PSF.
+        keep : ndarray of bool, optional
+            Only these of :attr:`stamps` (their pairs renumbered); all when omitted.
+
+        Returns
+        -------
+        MethodResult
+            One row per star deblended (all of :attr:`stamps`, or those ``keep``).
+        """
+        first, stamps, fresh, pairs = self.first, self.stamps, self.fresh, self.pairs
+        if keep is not None:
+            first, stamps, fresh = first.select(keep), stamps.select(keep), fresh[keep]
+            pairs = kept_pairs(pairs, keep)
+        return deblend_neighbours(
+            first,
+            stamps,
+            config,
+            fresh=fresh,
+            pairs=pairs,
+            measured_outside=self.measured_outside,
+        )
+
     def result(
         self, res: MethodResult, local: MethodResult, kept: NDArray, back: NDArray
     ) -> MethodResult:
@@ -537,14 +565,7 @@ def undo_dropped(
     hit = np.empty(len(rnd.stamps), dtype=bool)
     if dropped_neighbours(rnd.pairs, rnd.fresh, drop, hit):
         keep = ~drop
-        again = deblend_neighbours(
-            rnd.first.select(keep),
-            rnd.stamps.select(keep),
-            config,
-            fresh=rnd.fresh[keep],
-            pairs=kept_pairs(rnd.pairs, keep),
-            measured_outside=rnd.measured_outside,
-        )
+        again = rnd.deblend(config, keep)
         return _merge(res, np.flatnonzero(keep), again), np.zeros(0, np.int64)
     restore = np.flatnonzero(hit)
     back = np.isfinite(rnd.first.dx_px[restore]) | ~np.isfinite(res.dx_px[restore])
